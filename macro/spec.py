@@ -1,0 +1,222 @@
+"""Typed scene specification (DESIGN.md section 5), shared by scene files, the CLI and the REST API.
+
+Frozen pydantic v2 models; unknown keys are refused everywhere except in the free
+``[material.dem]`` table (DEM parameters, validated by the DEM layer). Units are SI and stated per
+field (``json_schema_extra={"unit": ...}``, collected by :func:`units`); 2D stresses and moduli
+are forces per unit length [N/m].
+
+Rules beyond the field bounds:
+
+- ``name``, ``scene`` and ``sigma0`` are required; every table has defaults (the paper's mesh:
+  0.05 m x 0.10 m, nx = ny = 2, i.e. 4 elements and 16 Gauss points);
+- ``platen`` is accepted only for ``oedometer`` and ``biaxial`` (default ``smooth``); giving it
+  for ``isochoric`` or ``shear`` is an error, not silently ignored;
+- compression scenes need ``loading.strain < 1`` (the platen must stay above the base);
+- ``solver.floor_tol >= solver.tol``.
+"""
+from __future__ import annotations
+
+import tomllib
+from pathlib import Path
+from typing import Literal, Union
+
+from pydantic import (BaseModel, ConfigDict, Field, StrictBool, StrictFloat, StrictInt, StrictStr,
+                      ValidationError, model_validator)
+
+__all__ = ["MeshSpec", "LoadingSpec", "NeoHookeanSpec", "MaterialSpec", "TangentSpec", "SolverSpec",
+           "SceneSpec", "load_scene", "parse_scene", "units", "format_errors"]
+
+SceneName = Literal["oedometer", "biaxial", "isochoric", "shear"]
+
+
+def _u(unit: str) -> dict:
+    return {"unit": unit}
+
+
+class _Spec(BaseModel):
+    model_config = ConfigDict(frozen=True, extra="forbid", populate_by_name=True, allow_inf_nan=False)
+
+
+class MeshSpec(_Spec):
+    """The modelled domain (the quarter specimen for ``biaxial``), a structured Q4 mesh."""
+
+    width: float = Field(0.05, gt=0.0, description="domain width W [m]", json_schema_extra=_u("m"))
+    height: float = Field(0.10, gt=0.0, description="domain height H [m]", json_schema_extra=_u("m"))
+    nx: int = Field(2, ge=1, le=512, description="elements along x", json_schema_extra=_u("1"))
+    ny: int = Field(2, ge=1, le=512, description="elements along y", json_schema_extra=_u("1"))
+
+
+class LoadingSpec(_Spec):
+    """Displacement-controlled load path."""
+
+    strain: float = Field(0.10, ge=0.0, description="final nominal axial strain (shear strain for shear), "
+                          "magnitude", json_schema_extra=_u("1"))
+    steps: int = Field(100, ge=1, le=100000, description="macro load steps", json_schema_extra=_u("1"))
+
+
+class NeoHookeanSpec(_Spec):
+    """Analytic stand-in material; prestress -sigma0 I added to the hyperelastic stress."""
+
+    shear_modulus: float = Field(2.0e7, gt=0.0, description="G [N/m]", json_schema_extra=_u("N/m"))
+    bulk_modulus: float = Field(5.0e7, gt=0.0, description="2D bulk modulus K [N/m]", json_schema_extra=_u("N/m"))
+    fibre_modulus: float = Field(0.0, ge=0.0, description="fibre stiffness k_f [N/m]; 0 = isotropic",
+                                 json_schema_extra=_u("N/m"))
+    fibre_angle: float = Field(0.0, ge=-180.0, le=180.0, description="fibre angle to x [deg]",
+                               json_schema_extra=_u("deg"))
+
+
+DemValue = Union[StrictBool, StrictInt, StrictFloat, StrictStr]
+
+
+class MaterialSpec(_Spec):
+    """Which material sits at the Gauss points."""
+
+    kind: Literal["dem", "neo-hookean"] = Field("dem", json_schema_extra=_u("-"))
+    samples: Literal["shared", "per-point"] = Field(
+        "shared", description="shared: one prepared sample copied to every Gauss point", json_schema_extra=_u("-"))
+    dem: dict[str, DemValue] = Field(default_factory=dict, description="DEM parameters, names as on the "
+                                     "command line (validated by the DEM layer)", json_schema_extra=_u("-"))
+    neo_hookean: NeoHookeanSpec = Field(default_factory=NeoHookeanSpec, alias="neo-hookean")
+
+
+class TangentSpec(_Spec):
+    """How the DEM tangent D = dP/dF is obtained (DESIGN.md section 2)."""
+
+    method: Literal["rate", "algorithmic", "condensed"] = Field("rate", json_schema_extra=_u("-"))
+    df: float = Field(0.01, gt=0.0, description="variation step", json_schema_extra=_u("1"))
+    eps: float = Field(2.0e-5, gt=0.0, description="perturbation of F (absolute)", json_schema_extra=_u("1"))
+
+
+class SolverSpec(_Spec):
+    """Incremental Newton-Raphson options (all dimensionless)."""
+
+    tol: float = Field(1.0e-6, gt=0.0, lt=1.0, description="relative residual |T^T R| / |f| for convergence",
+                       json_schema_extra=_u("1"))
+    floor_tol: float = Field(1.0e-3, gt=0.0, lt=1.0, description="looser tolerance accepted when the "
+                             "residual stagnates (material noise floor)", json_schema_extra=_u("1"))
+    max_iter: int = Field(20, ge=1, le=1000, description="Newton iterations per step", json_schema_extra=_u("1"))
+    stagnation_ratio: float = Field(0.9, gt=0.0, le=1.0, description="stagnation when r_k > ratio r_(k-1) "
+                                    "after a fresh-tangent update", json_schema_extra=_u("1"))
+    divergence_factor: float = Field(1.0e3, gt=1.0, description="divergence when r_k > factor r_0",
+                                     json_schema_extra=_u("1"))
+    max_cutbacks: int = Field(8, ge=0, le=60, description="consecutive step cut-backs before giving up",
+                              json_schema_extra=_u("1"))
+    cutback_factor: float = Field(0.5, gt=0.0, lt=1.0, description="step multiplier on a cut-back",
+                                  json_schema_extra=_u("1"))
+    growth_factor: float = Field(2.0, ge=1.0, description="step multiplier on regrowth (capped at the "
+                                 "nominal step)", json_schema_extra=_u("1"))
+    easy_iterations: int = Field(4, ge=0, description="a step converged within this many iterations is easy",
+                                 json_schema_extra=_u("1"))
+    easy_steps: int = Field(2, ge=1, description="easy steps in a row before the step grows again",
+                            json_schema_extra=_u("1"))
+    tangent_reuse: int = Field(0, ge=0, description="solves a tangent D may serve after the one it was "
+                               "computed for (0: full Newton; >0: modified Newton across iterations "
+                               "and steps)", json_schema_extra=_u("1"))
+    predictor: Literal["tangent", "none"] = Field(
+        "tangent", description="tangent: first trial of a step from the last tangent's linear response "
+        "to the prescribed increment; none: prescribed dofs moved alone", json_schema_extra=_u("-"))
+    fbar: bool = Field(False, description="F-bar element against volumetric locking", json_schema_extra=_u("-"))
+
+    @model_validator(mode="after")
+    def _floor_above_tol(self):
+        if self.floor_tol < self.tol:
+            raise ValueError(f"solver.floor_tol ({self.floor_tol}) must be >= solver.tol ({self.tol})")
+        return self
+
+
+class SceneSpec(_Spec):
+    """A macro element test: scene, domain, load path, material, tangent, solver."""
+
+    name: str = Field(min_length=1, max_length=200, json_schema_extra=_u("-"))
+    scene: SceneName = Field(json_schema_extra=_u("-"))
+    platen: Literal["smooth", "rough"] | None = Field(
+        None, description="oedometer and biaxial only; default smooth", json_schema_extra=_u("-"))
+    sigma0: float = Field(gt=0.0, description="confining stress [N/m, 2D]", json_schema_extra=_u("N/m"))
+    mesh: MeshSpec = Field(default_factory=MeshSpec)
+    loading: LoadingSpec = Field(default_factory=LoadingSpec)
+    material: MaterialSpec = Field(default_factory=MaterialSpec)
+    tangent: TangentSpec = Field(default_factory=TangentSpec)
+    solver: SolverSpec = Field(default_factory=SolverSpec)
+
+    @model_validator(mode="after")
+    def _scene_rules(self):
+        if self.platen is not None and self.scene not in ("oedometer", "biaxial"):
+            raise ValueError(f"platen is only defined for the oedometer and biaxial scenes, "
+                             f"not for scene {self.scene!r}: remove it")
+        if self.scene != "shear" and self.loading.strain >= 1.0:
+            raise ValueError(f"loading.strain must be < 1 for scene {self.scene!r}, got {self.loading.strain}")
+        return self
+
+    @property
+    def platen_used(self) -> str | None:
+        """The platen in effect: smooth by default for oedometer and biaxial, None otherwise."""
+        if self.scene in ("oedometer", "biaxial"):
+            return self.platen or "smooth"
+        return None
+
+
+def format_errors(exc: ValidationError) -> str:
+    """One line per error: ``field 'mesh.width': Input should be greater than 0 (got -1)``."""
+    lines = []
+    for err in exc.errors():
+        loc = ".".join(str(p) for p in err.get("loc", ())) or "<scene>"
+        msg = err.get("msg", "invalid")
+        if err.get("type") == "missing":
+            msg = "required field is missing"
+        elif err.get("type") == "extra_forbidden":
+            msg = "unknown key"
+        got = "" if err.get("type") in ("missing", "extra_forbidden", "value_error") else f" (got {err.get('input')!r})"
+        lines.append(f"field '{loc}': {msg}{got}")
+    return "; ".join(lines)
+
+
+def parse_scene(data: dict, source: str = "scene") -> SceneSpec:
+    """Validate a dict into a :class:`SceneSpec`, raising ValueError with a readable message.
+
+    Parameters
+    ----------
+    data : dict
+        The scene, e.g. a parsed TOML file or a REST body.
+    source : str
+        Named in the error message (a path).
+    """
+    if not isinstance(data, dict):
+        raise ValueError(f"{source}: a scene must be a table/object, got {type(data).__name__}")
+    try:
+        return SceneSpec.model_validate(data)
+    except ValidationError as exc:
+        raise ValueError(f"{source}: invalid scene: {format_errors(exc)}") from None
+
+
+def load_scene(path: str | Path) -> SceneSpec:
+    """Read and validate a TOML scene file.
+
+    Raises
+    ------
+    ValueError
+        When the file is missing, is not valid TOML or does not validate.
+    """
+    path = Path(path)
+    try:
+        text = path.read_text(encoding="utf-8")
+    except OSError as exc:
+        raise ValueError(f"{path}: cannot read scene file ({exc.strerror})") from None
+    try:
+        data = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise ValueError(f"{path}: not valid TOML: {exc}") from None
+    return parse_scene(data, source=str(path))
+
+
+def units(model: type[BaseModel] = SceneSpec, prefix: str = "") -> dict[str, str]:
+    """Units of every field, flattened with dotted names (``mesh.width`` -> ``m``)."""
+    out: dict[str, str] = {}
+    for name, f in model.model_fields.items():
+        key = prefix + (f.alias or name)
+        ann = f.annotation
+        if isinstance(ann, type) and issubclass(ann, BaseModel):
+            out.update(units(ann, key + "."))
+        else:
+            extra = f.json_schema_extra if isinstance(f.json_schema_extra, dict) else {}
+            out[key] = str(extra.get("unit", "-"))
+    return out

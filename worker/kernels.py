@@ -1,0 +1,621 @@
+"""Compiled kernels of the periodic 2D DEM (numba, ``cache=True``, float64/int64 only).
+
+Kinematics (DESIGN.md section 1). The cell matrix ``h`` (2x2, columns = cell vectors) maps
+reduced coordinates to positions, x_i = h s_i. The deformation gradient of the cell is
+F = h h_ref^-1. Velocities split into the affine field L x (L = dh/dt h^-1) and the fluctuation
+v~_i = h ds_i/dt, which is what is integrated:
+
+    m_i dv~_i/dt = f_i,        I_i dw_i/dt = t_i,        ds_i/dt = h^-1 v~_i,
+
+so a change of the drive rate gives no kick to the discs. A contact between i and the image of
+j shifted by the integer vector n has branch l = h (s_j + n - s_i) (from i to j) and relative
+velocity of j's contact point with respect to i's
+
+    v_rel = v~_j - v~_i + dh/dt (s_j + n - s_i) - (w_i r_i + w_j r_j) t,   t = (-n_y, n_x).
+
+Contact law (Cundall & Strack; paper section 3): overlap d = r_i + r_j - |l| > 0,
+f_n = k_n d - eta_n (v_rel . n) with eta_n = 2 zeta sqrt(m_eff k_n) (optionally clipped at 0);
+incremental tangential spring f_t += k_t (v_rel . t) dt, capped |f_t| <= mu |f_n|. The force on
+i from j is f^c = -f_n n + f_t t; the torques on both discs are r f_t.
+
+Love stress (paper eq. 2.1): sigma_ab = (1/S) sum_c f^c_a l^c_b, each contact once, S = det h:
+tension positive, so a compressed packing has negative diagonal.
+
+Integrators: Gear's 4-value predictor-corrector for second-order equations (Allen & Tildesley,
+appendix E; corrector coefficients 1/6, 5/6, 1, 1/3) and velocity Verlet. Both carry the
+fluctuation velocity v, the acceleration a and (Gear) its time derivative b, so the state does
+not depend on the time step.
+
+Neighbour list: Verlet list of pairs (i < j, image n) closer than r_i + r_j + skin, built with
+cell lists in reduced coordinates, sorted by (i, j) so the contact order is fixed; tangential
+history is carried across rebuilds by key (i, j, n). Discs are wrapped into [0, 1) only at a
+rebuild, and the image vectors of the old list are updated with the wrap so keys stay valid. At
+a rebuild a sheared cell is reduced (Lagrange-Gauss lattice reduction, a Lees-Edwards style flip):
+h' = h M with M unimodular, s' = M^-1 s, n' = M^-1 n, h_ref' = h_ref M; F is unchanged.
+
+Control of the cell, per component c of F (order xx, xy, yx, yy): mode 0 prescribed (linear in
+time from F_start to F_end over the drive), mode 1 servo-controlled to a target Cauchy stress
+component (dF_c/dt = g (sigma_target - sigma_c) / sigma0 / t_I, capped), mode 2 (xx only)
+isochoric F_xx = 1 / F_yy.
+"""
+from __future__ import annotations
+
+import numpy as np
+from numba import njit
+
+GEAR = 0
+VERLET = 1
+
+# Gear corrector coefficients for a second-order equation, 4 values (Allen & Tildesley, E.2).
+_C0 = 1.0 / 6.0
+_C1 = 5.0 / 6.0
+_C3 = 1.0 / 3.0
+
+# indices of the results vector returned by ``advance``
+RES_STEPS = 0
+RES_STATUS = 1        # 0 ok (drive done or relaxation converged), 1 step cap, 2 NaN, 3 cell too narrow
+RES_RF = 2            # force residual
+RES_RT = 3            # torque residual
+RES_SERVO = 4         # max relative servo error
+RES_REBUILDS = 5
+RES_FLIPS = 6
+RES_LEN = 7
+
+
+@njit(cache=True)
+def _perp_widths(h):
+    area = abs(h[0, 0] * h[1, 1] - h[0, 1] * h[1, 0])
+    l1 = np.sqrt(h[0, 0] ** 2 + h[1, 0] ** 2)
+    l2 = np.sqrt(h[0, 1] ** 2 + h[1, 1] ** 2)
+    # width across the planes s1 = const is area / |a2|, across s2 = const is area / |a1|
+    return area / l2, area / l1
+
+
+@njit(cache=True)
+def _inv2(h, out):
+    det = h[0, 0] * h[1, 1] - h[0, 1] * h[1, 0]
+    out[0, 0] = h[1, 1] / det
+    out[0, 1] = -h[0, 1] / det
+    out[1, 0] = -h[1, 0] / det
+    out[1, 1] = h[0, 0] / det
+    return det
+
+
+@njit(cache=True)
+def reduce_cell(h, h_ref, hmid, hdot, s, pn, thresh):
+    """Lagrange-Gauss reduction of the cell columns when a tilt exceeds ``thresh`` (> 0.5).
+
+    Modifies h, h_ref, hmid and hdot (mid-step cell and cell rate of the current step), s (N,2) and the image
+    vectors pn (M,2) in place; returns the number of elementary flips applied.
+    """
+    flips = 0
+    for _ in range(8):
+        a1x, a1y = h[0, 0], h[1, 0]
+        a2x, a2y = h[0, 1], h[1, 1]
+        t21 = (a1x * a2x + a1y * a2y) / (a1x * a1x + a1y * a1y)
+        t12 = (a1x * a2x + a1y * a2y) / (a2x * a2x + a2y * a2y)
+        if abs(t21) > thresh:
+            k = np.floor(t21 + 0.5)
+            # a2 <- a2 - k a1 ; M = [[1,-k],[0,1]], M^-1 = [[1,k],[0,1]]
+            for r in range(2):
+                h[r, 1] -= k * h[r, 0]
+                h_ref[r, 1] -= k * h_ref[r, 0]
+                hmid[r, 1] -= k * hmid[r, 0]
+                hdot[r, 1] -= k * hdot[r, 0]
+            for i in range(s.shape[0]):
+                s[i, 0] += k * s[i, 1]
+            for c in range(pn.shape[0]):
+                pn[c, 0] += np.int64(k) * pn[c, 1]
+            flips += 1
+        elif abs(t12) > thresh:
+            k = np.floor(t12 + 0.5)
+            # a1 <- a1 - k a2 ; M = [[1,0],[-k,1]], M^-1 = [[1,0],[k,1]]
+            for r in range(2):
+                h[r, 0] -= k * h[r, 1]
+                h_ref[r, 0] -= k * h_ref[r, 1]
+                hmid[r, 0] -= k * hmid[r, 1]
+                hdot[r, 0] -= k * hdot[r, 1]
+            for i in range(s.shape[0]):
+                s[i, 1] += k * s[i, 0]
+            for c in range(pn.shape[0]):
+                pn[c, 1] += np.int64(k) * pn[c, 0]
+            flips += 1
+        else:
+            break
+    return flips
+
+
+@njit(cache=True)
+def wrap(s, pi, pj, pn):
+    """Wrap reduced coordinates into [0, 1) and update image vectors so (i, j, n) keys hold."""
+    n = s.shape[0]
+    w = np.zeros((n, 2), dtype=np.int64)
+    for i in range(n):
+        for d in range(2):
+            k = np.floor(s[i, d])
+            if k != 0.0:
+                s[i, d] -= k
+                if s[i, d] >= 1.0:  # rounding at the upper edge
+                    s[i, d] -= 1.0
+                    k += 1.0
+                w[i, d] = np.int64(k)
+    # branch s_j + n - s_i unchanged: n' = n + w_j - w_i
+    for c in range(pi.shape[0]):
+        i = pi[c]
+        j = pj[c]
+        pn[c, 0] += w[j, 0] - w[i, 0]
+        pn[c, 1] += w[j, 1] - w[i, 1]
+
+
+@njit(cache=True)
+def build_pairs(s, radius, h, skin):
+    """All pairs (i < j, image n) with |h (s_j + n - s_i)| < r_i + r_j + skin, sorted by (i, j, n).
+
+    ``s`` must be wrapped into [0, 1). Uses cell lists in reduced coordinates.
+    """
+    n = s.shape[0]
+    rmax = 0.0
+    for i in range(n):
+        if radius[i] > rmax:
+            rmax = radius[i]
+    cut = 2.0 * rmax + skin
+    w1, w2 = _perp_widths(h)
+    nb1 = max(1, int(np.floor(w1 / cut)))
+    nb2 = max(1, int(np.floor(w2 / cut)))
+    nbins = nb1 * nb2
+    binof = np.empty(n, dtype=np.int64)
+    count = np.zeros(nbins + 1, dtype=np.int64)
+    for i in range(n):
+        b1 = min(int(s[i, 0] * nb1), nb1 - 1)
+        b2 = min(int(s[i, 1] * nb2), nb2 - 1)
+        b = b1 * nb2 + b2
+        binof[i] = b
+        count[b + 1] += 1
+    for b in range(nbins):
+        count[b + 1] += count[b]
+    order = np.empty(n, dtype=np.int64)
+    fill = count[:nbins].copy()
+    for i in range(n):
+        b = binof[i]
+        order[fill[b]] = i
+        fill[b] += 1
+    # unique neighbour offsets per axis (fewer than 3 bins would visit a bin twice)
+    off1 = np.array([-1, 0, 1]) if nb1 >= 3 else (np.array([0, 1]) if nb1 == 2 else np.array([0]))
+    off2 = np.array([-1, 0, 1]) if nb2 >= 3 else (np.array([0, 1]) if nb2 == 2 else np.array([0]))
+    cap = 8 * n + 16
+    ti = np.empty(cap, dtype=np.int64)
+    tj = np.empty(cap, dtype=np.int64)
+    tn = np.empty((cap, 2), dtype=np.int64)
+    m = 0
+    for i in range(n):
+        b = binof[i]
+        b1 = b // nb2
+        b2 = b % nb2
+        for o1 in off1:
+            c1 = (b1 + o1) % nb1
+            for o2 in off2:
+                c2 = (b2 + o2) % nb2
+                cb = c1 * nb2 + c2
+                for q in range(count[cb], count[cb + 1]):
+                    j = order[q]
+                    if j <= i:
+                        continue
+                    d0 = s[j, 0] - s[i, 0]
+                    d1 = s[j, 1] - s[i, 1]
+                    n0 = -np.floor(d0 + 0.5)
+                    n1 = -np.floor(d1 + 0.5)
+                    rc = radius[i] + radius[j] + skin
+                    for e0 in range(-1, 2):
+                        for e1 in range(-1, 2):
+                            u0 = d0 + n0 + e0
+                            u1 = d1 + n1 + e1
+                            lx = h[0, 0] * u0 + h[0, 1] * u1
+                            ly = h[1, 0] * u0 + h[1, 1] * u1
+                            if lx * lx + ly * ly < rc * rc:
+                                if m == cap:
+                                    cap2 = 2 * cap
+                                    ti2 = np.empty(cap2, dtype=np.int64)
+                                    tj2 = np.empty(cap2, dtype=np.int64)
+                                    tn2 = np.empty((cap2, 2), dtype=np.int64)
+                                    ti2[:m] = ti[:m]
+                                    tj2[:m] = tj[:m]
+                                    tn2[:m] = tn[:m]
+                                    ti, tj, tn, cap = ti2, tj2, tn2, cap2
+                                ti[m] = i
+                                tj[m] = j
+                                tn[m, 0] = np.int64(n0) + e0
+                                tn[m, 1] = np.int64(n1) + e1
+                                m += 1
+    # canonical order by (i, j, n)
+    key = np.empty(m, dtype=np.float64)
+    for c in range(m):
+        key[c] = (ti[c] * np.float64(n) + tj[c]) * 64.0 + (tn[c, 0] + 3) * 8.0 + (tn[c, 1] + 3)
+    perm = np.argsort(key, kind="mergesort")
+    pi = np.empty(m, dtype=np.int64)
+    pj = np.empty(m, dtype=np.int64)
+    pn = np.empty((m, 2), dtype=np.int64)
+    for c in range(m):
+        p = perm[c]
+        pi[c] = ti[p]
+        pj[c] = tj[p]
+        pn[c, 0] = tn[p, 0]
+        pn[c, 1] = tn[p, 1]
+    return pi, pj, pn
+
+
+@njit(cache=True)
+def _key_less(ai, aj, an0, an1, bi, bj, bn0, bn1):
+    if ai != bi:
+        return ai < bi
+    if aj != bj:
+        return aj < bj
+    if an0 != bn0:
+        return an0 < bn0
+    return an1 < bn1
+
+
+@njit(cache=True)
+def carry_history(oi, oj, on, oft, ni, nj, nn):
+    """Tangential history of the new list, copied from the old one by key (both sorted)."""
+    nft = np.zeros(ni.shape[0])
+    a = 0
+    for b in range(ni.shape[0]):
+        while a < oi.shape[0] and _key_less(oi[a], oj[a], on[a, 0], on[a, 1], ni[b], nj[b], nn[b, 0], nn[b, 1]):
+            a += 1
+        if a < oi.shape[0] and oi[a] == ni[b] and oj[a] == nj[b] and on[a, 0] == nn[b, 0] and on[a, 1] == nn[b, 1]:
+            nft[b] = oft[a]
+    return nft
+
+
+@njit(cache=True)
+def contact_forces(s, v, w, radius, mass, h, hdot, pi, pj, pn, pft, pfn,
+                   kn, kt, eta_fac, mu, attractive, dt, update_history, f, t, ncont, stress):
+    """Contact forces, torques, force-carrying contact counts and Love stress sum (unnormalised).
+
+    ``pft`` (tangential force, history) is advanced by k_t v_t dt when ``update_history``;
+    ``pfn`` receives the normal force of each pair (0 when not touching).
+    Returns the number of sliding contacts.
+    """
+    n = s.shape[0]
+    for i in range(n):
+        f[i, 0] = 0.0
+        f[i, 1] = 0.0
+        t[i] = 0.0
+        ncont[i] = 0
+    stress[0, 0] = 0.0
+    stress[0, 1] = 0.0
+    stress[1, 0] = 0.0
+    stress[1, 1] = 0.0
+    nslide = 0
+    for c in range(pi.shape[0]):
+        i = pi[c]
+        j = pj[c]
+        u0 = s[j, 0] + pn[c, 0] - s[i, 0]
+        u1 = s[j, 1] + pn[c, 1] - s[i, 1]
+        lx = h[0, 0] * u0 + h[0, 1] * u1
+        ly = h[1, 0] * u0 + h[1, 1] * u1
+        d2 = lx * lx + ly * ly
+        rs = radius[i] + radius[j]
+        if d2 >= rs * rs:
+            pft[c] = 0.0
+            pfn[c] = 0.0
+            continue
+        d = np.sqrt(d2)
+        nx = lx / d
+        ny = ly / d
+        tx = -ny
+        ty = nx
+        vx = v[j, 0] - v[i, 0] + hdot[0, 0] * u0 + hdot[0, 1] * u1
+        vy = v[j, 1] - v[i, 1] + hdot[1, 0] * u0 + hdot[1, 1] * u1
+        vn = vx * nx + vy * ny
+        vt = vx * tx + vy * ty - (w[i] * radius[i] + w[j] * radius[j])
+        meff = mass[i] * mass[j] / (mass[i] + mass[j])
+        fn = kn * (rs - d) - eta_fac * np.sqrt(meff) * vn
+        if not attractive and fn < 0.0:
+            fn = 0.0
+        ft = pft[c]
+        if update_history:
+            ft += kt * vt * dt
+        cap = mu * abs(fn)
+        if ft > cap:
+            ft = cap
+            nslide += 1
+        elif ft < -cap:
+            ft = -cap
+            nslide += 1
+        pft[c] = ft
+        pfn[c] = fn
+        fx = -fn * nx + ft * tx
+        fy = -fn * ny + ft * ty
+        f[i, 0] += fx
+        f[i, 1] += fy
+        f[j, 0] -= fx
+        f[j, 1] -= fy
+        t[i] += radius[i] * ft
+        t[j] += radius[j] * ft
+        if fn != 0.0 or ft != 0.0:
+            ncont[i] += 1
+            ncont[j] += 1
+        stress[0, 0] += fx * lx
+        stress[0, 1] += fx * ly
+        stress[1, 0] += fy * lx
+        stress[1, 1] += fy * ly
+    return nslide
+
+
+@njit(cache=True)
+def residuals(f, t, radius, pi, pj, pfn, pft, ncont):
+    """Force and torque residuals (DESIGN.md section 1), rattlers (< 2 contacts) excluded.
+
+    R_f = sqrt(mean |f_net|^2) / <|f^c|>,  R_t = sqrt(mean t_net^2) / (<|f^c|> <r>).
+    Both are 0 when there is no force-carrying contact.
+    """
+    n = f.shape[0]
+    sf = 0.0
+    st = 0.0
+    sr = 0.0
+    k = 0
+    for i in range(n):
+        if ncont[i] >= 2:
+            sf += f[i, 0] ** 2 + f[i, 1] ** 2
+            st += t[i] ** 2
+            sr += radius[i]
+            k += 1
+    fm = 0.0
+    nc = 0
+    for c in range(pi.shape[0]):
+        if pfn[c] != 0.0 or pft[c] != 0.0:
+            fm += np.sqrt(pfn[c] ** 2 + pft[c] ** 2)
+            nc += 1
+    if nc == 0 or k == 0:
+        return 0.0, 0.0
+    fm /= nc
+    rmean = sr / k
+    return np.sqrt(sf / k) / fm, np.sqrt(st / k) / (fm * rmean)
+
+
+@njit(cache=True)
+def _stored_residuals(s, v, w, radius, mass, h, pi, pj, pn, pft, kn, kt, eta_fac, mu, attractive, dt):
+    """Residuals of the stored state (forces re-evaluated, history untouched, no cell rate)."""
+    n = s.shape[0]
+    f = np.zeros((n, 2))
+    tq = np.zeros(n)
+    nc = np.zeros(n, dtype=np.int64)
+    stress = np.zeros((2, 2))
+    pft2 = pft.copy()
+    pfn2 = np.zeros(pft.shape[0])
+    contact_forces(s, v, w, radius, mass, h, np.zeros((2, 2)), pi, pj, pn, pft2, pfn2,
+                   kn, kt, eta_fac, mu, attractive, dt, False, f, tq, nc, stress)
+    return residuals(f, tq, radius, pi, pj, pfn2, pft2, nc)
+
+
+@njit(cache=True)
+def advance(s, v, a, b, w, wa, wb, radius, mass, inertia, h, h_ref,
+            pi, pj, pn, pft, pfn, s_build, h_build,
+            kn, kt, eta_fac, mu, attractive, dt, skin, integrator,
+            mode, F_start, F_end, target, sigma0, t_inertial, gain, max_rate,
+            nsteps, relax, tol, servo_tol, check_every, flip_thresh):
+    """Integrate the cell for up to ``nsteps`` steps, entirely in compiled code.
+
+    Drive (``relax`` false): prescribed components of F go linearly from F_start to F_end over
+    exactly ``nsteps`` steps; servo components follow their targets. Relaxation (``relax``
+    true): prescribed components are held at F_end and the run stops at the first check (every
+    ``check_every`` steps) where R_f < tol, R_t < tol and the servo error < servo_tol.
+
+    Arrays s, v, a, b (N,2), w, wa, wb (N,), h, h_ref (2,2), pft, pfn (M,), s_build (N,2),
+    h_build (2,2) are updated in place. The pair list may be rebuilt, so the (possibly new)
+    arrays pi, pj, pn, pft, pfn are returned with a results vector (see RES_*).
+    """
+    n = s.shape[0]
+    f = np.zeros((n, 2))
+    tq = np.zeros(n)
+    ncont = np.zeros(n, dtype=np.int64)
+    stress = np.zeros((2, 2))
+    hinv = np.zeros((2, 2))
+    hmid = np.zeros((2, 2))
+    hmid_inv = np.zeros((2, 2))
+    hdot = np.zeros((2, 2))
+    h_new = np.zeros((2, 2))
+    hb_inv = np.zeros((2, 2))
+    Fc = np.zeros(4)
+    du = np.zeros((n, 2))
+    res = np.zeros(RES_LEN)
+    rmax = 0.0
+    for i in range(n):
+        if radius[i] > rmax:
+            rmax = radius[i]
+    cut = 2.0 * rmax + skin
+    _inv2(h_build, hb_inv)
+
+    # current F (components xx, xy, yx, yy)
+    ref_inv = np.zeros((2, 2))
+    _inv2(h_ref, ref_inv)
+    for r in range(2):
+        for q in range(2):
+            Fc[2 * r + q] = h[r, 0] * ref_inv[0, q] + h[r, 1] * ref_inv[1, q]
+
+    # stress at the current state (servo needs it before the first step)
+    sig = np.zeros((2, 2))
+    contact_forces(s, v, w, radius, mass, h, hdot, pi, pj, pn, pft.copy(), pfn,
+                   kn, kt, eta_fac, mu, attractive, dt, False, f, tq, ncont, stress)
+    area = abs(h[0, 0] * h[1, 1] - h[0, 1] * h[1, 0])
+    for r in range(2):
+        for q in range(2):
+            sig[r, q] = stress[r, q] / area
+
+    step = 0
+    status = 1
+    rf = 0.0
+    rt = 0.0
+    serr = 0.0
+    rebuilds = 0
+    flips = 0
+    while step < nsteps:
+        # ---- cell at t + dt
+        for c in range(4):
+            if mode[c] == 0:
+                if relax:
+                    Fc[c] = F_end[c]
+                else:
+                    Fc[c] = F_start[c] + (F_end[c] - F_start[c]) * (step + 1) / nsteps
+            elif mode[c] == 1:
+                r = c // 2
+                q = c % 2
+                sc = 0.5 * (sig[r, q] + sig[q, r])
+                rate = gain * (target[c] - sc) / sigma0 / t_inertial
+                if rate > max_rate:
+                    rate = max_rate
+                elif rate < -max_rate:
+                    rate = -max_rate
+                Fc[c] += rate * dt
+        if mode[0] == 2:
+            Fc[0] = 1.0 / Fc[3]
+        for r in range(2):
+            for q in range(2):
+                h_new[r, q] = Fc[2 * r] * h_ref[0, q] + Fc[2 * r + 1] * h_ref[1, q]
+        for r in range(2):
+            for q in range(2):
+                hdot[r, q] = (h_new[r, q] - h[r, q]) / dt
+                hmid[r, q] = 0.5 * (h_new[r, q] + h[r, q])
+                h[r, q] = h_new[r, q]
+        _inv2(hmid, hmid_inv)
+
+        # ---- predict / first half kick, and move
+        if integrator == GEAR:
+            for i in range(n):
+                for d in range(2):
+                    du[i, d] = dt * v[i, d] + 0.5 * dt * dt * a[i, d] + dt * dt * dt * b[i, d] / 6.0
+                    v[i, d] += dt * a[i, d] + 0.5 * dt * dt * b[i, d]
+                    a[i, d] += dt * b[i, d]
+                w[i] += dt * wa[i] + 0.5 * dt * dt * wb[i]
+                wa[i] += dt * wb[i]
+        else:
+            for i in range(n):
+                for d in range(2):
+                    v[i, d] += 0.5 * dt * a[i, d]
+                    du[i, d] = dt * v[i, d]
+                w[i] += 0.5 * dt * wa[i]
+        for i in range(n):
+            s[i, 0] += hmid_inv[0, 0] * du[i, 0] + hmid_inv[0, 1] * du[i, 1]
+            s[i, 1] += hmid_inv[1, 0] * du[i, 0] + hmid_inv[1, 1] * du[i, 1]
+
+        # ---- neighbour list check: 2 max fluctuation displacement + |h h_b^-1 - I| cut < skin
+        g00 = h[0, 0] * hb_inv[0, 0] + h[0, 1] * hb_inv[1, 0] - 1.0
+        g01 = h[0, 0] * hb_inv[0, 1] + h[0, 1] * hb_inv[1, 1]
+        g10 = h[1, 0] * hb_inv[0, 0] + h[1, 1] * hb_inv[1, 0]
+        g11 = h[1, 0] * hb_inv[0, 1] + h[1, 1] * hb_inv[1, 1] - 1.0
+        gnorm = np.sqrt(g00 * g00 + g01 * g01 + g10 * g10 + g11 * g11)
+        dmax2 = 0.0
+        for i in range(n):
+            e0 = s[i, 0] - s_build[i, 0]
+            e1 = s[i, 1] - s_build[i, 1]
+            x0 = h[0, 0] * e0 + h[0, 1] * e1
+            x1 = h[1, 0] * e0 + h[1, 1] * e1
+            dd = x0 * x0 + x1 * x1
+            if dd > dmax2:
+                dmax2 = dd
+        if 2.0 * np.sqrt(dmax2) + gnorm * cut >= skin:
+            nfl = reduce_cell(h, h_ref, hmid, hdot, s, pn, flip_thresh)
+            if nfl > 0:
+                flips += nfl
+                _inv2(hmid, hmid_inv)
+            wrap(s, pi, pj, pn)
+            w1, w2 = _perp_widths(h)
+            if w1 < 2.0 * cut or w2 < 2.0 * cut:
+                status = 3
+                break
+            ni, nj, nn = build_pairs(s, radius, h, skin)
+            pft = carry_history(pi, pj, pn, pft, ni, nj, nn)
+            pi, pj, pn = ni, nj, nn
+            pfn = np.zeros(pi.shape[0])
+            for i in range(n):
+                s_build[i, 0] = s[i, 0]
+                s_build[i, 1] = s[i, 1]
+            for r in range(2):
+                for q in range(2):
+                    h_build[r, q] = h[r, q]
+            _inv2(h_build, hb_inv)
+            _inv2(h_ref, ref_inv)
+            rebuilds += 1
+
+        # ---- forces at the new (predicted) state
+        nslide = contact_forces(s, v, w, radius, mass, h, hdot, pi, pj, pn, pft, pfn,
+                                kn, kt, eta_fac, mu, attractive, dt, True, f, tq, ncont, stress)
+        area = abs(h[0, 0] * h[1, 1] - h[0, 1] * h[1, 0])
+        for r in range(2):
+            for q in range(2):
+                sig[r, q] = stress[r, q] / area
+
+        # ---- correct / second half kick
+        if integrator == GEAR:
+            for i in range(n):
+                for d in range(2):
+                    anew = f[i, d] / mass[i]
+                    corr = 0.5 * dt * dt * (anew - a[i, d])
+                    du[i, d] = _C0 * corr
+                    v[i, d] += _C1 * corr / dt
+                    b[i, d] += _C3 * 3.0 * (anew - a[i, d]) / dt
+                    a[i, d] = anew
+                anew = tq[i] / inertia[i]
+                corr = 0.5 * dt * dt * (anew - wa[i])
+                w[i] += _C1 * corr / dt
+                wb[i] += _C3 * 3.0 * (anew - wa[i]) / dt
+                wa[i] = anew
+            for i in range(n):
+                s[i, 0] += hmid_inv[0, 0] * du[i, 0] + hmid_inv[0, 1] * du[i, 1]
+                s[i, 1] += hmid_inv[1, 0] * du[i, 0] + hmid_inv[1, 1] * du[i, 1]
+        else:
+            for i in range(n):
+                for d in range(2):
+                    a[i, d] = f[i, d] / mass[i]
+                    v[i, d] += 0.5 * dt * a[i, d]
+                wa[i] = tq[i] / inertia[i]
+                w[i] += 0.5 * dt * wa[i]
+
+        step += 1
+        nan = False
+        if (step % check_every == 0) or step == nsteps:
+            for i in range(n):
+                if not (np.isfinite(s[i, 0]) and np.isfinite(s[i, 1]) and np.isfinite(v[i, 0])
+                        and np.isfinite(v[i, 1]) and np.isfinite(w[i])):
+                    nan = True
+                    break
+            if nan:
+                status = 2
+                break
+            if relax:
+                # residual of the stored (corrected) state, not of the predicted one
+                rf, rt = _stored_residuals(s, v, w, radius, mass, h, pi, pj, pn, pft, kn, kt, eta_fac, mu,
+                                           attractive, dt)
+                serr = 0.0
+                for c in range(4):
+                    if mode[c] == 1:
+                        r = c // 2
+                        q = c % 2
+                        e = abs(0.5 * (sig[r, q] + sig[q, r]) - target[c]) / sigma0
+                        if e > serr:
+                            serr = e
+                if rf < tol and rt < tol and serr < servo_tol:
+                    status = 0
+                    break
+    if not relax and status == 1 and step == nsteps:
+        status = 0
+    if status != 3 and status != 2:
+        rf, rt = _stored_residuals(s, v, w, radius, mass, h, pi, pj, pn, pft, kn, kt, eta_fac, mu,
+                                   attractive, dt)
+        serr = 0.0
+        for c in range(4):
+            if mode[c] == 1:
+                r = c // 2
+                q = c % 2
+                e = abs(0.5 * (sig[r, q] + sig[q, r]) - target[c]) / sigma0
+                if e > serr:
+                    serr = e
+    res[RES_STEPS] = step
+    res[RES_STATUS] = status
+    res[RES_RF] = rf
+    res[RES_RT] = rt
+    res[RES_SERVO] = serr
+    res[RES_REBUILDS] = rebuilds
+    res[RES_FLIPS] = flips
+    return pi, pj, pn, pft, pfn, res

@@ -1,0 +1,365 @@
+"""Drivers of one periodic DEM cell: sample preparation, drives, relaxation, measurements.
+
+The time loops run in :func:`worker.kernels.advance` (compiled); this module validates,
+allocates, chooses the control of each component of F (DESIGN.md section 1) and measures.
+
+Control of a drive: a dict with, per component name in ("xx", "xy", "yx", "yy"), either a float
+(the prescribed final F component) or ``("stress", target)`` (servo to Cauchy sigma_c = target
+[N/m], tension positive), and optionally ``"xx": "isochoric"`` (F_xx = 1 / F_yy).
+
+The rate of a drive follows from the inertial number: the largest absolute component of the
+prescribed increment of F per unit time equals I / t_I, t_I = sqrt(<m> / sigma0).
+"""
+from __future__ import annotations
+
+import logging
+import math
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+from . import kernels as K
+from .params import DemParams
+from .state import RVEState
+from .types import DriveResult
+
+log = logging.getLogger(__name__)
+
+COMPONENTS = ("xx", "xy", "yx", "yy")
+_COMP_INDEX = {c: k for k, c in enumerate(COMPONENTS)}
+
+
+class NotConverged(RuntimeError):
+    """Raised only where a caller asked for a hard failure; drives report ``converged`` instead."""
+
+
+# --------------------------------------------------------------------------- sample creation
+def make_gas(params: DemParams) -> RVEState:
+    """Random granular gas: discs on a jittered square lattice in a square periodic cell."""
+    p = params
+    rng = np.random.default_rng(p.seed)
+    radius = rng.uniform(p.r_min, p.r_max, p.n)
+    side = int(math.ceil(math.sqrt(p.n)))
+    spacing = 2.0 * p.r_max * 1.05
+    length = side * spacing
+    sites = rng.permutation(side * side)[: p.n]
+    ij = np.stack([sites % side, sites // side], axis=1).astype(np.float64)
+    jitter = rng.uniform(-0.02, 0.02, (p.n, 2)) * spacing
+    x = (ij + 0.5) * spacing + jitter
+    h = np.eye(2) * length
+    s = np.mod(x / length, 1.0)
+    cut = 2.0 * p.r_max + p.skin
+    # the compacted cell (solid fraction about 0.85) must stay wider than 2 (2 r_max + skin)
+    if math.sqrt(np.sum(np.pi * radius ** 2) / 0.85) < 2.0 * cut:
+        raise ValueError(
+            f"DEM parameter n = {p.n} gives a cell too narrow for its discs: the perpendicular widths "
+            f"must stay above 2 (2 r_max + skin) = {2 * cut:.4g} m")
+    z2 = np.zeros((p.n, 2))
+    z1 = np.zeros(p.n)
+    pi, pj, pn = K.build_pairs(s, radius, h, p.skin)
+    st = RVEState(s=s, v=z2.copy(), a=z2.copy(), b=z2.copy(), w=z1.copy(), wa=z1.copy(), wb=z1.copy(),
+                  radius=radius, h=h, h_ref=h.copy(), pi=pi, pj=pj, pn=pn,
+                  pft=np.zeros(pi.shape[0]), pfn=np.zeros(pi.shape[0]),
+                  s_build=s.copy(), h_build=h.copy(), params=p)
+    return st
+
+
+def _check_state(state: RVEState) -> None:
+    for name in ("s", "v", "w", "h", "pft"):
+        if not np.all(np.isfinite(getattr(state, name))):
+            raise ValueError(f"RVE state array {name} contains NaN or inf")
+
+
+# --------------------------------------------------------------------------- low-level advance
+@dataclass(frozen=True)
+class AdvanceInfo:
+    steps: int
+    status: int            # 0 ok, 1 step cap, 2 NaN, 3 cell too narrow
+    residual_force: float
+    residual_torque: float
+    servo_error: float
+    rebuilds: int
+    flips: int
+
+    @property
+    def residual(self) -> float:
+        return max(self.residual_force, self.residual_torque)
+
+
+def _control_arrays(state: RVEState, control: dict):
+    F0 = state.F.reshape(4)
+    mode = np.zeros(4, dtype=np.int64)
+    F_end = F0.copy()
+    target = np.zeros(4)
+    for key in control:
+        if key not in _COMP_INDEX:
+            raise ValueError(f"control component must be one of {COMPONENTS}, got {key!r}")
+    for c, k in _COMP_INDEX.items():
+        spec = control.get(c, None)
+        if spec is None:
+            continue
+        if isinstance(spec, str):
+            if spec != "isochoric" or c != "xx":
+                raise ValueError(f"control {c}: only 'xx': 'isochoric' is a string control, got {spec!r}")
+            mode[k] = 2
+        elif isinstance(spec, tuple):
+            if len(spec) != 2 or spec[0] != "stress" or not math.isfinite(float(spec[1])):
+                raise ValueError(f"control {c}: expected ('stress', target), got {spec!r}")
+            mode[k] = 1
+            target[k] = float(spec[1])
+        else:
+            val = float(spec)
+            if not math.isfinite(val):
+                raise ValueError(f"control {c}: prescribed F component must be finite, got {spec!r}")
+            F_end[k] = val
+    if mode[0] == 2:
+        F_end[0] = 1.0 / F_end[3]
+    Fe = F_end.reshape(2, 2)
+    if mode[1] == 0 and mode[2] == 0 and mode[0] != 1 and mode[3] != 1 and np.linalg.det(Fe) <= 0.0:
+        raise ValueError(f"prescribed F = {Fe.tolist()} would invert the cell (det F <= 0)")
+    return mode, F0, F_end, target
+
+
+def advance(state: RVEState, control: dict, nsteps: int, *, relax: bool = False,
+            tol: float | None = None, mu: float | None = None) -> tuple[RVEState, AdvanceInfo]:
+    """Run the compiled time loop on a copy of ``state``; return the new state and diagnostics."""
+    if nsteps < 1:
+        raise ValueError(f"nsteps must be >= 1, got {nsteps}")
+    p = state.params
+    st = state.copy()
+    mode, F0, F_end, target = _control_arrays(st, control)
+    m = st.mass
+    mu_ = p.mu if mu is None else mu
+    tol_ = p.tol if tol is None else tol
+    integ = K.GEAR if p.integrator == "gear" else K.VERLET
+    tI = st.t_inertial
+    max_rate = p.servo_max_i / tI
+    eta_fac = 2.0 * p.damping * math.sqrt(p.kn)
+    pi, pj, pn, pft, pfn, res = K.advance(
+        st.s, st.v, st.a, st.b, st.w, st.wa, st.wb, st.radius, m, st.inertia, st.h, st.h_ref,
+        st.pi, st.pj, st.pn, st.pft, st.pfn, st.s_build, st.h_build,
+        p.kn, p.kt, eta_fac, mu_, bool(p.attractive), st.dt, p.skin, integ,
+        mode, F0, F_end, target, p.sigma0, tI, p.servo_gain, max_rate,
+        int(nsteps), bool(relax), float(tol_), float(p.servo_tol), int(p.check_every), float(p.flip_tilt))
+    st.pi, st.pj, st.pn, st.pft, st.pfn = pi, pj, pn, pft, pfn
+    info = AdvanceInfo(steps=int(res[K.RES_STEPS]), status=int(res[K.RES_STATUS]),
+                       residual_force=float(res[K.RES_RF]), residual_torque=float(res[K.RES_RT]),
+                       servo_error=float(res[K.RES_SERVO]), rebuilds=int(res[K.RES_REBUILDS]),
+                       flips=int(res[K.RES_FLIPS]))
+    st.dem_steps += info.steps
+    if info.status == 2:
+        raise FloatingPointError("DEM integration produced NaN or inf (time step too large for the contact law?)")
+    if info.status == 3:
+        raise ValueError("the cell became too narrow for its discs: perpendicular widths must stay above "
+                         "2 (2 r_max + skin); use more discs or smaller deformations")
+    return st, info
+
+
+# --------------------------------------------------------------------------- measurements
+@dataclass(frozen=True)
+class Measures:
+    sigma: np.ndarray         # (2,2) Love stress, tension positive [N/m]
+    P: np.ndarray             # (2,2) first Piola-Kirchhoff stress
+    F: np.ndarray
+    p: float                  # -(s1+s2)/2
+    q: float                  # (s1-s2)/2 >= 0
+    skew: float               # (sigma_xy - sigma_yx)/2
+    phi: float                # solid fraction
+    z: float                  # mean coordination (force-carrying contacts)
+    z_nr: float               # without rattlers (< 2 contacts), LAMMPS definition
+    rattlers: float           # fraction of rattlers
+    n_contacts: int
+    sliding_fraction: float
+    kinetic_energy: float     # [J/m]
+    residual_force: float
+    residual_torque: float
+
+
+def contact_state(state: RVEState):
+    """Forces at the stored state (no history update): f (N,2), torque (N,), ncont, sigma, pfn, pft."""
+    p = state.params
+    n = state.n
+    f = np.zeros((n, 2))
+    t = np.zeros(n)
+    nc = np.zeros(n, dtype=np.int64)
+    stress = np.zeros((2, 2))
+    pft = state.pft.copy()
+    pfn = np.zeros_like(state.pfn)
+    K.contact_forces(state.s, state.v, state.w, state.radius, state.mass, state.h, np.zeros((2, 2)),
+                     state.pi, state.pj, state.pn, pft, pfn, p.kn, p.kt, 2.0 * p.damping * math.sqrt(p.kn),
+                     p.mu, bool(p.attractive), state.dt, False, f, t, nc, stress)
+    return f, t, nc, stress / state.area, pfn, pft
+
+
+def principal(sigma: np.ndarray) -> tuple[float, float]:
+    """p = -(s1 + s2)/2 and q = (s1 - s2)/2 of the symmetric part of a 2x2 stress."""
+    s = 0.5 * (sigma + sigma.T)
+    c = 0.5 * (s[0, 0] + s[1, 1])
+    r = math.hypot(0.5 * (s[0, 0] - s[1, 1]), s[0, 1])
+    return -c, r
+
+
+def measure(state: RVEState) -> Measures:
+    f, t, nc, sigma, pfn, pft = contact_state(state)
+    F = state.F
+    J = float(np.linalg.det(F))
+    P = J * sigma @ np.linalg.inv(F).T
+    pp, qq = principal(sigma)
+    active = (pfn != 0.0) | (pft != 0.0)
+    n_act = int(active.sum())
+    slide = active & (np.abs(pft) >= state.params.mu * np.abs(pfn) * (1.0 - 1e-12)) & (state.params.mu * np.abs(pfn) > 0)
+    if state.params.mu == 0.0:
+        slide = np.zeros_like(active)
+    nr = nc >= 2
+    z_nr = float(nc[nr].sum() / nr.sum()) if nr.any() else 0.0
+    rf, rt = K.residuals(f, t, state.radius, state.pi, state.pj, pfn, pft, nc)
+    m = state.mass
+    ke = 0.5 * float(np.sum(m * np.sum(state.v ** 2, axis=1)) + np.sum(state.inertia * state.w ** 2))
+    return Measures(sigma=sigma, P=P, F=F, p=pp, q=qq, skew=0.5 * (sigma[0, 1] - sigma[1, 0]),
+                    phi=float(np.sum(np.pi * state.radius ** 2) / state.area),
+                    z=2.0 * n_act / state.n, z_nr=z_nr, rattlers=float(1.0 - nr.mean()),
+                    n_contacts=n_act, sliding_fraction=float(slide.sum() / n_act) if n_act else 0.0,
+                    kinetic_energy=ke, residual_force=float(rf), residual_torque=float(rt))
+
+
+def contact_keys(state: RVEState) -> set:
+    """Keys (i, j) of force-carrying contacts (one image per pair: the cell is wide enough)."""
+    _, _, _, _, pfn, pft = contact_state(state)
+    act = (pfn != 0.0) | (pft != 0.0)
+    return set(zip(state.pi[act].tolist(), state.pj[act].tolist()))
+
+
+# --------------------------------------------------------------------------- preparation
+@dataclass(frozen=True)
+class PrepInfo:
+    dem_steps: int
+    wall_time_s: float
+    residual: float
+    servo_error: float
+    converged: bool
+
+
+def prepare(params: DemParams, *, progress=None) -> tuple[RVEState, PrepInfo]:
+    """Isotropic sample at sigma0 (DESIGN.md section 1).
+
+    Stage A: random gas compressed isotropically under kinematic control (friction mu_prep) at
+    the preparation inertial number until p >= sigma0. Stage B: sigma_xx, sigma_yy and sigma_xy
+    servo-controlled to -sigma0 I with the cell free (F_yx held), relaxed until
+    |sigma - (-sigma0 I)| < servo_tol sigma0 componentwise and R < tol. The prepared cell is the
+    reference configuration (F = I).
+    """
+    t0 = time.perf_counter()
+    p = params
+    st = make_gas(p)
+    tI = st.t_inertial
+    rate = p.prep_inertial_number / tI
+    chunk = 2000
+    steps = 0
+    # stage A
+    while True:
+        F = st.F
+        shrink = math.exp(-rate * chunk * st.dt)
+        st, info = advance(st, {"xx": F[0, 0] * shrink, "yy": F[1, 1] * shrink, "xy": F[0, 1], "yx": F[1, 0]},
+                           chunk, mu=p.mu_prep)
+        steps += info.steps
+        ms = measure(st)
+        if progress:
+            progress("compaction", ms)
+        if ms.p >= p.sigma0:
+            break
+        if steps > p.max_prep_steps:
+            raise RuntimeError(f"preparation: compaction did not reach sigma0 within max_prep_steps = {p.max_prep_steps}")
+    # stage B: full stress servo (xy servo on sigma_xy, yx held fixed)
+    target = -p.sigma0
+    ctrl = {"xx": ("stress", target), "yy": ("stress", target), "xy": ("stress", 0.0), "yx": st.F[1, 0]}
+    budget = p.max_prep_steps - steps
+    converged = False
+    while budget > 0:
+        n = min(budget, 200_000)
+        st, info = advance(st, ctrl, n, relax=True, mu=p.mu_prep)
+        steps += info.steps
+        budget -= info.steps
+        if progress:
+            progress("servo", measure(st))
+        if info.status == 0:
+            converged = True
+            break
+    # the prepared cell is the reference configuration
+    st.h_ref = st.h.copy()
+    ms = measure(st)
+    res = max(ms.residual_force, ms.residual_torque)
+    serr = float(np.max(np.abs(0.5 * (ms.sigma + ms.sigma.T) + p.sigma0 * np.eye(2))) / p.sigma0)
+    if not converged:
+        log.warning("preparation ended at the step cap: R = %.3g, servo error = %.3g", res, serr)
+    return st, PrepInfo(dem_steps=steps, wall_time_s=time.perf_counter() - t0, residual=res,
+                        servo_error=serr, converged=converged)
+
+
+# --------------------------------------------------------------------------- drives
+def strain_per_step(state: RVEState, inertial_number: float) -> float:
+    """Largest F-component increment per time step at inertial number I: I dt / t_I."""
+    return inertial_number * state.dt / state.t_inertial
+
+
+def steps_for(state: RVEState, F_target: np.ndarray, inertial_number: float) -> int:
+    """Number of drive steps from ``state.F`` to ``F_target`` at inertial number I (>= 1)."""
+    dF = np.max(np.abs(np.asarray(F_target, dtype=np.float64) - state.F))
+    return max(1, int(math.ceil(dF / strain_per_step(state, inertial_number) - 1e-9)))
+
+
+def relax(state: RVEState, control: dict | None = None, *, tol: float | None = None,
+          max_steps: int | None = None) -> tuple[RVEState, AdvanceInfo]:
+    """Relax at fixed prescribed F components (servo components active) until R < tol or the cap."""
+    p = state.params
+    if control is None:
+        F = state.F
+        control = {c: F.reshape(4)[k] for c, k in _COMP_INDEX.items()}
+    return advance(state, control, int(max_steps or p.max_relax_steps), relax=True, tol=tol)
+
+
+def drive(state: RVEState, F_target, *, nsteps: int | None = None, inertial_number: float | None = None,
+          tol: float | None = None, max_relax_steps: int | None = None) -> DriveResult:
+    """Drive the cell under full strain control from ``state.F`` to ``F_target``, then relax.
+
+    Parameters
+    ----------
+    state : committed or base state (not modified).
+    F_target : (2, 2) deformation gradient to reach (relative to the reference cell).
+    nsteps : drive steps; default from the inertial number (:func:`steps_for`).
+    inertial_number : default ``state.params.inertial_number``.
+    tol : equilibrium tolerance of the relaxation; default ``state.params.tol``.
+    max_relax_steps : relaxation step cap; default ``state.params.max_relax_steps``.
+
+    Returns
+    -------
+    DriveResult with P, sigma, residual, converged (never raises on non-convergence), steps,
+    wall time, contacts gained and lost, sliding fraction; ``extra['nsteps']`` drive steps.
+    """
+    t0 = time.perf_counter()
+    Ft = np.asarray(F_target, dtype=np.float64)
+    if Ft.shape != (2, 2) or not np.all(np.isfinite(Ft)):
+        raise ValueError(f"F_target must be a finite 2x2 array, got {Ft!r}")
+    if np.linalg.det(Ft) <= 0.0:
+        raise ValueError(f"F_target = {Ft.tolist()} would invert the cell (det F <= 0)")
+    _check_state(state)
+    p = state.params
+    I = p.inertial_number if inertial_number is None else float(inertial_number)
+    if not I > 0.0:
+        raise ValueError(f"inertial_number must be > 0, got {I}")
+    n = steps_for(state, Ft, I) if nsteps is None else int(nsteps)
+    if n < 1:
+        raise ValueError(f"nsteps must be >= 1, got {n}")
+    before = contact_keys(state)
+    control = {c: Ft.reshape(4)[k] for c, k in _COMP_INDEX.items()}
+    st, info = advance(state, control, n)
+    st, rinfo = advance(st, control, int(max_relax_steps or p.max_relax_steps), relax=True, tol=tol)
+    after = contact_keys(st)
+    ms = measure(st)
+    return DriveResult(state=st, F=ms.F, P=ms.P, sigma=ms.sigma,
+                       residual=rinfo.residual, converged=rinfo.status == 0,
+                       dem_steps=info.steps + rinfo.steps, wall_time_s=time.perf_counter() - t0,
+                       contacts_gained=len(after - before), contacts_lost=len(before - after),
+                       sliding_fraction=ms.sliding_fraction,
+                       extra={"nsteps": n, "relax_steps": rinfo.steps, "rebuilds": info.rebuilds + rinfo.rebuilds,
+                              "residual_force": rinfo.residual_force, "residual_torque": rinfo.residual_torque})
