@@ -366,7 +366,10 @@ def contact_stress(x, radius, cell, kn=MODEL["kn"]):
     sigma is Cauchy, tension positive: sigma = (1/S) sum_c f^c (x) l^c, f^c = force on i from j,
     l^c = x_j - x_i (minimum image; the cell must be wider than 2 (2 r_max) across).
     Z counts overlapping pairs like LAMMPS's compute contact/atom; Z_nr averages Z over discs
-    with >= 2 contacts (contacts with rattlers still counted), as in in.shear.lmp."""
+    with >= 2 contacts (contacts with rattlers still counted), as in in.shear.lmp.
+    residual: DESIGN's R = sqrt(mean over non-rattlers of |f_net|^2) / mean contact force, of
+    these static normal forces (the true R of a frictionless state at rest; for sheared states
+    the tangential forces are missing, so it is only indicative)."""
     x = np.asarray(x, float)
     r = np.asarray(radius, float)
     h = np.asarray(cell, float)
@@ -379,6 +382,8 @@ def contact_stress(x, radius, cell, kn=MODEL["kn"]):
     N = len(r)
     sig = np.zeros((2, 2))
     nc = np.zeros(N, np.int64)
+    fnet = np.zeros((N, 2))
+    fsum = 0.0
     ncont = 0
     B = 256
     for a in range(0, N, B):
@@ -396,12 +401,17 @@ def contact_stress(x, radius, cell, kn=MODEL["kn"]):
             dc = d[bi, j]
             f = -(kn * ov[bi, j] / dc)[:, None] * lc         # force on i from j (repulsive)
             sig += np.einsum("ci,cj->ij", f, lc)
+            np.add.at(fnet, i, f)
+            np.add.at(fnet, j, -f)
+            fsum += np.sqrt((f ** 2).sum(-1)).sum()
             np.add.at(nc, i, 1)
             np.add.at(nc, j, 1)
             ncont += len(i)
     sig /= S
     nr = nc >= 2
-    return dict(sigma=sig, p=-0.5 * np.trace(sig), contacts=ncont, Z=nc.mean(),
+    fmean = fsum / max(ncont, 1)
+    R = float(np.sqrt((fnet[nr] ** 2).sum(-1).mean()) / fmean) if nr.any() and fmean > 0 else float("nan")
+    return dict(sigma=sig, p=-0.5 * np.trace(sig), contacts=ncont, Z=nc.mean(), residual=R, f_mean=fmean,
                 Z_nr=float(nc[nr].sum() / max(nr.sum(), 1)), rattlers=1.0 - nr.mean(),
                 phi=float(np.pi * (r ** 2).sum() / S))
 
@@ -453,7 +463,10 @@ def export_packing(restart, path, gdot=0.0, mu=MODEL["mu"], lmp=None, keep_data=
         p_over_sigma0_static=float(st_["p"] / e["sigma0"]),
         sigma_rel_diff=float(np.abs(st_["sigma"] - sigma_l).max() / abs(0.5 * np.trace(sigma_l))),
         Z_lammps=e["Z"], Z_numpy=st_["Z"], Z_nr_lammps=e["Zs"], Z_nr_numpy=st_["Z_nr"],
-        rattlers_lammps=e["xr"], rattlers_numpy=st_["rattlers"], ke=e["ke"])
+        rattlers_lammps=e["xr"], rattlers_numpy=st_["rattlers"], ke=e["ke"],
+        residual_static=st_["residual"],
+        deviator_over_sigma0=float(0.5 * (sigma_l[0, 0] - sigma_l[1, 1]) / e["sigma0"]),
+        shear_over_sigma0=float(sigma_l[0, 1] / e["sigma0"]))
     meta = dict(source=restart, step=int(e["step"]), natoms=int(len(radius)), lammps_box_lo=raw["lo"].tolist(),
                 lammps_box_hi=raw["hi"].tolist(), tilt_xy=xy, gdot=gdot, mu=mu,
                 units="SI: m, kg (per metre thickness), s; stress N/m; tension positive",

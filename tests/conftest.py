@@ -4,3 +4,28 @@ import os
 os.environ.setdefault("NUMBA_CACHE_DIR", os.path.join(os.path.dirname(os.path.dirname(__file__)), ".numba_cache"))
 for _var in ("NUMBA_NUM_THREADS", "OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
     os.environ.setdefault(_var, "1")
+
+import pytest
+
+
+@pytest.fixture(scope="session")
+def sample_cache(request):
+    """Directory of cached prepared samples (pytest's cache, survives between runs)."""
+    return request.config.cache.mkdir("rvefarm-samples")
+
+
+@pytest.fixture(scope="session")
+def prepared(sample_cache):
+    """prepared(n, seed=1, **params) -> a prepared RVE state, computed once per parameter set."""
+    from worker.io import cached_prepare
+    from worker.params import DemParams
+
+    memo = {}
+
+    def get(n, seed=1, **kw):
+        key = (n, seed, tuple(sorted(kw.items())))
+        if key not in memo:
+            memo[key] = cached_prepare(DemParams(n=n, seed=seed, **kw), sample_cache)[0]
+        return memo[key].copy()
+
+    return get

@@ -4,7 +4,8 @@ Rice's localisation condition in Lagrangian form (paper eq. 2.6-2.11). With the 
 ``D[i, J, k, L] = dP_iJ / dF_kL`` (paper eq. 2.10, 2.12-2.13) and a unit reference normal
 ``N = (cos t, sin t)``, ``t`` in [0, pi), the acoustic tensor is
 
-    Q_ik(N) = N_J D_iJkL N_L                                              (paper eq. 2.9)
+    Q_ik(N) = N_J D_iJkL N_L        (paper, definition above eq. 2.11; from the linearised
+                                     jump condition printed as the second eq. "2.8")
 
 and a band with reference normal N can form when ``det Q(N) = 0`` (paper eq. 2.11). D = dP/dF
 already holds the initial-stress terms, so it is never symmetrised here.
@@ -144,7 +145,7 @@ def _check_theta(theta) -> np.ndarray:
 
 
 def acoustic_tensor(D, theta) -> np.ndarray:
-    """Acoustic tensor Q_ik = N_J D_iJkL N_L for N = (cos theta, sin theta) (paper eq. 2.9).
+    """Acoustic tensor Q_ik = N_J D_iJkL N_L for N = (cos theta, sin theta) (paper eq. 2.11).
 
     Parameters
     ----------
@@ -353,7 +354,7 @@ def min_detq(
     angle = None
     if sigma is not None:
         w, v = np.linalg.eigh(0.5 * (sigma + sigma.T))
-        if w[1] - w[0] <= 1e-12 * max(abs(w[0]), abs(w[1])) or w[1] == w[0]:
+        if w[1] - w[0] <= 1e-12 * max(abs(w[0]), abs(w[1])):  # isotropic (or zero) stress
             angle = float("nan")
         else:
             major = v[:, 0]  # most compressive (algebraically smallest, tension positive)

@@ -35,7 +35,8 @@ h' = h M with M unimodular, s' = M^-1 s, n' = M^-1 n, h_ref' = h_ref M; F is unc
 
 Control of the cell, per component c of F (order xx, xy, yx, yy): mode 0 prescribed (linear in
 time from F_start to F_end over the drive), mode 1 servo-controlled to a target Cauchy stress
-component (dF_c/dt = g (sigma_target - sigma_c) / sigma0 / t_I, capped), mode 2 (xx only)
+component (PI: e = (sigma_target - sigma_c) / sigma0, dF_c/dt = g (e + int e dt/t_I / T_i) / t_I,
+capped; the integral ``sint`` is part of the state), mode 2 (xx only)
 isochoric F_xx = 1 / F_yy.
 """
 from __future__ import annotations
@@ -393,7 +394,7 @@ def _stored_residuals(s, v, w, radius, mass, h, pi, pj, pn, pft, kn, kt, eta_fac
 def advance(s, v, a, b, w, wa, wb, radius, mass, inertia, h, h_ref,
             pi, pj, pn, pft, pfn, s_build, h_build,
             kn, kt, eta_fac, mu, attractive, dt, skin, integrator,
-            mode, F_start, F_end, target, sigma0, t_inertial, gain, max_rate,
+            mode, F_start, F_end, target, sigma0, t_inertial, gain, max_rate, sint, t_integral,
             nsteps, relax, tol, servo_tol, check_every, flip_thresh):
     """Integrate the cell for up to ``nsteps`` steps, entirely in compiled code.
 
@@ -462,7 +463,11 @@ def advance(s, v, a, b, w, wa, wb, radius, mass, inertia, h, h_ref,
                 r = c // 2
                 q = c % 2
                 sc = 0.5 * (sig[r, q] + sig[q, r])
-                rate = gain * (target[c] - sc) / sigma0 / t_inertial
+                e = (target[c] - sc) / sigma0
+                # PI servo: the integral removes the lag of a pure proportional servo under a
+                # steadily changing demand (dilatancy); it is part of the RVE state
+                sint[c] += e * dt / t_inertial
+                rate = gain * (e + sint[c] / t_integral) / t_inertial
                 if rate > max_rate:
                     rate = max_rate
                 elif rate < -max_rate:

@@ -47,6 +47,7 @@ class DemParams:
     tol : equilibrium residual tolerance R (force and torque).
     servo_tol : tolerated relative servo error |sigma - target| / sigma0.
     servo_gain : dimensionless servo gain g: dF/dt = g (target - sigma) / (sigma0 t_I).
+    servo_ti : integral time of the PI servo, in units of t_I.
     servo_max_i : cap of servo strain rates, as an inertial number.
     max_relax_steps : step cap of one relaxation.
     max_prep_steps : step cap of the whole preparation.
@@ -74,6 +75,7 @@ class DemParams:
     tol: float = 1.0e-5
     servo_tol: float = 1.0e-3
     servo_gain: float = 1.0e-2
+    servo_ti: float = 0.3
     servo_max_i: float = 1.0e-2
     max_relax_steps: int = 2_000_000
     max_prep_steps: int = 20_000_000
@@ -92,7 +94,7 @@ class DemParams:
         if self.r_max < self.r_min:
             raise ValueError(f"DEM parameter r_max must be >= r_min = {self.r_min}, got {self.r_max}")
         _positive(self, "rho", "sigma0", "kappa", "kt_ratio", "inertial_number",
-                  "prep_inertial_number", "tol", "servo_tol", "servo_gain", "servo_max_i", "skin")
+                  "prep_inertial_number", "tol", "servo_tol", "servo_gain", "servo_ti", "servo_max_i", "skin")
         if self.mu < 0.0:
             raise ValueError(f"DEM parameter mu must be >= 0, got {self.mu}")
         if self.mu_prep < 0.0:
@@ -159,7 +161,7 @@ class DemParams:
             "r_min": "m", "r_max": "m", "rho": "kg/m^3", "sigma0": "N/m", "skin": "m",
             "kappa": "1", "kt_ratio": "1", "mu": "1", "mu_prep": "1", "damping": "1 (zeta)",
             "dt_factor": "sqrt(m_min/k_n)", "inertial_number": "1", "prep_inertial_number": "1",
-            "tol": "1", "servo_tol": "sigma0", "servo_gain": "1", "servo_max_i": "1",
+            "tol": "1", "servo_tol": "sigma0", "servo_gain": "1", "servo_ti": "t_I", "servo_max_i": "1",
         }
         out = {}
         for k, v in dataclasses.asdict(self).items():

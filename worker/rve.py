@@ -61,8 +61,50 @@ def make_gas(params: DemParams) -> RVEState:
     st = RVEState(s=s, v=z2.copy(), a=z2.copy(), b=z2.copy(), w=z1.copy(), wa=z1.copy(), wb=z1.copy(),
                   radius=radius, h=h, h_ref=h.copy(), pi=pi, pj=pj, pn=pn,
                   pft=np.zeros(pi.shape[0]), pfn=np.zeros(pi.shape[0]),
-                  s_build=s.copy(), h_build=h.copy(), params=p)
+                  s_build=s.copy(), h_build=h.copy(), servo_int=np.zeros(4),
+                  servo_target=np.full(4, np.nan), params=p)
     return st
+
+
+def make_state(x, radius, h, params: DemParams, v=None, w=None) -> RVEState:
+    """A state from positions x (N,2) [m], radii (N,), cell h (2,2) and optional velocities."""
+    x = np.asarray(x, dtype=np.float64)
+    radius = np.asarray(radius, dtype=np.float64)
+    h = np.asarray(h, dtype=np.float64)
+    n = radius.shape[0]
+    if x.shape != (n, 2) or h.shape != (2, 2):
+        raise ValueError(f"make_state: x must be (N,2) and h (2,2), got {x.shape}, {h.shape}")
+    if np.any(radius <= 0):
+        raise ValueError("make_state: radii must be > 0")
+    cut = 2.0 * radius.max() + params.skin
+    w1, w2 = K._perp_widths(h)
+    if min(w1, w2) < 2.0 * cut:
+        raise ValueError(f"cell too narrow for its discs: perpendicular widths {min(w1, w2):.4g} m must stay "
+                         f"above 2 (2 r_max + skin) = {2 * cut:.4g} m")
+    s = np.mod(np.linalg.solve(h, x.T).T, 1.0)
+    pi, pj, pn = K.build_pairs(s, radius, h, params.skin)
+    z2 = np.zeros((n, 2))
+    z1 = np.zeros(n)
+    return RVEState(s=s, v=z2.copy() if v is None else np.array(v, dtype=np.float64), a=z2.copy(), b=z2.copy(),
+                    w=z1.copy() if w is None else np.array(w, dtype=np.float64), wa=z1.copy(), wb=z1.copy(),
+                    radius=radius.copy(), h=h.copy(), h_ref=h.copy(), pi=pi, pj=pj, pn=pn,
+                    pft=np.zeros(pi.shape[0]), pfn=np.zeros(pi.shape[0]), s_build=s.copy(), h_build=h.copy(),
+                    servo_int=np.zeros(4), servo_target=np.full(4, np.nan), params=params)
+
+
+def energy(state: RVEState) -> dict:
+    """Kinetic (fluctuation + spin) and elastic (normal and tangential springs) energies [J/m]."""
+    p = state.params
+    m = state.mass
+    ke = 0.5 * float(np.sum(m * np.sum(state.v ** 2, axis=1)))
+    kr = 0.5 * float(np.sum(state.inertia * state.w ** 2))
+    u = state.s[state.pj] + state.pn - state.s[state.pi]
+    l = u @ state.h.T
+    d = np.sqrt(np.sum(l ** 2, axis=1))
+    ov = np.clip(state.radius[state.pi] + state.radius[state.pj] - d, 0.0, None)
+    en = 0.5 * p.kn * float(np.sum(ov ** 2))
+    et = 0.5 * float(np.sum(state.pft ** 2)) / p.kt if p.kt > 0 else 0.0
+    return {"kinetic": ke, "rotational": kr, "normal": en, "tangential": et, "total": ke + kr + en + et}
 
 
 def _check_state(state: RVEState) -> None:
@@ -129,6 +171,11 @@ def advance(state: RVEState, control: dict, nsteps: int, *, relax: bool = False,
     p = state.params
     st = state.copy()
     mode, F0, F_end, target = _control_arrays(st, control)
+    # the servo integral belongs to a controlled component; it restarts when the control changes
+    for k in range(4):
+        if mode[k] != 1 or target[k] != st.servo_target[k]:
+            st.servo_int[k] = 0.0
+    st.servo_target[:] = np.where(mode == 1, target, np.nan)
     m = st.mass
     mu_ = p.mu if mu is None else mu
     tol_ = p.tol if tol is None else tol
@@ -140,7 +187,7 @@ def advance(state: RVEState, control: dict, nsteps: int, *, relax: bool = False,
         st.s, st.v, st.a, st.b, st.w, st.wa, st.wb, st.radius, m, st.inertia, st.h, st.h_ref,
         st.pi, st.pj, st.pn, st.pft, st.pfn, st.s_build, st.h_build,
         p.kn, p.kt, eta_fac, mu_, bool(p.attractive), st.dt, p.skin, integ,
-        mode, F0, F_end, target, p.sigma0, tI, p.servo_gain, max_rate,
+        mode, F0, F_end, target, p.sigma0, tI, p.servo_gain, max_rate, st.servo_int, float(p.servo_ti),
         int(nsteps), bool(relax), float(tol_), float(p.servo_tol), int(p.check_every), float(p.flip_tilt))
     st.pi, st.pj, st.pn, st.pft, st.pfn = pi, pj, pn, pft, pfn
     info = AdvanceInfo(steps=int(res[K.RES_STEPS]), status=int(res[K.RES_STATUS]),

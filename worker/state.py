@@ -34,6 +34,8 @@ _ARRAYS = {
     "pfn": ("f8", ("m",)),
     "s_build": ("f8", ("n", 2)),  # positions and cell at the last list build
     "h_build": ("f8", (2, 2)),
+    "servo_int": ("f8", (4,)),      # PI servo integral per F component (xx, xy, yx, yy)
+    "servo_target": ("f8", (4,)),   # its target stress, NaN when the component is not servoed
 }
 
 
@@ -58,6 +60,8 @@ class RVEState:
     pfn: np.ndarray
     s_build: np.ndarray
     h_build: np.ndarray
+    servo_int: np.ndarray
+    servo_target: np.ndarray
     params: DemParams
     dem_steps: int = 0
 

@@ -1,0 +1,332 @@
+"""Incremental Newton-Raphson driver with cut-back, stagnation detection and tangent reuse.
+
+Equilibrium at load factor lambda, with u = T a + g(lambda) (:mod:`macro.constraints`):
+
+    r(a) = T^T R(u),    R = f_int(u) - f_ext(u),
+    (T^T (K_int - K_load) T) da = -r,      K_int from D = dP/dF (no extra geometric stiffness).
+
+Convergence is measured by the relative residual rho = |r| / max(|f_int|, |f_ext|) (full
+vectors, so the prestress sets the scale from step 0 on). A step (lambda_n -> lambda_n + dlambda):
+
+1. predictor (``predictor = "tangent"``): the free dofs follow the linear response of the last
+   tangent to the prescribed increment, da = -(T^T K T)^-1 T^T (R_n + K dg); otherwise only the
+   prescribed dofs move;
+2. iterate: evaluate the material at the trial F (always from the committed state), stop when
+   rho <= tol. A material point that reports ``converged = False``, a non-finite stress, a singular
+   matrix, rho > divergence_factor rho_0, or the iteration cap with rho > floor_tol fail the step.
+   Stagnation: after an update made with a fresh tangent, rho_k > stagnation_ratio rho_(k-1)
+   means the material's noise floor is reached; the step is accepted when rho_k <= floor_tol,
+   else it fails. After an update with a reused tangent, the same symptom only forces a fresh D;
+3. on success: ``material.commit()``, record the outputs; after ``easy_steps`` steps in a row with
+   at most ``easy_iterations`` corrections the increment grows by ``growth_factor`` up to the
+   nominal 1/steps. On failure: nothing is committed, the increment is multiplied by
+   ``cutback_factor``; more than ``max_cutbacks`` consecutive failures end the run (status
+   ``failed``, outputs so far kept).
+
+Tangent reuse (modified Newton, ``tangent_reuse = m > 0``): a D serves up to m + 1 solves,
+across iterations and steps (the predictor counts as a solve) before the material is asked for a
+new one; ``m = 0`` asks for D at every evaluation (full Newton).
+
+Step 0 evaluates the material at F = I: its P(I) (about -sigma0 I) against the boundary pressure
+gives the step-0 residual, reported and logged, and the state at F = I is committed; a reference
+state the material cannot evaluate (a point not converged) is an error.
+"""
+from __future__ import annotations
+
+import logging
+import time
+import warnings
+from dataclasses import dataclass
+from typing import Callable
+
+import numpy as np
+import scipy.sparse.linalg as spla
+
+from .assembly import Kinematics, internal_force, kinematics, stiffness
+from .element import geometry
+from .loads import pressure_force, pressure_stiffness
+from .material import Material, MaterialResponse
+from .problem import Problem
+from .results import FEMResult, StepRecord, mean_measures
+from .spec import SolverSpec
+
+__all__ = ["solve"]
+
+log = logging.getLogger(__name__)
+
+
+@dataclass
+class _State:
+    """A trial or committed point of the path."""
+
+    a: np.ndarray
+    u: np.ndarray
+    kin: Kinematics
+    resp: MaterialResponse
+    R: np.ndarray
+    f_int: np.ndarray
+    rho: float
+
+
+@dataclass
+class _Attempt:
+    ok: bool
+    state: _State | None
+    residuals: list
+    iterations: int
+    evaluations: int
+    tangents: int
+    accepted_by: str = ""
+    reason: str = ""
+    dem_steps: int = 0
+
+
+class _Newton:
+    """Holds the problem's fixed arrays and the tangent kept for reuse."""
+
+    def __init__(self, problem: Problem, material: Material, opts: SolverSpec):
+        self.problem, self.material, self.opts = problem, material, opts
+        mesh = problem.mesh
+        self.mesh = mesh
+        self.geom = geometry(mesh)
+        self.cons = problem.constraints()
+        self.n_dofs = mesh.n_dofs
+        self.ne = mesh.n_elements
+        self.K_load = pressure_stiffness(mesh.n_nodes, problem.pressure_segments, problem.pressure)
+        self.D_keep: np.ndarray | None = None
+        self.D_age = 0  # solves already made with D_keep
+        self.n_evaluations = 0
+        self.n_tangents = 0
+
+    # ---- pieces -----------------------------------------------------------------------
+    def evaluate(self, a: np.ndarray, lam: float, need_D: bool) -> tuple[_State | None, str, int]:
+        u = self.cons.expand(a, lam)
+        kin = kinematics(self.geom, u, self.opts.fbar)
+        Fm = kin.F_mat.reshape(-1, 2, 2)
+        if not np.all(np.isfinite(Fm)) or np.any(Fm[:, 0, 0] * Fm[:, 1, 1] - Fm[:, 0, 1] * Fm[:, 1, 0] <= 0.0):
+            return None, "inverted element (det F <= 0)", 0
+        self.n_evaluations += 1
+        self.n_tangents += int(need_D)
+        resp = self.material.evaluate(Fm, need_D)
+        dem_steps = int(resp.info.get("dem_steps", 0)) if isinstance(resp.info, dict) else 0
+        n = self.mesh.n_points
+        if resp.P.shape != (n, 2, 2):
+            raise ValueError(f"material returned P of shape {resp.P.shape}, expected ({n}, 2, 2)")
+        if need_D and (resp.D is None or resp.D.shape != (n, 2, 2, 2, 2)):
+            raise ValueError(f"material must return D of shape ({n}, 2, 2, 2, 2) when need_tangent=True")
+        conv = np.asarray(resp.converged, dtype=bool)
+        if not conv.all():
+            return None, f"material did not converge at {int((~conv).sum())} of {n} points", dem_steps
+        if not np.all(np.isfinite(resp.P)) or (resp.D is not None and not np.all(np.isfinite(resp.D))):
+            return None, "material returned non-finite values", dem_steps
+        P = resp.P.reshape(self.ne, 4, 2, 2)
+        f_int = internal_force(self.geom, kin, P, self.n_dofs)
+        x = self.mesh.X + u.reshape(-1, 2)
+        f_ext = pressure_force(x, self.problem.pressure_segments, self.problem.pressure)
+        R = f_int - f_ext
+        r = self.cons.reduce(R)
+        ref = max(float(np.linalg.norm(f_int)), float(np.linalg.norm(f_ext)))
+        rn = float(np.linalg.norm(r))
+        rho = rn / ref if ref > 0.0 else (0.0 if rn == 0.0 else np.inf)
+        return _State(a=a, u=u, kin=kin, resp=resp, R=R, f_int=f_int, rho=rho), "", dem_steps
+
+    def full_tangent(self, st: _State, D: np.ndarray):
+        P = st.resp.P.reshape(self.ne, 4, 2, 2)
+        K = stiffness(self.geom, st.kin, P, D.reshape(self.ne, 4, 2, 2, 2, 2), self.n_dofs)
+        return K - self.K_load
+
+    def reduced_solve(self, K, rhs: np.ndarray) -> np.ndarray | None:
+        if self.cons.n_free == 0:
+            return np.zeros(0)
+        A = self.cons.project(K)
+        try:
+            with warnings.catch_warnings():
+                warnings.simplefilter("error")
+                x = spla.splu(A).solve(rhs)
+        except (RuntimeError, Warning):
+            return None
+        return x if np.all(np.isfinite(x)) else None
+
+    def need_tangent(self, force: bool) -> bool:
+        m = self.opts.tangent_reuse
+        return m == 0 or force or self.D_keep is None or self.D_age > m
+
+    # ---- one load step ----------------------------------------------------------------
+    def step(self, committed: _State, lam0: float, lam1: float) -> _Attempt:
+        o = self.opts
+        a = committed.a.copy()
+        if o.predictor == "tangent" and self.D_keep is not None and self.cons.n_free > 0:
+            K = self.full_tangent(committed, self.D_keep)
+            dg = self.cons.g(lam1) - self.cons.g(lam0)
+            da = self.reduced_solve(K, -self.cons.reduce(committed.R + K @ dg))
+            self.D_age += 1
+            if da is not None:
+                a = a + da
+        hist: list[float] = []
+        it = evals = tangents = dem = 0
+        fresh_update = True
+        force_D = False
+        while True:
+            need_D = self.need_tangent(force_D)
+            st, why, ds = self.evaluate(a, lam1, need_D)
+            evals += 1
+            tangents += int(need_D)
+            dem += ds
+            if st is None:
+                return _Attempt(False, None, hist, it, evals, tangents, reason=why, dem_steps=dem)
+            if st.resp.D is not None:
+                self.D_keep, self.D_age, force_D = st.resp.D, 0, False
+            rho = st.rho
+            hist.append(rho)
+            log.debug("  lambda=%.6g it=%d rho=%.3e tangent=%s", lam1, it, rho, need_D)
+            done = lambda by: _Attempt(True, st, hist, it, evals, tangents, accepted_by=by, dem_steps=dem)  # noqa: E731
+            fail = lambda why: _Attempt(False, None, hist, it, evals, tangents, reason=why, dem_steps=dem)  # noqa: E731
+            if rho <= o.tol:
+                return done("tol")
+            if not np.isfinite(rho):
+                return fail("non-finite residual")
+            if it > 0 and rho > o.divergence_factor * hist[0]:
+                return fail(f"diverged (residual {rho:.3e} > {o.divergence_factor:g} x {hist[0]:.3e})")
+            if it > 0 and rho > o.stagnation_ratio * hist[-2]:
+                if fresh_update:
+                    if rho <= o.floor_tol:
+                        return done("floor")
+                    return fail(f"stagnated at residual {rho:.3e} > floor_tol {o.floor_tol:g}")
+                force_D = True  # a reused tangent may be the culprit: refresh it first
+            if it >= o.max_iter:
+                if rho <= o.floor_tol:
+                    return done("floor")
+                return fail(f"no convergence in {o.max_iter} iterations (residual {rho:.3e})")
+            r = self.cons.reduce(st.R)
+            da = self.reduced_solve(self.full_tangent(st, self.D_keep), -r)
+            if da is None:
+                return fail("singular tangent")
+            fresh_update = self.D_age == 0
+            self.D_age += 1
+            a = a + da
+            it += 1
+
+
+def _record(nw: _Newton, st: _State, index: int, lam: float, dlam: float, att: _Attempt | None, cutbacks: int,
+            store_fields: bool, detq_fn) -> StepRecord:
+    mesh, prob = nw.mesh, nw.problem
+    F = st.kin.F.reshape(-1, 2, 2)
+    Fm = st.kin.F_mat.reshape(-1, 2, 2)
+    P = st.resp.P
+    m = mean_measures(F, Fm, P, nw.geom.dV.reshape(-1))
+    nodes = prob.platen_nodes
+    c = prob.platen_component
+    if nodes.size:
+        Rn = st.R.reshape(-1, 2)[nodes]
+        react = Rn.sum(axis=0)
+        disp = float(st.u.reshape(-1, 2)[nodes, c].mean())
+        x = mesh.X[nodes] + st.u.reshape(-1, 2)[nodes]
+        length = float(np.linalg.norm(x[-1] - x[0]))
+        pstress = float(react[c] / length) if length > 0 else float("nan")
+    else:
+        react, disp, pstress = np.zeros(2), 0.0, float("nan")
+    D = st.resp.D
+    detq = detq_fn(D) if (detq_fn is not None and D is not None) else None
+    return StepRecord(
+        index=index, load_factor=float(lam), increment=float(dlam),
+        iterations=att.iterations if att else 0, residuals=list(att.residuals) if att else [st.rho],
+        accepted_by=att.accepted_by if att else "initial", cutbacks=cutbacks,
+        evaluations=att.evaluations if att else 1, tangent_evaluations=att.tangents if att else int(D is not None),
+        E=m["E"], sigma=m["sigma"], E_v=m["E_v"], p=m["p"], q=m["q"],
+        reaction=float(react[c]), reaction_vector=np.asarray(react, dtype=np.float64), displacement=disp,
+        platen_stress=pstress,
+        F=Fm.copy() if store_fields else None, P=P.copy() if store_fields else None,
+        D=(None if D is None else D.copy()) if store_fields else None,
+        detq=detq, info=dict(st.resp.info) if isinstance(st.resp.info, dict) else {},
+    )
+
+
+def solve(problem: Problem, material: Material, options: SolverSpec | None = None,
+          detq_fn: Callable[[np.ndarray], dict] | None = None, store_fields: bool = True,
+          callback: Callable[[StepRecord], None] | None = None) -> FEMResult:
+    """Run a displacement-controlled macro problem from lambda = 0 to 1.
+
+    Parameters
+    ----------
+    problem : Problem
+        Mesh, constraints, follower pressure, nominal steps, platen.
+    material : Material
+        Serves ``problem.mesh.n_points`` Gauss points (element-major, 4 per element).
+    options : SolverSpec, optional
+        Newton options; defaults of :class:`macro.spec.SolverSpec`.
+    detq_fn : callable, optional
+        ``detq_fn(D) -> dict`` with D (n_points, 2, 2, 2, 2), called at every output point where
+        the accepted evaluation computed a tangent; stored in ``StepRecord.detq``.
+    store_fields : bool
+        Keep per-Gauss-point F, P, D in every record.
+    callback : callable, optional
+        Called with each new :class:`StepRecord` (progress, checkpoints).
+
+    Returns
+    -------
+    FEMResult
+        Status ``finished`` or ``failed`` (with the outputs reached).
+    """
+    opts = options if options is not None else SolverSpec()
+    if material.n_points != problem.mesh.n_points:
+        raise ValueError(f"material.n_points ({material.n_points}) must equal the mesh's Gauss points "
+                         f"({problem.mesh.n_points} = 4 x {problem.mesh.n_elements} elements)")
+    t0 = time.perf_counter()
+    nw = _Newton(problem, material, opts)
+    records: list[StepRecord] = []
+
+    def emit(rec: StepRecord) -> None:
+        records.append(rec)
+        if callback is not None:
+            callback(rec)
+
+    a0 = np.zeros(nw.cons.n_free)
+    st, why, dem_steps = nw.evaluate(a0, 0.0, True)
+    if st is None:
+        raise ValueError(f"the reference state cannot be evaluated: {why}")
+    nw.D_keep, nw.D_age = st.resp.D, 0
+    log.info("%s: step-0 residual %.3e (prestress P(I) against the boundary pressure)", problem.name, st.rho)
+    material.commit()
+    emit(_record(nw, st, 0, 0.0, 0.0, None, 0, store_fields, detq_fn))
+    step0 = st.rho
+
+    committed = st
+    lam, dlam_nom = 0.0, 1.0 / problem.steps
+    dlam = dlam_nom
+    easy = cut_run = n_cut = 0
+    status, message = "finished", "reached load factor 1"
+    while lam < 1.0:
+        dlam = min(dlam, 1.0 - lam)
+        lam1 = 1.0 if 1.0 - (lam + dlam) < 1e-9 * dlam_nom else lam + dlam
+        D_start, age_start = nw.D_keep, nw.D_age
+        att = nw.step(committed, lam, lam1)
+        dem_steps += att.dem_steps
+        if not att.ok:
+            cut_run += 1
+            n_cut += 1
+            nw.D_keep, nw.D_age = D_start, age_start
+            log.info("%s: step lambda %.6g -> %.6g failed (%s); cut-back %d", problem.name, lam, lam1, att.reason, cut_run)
+            if cut_run > opts.max_cutbacks:
+                status = "failed"
+                message = (f"step from load factor {lam:.6g} failed after {opts.max_cutbacks} cut-backs: "
+                           f"{att.reason}")
+                log.warning("%s: %s", problem.name, message)
+                break
+            dlam *= opts.cutback_factor
+            easy = 0
+            continue
+        material.commit()
+        committed = att.state
+        emit(_record(nw, committed, len(records), lam1, lam1 - lam, att, cut_run, store_fields, detq_fn))
+        log.info("%s: lambda=%.6g iterations=%d (%s) residuals=%s", problem.name, lam1, att.iterations,
+                 att.accepted_by, " ".join(f"{r:.2e}" for r in att.residuals))
+        lam = lam1
+        cut_run = 0
+        easy = easy + 1 if att.iterations <= opts.easy_iterations else 0
+        if easy >= opts.easy_steps and dlam < dlam_nom:
+            dlam = min(dlam * opts.growth_factor, dlam_nom)
+            easy = 0
+    return FEMResult(scene=problem.name, status=status, message=message, steps=records, step0_residual=step0,
+                     wall_time_s=time.perf_counter() - t0, n_evaluations=nw.n_evaluations,
+                     n_tangents=nw.n_tangents, n_cutbacks=n_cut, dem_steps=dem_steps,
+                     options=opts.model_dump(mode="json"))

@@ -1,0 +1,154 @@
+"""Newton-Raphson: convergence rates, tangent reuse, noise floor, cut-back and regrowth."""
+import numpy as np
+import pytest
+
+from macro.material import Noisy, PerturbedTangent, StepLimited
+from macro.run import analytic_material
+from macro.scenes import problem_from_spec
+from macro.solver import solve
+from macro.spec import parse_scene
+from macro_reference import point_solution, scene_dict
+
+
+def _setup(scene="biaxial", platen="rough", n=4, strain=0.05, steps=1, **solver):
+    spec = parse_scene(scene_dict(scene, platen, nx=n, ny=n, strain=strain, steps=steps, **solver))
+    problem = problem_from_spec(spec)
+    return spec, problem, analytic_material(spec, problem.mesh.n_points)
+
+
+def test_quadratic_convergence_with_exact_tangent():
+    # one large step of the (heterogeneous) rough biaxial, no predictor: a long Newton sequence
+    spec, problem, mat = _setup(tol=1e-13, predictor="none")
+    res = solve(problem, mat, spec.solver)
+    r = np.array(res.final.residuals)
+    print("\nexact tangent, relative residuals:", " ".join(f"{x:.2e}" for x in r))
+    assert res.finished and res.final.accepted_by == "tol"
+    # asymptotic range: r_{k+1} = C r_k^2 with one constant C
+    pairs = [(a, b) for a, b in zip(r[:-1], r[1:]) if a < 0.1 and b > 1e-14]
+    assert len(pairs) >= 2
+    C = np.array([b / a**2 for a, b in pairs])
+    assert C.max() / C.min() < 10.0
+    orders = [np.log(b) / np.log(a) for a, b in pairs]
+    assert min(orders) > 1.8
+
+
+def test_linear_convergence_with_perturbed_tangent():
+    spec, problem, mat = _setup(tol=1e-10, max_iter=60, predictor="none")
+    factor = 1.5
+    res = solve(problem, PerturbedTangent(mat, factor), spec.solver)
+    r = np.array(res.final.residuals)
+    ratios = r[1:] / r[:-1]
+    print("\nperturbed tangent (D x 1.5), ratios r_k+1/r_k:", " ".join(f"{x:.3f}" for x in ratios))
+    assert res.finished and res.final.accepted_by == "tol"
+    # error contraction 1 - 1/factor = 1/3 per iteration: linear, not quadratic
+    np.testing.assert_allclose(ratios[-5:], 1.0 - 1.0 / factor, atol=0.02)
+    exact = solve(problem, analytic_material(spec, problem.mesh.n_points), spec.solver)
+    assert res.final.iterations > 3 * exact.final.iterations
+    np.testing.assert_allclose(res.final.sigma, exact.final.sigma, rtol=1e-8)
+
+
+def test_tangent_reuse_asks_for_fewer_tangents_same_answer():
+    spec, problem, _ = _setup(steps=5, tol=1e-11)
+    full = solve(problem, analytic_material(spec, problem.mesh.n_points), spec.solver)
+    opts = spec.solver.model_copy(update={"tangent_reuse": 4})
+    reuse = solve(problem, analytic_material(spec, problem.mesh.n_points), opts)
+    assert full.finished and reuse.finished
+    assert full.n_tangents == full.n_evaluations
+    assert reuse.n_tangents < full.n_tangents / 2
+    for a, b in zip(full.steps, reuse.steps):
+        np.testing.assert_allclose(a.sigma, b.sigma, rtol=1e-8, atol=1e-3)
+
+
+def test_noise_floor_is_detected_and_accepted():
+    spec, problem, mat = _setup(steps=3, tol=1e-12, floor_tol=1e-5)
+    res = solve(problem, Noisy(mat, 1e-7, seed=3), spec.solver)
+    assert res.finished
+    for rec in res.steps[1:]:
+        assert rec.accepted_by == "floor"
+        assert rec.iterations < spec.solver.max_iter  # stopped by stagnation, not by the cap
+        assert rec.residuals[-1] < 1e-5
+
+
+def test_noise_floor_above_floor_tol_cuts_back_then_fails():
+    spec, problem, mat = _setup(steps=1, tol=1e-12, floor_tol=1e-9, max_cutbacks=2)
+    res = solve(problem, Noisy(mat, 1e-7, seed=3), spec.solver)
+    assert res.status == "failed"
+    assert res.n_cutbacks == 3
+    assert "stagnated" in res.message
+    assert len(res.steps) == 1  # only the initial state was accepted
+
+
+def test_material_non_convergence_triggers_cutback_and_run_finishes():
+    strain, steps, limit = 0.1, 2, 0.012
+    spec, problem, mat = _setup("oedometer", "smooth", n=2, strain=strain, steps=steps)
+    limited = StepLimited(mat, max_increment=limit)
+    res = solve(problem, limited, spec.solver)
+    assert res.finished
+    assert res.n_cutbacks > 0 and limited.n_refused > 0
+    incs = np.array([r.increment for r in res.steps[1:]])
+    assert np.all(incs * strain <= limit + 1e-12)
+    assert res.final.load_factor == 1.0
+    F_ref, s_ref = point_solution("oedometer", strain)
+    np.testing.assert_allclose(res.final.sigma, s_ref, rtol=1e-9, atol=1e-6)
+    assert any(r.cutbacks > 0 for r in res.steps)
+
+
+def test_step_regrows_after_easy_steps():
+    class EarlyLimited(StepLimited):
+        """Refuses large steps only while the committed axial strain is below 0.03."""
+
+        def evaluate(self, F, need_tangent):
+            r = super().evaluate(F, need_tangent)
+            if 1.0 - self._F_committed[0, 1, 1] >= 0.03:
+                return type(r)(P=r.P, D=r.D, converged=np.ones(self.n_points, bool), info=r.info)
+            return r
+
+    spec, problem, mat = _setup("oedometer", "smooth", n=2, strain=0.1, steps=4)
+    res = solve(problem, EarlyLimited(mat, max_increment=0.012), spec.solver)
+    assert res.finished and res.n_cutbacks >= 2
+    incs = [r.increment for r in res.steps[1:]]
+    assert incs[0] < 0.25
+    assert max(incs) == pytest.approx(0.25)
+    assert max(incs) >= 4 * min(incs)  # cut back twice, then grown back to the nominal step
+
+
+def test_cutbacks_exhausted_reports_failure_and_keeps_outputs():
+    spec, problem, mat = _setup("oedometer", "smooth", n=2, strain=0.1, steps=2, max_cutbacks=2)
+    res = solve(problem, StepLimited(mat, max_increment=0.001), spec.solver)
+    assert res.status == "failed"
+    assert "material did not converge" in res.message
+    assert len(res.steps) == 1 and res.steps[0].load_factor == 0.0
+
+
+def test_nothing_committed_on_failed_attempts():
+    class Counting:
+        def __init__(self, inner):
+            self.inner, self.n_points, self.commits, self.evals = inner, inner.n_points, 0, 0
+
+        def evaluate(self, F, need_tangent):
+            self.evals += 1
+            return self.inner.evaluate(F, need_tangent)
+
+        def commit(self):
+            self.commits += 1
+            self.inner.commit()
+
+    spec, problem, mat = _setup("oedometer", "smooth", n=2, strain=0.1, steps=2)
+    c = Counting(StepLimited(mat, max_increment=0.02))
+    res = solve(problem, c, spec.solver)
+    assert res.finished
+    assert c.commits == len(res.steps)  # step 0 and each accepted step, never a failed attempt
+    assert c.evals > c.commits
+
+
+def test_no_free_dofs_single_element_rough_oedometer():
+    spec, problem, mat = _setup("oedometer", "rough", n=1, strain=0.05, steps=2)
+    res = solve(problem, mat, spec.solver)
+    assert res.finished
+    np.testing.assert_allclose(res.final.sigma, point_solution("oedometer", 0.05)[1], rtol=1e-12, atol=1e-6)
+
+
+def test_material_must_match_mesh():
+    spec, problem, mat = _setup(n=2)
+    with pytest.raises(ValueError, match="n_points"):
+        solve(problem, analytic_material(spec, 4), spec.solver)
