@@ -152,3 +152,34 @@ def test_material_must_match_mesh():
     spec, problem, mat = _setup(n=2)
     with pytest.raises(ValueError, match="n_points"):
         solve(problem, analytic_material(spec, 4), spec.solver)
+
+
+def test_detq_hook_and_callback_receive_every_output_point():
+    spec, problem, mat = _setup(n=2, steps=3)
+    seen, calls = [], []
+
+    def detq_fn(D):
+        seen.append(D.shape)
+        Q = np.einsum("J,piJkL,L->pik", [1.0, 0.0], D, [1.0, 0.0])
+        return {"min": float(np.linalg.det(Q).min())}
+
+    res = solve(problem, mat, spec.solver, detq_fn=detq_fn, callback=calls.append)
+    assert seen == [(16, 2, 2, 2, 2)] * 4
+    assert [c.index for c in calls] == [0, 1, 2, 3]
+    assert all(r.detq["min"] > 0 for r in res.steps)
+    d = res.to_dict()
+    assert len(d["steps"][1]["D"]) == 16 and d["newton"][0] == 0
+
+
+def test_prestress_imbalance_is_reported_and_corrected():
+    # the material's P(I) = -1.02 sigma0 I (a DEM sample is never exactly at sigma0)
+    spec, problem, _ = _setup("biaxial", "smooth", n=2, steps=2)
+    from macro.material import NeoHookean
+    from macro_reference import G, K, S0
+    mat = NeoHookean(problem.mesh.n_points, G, K, sigma0=1.02 * S0)
+    res = solve(problem, mat, spec.solver)
+    assert res.finished
+    assert 1e-3 < res.step0_residual < 0.1
+    assert res.steps[1].residuals[-1] <= spec.solver.tol
+    # after the first step the lateral stress is the boundary pressure again
+    assert res.final.sigma[0, 0] == pytest.approx(-S0, rel=1e-9)
