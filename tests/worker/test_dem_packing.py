@@ -151,10 +151,10 @@ def test_simple_shear_through_flips(prepared):
     from worker import element
 
     st = prepared(100)
-    st.params = st.params.replace(inertial_number=1e-2)
     res = element.run_test(st, "shear", 0.8, points=8)
     gam = [c["E"][0][1] for c in res["curves"]]
     np.testing.assert_allclose(gam, np.linspace(0, 0.8, 9), atol=1e-12)
-    qp = [c["q_over_p"] for c in res["curves"][4:]]
-    assert all(0.1 < x < 0.7 for x in qp)  # N = 100 at I = 1e-2 is noisy; LAMMPS mu* = 0.30 at N = 400
+    qp = np.mean([c["q_over_p"] for c in res["curves"][3:]])
+    # steady shear: q/p >= mu* = |sigma_xy|/p, which LAMMPS gives as 0.29 for N = 400 at I = 1e-3
+    assert 0.25 < qp < 0.45
     assert abs(res["state"].h_ref[0, 1]) > 0  # the reference cell was reduced along the way
