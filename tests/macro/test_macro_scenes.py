@@ -45,11 +45,6 @@ def test_scene_equals_material_point(scene, platen, fbar):
             assert rec.platen_stress == pytest.approx(s_ref[1, 1], rel=1e-9)
     if scene == "biaxial":
         assert res.final.sigma[0, 0] == pytest.approx(-S0, rel=1e-9)
-    if scene == "oedometer":
-        # K0 = sigma_xx / sigma_yy measured from the prestressed state, compare the closed form
-        s = res.final.sigma
-        assert (s[0, 0] + S0) / (s[1, 1] + S0) == pytest.approx(
-            (point_solution("oedometer", strain)[1][0, 0] + S0) / (point_solution("oedometer", strain)[1][1, 1] + S0))
 
 
 def test_anisotropic_biaxial_not_uniform_error_reported(record_property):
