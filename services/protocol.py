@@ -1,0 +1,65 @@
+"""The run manager's interface, as the REST layer sees it.
+
+`services.manager.RunManager` implements it on dask + zarr; tests of the API may use any object
+with these methods (for instance a stub that starts no real runs).
+"""
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, field
+from typing import Any, Protocol
+
+STATUSES = ("queued", "running", "finished", "failed", "cancelled")
+
+
+@dataclass
+class RunInfo:
+    """Status and progress of one run (JSON-able through :meth:`to_dict`)."""
+
+    id: str
+    name: str
+    scene: str
+    status: str                      # one of STATUSES
+    step: int = 0                    # committed macro steps
+    steps: int = 0                   # planned macro steps
+    newton_iteration: int = 0        # current Newton iteration of the step in progress
+    tasks_done: int = 0
+    tasks_submitted: int = 0
+    tasks_deduplicated: int = 0
+    tasks_retried: int = 0
+    created: float = 0.0             # unix time [s]
+    updated: float = 0.0
+    wall_time_s: float = 0.0
+    error: str | None = None
+    timings: dict = field(default_factory=dict)
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+
+class UnknownRun(KeyError):
+    """No run with this id."""
+
+
+class RunManagerProtocol(Protocol):
+    def submit(self, spec: dict) -> str:
+        """Validate a scene spec (dict in the scene-file shape), queue a run, return its id.
+
+        Raises ValueError (message names the field) on a bad spec.
+        """
+
+    def list_runs(self) -> list[RunInfo]: ...
+
+    def get(self, run_id: str) -> RunInfo:
+        """Raises UnknownRun."""
+
+    def detq(self, run_id: str) -> dict:
+        """{"load": [...per step...], "min": [[per gp] per step], "angle": [...], "unstable": [...],
+        "noise_band": float}. Raises UnknownRun."""
+
+    def curves(self, run_id: str) -> dict:
+        """{"curves": [...per output point, DESIGN.md section 5 keys...], "twin": {...} | None}."""
+
+    def cancel(self, run_id: str) -> RunInfo:
+        """Cancel a queued or running run (its store is kept). Raises UnknownRun."""
+
+    def close(self) -> None: ...
