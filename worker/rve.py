@@ -410,3 +410,10 @@ def drive(state: RVEState, F_target, *, nsteps: int | None = None, inertial_numb
                        sliding_fraction=ms.sliding_fraction,
                        extra={"nsteps": n, "relax_steps": rinfo.steps, "rebuilds": info.rebuilds + rinfo.rebuilds,
                               "residual_force": rinfo.residual_force, "residual_torque": rinfo.residual_torque})
+
+
+def condensed_tangent(state: RVEState, **kw):
+    """Condensed (static, linearised contact network) tangent dP/dF: see :mod:`worker.condensed`."""
+    from .condensed import condensed_tangent as _ct
+
+    return _ct(state, **kw)
