@@ -36,7 +36,8 @@ def analytic_material(spec: SceneSpec, n_points: int) -> NeoHookean:
 
 def run_scene(spec: SceneSpec, material: Material | None = None,
               detq_fn: Callable[[np.ndarray], dict] | None = None, store_fields: bool = True,
-              callback: Callable[[StepRecord], None] | None = None) -> FEMResult:
+              callback: Callable[[StepRecord], None] | None = None,
+              checkpoint: Callable[[dict], None] | None = None, resume: dict | None = None) -> FEMResult:
     """Solve a scene.
 
     Parameters
@@ -45,7 +46,7 @@ def run_scene(spec: SceneSpec, material: Material | None = None,
         Validated scene (see :func:`macro.spec.load_scene`).
     material : Material, optional
         Required for ``material.kind = "dem"``; built from the spec for ``neo-hookean``.
-    detq_fn, store_fields, callback
+    detq_fn, store_fields, callback, checkpoint, resume
         Passed to :func:`macro.solver.solve`.
 
     Returns
@@ -58,4 +59,5 @@ def run_scene(spec: SceneSpec, material: Material | None = None,
             raise ValueError(f"material.kind = {spec.material.kind!r} needs a material object from the caller; "
                              "only 'neo-hookean' is built by macro")
         material = analytic_material(spec, problem.mesh.n_points)
-    return solve(problem, material, spec.solver, detq_fn=detq_fn, store_fields=store_fields, callback=callback)
+    return solve(problem, material, spec.solver, detq_fn=detq_fn, store_fields=store_fields, callback=callback,
+                 checkpoint=checkpoint, resume=resume)

@@ -50,7 +50,10 @@ from .problem import Problem
 from .results import FEMResult, StepRecord, mean_measures
 from .spec import SolverSpec
 
-__all__ = ["solve"]
+__all__ = ["solve", "CHECKPOINT_KEYS"]
+
+CHECKPOINT_KEYS = ("lam", "dlam", "easy", "cut_run", "n_cut", "dem_steps", "step0", "n_records",
+                   "n_evaluations", "n_tangents", "D_age", "a", "P", "D", "D_keep")
 
 log = logging.getLogger(__name__)
 
@@ -119,6 +122,10 @@ class _Newton:
             return None, f"material did not converge at {int((~conv).sum())} of {n} points", dem_steps
         if not np.all(np.isfinite(resp.P)) or (resp.D is not None and not np.all(np.isfinite(resp.D))):
             return None, "material returned non-finite values", dem_steps
+        return self.state_from(a, u, kin, resp), "", dem_steps
+
+    def state_from(self, a: np.ndarray, u: np.ndarray, kin: Kinematics, resp: MaterialResponse) -> _State:
+        """Residuals of a point of the path from its material response (no material call)."""
         P = resp.P.reshape(self.ne, 4, 2, 2)
         f_int = internal_force(self.geom, kin, P, self.n_dofs)
         x = self.mesh.X + u.reshape(-1, 2)
@@ -128,7 +135,13 @@ class _Newton:
         ref = max(float(np.linalg.norm(f_int)), float(np.linalg.norm(f_ext)))
         rn = float(np.linalg.norm(r))
         rho = rn / ref if ref > 0.0 else (0.0 if rn == 0.0 else np.inf)
-        return _State(a=a, u=u, kin=kin, resp=resp, R=R, f_int=f_int, rho=rho), "", dem_steps
+        return _State(a=a, u=u, kin=kin, resp=resp, R=R, f_int=f_int, rho=rho)
+
+    def restore(self, a: np.ndarray, lam: float, P: np.ndarray, D: np.ndarray | None) -> _State:
+        u = self.cons.expand(a, lam)
+        kin = kinematics(self.geom, u, self.opts.fbar)
+        resp = MaterialResponse(P=P, D=D, converged=np.ones(self.mesh.n_points, dtype=bool), info={})
+        return self.state_from(a, u, kin, resp)
 
     def full_tangent(self, st: _State, D: np.ndarray):
         P = st.resp.P.reshape(self.ne, 4, 2, 2)
@@ -243,7 +256,8 @@ def _record(nw: _Newton, st: _State, index: int, lam: float, dlam: float, att: _
 
 def solve(problem: Problem, material: Material, options: SolverSpec | None = None,
           detq_fn: Callable[[np.ndarray], dict] | None = None, store_fields: bool = True,
-          callback: Callable[[StepRecord], None] | None = None) -> FEMResult:
+          callback: Callable[[StepRecord], None] | None = None,
+          checkpoint: Callable[[dict], None] | None = None, resume: dict | None = None) -> FEMResult:
     """Run a displacement-controlled macro problem from lambda = 0 to 1.
 
     Parameters
@@ -260,7 +274,17 @@ def solve(problem: Problem, material: Material, options: SolverSpec | None = Non
     store_fields : bool
         Keep per-Gauss-point F, P, D in every record.
     callback : callable, optional
-        Called with each new :class:`StepRecord` (progress, checkpoints).
+        Called with each new :class:`StepRecord` (progress).
+    checkpoint : callable, optional
+        Called after every committed step (step 0 included), right after ``callback``, with the
+        solver state as a dict of numbers and float64 arrays (:data:`CHECKPOINT_KEYS`): the
+        committed displacement dofs and load factor, the committed P and D, the kept tangent and
+        its age, the step size, cut-back level and counters. With the material's committed
+        states this is everything needed to continue.
+    resume : dict, optional
+        A dict produced by ``checkpoint``: the run continues from that committed step (the
+        material must already hold the matching committed states); step 0 is not re-evaluated
+        and records are emitted only for the new steps.
 
     Returns
     -------
@@ -280,20 +304,61 @@ def solve(problem: Problem, material: Material, options: SolverSpec | None = Non
         if callback is not None:
             callback(rec)
 
-    a0 = np.zeros(nw.cons.n_free)
-    st, why, dem_steps = nw.evaluate(a0, 0.0, True)
-    if st is None:
-        raise ValueError(f"the reference state cannot be evaluated: {why}")
-    nw.D_keep, nw.D_age = st.resp.D, 0
-    log.info("%s: step-0 residual %.3e (prestress P(I) against the boundary pressure)", problem.name, st.rho)
-    material.commit()
-    emit(_record(nw, st, 0, 0.0, 0.0, None, 0, store_fields, detq_fn))
-    step0 = st.rho
+    dlam_nom = 1.0 / problem.steps
 
-    committed = st
-    lam, dlam_nom = 0.0, 1.0 / problem.steps
-    dlam = dlam_nom
-    easy = cut_run = n_cut = 0
+    def save(committed: _State, lam: float, dlam: float, easy: int, cut_run: int, n_cut: int,
+             dem_steps: int, step0: float) -> None:
+        if checkpoint is None:
+            return
+        D = committed.resp.D
+        checkpoint({
+            "lam": float(lam), "dlam": float(dlam), "easy": int(easy), "cut_run": int(cut_run),
+            "n_cut": int(n_cut), "dem_steps": int(dem_steps), "step0": float(step0),
+            "n_records": int(n_records[0]), "n_evaluations": int(nw.n_evaluations),
+            "n_tangents": int(nw.n_tangents), "D_age": int(nw.D_age),
+            "a": np.array(committed.a, dtype=np.float64), "P": np.array(committed.resp.P, dtype=np.float64),
+            "D": None if D is None else np.array(D, dtype=np.float64),
+            "D_keep": None if nw.D_keep is None else np.array(nw.D_keep, dtype=np.float64),
+        })
+
+    n_records = [0]
+    _emit = emit
+
+    def emit(rec: StepRecord) -> None:  # noqa: F811 - counts records for the checkpoint
+        n_records[0] += 1
+        _emit(rec)
+
+    if resume is None:
+        a0 = np.zeros(nw.cons.n_free)
+        st, why, dem_steps = nw.evaluate(a0, 0.0, True)
+        if st is None:
+            raise ValueError(f"the reference state cannot be evaluated: {why}")
+        nw.D_keep, nw.D_age = st.resp.D, 0
+        log.info("%s: step-0 residual %.3e (prestress P(I) against the boundary pressure)", problem.name, st.rho)
+        material.commit()
+        emit(_record(nw, st, 0, 0.0, 0.0, None, 0, store_fields, detq_fn))
+        step0 = st.rho
+        committed = st
+        lam = 0.0
+        dlam = dlam_nom
+        easy = cut_run = n_cut = 0
+        save(committed, lam, dlam, easy, cut_run, n_cut, dem_steps, step0)
+    else:
+        missing = [k for k in CHECKPOINT_KEYS if k not in resume]
+        if missing:
+            raise ValueError(f"resume: checkpoint lacks {missing}")
+        lam, dlam = float(resume["lam"]), float(resume["dlam"])
+        easy, cut_run, n_cut = int(resume["easy"]), int(resume["cut_run"]), int(resume["n_cut"])
+        dem_steps, step0 = int(resume["dem_steps"]), float(resume["step0"])
+        n_records[0] = int(resume["n_records"])
+        nw.n_evaluations, nw.n_tangents = int(resume["n_evaluations"]), int(resume["n_tangents"])
+        nw.D_keep = None if resume["D_keep"] is None else np.asarray(resume["D_keep"], dtype=np.float64)
+        nw.D_age = int(resume["D_age"])
+        D = None if resume["D"] is None else np.asarray(resume["D"], dtype=np.float64)
+        committed = nw.restore(np.asarray(resume["a"], dtype=np.float64), lam,
+                               np.asarray(resume["P"], dtype=np.float64), D)
+        log.info("%s: resumed at load factor %.6g (record %d)", problem.name, lam, n_records[0])
+
     status, message = "finished", "reached load factor 1"
     while lam < 1.0:
         dlam = min(dlam, 1.0 - lam)
@@ -317,7 +382,7 @@ def solve(problem: Problem, material: Material, options: SolverSpec | None = Non
             continue
         material.commit()
         committed = att.state
-        emit(_record(nw, committed, len(records), lam1, lam1 - lam, att, cut_run, store_fields, detq_fn))
+        emit(_record(nw, committed, n_records[0], lam1, lam1 - lam, att, cut_run, store_fields, detq_fn))
         log.info("%s: lambda=%.6g iterations=%d (%s) residuals=%s", problem.name, lam1, att.iterations,
                  att.accepted_by, " ".join(f"{r:.2e}" for r in att.residuals))
         lam = lam1
@@ -326,6 +391,7 @@ def solve(problem: Problem, material: Material, options: SolverSpec | None = Non
         if easy >= opts.easy_steps and dlam < dlam_nom:
             dlam = min(dlam * opts.growth_factor, dlam_nom)
             easy = 0
+        save(committed, lam, dlam, easy, cut_run, n_cut, dem_steps, step0)
     return FEMResult(scene=problem.name, status=status, message=message, steps=records, step0_residual=step0,
                      wall_time_s=time.perf_counter() - t0, n_evaluations=nw.n_evaluations,
                      n_tangents=nw.n_tangents, n_cutbacks=n_cut, dem_steps=dem_steps,

@@ -1,0 +1,148 @@
+"""Response models of the REST API (they are what the OpenAPI schema documents).
+
+Request bodies are the scene spec itself, :class:`macro.spec.SceneSpec`. The run manager answers
+with plain dicts and :class:`services.protocol.RunInfo`; the helpers here shape them into these
+models. JSON has no NaN or infinity, so :func:`finite` turns non-finite numbers (a det Q not yet
+computed, say) into ``null`` and numpy scalars and arrays into Python numbers and lists.
+"""
+from __future__ import annotations
+
+import math
+from typing import Any, Literal
+
+from pydantic import BaseModel, ConfigDict, Field
+
+from services.protocol import STATUSES, RunInfo
+
+__all__ = ["RunCreated", "RunOut", "RunList", "DetQOut", "CurvesOut", "Health", "ServiceInfo",
+           "ErrorOut", "finite", "run_out", "columns"]
+
+Status = Literal[STATUSES]  # type: ignore[valid-type]
+
+
+def finite(x: Any) -> Any:
+    """JSON-safe copy: NaN and +-inf become None, numpy values become Python ones."""
+    if isinstance(x, dict):
+        return {str(k): finite(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [finite(v) for v in x]
+    if hasattr(x, "tolist") and not isinstance(x, (str, bytes)):  # numpy array or scalar
+        return finite(x.tolist())
+    if isinstance(x, float) and not math.isfinite(x):
+        return None
+    return x
+
+
+class _Out(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+
+class RunCreated(_Out):
+    """Answer of ``POST /runs`` (202 Accepted)."""
+
+    id: str = Field(description="run id, for /runs/{id}")
+
+
+class RunOut(_Out):
+    """Status and progress of one run."""
+
+    id: str
+    name: str
+    scene: str
+    status: Status = Field(description="queued | running | finished | failed | cancelled")
+    step: int = Field(0, description="committed macro steps")
+    steps: int = Field(0, description="planned macro steps")
+    progress: float = Field(0.0, ge=0.0, le=1.0, description="step / steps (1 when finished)")
+    newton_iteration: int = Field(0, description="Newton iteration of the step in progress")
+    tasks_done: int = 0
+    tasks_submitted: int = 0
+    tasks_deduplicated: int = 0
+    tasks_retried: int = 0
+    created: float = Field(0.0, description="unix time [s]")
+    updated: float = Field(0.0, description="unix time [s] of the last change")
+    wall_time_s: float = Field(0.0, description="[s]")
+    error: str | None = Field(None, description="why the run failed")
+    timings: dict[str, Any] = Field(default_factory=dict, description="named wall times [s]")
+
+
+class RunList(_Out):
+    runs: list[RunOut]
+
+
+class DetQOut(BaseModel):
+    """det Q history: per committed step the load, and per step and Gauss point the minimum of
+    det Q(theta) over the reference normal angle, its angle and the flag det Q <= 0."""
+
+    model_config = ConfigDict(extra="allow")
+
+    id: str
+    load: list[float | None] = Field(default_factory=list, description="load per step (nominal strain "
+                                     "or load factor, as the manager records)")
+    min: list[list[float | None]] = Field(default_factory=list, description="[step][gauss point] "
+                                          "minimum of det Q over theta")
+    angle: list[list[float | None]] = Field(default_factory=list, description="[step][gauss point] "
+                                            "theta of the minimum [rad]")
+    unstable: list[list[bool | None]] = Field(default_factory=list, description="[step][gauss point] "
+                                              "det Q <= 0 (beyond the noise band)")
+    noise_band: float | None = Field(None, description="det Q within this band of 0 is noise")
+
+
+class CurvesOut(BaseModel):
+    """Macro curves, one entry per output point (DESIGN.md section 5 ``curves``), and the
+    direct-DEM twin's curves when it was run."""
+
+    model_config = ConfigDict(extra="allow")
+
+    id: str
+    curves: dict[str, list[Any]] = Field(default_factory=dict, description="E, sigma, p, q, E_v, ... "
+                                         "each a list over output points")
+    twin: dict[str, list[Any]] | None = Field(None, description="the direct-DEM twin's curves, or null")
+
+
+class Health(_Out):
+    status: Literal["ok"] = "ok"
+    version: str
+
+
+class ServiceInfo(_Out):
+    """What the dashboard needs to know about the service (no secrets)."""
+
+    version: str
+    token_required: bool
+    dask_dashboard: str | None
+    poll_interval_s: float
+    limits: dict[str, int]
+    statuses: list[str]
+
+
+class ErrorOut(_Out):
+    detail: Any
+
+
+def run_out(info: RunInfo | dict) -> RunOut:
+    """Shape a manager's RunInfo into the response model (progress added)."""
+    d = finite(info.to_dict() if hasattr(info, "to_dict") else dict(info))
+    d = {k: v for k, v in d.items() if k in RunOut.model_fields}
+    steps, step = d.get("steps") or 0, d.get("step") or 0
+    if d.get("status") == "finished":
+        progress = 1.0
+    else:
+        progress = min(1.0, max(0.0, step / steps)) if steps > 0 else 0.0
+    d["progress"] = progress
+    d["timings"] = d.get("timings") or {}
+    return RunOut.model_validate(d)
+
+
+def columns(curves: Any) -> dict[str, list[Any]]:
+    """Curves as a dict of lists whether the manager gives columns or a list of records."""
+    if curves is None:
+        return {}
+    if isinstance(curves, dict):
+        return {str(k): list(v) if isinstance(v, (list, tuple)) else [v] for k, v in finite(curves).items()}
+    records = finite(list(curves))
+    keys: list[str] = []
+    for r in records:
+        for k in r:
+            if k not in keys:
+                keys.append(k)
+    return {k: [r.get(k) for r in records] for k in keys}

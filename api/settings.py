@@ -1,0 +1,111 @@
+"""The one settings object of the REST service (DESIGN.md section 4).
+
+Every knob of ``rvefarm serve`` and of :func:`api.app.create_app` lives in :class:`Settings`; values
+come from keyword arguments (the command line) over environment variables over the defaults.
+Environment variables are ``RVEFARM_<FIELD>`` in upper case (``RVEFARM_MAX_DISCS=2000``), and the
+API token is ``RVEFARM_TOKEN`` (DESIGN.md section 5). An empty ``RVEFARM_TOKEN`` means no token.
+
+Size limits are checked on submit (:func:`api.routes.runs.check_limits`), so that no request starts a 10^9-disc RVE or
+a million-element mesh by accident; a refused spec answers 422 naming the field and the bound.
+"""
+from __future__ import annotations
+
+import ipaddress
+import os
+from typing import Any
+
+from pydantic import BaseModel, ConfigDict, Field, SecretStr, ValidationError
+
+__all__ = ["Settings", "is_loopback", "check_bind"]
+
+ENV_PREFIX = "RVEFARM_"
+
+
+class Settings(BaseModel):
+    """Service settings (frozen). Build with :meth:`from_env` to read the environment."""
+
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
+    host: str = Field("127.0.0.1", description="address uvicorn binds")
+    port: int = Field(8000, ge=0, le=65535, description="port uvicorn binds (0: any free port)")
+    token: SecretStr | None = Field(None, description="bearer token required on mutating requests "
+                                    "(environment variable RVEFARM_TOKEN)")
+    store: str = Field("rvefarm-store", description="zarr store URL or directory of the run manager")
+    workers: int = Field(2, ge=1, le=1024, description="workers of the embedded local dask cluster")
+    scheduler: str | None = Field(None, description="address of an existing dask scheduler "
+                                  "(replaces the embedded cluster)")
+    max_concurrent: int = Field(2, ge=1, le=1024, description="runs executing at once; more are queued")
+    dask_dashboard: str | None = Field(None, description="URL of dask's own dashboard, linked from ours")
+    # Size limits checked on POST /runs.
+    max_discs: int = Field(5000, ge=1, description="bound on material.dem.n (discs per RVE)")
+    max_elements: int = Field(4096, ge=1, description="bound on mesh.nx * mesh.ny")
+    max_steps: int = Field(10000, ge=1, description="bound on loading.steps")
+    max_body_bytes: int = Field(65536, ge=1024, description="bound on a request body [bytes]")
+    poll_interval_s: float = Field(1.5, gt=0.0, le=60.0, description="dashboard refresh period [s]")
+
+    @property
+    def token_value(self) -> str | None:
+        """The token in clear, or None when no token is configured."""
+        if self.token is None:
+            return None
+        value = self.token.get_secret_value()
+        return value or None
+
+    @property
+    def limits(self) -> dict[str, int]:
+        return {"max_discs": self.max_discs, "max_elements": self.max_elements,
+                "max_steps": self.max_steps, "max_body_bytes": self.max_body_bytes}
+
+    @classmethod
+    def from_env(cls, environ: dict[str, str] | None = None, **overrides: Any) -> "Settings":
+        """Settings from ``RVEFARM_*`` environment variables, then ``overrides`` (None ignored).
+
+        Raises
+        ------
+        ValueError
+            Naming the variable or field and the reason.
+        """
+        env = os.environ if environ is None else environ
+        data: dict[str, Any] = {}
+        for name in cls.model_fields:
+            key = ENV_PREFIX + name.upper()
+            if key in env:
+                data[name] = env[key]
+        data.update({k: v for k, v in overrides.items() if v is not None})
+        try:
+            return cls.model_validate(data)
+        except ValidationError as exc:
+            msgs = []
+            for err in exc.errors():
+                field = ".".join(str(p) for p in err["loc"])
+                source = f"{ENV_PREFIX}{field.upper()}" if field in env_keys(env) else field
+                msgs.append(f"setting {source!r}: {err['msg']}")
+            raise ValueError("; ".join(msgs)) from None
+
+
+def env_keys(env) -> set[str]:
+    """Field names given through the environment."""
+    return {k[len(ENV_PREFIX):].lower() for k in env if k.startswith(ENV_PREFIX)}
+
+
+def is_loopback(host: str) -> bool:
+    """True for ``localhost`` and addresses in 127.0.0.0/8 or ``::1``; False for 0.0.0.0 and names."""
+    if host.lower() == "localhost":
+        return True
+    try:
+        return ipaddress.ip_address(host.strip("[]")).is_loopback
+    except ValueError:
+        return False
+
+
+def check_bind(settings: Settings) -> None:
+    """Refuse to expose the API beyond this machine without a token.
+
+    Raises
+    ------
+    ValueError
+        When ``settings.host`` is not a loopback address and no token is configured.
+    """
+    if not is_loopback(settings.host) and settings.token_value is None:
+        raise ValueError(f"refusing to bind {settings.host!r} (not a loopback address) without a token: "
+                         "set RVEFARM_TOKEN, or bind 127.0.0.1")
