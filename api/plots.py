@@ -21,6 +21,9 @@ def plot_element_curves(result: dict, path: str | Path) -> None:
     """Stress-strain, volumetric strain and stress path of a DEM element test (or FEM/FE2 run)."""
     plt = _fig()
     c = result["curves"]
+    if isinstance(c, dict):  # one list per quantity (result.json) -> one dict per point
+        n = len(c["p"])
+        c = [{k: v[i] for k, v in c.items() if isinstance(v, list) and len(v) == n} for i in range(n)]
     E = np.array([x["E"] for x in c])
     S = np.array([x["sigma"] for x in c])
     p = np.array([x["p"] for x in c])
@@ -57,3 +60,54 @@ def plot_element_curves(result: dict, path: str | Path) -> None:
     fig.tight_layout()
     fig.savefig(path, dpi=90)
     plt.close(fig)
+
+
+def plot_fe2(doc: dict, out: str | Path) -> None:
+    """Macro curves beside the direct-DEM twin, and the det Q map (per Gauss point against load)."""
+    plt = _fig()
+    out = Path(out)
+    c = doc["curves"]
+    E = np.array(c["E"])
+    S = np.array(c["sigma"])
+    shear = doc.get("test") == "shear"
+    x = E[:, 0, 1] if shear else -E[:, 1, 1]
+    xl = "shear strain E_xy [-]" if shear else "axial strain -E_yy [-]"
+    fig, ax = plt.subplots(1, 3, figsize=(14, 4.2))
+    qp = np.array(c["q"]) / np.where(np.array(c["p"]) > 0, np.array(c["p"]), np.nan)
+    ax[0].plot(x, -S[:, 1, 1] if not shear else S[:, 0, 1], "b-o", ms=3, label="FE2 " + ("-sigma_yy" if not shear else "sigma_xy"))
+    ax[1].plot(x, c["E_v"], "b-o", ms=3, label="FE2")
+    ax[2].plot(x, qp, "b-o", ms=3, label="FE2")
+    tw = doc.get("twin")
+    if tw:
+        Et = np.array(tw["E"])
+        St = np.array(tw["sigma"])
+        xt = Et[:, 0, 1] if shear else -Et[:, 1, 1]
+        ax[0].plot(xt, -St[:, 1, 1] if not shear else St[:, 0, 1], "r-", label="direct DEM twin")
+        ax[1].plot(xt, tw["E_v"], "r-", label="direct DEM twin")
+        ax[2].plot(xt, tw["q_over_p"], "r-", label="direct DEM twin")
+    ax[0].set_ylabel("stress [N/m] (compression positive)" if not shear else "sigma_xy [N/m]")
+    ax[1].set_ylabel("E_v = det F - 1")
+    ax[2].set_ylabel("q / p")
+    for a in ax:
+        a.set_xlabel(xl)
+        a.legend(fontsize=8)
+    fig.suptitle(f"{doc.get('kind')} {doc.get('test')} {doc.get('name', '')}: {SIGN_NOTE}", fontsize=9)
+    fig.tight_layout()
+    fig.savefig(out / "curves.png", dpi=90)
+    plt.close(fig)
+    dq = doc.get("detq")
+    if dq and dq["min"]:
+        M = np.array(dq["min"])
+        U = np.array(dq["unstable"])
+        fig, ax = plt.subplots(figsize=(7, 4))
+        im = ax.imshow(np.sign(M.T) * np.log10(1 + np.abs(M.T) / max(np.abs(M).max(), 1e-300) * 1e6), aspect="auto",
+                       origin="lower", cmap="RdBu", extent=(0, len(dq["load"]), -0.5, M.shape[1] - 0.5))
+        ys, xs = np.nonzero(U.T)
+        ax.plot(xs + 0.5, ys, "kx", ms=4, label="det Q <= noise band")
+        ax.set_xlabel("committed step (load " + (f"{dq['load'][0]:.3g} .. {dq['load'][-1]:.3g})" if dq["load"] else ")"))
+        ax.set_ylabel("Gauss point")
+        ax.set_title("min det Q per Gauss point (signed log scale)")
+        fig.colorbar(im, ax=ax)
+        fig.tight_layout()
+        fig.savefig(out / "detq.png", dpi=90)
+        plt.close(fig)

@@ -85,6 +85,34 @@ class TangentSpec(_Spec):
     method: Literal["rate", "algorithmic", "condensed"] = Field("rate", json_schema_extra=_u("-"))
     df: float = Field(0.01, gt=0.0, description="variation step", json_schema_extra=_u("1"))
     eps: float = Field(2.0e-5, gt=0.0, description="perturbation of F (absolute)", json_schema_extra=_u("1"))
+    inertial_iter: float = Field(1.5e-3, gt=0.0, le=0.5, description="inertial number of base (iteration) "
+                                 "runs", json_schema_extra=_u("1"))
+    inertial_tangent: float = Field(1.5e-4, gt=0.0, le=0.5, description="inertial number of variation and "
+                                    "perturbation runs", json_schema_extra=_u("1"))
+    tol: float = Field(1.0e-5, gt=0.0, lt=1.0, description="equilibrium residual R of every relaxation",
+                       json_schema_extra=_u("1"))
+    max_relax_steps: int | None = Field(None, ge=1, description="relaxation step cap (default: the DEM's)",
+                                        json_schema_extra=_u("1"))
+    fallback_floor: float = Field(1.0e-4, gt=0.0, description="increment floor below which the scene's "
+                                  "loading direction replaces F_(n+1) - F_n", json_schema_extra=_u("1"))
+
+
+class FarmSpec(_Spec):
+    """How Gauss-point jobs are farmed out and stored (DESIGN.md section 4)."""
+
+    f_grid: float = Field(1.0e-12, gt=0.0, le=1.0e-6, description="grid of trial F components: the DEM runs "
+                          "at the gridded F, so equal work gets equal task keys", json_schema_extra=_u("1"))
+    merge_tol: float = Field(0.0, ge=0.0, le=1.0e-2, description="Gauss points with the same committed state "
+                             "whose trial F agree within this (max-abs) share one job; 0 = exact only",
+                             json_schema_extra=_u("1"))
+    checkpoint_every: int = Field(1, ge=1, description="checkpoint every k committed steps (and the last)",
+                                  json_schema_extra=_u("1"))
+    twin: bool = Field(True, description="also run the direct-DEM twin on the same sample",
+                       json_schema_extra=_u("-"))
+    twin_points: int = Field(50, ge=1, le=10000, description="output points of the twin",
+                             json_schema_extra=_u("1"))
+    retries: int = Field(3, ge=0, le=20, description="resubmissions of a task lost with its worker",
+                         json_schema_extra=_u("1"))
 
 
 class SolverSpec(_Spec):
@@ -137,6 +165,7 @@ class SceneSpec(_Spec):
     material: MaterialSpec = Field(default_factory=MaterialSpec)
     tangent: TangentSpec = Field(default_factory=TangentSpec)
     solver: SolverSpec = Field(default_factory=SolverSpec)
+    farm: FarmSpec = Field(default_factory=FarmSpec)
 
     @model_validator(mode="after")
     def _scene_rules(self):

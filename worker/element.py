@@ -52,6 +52,11 @@ def curve_point(state: RVEState, info: rve.AdvanceInfo | None = None) -> dict:
     }
 
 
+def columns(points: list[dict]) -> dict[str, list]:
+    """Curves as DESIGN.md section 5 has them: one list per quantity, one entry per output point."""
+    return {k: [pt[k] for pt in points] for k in points[0]} if points else {}
+
+
 def run_test(state: RVEState, test: str, strain: float, *, points: int = 50,
              inertial_number: float | None = None, progress=None) -> dict:
     """Run a direct element test from a prepared state to ``strain``; returns curves and costs."""

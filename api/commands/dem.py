@@ -53,7 +53,7 @@ def run(args) -> int:
         "kind": "dem", "test": args.test,
         "params": {**p.describe(), "strain": args.strain, "points": args.points,
                    "steps_per_point": res["steps_per_point"], "sample": args.sample},
-        "curves": res["curves"],
+        "curves": element.columns(res["curves"]),
         "dem_steps": res["dem_steps"] + prep_steps,
         "wall_time_s": time.perf_counter() - t0,
     }
@@ -61,7 +61,7 @@ def run(args) -> int:
     from api.plots import plot_element_curves
 
     plot_element_curves(result, out / "curves.png")
-    last = res["curves"][-1]
+    last = res["curves"][-1]  # list of points
     print(json.dumps({"out": str(out), "dem_steps": result["dem_steps"], "wall_time_s": result["wall_time_s"],
                       "final": {"q_over_p": last["q_over_p"], "E_v": last["E_v"], "phi": last["phi"],
                                 "z_nr": last["z_nr"]}}))

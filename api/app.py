@@ -1,0 +1,153 @@
+"""The FastAPI application: :func:`create_app` (an app factory with a lifespan).
+
+The app is handed its run manager (anything implementing
+:class:`services.protocol.RunManagerProtocol`) and its :class:`~api.settings.Settings`; it never
+builds a dask client itself (``rvefarm serve`` does, see :mod:`api.commands.serve`). Routes are thin
+(:mod:`api.routes`); errors are shaped here:
+
+- an unknown run id: 404 ``{"detail": "unknown run ..."}``;
+- a bad body: 422 with FastAPI's ``detail`` list (``loc`` names the field, ``msg`` the reason); a
+  mutating request without the token gets 401 before any validation detail;
+- a body above ``settings.max_body_bytes``: 413; JSON nested too deeply to parse: 400.
+"""
+from __future__ import annotations
+
+import logging
+from contextlib import asynccontextmanager
+
+from fastapi import FastAPI, Request
+from fastapi.exception_handlers import request_validation_exception_handler
+from fastapi.exceptions import HTTPException, RequestValidationError
+from fastapi.responses import JSONResponse
+from fastapi.security import HTTPAuthorizationCredentials
+from fastapi.staticfiles import StaticFiles
+
+from services.protocol import RunManagerProtocol, UnknownRun
+
+from .deps import require_token
+from .routes import dashboard, health, runs
+from .routes.health import __version__
+from .settings import Settings
+
+__all__ = ["create_app"]
+
+log = logging.getLogger(__name__)
+
+MUTATING = frozenset({"POST", "PUT", "PATCH", "DELETE"})
+
+DESCRIPTION = """\
+REST service of rvefarm, a two-scale FEM x DEM solver for granular materials.
+
+Submit a scene spec (the same typed spec as the scene files in `scenes/`, as JSON) to `POST /runs`;
+follow it with `GET /runs/{id}`; read its det Q history and curves; cancel it with `DELETE`.
+When the service has a token (`RVEFARM_TOKEN`), mutating requests need `Authorization: Bearer <token>`.
+Sign convention: continuum mechanics, tension positive; SI units, 2D stresses in N/m.
+"""
+
+
+class BodySizeLimit:
+    """ASGI middleware: 413 for a request body above ``limit`` bytes (declared or streamed)."""
+
+    def __init__(self, app, limit: int) -> None:
+        self.app, self.limit = app, limit
+
+    async def __call__(self, scope, receive, send):
+        if scope["type"] != "http":
+            return await self.app(scope, receive, send)
+        headers = dict(scope.get("headers") or [])
+        declared = headers.get(b"content-length")
+        if declared is not None and declared.isdigit() and int(declared) > self.limit:
+            return await self._too_large(scope, receive, send)
+        if scope["method"] not in MUTATING:
+            return await self.app(scope, receive, send)
+        # Read the (bounded) body first, then replay it to the app.
+        chunks, size, more = [], 0, True
+        while more:
+            message = await receive()
+            if message["type"] == "http.disconnect":
+                return
+            body = message.get("body", b"")
+            size += len(body)
+            if size > self.limit:
+                return await self._too_large(scope, receive, send)
+            chunks.append(body)
+            more = message.get("more_body", False)
+        replayed = False
+
+        async def replay():
+            nonlocal replayed
+            if not replayed:
+                replayed = True
+                return {"type": "http.request", "body": b"".join(chunks), "more_body": False}
+            return await receive()
+
+        return await self.app(scope, replay, send)
+
+    async def _too_large(self, scope, receive, send):
+        response = JSONResponse({"detail": f"request body larger than max_body_bytes = {self.limit} bytes"},
+                                status_code=413)
+        await response(scope, receive, send)
+
+
+def create_app(manager: RunManagerProtocol, settings: Settings | None = None, *,
+               close_manager: bool = True) -> FastAPI:
+    """Build the app.
+
+    Parameters
+    ----------
+    manager : RunManagerProtocol
+        Queues and executes the runs (``services.manager.RunManager``, or a stub in tests).
+    settings : Settings, optional
+        Defaults to :meth:`Settings.from_env`.
+    close_manager : bool
+        Call ``manager.close()`` when the app shuts down (its lifespan ends).
+    """
+    settings = settings if settings is not None else Settings.from_env()
+
+    @asynccontextmanager
+    async def lifespan(app: FastAPI):
+        log.info("rvefarm API up (token %s)", "required" if settings.token_value else "not configured")
+        try:
+            yield
+        finally:
+            if close_manager:
+                try:
+                    app.state.manager.close()
+                except Exception:  # a failing close must not hide the shutdown itself
+                    log.exception("closing the run manager failed")
+
+    app = FastAPI(title="rvefarm", version=__version__, description=DESCRIPTION, lifespan=lifespan)
+    app.state.manager = manager
+    app.state.settings = settings
+
+    app.include_router(health.router)
+    app.include_router(runs.router)
+    app.include_router(dashboard.router)
+    app.mount("/static", StaticFiles(directory=dashboard.STATIC_DIR), name="static")
+    app.add_middleware(BodySizeLimit, limit=settings.max_body_bytes)
+
+    @app.exception_handler(UnknownRun)
+    async def _unknown_run(request: Request, exc: UnknownRun) -> JSONResponse:
+        run_id = exc.args[0] if exc.args else request.path_params.get("run_id")
+        return JSONResponse({"detail": f"unknown run {run_id!r}"}, status_code=404)
+
+    @app.exception_handler(RequestValidationError)
+    async def _invalid(request: Request, exc: RequestValidationError) -> JSONResponse:
+        # FastAPI parses the JSON body before it solves dependencies: check the token first, so
+        # that an unauthenticated client learns nothing from validation messages.
+        if request.method in MUTATING and settings.token_value is not None:
+            header = request.headers.get("authorization", "")
+            scheme, _, cred = header.partition(" ")
+            creds = HTTPAuthorizationCredentials(scheme=scheme, credentials=cred.strip()) if cred else None
+            try:
+                require_token(settings, creds)
+            except HTTPException as denied:
+                return JSONResponse({"detail": denied.detail}, status_code=denied.status_code,
+                                    headers=denied.headers)
+        return await request_validation_exception_handler(request, exc)
+
+    @app.exception_handler(RecursionError)
+    async def _too_deep(request: Request, exc: RecursionError) -> JSONResponse:
+        return JSONResponse({"detail": "request body nested too deeply"}, status_code=400)
+
+    return app

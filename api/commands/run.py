@@ -1,0 +1,81 @@
+"""``rvefarm run SCENE.toml``: an FE2 run of a scene on a dask cluster (or serially)."""
+from __future__ import annotations
+
+import json
+import sys
+import time
+from pathlib import Path
+
+
+def register(sub) -> None:
+    p = sub.add_parser("run", help="FE2 run of a scene file, farmed out to dask")
+    p.add_argument("scene", nargs="?", help="scene file (TOML); omit with --resume")
+    p.add_argument("--out", default=None, help="output directory (result.json, plots); default out/<run id>")
+    g = p.add_mutually_exclusive_group()
+    g.add_argument("--scheduler", default=None, help="address of an existing dask scheduler")
+    g.add_argument("--workers", type=int, default=None, help="local cluster worker processes (default 2)")
+    g.add_argument("--serial", action="store_true", help="no dask: run every task in this process")
+    p.add_argument("--store", default="rvefarm-store", help="run store: a directory or an fsspec URL")
+    p.add_argument("--resume", default=None, metavar="RUN_ID", help="continue a run from its last checkpoint")
+    p.add_argument("--no-progress", action="store_true")
+    p.set_defaults(func=run)
+
+
+def run(args) -> int:
+    from macro.spec import load_scene
+    from services import fe2
+    from services.store import RunStore
+
+    if not args.resume and not args.scene:
+        raise ValueError("give a scene file or --resume RUN_ID")
+    store = RunStore(args.store)  # refuses a store that is not writable, before any task
+    if args.resume:
+        if args.resume not in store.run_ids():
+            raise ValueError(f"--resume: no run {args.resume!r} in store {args.store!r}")
+        run_id, spec = args.resume, None
+    else:
+        spec = fe2.validate(load_scene(args.scene))
+        run_id = fe2.new_run_id(spec.name)
+    out = Path(args.out or f"out/{run_id}")
+    cluster = client = None
+    from services.executor import DaskExecutor, SerialExecutor
+
+    if args.serial:
+        executor = SerialExecutor()
+    else:
+        from services.cluster import connect
+
+        cluster, client = connect(scheduler=args.scheduler, n_workers=args.workers or 2)
+        executor = DaskExecutor(client)
+    bar = None
+    if not args.no_progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=None, desc=run_id, unit="step", file=sys.stderr)
+
+    def progress(p):
+        if bar is not None:
+            bar.total = p.steps
+            bar.n = p.step
+            bar.set_postfix_str(f"newton {p.newton_iteration} tasks {p.tasks.get('done', 0)}/"
+                                f"{p.tasks.get('submitted', 0)}", refresh=True)
+
+    print(json.dumps({"run_id": run_id, "store": args.store}), flush=True)
+    t0 = time.perf_counter()
+    try:
+        doc = fe2.run_scene(spec, store, run_id, executor=executor, resume=bool(args.resume), progress=progress)
+    finally:
+        if bar is not None:
+            bar.close()
+        if client is not None:
+            client.close()
+        if cluster is not None:
+            cluster.close()
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "result.json").write_text(json.dumps(doc, indent=1))
+    from api.plots import plot_fe2
+
+    plot_fe2(doc, out)
+    print(json.dumps({"run_id": run_id, "out": str(out), "status": doc["status"], "dem_steps": doc["dem_steps"],
+                      "tasks": doc["tasks"], "wall_time_s": time.perf_counter() - t0}))
+    return 0 if doc["status"] == "finished" else 1

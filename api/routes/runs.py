@@ -1,0 +1,145 @@
+"""``/runs``: submit, list, status and progress, det Q history, curves, cancel.
+
+Thin routes: read from the run manager, shape into the response models, return. The request body
+of ``POST /runs`` is the scene spec itself (:class:`macro.spec.SceneSpec`, the shape of the scene
+files), validated by FastAPI (422 naming the field), then checked against the size limits of the
+settings (422 naming the field and the bound), then handed to the manager as a plain dict.
+"""
+from __future__ import annotations
+
+import logging
+from typing import Annotated, Any
+
+from fastapi import APIRouter, HTTPException, Path, Response, status
+from fastapi.exceptions import RequestValidationError
+
+from macro.spec import SceneSpec
+
+from ..deps import ManagerDep, SettingsDep, TokenDep
+from ..models import CurvesOut, DetQOut, ErrorOut, RunCreated, RunList, RunOut, columns, finite, run_out
+from ..settings import Settings
+
+__all__ = ["router", "check_limits"]
+
+log = logging.getLogger(__name__)
+
+router = APIRouter(prefix="/runs", tags=["runs"])
+
+# Run ids are made by the manager; this pattern only keeps path tricks and junk out.
+RunId = Annotated[str, Path(description="run id, as answered by POST /runs",
+                            pattern=r"^[A-Za-z0-9][A-Za-z0-9._:-]{0,199}$")]
+
+_NOT_FOUND = {404: {"model": ErrorOut, "description": "no run with this id"}}
+_UNAUTHORIZED = {401: {"model": ErrorOut, "description": "missing or wrong bearer token"}}
+
+
+def _default_discs() -> int:
+    try:
+        from worker.params import DemParams
+        return int(DemParams.n)
+    except Exception:  # pragma: no cover - worker absent or changed: the manager still validates
+        return 0
+
+
+def check_limits(spec: SceneSpec, settings: Settings) -> None:
+    """Refuse specs above the configured sizes.
+
+    Raises
+    ------
+    RequestValidationError
+        One error per exceeded bound, located at the field (``body.material.dem.n``, ...), the
+        message naming the field, its value and the setting that bounds it.
+    """
+    errors: list[dict[str, Any]] = []
+
+    def refuse(loc: tuple, value: Any, bound_name: str, what: str) -> None:
+        bound = getattr(settings, bound_name)
+        errors.append({"type": "limit_exceeded", "loc": ("body", *loc), "input": value,
+                       "msg": f"{what} = {value} exceeds the bound {bound_name} = {bound}",
+                       "ctx": {"bound": bound_name, "limit": bound}})
+
+    n = spec.material.dem.get("n")
+    if n is None and spec.material.kind == "dem":
+        n = _default_discs()
+    if isinstance(n, (int, float)) and not isinstance(n, bool) and n > settings.max_discs:
+        refuse(("material", "dem", "n"), n, "max_discs", "material.dem.n (discs per RVE)")
+    elements = spec.mesh.nx * spec.mesh.ny
+    if elements > settings.max_elements:
+        refuse(("mesh", "nx"), elements, "max_elements", "mesh.nx * mesh.ny (elements)")
+    if spec.loading.steps > settings.max_steps:
+        refuse(("loading", "steps"), spec.loading.steps, "max_steps", "loading.steps")
+    if errors:
+        raise RequestValidationError(errors)
+
+
+@router.post("", status_code=status.HTTP_202_ACCEPTED, response_model=RunCreated,
+             summary="Submit a run", responses={**_UNAUTHORIZED, 413: {"model": ErrorOut,
+                                                                        "description": "body too large"}})
+def submit_run(spec: SceneSpec, manager: ManagerDep, settings: SettingsDep, _auth: TokenDep,
+               response: Response) -> RunCreated:
+    """Queue a run of a scene spec (the same typed spec as the scene files, as JSON).
+
+    Answers 202 with the run's id at once; the run manager executes it when a slot is free.
+    """
+    check_limits(spec, settings)
+    try:
+        run_id = manager.submit(spec.model_dump(mode="json", by_alias=True))
+    except ValueError as exc:
+        # The manager validates what the spec leaves free (the DEM parameters, ...).
+        raise RequestValidationError([{"type": "value_error", "loc": ("body",), "msg": str(exc),
+                                       "input": None}]) from None
+    response.headers["Location"] = f"/runs/{run_id}"
+    log.info("submitted run %s (%s)", run_id, spec.name)
+    return RunCreated(id=str(run_id))
+
+
+@router.get("", response_model=RunList, summary="List runs")
+def list_runs(manager: ManagerDep) -> RunList:
+    """Every run the manager knows (those of earlier sessions on the same store included)."""
+    return RunList(runs=[run_out(r) for r in manager.list_runs()])
+
+
+@router.get("/{run_id}", response_model=RunOut, summary="Status and progress", responses=_NOT_FOUND)
+def get_run(run_id: RunId, manager: ManagerDep) -> RunOut:
+    """Status, progress (step / steps, Newton iteration, tasks done / submitted), timings and,
+    for a failed run, the error text."""
+    return run_out(manager.get(run_id))
+
+
+@router.get("/{run_id}/detq", response_model=DetQOut, summary="det Q history", responses=_NOT_FOUND)
+def get_detq(run_id: RunId, manager: ManagerDep) -> DetQOut:
+    """Per committed step the load and, per Gauss point, min det Q, its angle and the unstable flag."""
+    data = finite(manager.detq(run_id)) or {}
+    data.pop("id", None)
+    return DetQOut(id=run_id, **data)
+
+
+@router.get("/{run_id}/curves", response_model=CurvesOut, summary="Macro curves and the DEM twin",
+            responses=_NOT_FOUND)
+def get_curves(run_id: RunId, manager: ManagerDep) -> CurvesOut:
+    """Macro curves (one entry per output point) and the direct-DEM twin's curves, if it was run."""
+    data = dict(manager.curves(run_id) or {})
+    twin = data.pop("twin", None)
+    if isinstance(twin, dict) and "curves" in twin:
+        twin = twin["curves"]
+    data.pop("id", None)
+    extra = finite({k: v for k, v in data.items() if k != "curves"})
+    return CurvesOut(id=run_id, curves=columns(data.get("curves")),
+                     twin=None if twin is None else columns(twin), **extra)
+
+
+@router.delete("/{run_id}", response_model=RunOut, summary="Cancel a run",
+               responses={**_NOT_FOUND, **_UNAUTHORIZED,
+                          409: {"model": ErrorOut, "description": "the run has already ended"}})
+def cancel_run(run_id: RunId, manager: ManagerDep, _auth: TokenDep) -> RunOut:
+    """Cancel a queued or running run: its tasks are cancelled, its store is kept.
+
+    Cancelling a cancelled run answers its status again; a finished or failed run answers 409.
+    """
+    info = manager.get(run_id)
+    if info.status in ("finished", "failed"):
+        raise HTTPException(status_code=status.HTTP_409_CONFLICT,
+                            detail=f"run {run_id!r} has already ended ({info.status}): nothing to cancel")
+    if info.status == "cancelled":
+        return run_out(info)
+    return run_out(manager.cancel(run_id))

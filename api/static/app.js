@@ -1,0 +1,267 @@
+/* rvefarm dashboard: polls the REST API (GET /runs, /runs/{id}, /runs/{id}/curves, /runs/{id}/detq)
+ * and redraws without reloading. Plots use plot.js (same package). No external scripts.
+ */
+(function () {
+  "use strict";
+
+  const TERMINAL = new Set(["finished", "failed", "cancelled"]);
+  const MAX_GP_SERIES = 64;
+  const $ = id => document.getElementById(id);
+  const state = {
+    period: 1500, selected: null, runs: new Map(), rows: new Map(),
+    fetchedKey: null, tokenRequired: false,
+  };
+
+  const EXAMPLE = {
+    name: "oedometer-nh", scene: "oedometer", platen: "smooth", sigma0: 1.0e5,
+    mesh: {width: 0.1, height: 0.1, nx: 1, ny: 1},
+    loading: {strain: 0.01, steps: 10},
+    material: {kind: "neo-hookean", "neo-hookean": {shear_modulus: 2.0e7, bulk_modulus: 5.0e7}},
+  };
+
+  function token() { return $("token").value.trim(); }
+
+  async function api(path, opts) {
+    opts = opts || {};
+    const ctl = new AbortController();
+    const timer = setTimeout(() => ctl.abort(), 10000);
+    const headers = Object.assign({"Accept": "application/json"}, opts.headers || {});
+    if (opts.body !== undefined) headers["Content-Type"] = "application/json";
+    if (opts.auth && token()) headers["Authorization"] = "Bearer " + token();
+    try {
+      const r = await fetch(path, {method: opts.method || "GET", headers: headers, signal: ctl.signal,
+                                   body: opts.body === undefined ? undefined : JSON.stringify(opts.body)});
+      const data = await r.json().catch(() => null);
+      if (!r.ok) {
+        const err = new Error(describe(data && data.detail, r.status));
+        err.status = r.status;
+        throw err;
+      }
+      return data;
+    } finally { clearTimeout(timer); }
+  }
+
+  function describe(detail, code) {
+    if (Array.isArray(detail)) {
+      return detail.map(d => (d.loc || []).filter(p => p !== "body").join(".") + ": " + d.msg).join("; ");
+    }
+    return (detail ? String(detail) : "HTTP " + code);
+  }
+
+  function el(tag, attrs, text) {
+    const e = document.createElement(tag);
+    for (const [k, v] of Object.entries(attrs || {})) e.setAttribute(k, v);
+    if (text !== undefined) e.textContent = text;
+    return e;
+  }
+
+  function fmtNum(v, digits) { return (typeof v === "number" && isFinite(v)) ? v.toFixed(digits) : "–"; }
+
+  // ---- runs table --------------------------------------------------------------------------
+  function progressBar(run) {
+    const bar = el("div", {"class": "bar " + run.status, "role": "progressbar",
+                           "aria-valuemin": "0", "aria-valuemax": String(run.steps || 0),
+                           "aria-valuenow": String(run.step || 0)});
+    const fill = el("div");
+    fill.style.width = (100 * (run.progress || 0)).toFixed(1) + "%";
+    bar.appendChild(fill);
+    bar.appendChild(el("span", {}, `${run.step}/${run.steps}`));
+    return bar;
+  }
+
+  function renderRow(run) {
+    let tr = state.rows.get(run.id);
+    if (!tr) {
+      tr = el("tr", {"data-run": run.id});
+      tr.addEventListener("click", ev => { if (ev.target.tagName !== "BUTTON") select(run.id); });
+      state.rows.set(run.id, tr);
+    }
+    tr.replaceChildren();
+    tr.appendChild(el("td", {"class": "run-id"}, run.id));
+    tr.appendChild(el("td", {}, run.name));
+    tr.appendChild(el("td", {}, run.scene));
+    const st = el("td"); st.appendChild(el("span", {"class": "status " + run.status}, run.status)); tr.appendChild(st);
+    const pr = el("td"); pr.appendChild(progressBar(run)); tr.appendChild(pr);
+    tr.appendChild(el("td", {}, TERMINAL.has(run.status) ? "–" : String(run.newton_iteration)));
+    tr.appendChild(el("td", {}, `${run.tasks_done}/${run.tasks_submitted}`));
+    tr.appendChild(el("td", {}, fmtNum(run.wall_time_s, 1)));
+    const act = el("td");
+    if (!TERMINAL.has(run.status)) {
+      const b = el("button", {"type": "button", "class": "cancel"}, "cancel");
+      b.addEventListener("click", () => cancel(run.id));
+      act.appendChild(b);
+    }
+    tr.appendChild(act);
+    tr.classList.toggle("selected", run.id === state.selected);
+    return tr;
+  }
+
+  function renderRuns(runs) {
+    const body = $("runs-body");
+    runs.sort((a, b) => (b.created - a.created) || (a.id < b.id ? -1 : 1));
+    const rows = runs.map(renderRow);
+    body.replaceChildren(...rows);
+    $("no-runs").hidden = runs.length > 0;
+    state.runs = new Map(runs.map(r => [r.id, r]));
+  }
+
+  async function cancel(id) {
+    try {
+      await api(`/runs/${encodeURIComponent(id)}`, {method: "DELETE", auth: true});
+    } catch (e) {
+      alert(`cancel ${id}: ${e.message}` + (e.status === 401 ? " (enter the token)" : ""));
+    }
+    refresh();
+  }
+
+  async function submit() {
+    const out = $("submit-result");
+    let spec;
+    try { spec = JSON.parse($("submit-spec").value); } catch (e) { out.textContent = "not valid JSON: " + e.message; return; }
+    try {
+      const r = await api("/runs", {method: "POST", body: spec, auth: true});
+      out.textContent = "queued as " + r.id;
+      select(r.id);
+    } catch (e) { out.textContent = "refused: " + e.message; }
+    refresh();
+  }
+
+  // ---- selected run ------------------------------------------------------------------------
+  function select(id) {
+    state.selected = id;
+    state.fetchedKey = null;
+    if (location.hash !== "#run=" + id) history.replaceState(null, "", "#run=" + id);
+    for (const [rid, tr] of state.rows) tr.classList.toggle("selected", rid === id);
+    refreshDetail();
+  }
+
+  function strainAxis(run, curves) {
+    const E = curves.E || [];
+    if (run.scene === "shear") return {x: E.map(e => e && e[0][1]), label: "E_xy = γ (nominal shear strain)"};
+    return {x: E.map(e => e && e[1][1]), label: "E_yy (nominal, tension +)"};
+  }
+
+  function stressSeries(run, curves, dashed) {
+    const ax = strainAxis(run, curves);
+    const S = curves.sigma || [];
+    const comp = run.scene === "shear" ? [["σ_xy", 0, 1], ["σ_yy", 1, 1]] : [["σ_yy", 1, 1], ["σ_xx", 0, 0]];
+    const colors = ["#2563eb", "#dc2626"];
+    return comp.map(([name, i, j], k) => ({
+      label: dashed ? name + " twin" : name, x: ax.x, y: S.map(s => s && s[i][j]),
+      color: colors[k], dash: dashed ? [5, 4] : null,
+    }));
+  }
+
+  function drawCurves(run, data) {
+    const curves = data.curves || {}, twin = data.twin;
+    const ax = strainAxis(run, curves);
+    let series = stressSeries(run, curves, false);
+    if (twin) series = series.concat(stressSeries(run, twin, true));
+    Plot.draw($("plot-stress"), {title: "stress–strain", xlabel: ax.label, ylabel: "σ [N/m] (tension +)", series: series});
+    const vol = [{label: "E_v FE2", x: ax.x, y: curves.E_v || [], color: "#16a34a"}];
+    if (twin) vol.push({label: "E_v twin", x: strainAxis(run, twin).x, y: twin.E_v || [], color: "#16a34a", dash: [5, 4]});
+    Plot.draw($("plot-volume"), {title: "volumetric strain", xlabel: ax.label, ylabel: "E_v = det F − 1 (dilation +)",
+                                 series: vol, zeroLine: true});
+  }
+
+  function drawDetq(detq) {
+    const mins = detq.min || [], unstable = detq.unstable || [];
+    const nSteps = mins.length;
+    const load = (detq.load && detq.load.length === nSteps) ? detq.load : mins.map((_, k) => k);
+    const nGp = nSteps ? Math.max(...mins.map(r => (r || []).length)) : 0;
+    let gps = [...Array(nGp).keys()];
+    if (nGp > MAX_GP_SERIES) {  // the lowest final det Q are the interesting ones
+      const last = mins[nSteps - 1] || [];
+      gps.sort((a, b) => (last[a] ?? Infinity) - (last[b] ?? Infinity));
+      gps = gps.slice(0, MAX_GP_SERIES).sort((a, b) => a - b);
+    }
+    const series = gps.map(g => ({
+      label: "gp " + g, x: load, y: mins.map(r => r ? r[g] : null),
+      marks: unstable.map(r => !!(r && r[g])), width: 1.2,
+    }));
+    const nb = (typeof detq.noise_band === "number") ? ` (noise band ${detq.noise_band.toExponential(1)})` : "";
+    const nUnstable = unstable.length ? unstable[unstable.length - 1].filter(Boolean).length : 0;
+    Plot.draw($("plot-detq"), {
+      title: `min det Q per Gauss point${nb}` + (nGp > gps.length ? `, lowest ${gps.length} of ${nGp}` : ""),
+      xlabel: detq.load && detq.load.length === nSteps ? "load" : "step", ylabel: "min_θ det Q",
+      series: series, zeroLine: true, empty: "no det Q yet (recorded at committed steps with a tangent)",
+    });
+    $("plot-detq").dataset.unstableNow = String(nUnstable);
+  }
+
+  function summary(run) {
+    const parts = [`step ${run.step}/${run.steps}`];
+    if (!TERMINAL.has(run.status)) parts.push(`Newton iteration ${run.newton_iteration}`);
+    parts.push(`tasks ${run.tasks_done}/${run.tasks_submitted} (deduplicated ${run.tasks_deduplicated}, retried ${run.tasks_retried})`);
+    parts.push(`wall ${fmtNum(run.wall_time_s, 2)} s`);
+    const t = Object.entries(run.timings || {}).filter(([, v]) => typeof v === "number");
+    if (t.length) parts.push(t.map(([k, v]) => `${k} ${v.toPrecision(3)}`).join(", "));
+    return parts.join(" · ");
+  }
+
+  async function refreshDetail() {
+    const id = state.selected;
+    if (!id || !state.runs.has(id)) { $("run-detail").hidden = true; return; }
+    let run;
+    try { run = await api(`/runs/${encodeURIComponent(id)}`); } catch (e) { return; }
+    if (id !== state.selected) return;
+    $("run-detail").hidden = false;
+    $("detail-id").textContent = run.id + " · " + run.name + " (" + run.scene + ")";
+    const st = $("detail-status"); st.textContent = run.status; st.className = "status " + run.status;
+    $("detail-summary").textContent = summary(run);
+    $("detail-error").hidden = !run.error; $("detail-error").textContent = run.error || "";
+    const key = run.status + ":" + run.step + ":" + run.updated;
+    if (key === state.fetchedKey) return;
+    try {
+      const [curves, detq] = await Promise.all([
+        api(`/runs/${encodeURIComponent(id)}/curves`), api(`/runs/${encodeURIComponent(id)}/detq`)]);
+      if (id !== state.selected) return;
+      drawCurves(run, curves);
+      drawDetq(detq);
+      state.fetchedKey = key;
+    } catch (e) { /* next poll retries */ }
+  }
+
+  // ---- polling -----------------------------------------------------------------------------
+  async function refresh() {
+    const pill = $("service-status");
+    try {
+      const data = await api("/runs");
+      renderRuns(data.runs);
+      pill.textContent = "live"; pill.className = "pill ok";
+      if (!state.selected && data.runs.length) {
+        const running = data.runs.find(r => !TERMINAL.has(r.status));
+        select((running || data.runs[0]).id);
+      } else {
+        await refreshDetail();
+      }
+    } catch (e) {
+      pill.textContent = "unreachable"; pill.className = "pill bad";
+    }
+  }
+
+  async function loop() {
+    await refresh();
+    setTimeout(loop, state.period);
+  }
+
+  async function init() {
+    $("submit-spec").value = JSON.stringify(EXAMPLE, null, 2);
+    $("submit-button").addEventListener("click", submit);
+    $("token").value = sessionStorage.getItem("rvefarm-token") || "";
+    $("token").addEventListener("change", () => sessionStorage.setItem("rvefarm-token", token()));
+    const m = /^#run=(.+)$/.exec(location.hash);
+    if (m) state.selected = decodeURIComponent(m[1]);
+    try {
+      const info = await api("/info");
+      state.period = Math.round(1000 * info.poll_interval_s);
+      $("poll-period").textContent = String(info.poll_interval_s);
+      state.tokenRequired = info.token_required;
+      $("token-box").hidden = !info.token_required;
+      if (info.dask_dashboard) { const a = $("dask-link"); a.href = info.dask_dashboard; a.hidden = false; }
+    } catch (e) { /* the loop shows the service as unreachable */ }
+    loop();
+  }
+
+  document.addEventListener("DOMContentLoaded", init);
+})();

@@ -1,0 +1,165 @@
+"""Where Gauss-point tasks run: in-process (serial) or on a dask cluster the caller hands over.
+
+Both run the same task functions on the same arguments, so a farmed run and a serial one give
+the same bits. A job is ``Job(key, fn, args)`` where ``args`` may hold ``Dep(key)`` placeholders
+for the results of other jobs of the same batch. Keys already known (earlier in the batch or in
+an earlier iteration of the same load step) are not run again: they count as deduplicated.
+"""
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass, field
+from typing import Any, Callable
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class Dep:
+    key: str
+
+
+@dataclass(frozen=True)
+class Job:
+    key: str
+    fn: Callable
+    args: tuple
+
+
+@dataclass
+class Counts:
+    submitted: int = 0
+    deduplicated: int = 0
+    retried: int = 0
+    done: int = 0
+
+    def as_dict(self) -> dict:
+        return {"submitted": self.submitted, "deduplicated": self.deduplicated, "retried": self.retried}
+
+
+class SerialExecutor:
+    """Runs jobs in the calling process, in batch order."""
+
+    def __init__(self):
+        self.memo: dict[str, Any] = {}
+        self.counts = Counts()
+        self.on_progress: Callable[[Counts], None] | None = None
+
+    def run(self, jobs: list[Job]) -> dict[str, Any]:
+        for job in jobs:
+            if job.key in self.memo:
+                self.counts.deduplicated += 1
+                continue
+            args = tuple(self.memo[a.key] if isinstance(a, Dep) else a for a in job.args)
+            self.counts.submitted += 1
+            self.memo[job.key] = job.fn(*args, job.key)
+            self.counts.done += 1
+            if self.on_progress:
+                self.on_progress(self.counts)
+        return {j.key: self.memo[j.key] for j in jobs}
+
+    def background(self, key: str, fn: Callable, *args):
+        """A job whose result is wanted later (the direct-DEM twin): run lazily, here, on ``result()``."""
+        return _Lazy(fn, args, key)
+
+    def release(self) -> None:
+        """Forget results (called when a load step is committed)."""
+        self.memo.clear()
+
+    def cancel(self) -> None:
+        pass
+
+
+class _Lazy:
+    def __init__(self, fn, args, key):
+        self.fn, self.args, self.key, self._done, self._res = fn, args, key, False, None
+
+    def result(self):
+        if not self._done:
+            self._res, self._done = self.fn(*self.args, self.key), True
+        return self._res
+
+    def cancel(self):
+        pass
+
+
+class DaskExecutor:
+    """Submits jobs to a ``distributed.Client`` it is handed (and never creates).
+
+    All jobs of a batch are submitted at once, dependencies as futures, so the cluster works on
+    every Gauss point together; results are gathered by key. A job whose worker died is
+    rescheduled by dask itself; a job that ends in ``KilledWorker`` (or a lost connection) is
+    resubmitted under a new key up to ``retries`` times.
+    """
+
+    def __init__(self, client, retries: int = 3):
+        self.client = client
+        self.retries = int(retries)
+        self.futures: dict[str, Any] = {}
+        self.counts = Counts()
+        self.on_progress: Callable[[Counts], None] | None = None
+
+    def _submit(self, job: Job, key: str):
+        args = tuple(self.futures[a.key] if isinstance(a, Dep) else a for a in job.args)
+        fut = self.client.submit(job.fn, *args, job.key, key=key, pure=False)
+        if self.on_progress:
+            fut.add_done_callback(lambda f: self._done())
+        return fut
+
+    def _done(self):
+        self.counts.done += 1
+        if self.on_progress:
+            try:
+                self.on_progress(self.counts)
+            except Exception:  # progress display must never break a run
+                log.debug("progress callback failed", exc_info=True)
+
+    def run(self, jobs: list[Job]) -> dict[str, Any]:
+        from distributed import KilledWorker
+
+        new = []
+        for job in jobs:
+            if job.key in self.futures:
+                self.counts.deduplicated += 1
+                continue
+            self.futures[job.key] = self._submit(job, job.key)
+            self.counts.submitted += 1
+            new.append(job)
+        out = {}
+        by_key = {j.key: j for j in jobs}
+        for job in jobs:
+            if job.key in out:
+                continue
+            attempt = 0
+            while True:
+                try:
+                    out[job.key] = self.futures[job.key].result()
+                    break
+                except (KilledWorker, OSError) as exc:
+                    attempt += 1
+                    if attempt > self.retries:
+                        raise
+                    log.warning("task %s lost (%s): resubmitting (%d/%d)", job.key, exc, attempt, self.retries)
+                    self.counts.retried += 1
+                    self._resubmit_chain(job.key, by_key, attempt)
+        return out
+
+    def _resubmit_chain(self, key: str, by_key: dict, attempt: int) -> None:
+        job = by_key[key]
+        for a in job.args:
+            if isinstance(a, Dep) and self.futures[a.key].status == "error":
+                self._resubmit_chain(a.key, by_key, attempt)
+        self.futures[key] = self._submit(job, f"{key}-retry{attempt}")
+
+    def background(self, key: str, fn: Callable, *args):
+        return self.client.submit(fn, *args, key, key=key, pure=False)
+
+    def release(self) -> None:
+        for f in self.futures.values():
+            f.release()
+        self.futures.clear()
+
+    def cancel(self) -> None:
+        if self.futures:
+            self.client.cancel(list(self.futures.values()))
+        self.release()

@@ -1,0 +1,425 @@
+"""An FE2 run of a scene: samples, the farmed material, the macro Newton driver, the store.
+
+One function, :func:`run_scene`, drives a run from start or from its last checkpoint. It is the
+single writer of the run's histories. Order of work:
+
+1. samples: one prepared sample copied to every Gauss point (``samples = "shared"``) or one per
+   point (seed + point index); preparation runs as a task and is cached in the store by its
+   parameters;
+2. the direct-DEM twin of the scene on the same sample, as a background task (it runs while
+   the FE2 run does);
+3. the macro Newton driver with :class:`services.material.FarmMaterial`; every committed step
+   writes its history rows (F, P, D, det Q, curves, Newton residuals), and a checkpoint (the
+   solver state, the committed state keys and counters) every ``farm.checkpoint_every`` steps
+   and at the end;
+4. ``result.json`` (DESIGN.md section 5, ``kind: "fe2"``), built from the store, so a resumed run
+   and an uninterrupted one write the same file (timings aside).
+"""
+from __future__ import annotations
+
+import json
+import logging
+import math
+import time
+import uuid
+from dataclasses import dataclass, field
+from datetime import datetime, timezone
+from typing import Callable
+
+import numpy as np
+
+from macro.material import Material
+from macro.run import analytic_material
+from macro.scenes import problem_from_spec
+from macro.solver import solve
+from macro.spec import SceneSpec, parse_scene
+from worker import acoustic, gauss
+
+from .executor import SerialExecutor
+from .material import FarmMaterial
+from .store import RunStore, hash_arrays
+
+log = logging.getLogger(__name__)
+
+TWIN_TEST = {"oedometer": "oedometer", "biaxial": "biaxial", "isochoric": "isochoric", "shear": "shear"}
+LOADING_DIRECTION = {  # d F / d(load) of the scene's homogeneous path: the rate tangent's fallback
+    "oedometer": ((0.0, 0.0), (0.0, -1.0)),
+    "biaxial": ((0.0, 0.0), (0.0, -1.0)),
+    "isochoric": ((1.0, 0.0), (0.0, -1.0)),
+    "shear": ((0.0, 1.0), (0.0, 0.0)),
+}
+MAX_RESIDUALS = 64
+
+
+class Cancelled(Exception):
+    """The run was cancelled (its store is kept)."""
+
+
+def new_run_id(name: str) -> str:
+    stamp = datetime.now(timezone.utc).strftime("%Y%m%dT%H%M%S")
+    safe = "".join(c if c.isalnum() or c in "-_" else "-" for c in name)[:60]
+    return f"{safe}-{stamp}-{uuid.uuid4().hex[:6]}"
+
+
+def dem_params(spec: SceneSpec):
+    """DEM parameters of the scene: ``[material.dem]`` (command-line names) with the scene's sigma0."""
+    from worker.params import DemParams
+
+    opts = dict(spec.material.dem)
+    if "sigma0" in opts and float(opts["sigma0"]) != spec.sigma0:
+        raise ValueError(f"material.dem.sigma0 ({opts['sigma0']}) must equal the scene's sigma0 ({spec.sigma0})")
+    opts["sigma0"] = spec.sigma0
+    try:
+        return DemParams.from_options(opts)
+    except (TypeError, ValueError) as exc:
+        raise ValueError(f"material.dem: {exc}") from None
+
+
+def gauss_options(spec: SceneSpec) -> gauss.GaussOptions:
+    t = spec.tangent
+    return gauss.GaussOptions(method=t.method, df=t.df, eps=t.eps, inertial_iter=t.inertial_iter,
+                              inertial_tangent=t.inertial_tangent, tol=t.tol, max_relax_steps=t.max_relax_steps,
+                              fallback_direction=LOADING_DIRECTION[spec.scene], fallback_floor=t.fallback_floor)
+
+
+def validate(spec_dict: dict, limits: dict | None = None) -> SceneSpec:
+    """Parse and check a scene before any task is submitted (clear errors naming the field)."""
+    spec = parse_scene(spec_dict) if not isinstance(spec_dict, SceneSpec) else spec_dict
+    if spec.material.kind == "dem":
+        p = dem_params(spec)
+        gauss_options(spec)
+        lim = limits or {}
+        if "max_discs" in lim and p.n > lim["max_discs"]:
+            raise ValueError(f"material.dem.n = {p.n} exceeds the limit {lim['max_discs']}")
+    lim = limits or {}
+    ne = spec.mesh.nx * spec.mesh.ny
+    if "max_elements" in lim and ne > lim["max_elements"]:
+        raise ValueError(f"mesh: nx * ny = {ne} elements exceeds the limit {lim['max_elements']}")
+    if "max_steps" in lim and spec.loading.steps > lim["max_steps"]:
+        raise ValueError(f"loading.steps = {spec.loading.steps} exceeds the limit {lim['max_steps']}")
+    return spec
+
+
+# ---------------------------------------------------------------------------- tasks (workers)
+def prepare_task(store_url: str, params_json: str, task_key: str) -> dict:
+    """Prepare a sample on a worker; store it; return its key and the preparation summary."""
+    from worker import rve
+    from worker.params import DemParams
+
+    from .store import open_store
+
+    store = open_store(store_url)
+    store.mark_attempt(task_key)
+    st, info = rve.prepare(DemParams.from_json(params_json))
+    key = store.put_state(st.to_dict())
+    ms = rve.measure(st)
+    return {"state_key": key, "dem_steps": info.dem_steps, "wall_time_s": info.wall_time_s,
+            "residual": info.residual, "converged": info.converged, "phi": ms.phi, "z_nr": ms.z_nr,
+            "p_over_sigma0": ms.p / st.params.sigma0}
+
+
+def twin_task(store_url: str, state_key: str, test: str, strain: float, points: int, task_key: str) -> dict:
+    """The direct-DEM twin: one periodic cell under the scene's mixed control (worker.element)."""
+    from worker import element
+    from worker.state import RVEState
+
+    from .store import open_store
+
+    store = open_store(store_url)
+    store.mark_attempt(task_key)
+    st = RVEState.from_dict(store.get_state(state_key))
+    res = element.run_test(st, test, strain, points=points)
+    return {"curves": element.columns(res["curves"]), "dem_steps": res["dem_steps"],
+            "wall_time_s": res["wall_time_s"], "test": test, "n": st.n}
+
+
+# ---------------------------------------------------------------------------- the run
+@dataclass
+class Progress:
+    step: int = 0
+    steps: int = 0
+    load_factor: float = 0.0
+    newton_iteration: int = 0
+    tasks: dict = field(default_factory=dict)
+
+
+def _sigma_of(F: np.ndarray, P: np.ndarray) -> np.ndarray:
+    return P @ F.T / np.linalg.det(F)
+
+
+def detq_rows(F: np.ndarray, P: np.ndarray, D: np.ndarray, ref: np.ndarray | None) -> dict:
+    n = F.shape[0]
+    mins, angles, unst, bands = np.zeros(n), np.zeros(n), np.zeros(n, dtype=bool), np.zeros(n)
+    for g in range(n):
+        r = acoustic.min_detq(D[g], F=F[g], sigma=_sigma_of(F[g], P[g]),
+                              reference=None if ref is None else float(ref[g]))
+        mins[g], angles[g], unst[g], bands[g] = r.min, r.theta, r.unstable, r.noise_band
+    return {"detq_min": mins, "detq_angle": angles, "unstable": unst, "noise_band": bands}
+
+
+def run_scene(spec: SceneSpec | dict, store: RunStore, run_id: str | None = None, *, executor=None,
+              resume: bool = False, progress: Callable[[Progress], None] | None = None,
+              should_stop: Callable[[], bool] | None = None) -> dict:
+    """Run (or resume) an FE2 scene; returns the result dict (also stored in the run's attributes).
+
+    Parameters
+    ----------
+    spec : SceneSpec or dict (scene-file shape)
+    store : RunStore
+    run_id : str, optional
+        New runs get one from :func:`new_run_id`; ``resume`` needs an existing one.
+    executor : SerialExecutor or DaskExecutor, optional
+        Default: serial, in this process.
+    resume : bool
+        Continue from the last checkpoint of ``run_id``.
+    progress : callable, optional
+        Called with a :class:`Progress` after every material evaluation and committed step.
+    should_stop : callable, optional
+        Polled between evaluations; True cancels the run (raises :class:`Cancelled`).
+    """
+    t_start = time.perf_counter()
+    if resume:
+        if run_id is None:
+            raise ValueError("resume needs a run id")
+        spec = parse_scene(store.spec(run_id))
+    else:
+        spec = validate(spec)
+        run_id = run_id or new_run_id(spec.name)
+        store.create_run(run_id, spec.model_dump(mode="json", by_alias=True), {"name": spec.name, "scene": spec.scene})
+    executor = executor or SerialExecutor()
+    problem = problem_from_spec(spec)
+    n = problem.mesh.n_points
+    store.update_run(run_id, status="running", steps=spec.loading.steps, n_points=n, error=None)
+    prog = Progress(steps=spec.loading.steps)
+    attrs = store.run_attrs(run_id)
+    wall_before = float(attrs.get("wall_time_s", 0.0)) if resume else 0.0
+    counts0 = attrs.get("tasks", {"submitted": 0, "deduplicated": 0, "retried": 0}) if resume else \
+        {"submitted": 0, "deduplicated": 0, "retried": 0}
+
+    def report(**kw):
+        for k, v in kw.items():
+            setattr(prog, k, v)
+        c = executor.counts
+        prog.tasks = {"done": c.done + counts0.get("done", 0), "submitted": c.submitted + counts0["submitted"],
+                      "deduplicated": c.deduplicated + counts0["deduplicated"],
+                      "retried": c.retried + counts0["retried"]}
+        if progress:
+            progress(prog)
+
+    executor.on_progress = lambda c: report()
+
+    # ---- samples
+    dem = spec.material.kind == "dem"
+    twin_handle = None
+    sample_keys: list[str] = []
+    prep_steps = 0
+    if dem:
+        params = dem_params(spec)
+        if "samples" in attrs:
+            sample_keys = list(attrs["samples"])
+            prep_steps = int(attrs.get("prep_dem_steps", 0))
+        else:
+            seeds = [params.seed] * n if spec.material.samples == "shared" else [params.seed + g for g in range(n)]
+            uniq = sorted(set(seeds))
+            from .executor import Job
+
+            jobs = {}
+            for s in uniq:
+                pj = params.replace(seed=s).to_json()
+                key = "prepare-" + hash_arrays({"p": np.frombuffer(pj.encode(), dtype=np.uint8)})[:24]
+                jobs[s] = Job(key, prepare_task, (store.url, pj))
+            res = executor.run(list(jobs.values()))
+            by_seed = {s: res[j.key] for s, j in jobs.items()}
+            for s, r in by_seed.items():
+                if not r["converged"]:
+                    log.warning("sample seed %d: preparation ended at R = %.3g", s, r["residual"])
+            sample_keys = [by_seed[s]["state_key"] for s in seeds]
+            prep_steps = sum(r["dem_steps"] for r in by_seed.values())
+            store.update_run(run_id, samples=sample_keys, prep_dem_steps=prep_steps,
+                             preparation={str(s): {k: v for k, v in r.items() if k != "state_key"}
+                                          for s, r in by_seed.items()})
+        if spec.farm.twin and "twin" not in attrs:
+            tkey = "twin-" + hash_arrays({"k": np.frombuffer((sample_keys[0] + spec.scene + repr(spec.loading.strain)
+                                                               + str(spec.farm.twin_points)).encode(), dtype=np.uint8)})[:24]
+            twin_handle = executor.background(tkey, twin_task, store.url, sample_keys[0], TWIN_TEST[spec.scene],
+                                              spec.loading.strain, spec.farm.twin_points)
+
+    # ---- material and resume
+    cp = store.read_checkpoint(run_id) if resume else None
+    if dem:
+        opts = gauss_options(spec)
+        if cp is not None:
+            _, arrays, cattrs = cp
+            material: Material = FarmMaterial(executor, store.url, "dem", cattrs["committed_keys"], opts,
+                                              spec.farm.f_grid, spec.farm.merge_tol,
+                                              F_committed=arrays["mat_F_committed"], F_prev=arrays["mat_F_prev"])
+        else:
+            material = FarmMaterial(executor, store.url, "dem", sample_keys, opts, spec.farm.f_grid, spec.farm.merge_tol)
+    else:
+        material = analytic_material(spec, n)
+    resume_dict = None
+    if cp is not None:
+        step_cp, arrays, cattrs = cp
+        resume_dict = dict(cattrs["scalars"])
+        for k in ("a", "P", "D", "D_keep"):
+            resume_dict[k] = arrays[k] if cattrs["present"][k] else None
+        store.truncate_history(run_id, int(resume_dict["n_records"]))
+        log.info("run %s: resuming after record %d", run_id, resume_dict["n_records"] - 1)
+    elif resume:
+        store.truncate_history(run_id, 0)
+
+    ref_detq = store.history(run_id, "detq_min")
+    ref_detq = None if ref_detq is None or ref_detq.shape[0] == 0 else ref_detq[0]
+    ref_holder = {"ref": ref_detq}
+    last_index = {"i": -1}
+    steps_seen = {"n": 0}
+
+    def on_record(rec) -> None:
+        i = rec.index
+        last_index["i"] = i
+        store.set_history_row(run_id, "load", i, np.float64(rec.load_factor * spec.loading.strain))
+        store.set_history_row(run_id, "load_factor", i, np.float64(rec.load_factor))
+        store.set_history_row(run_id, "F", i, rec.F)
+        store.set_history_row(run_id, "P", i, rec.P)
+        store.set_history_row(run_id, "E", i, rec.E)
+        store.set_history_row(run_id, "sigma", i, rec.sigma)
+        for name in ("p", "q", "E_v", "reaction", "displacement", "platen_stress"):
+            store.set_history_row(run_id, name, i, np.float64(getattr(rec, name)))
+        store.set_history_row(run_id, "newton_iter", i, np.int64(rec.iterations))
+        store.set_history_row(run_id, "cutbacks", i, np.int64(rec.cutbacks))
+        res = np.full(MAX_RESIDUALS, np.nan)
+        rr = np.asarray(rec.residuals, dtype=np.float64)[:MAX_RESIDUALS]
+        res[: rr.size] = rr
+        store.set_history_row(run_id, "residual", i, res)
+        total = int(getattr(material, "dem_steps", 0))
+        store.set_history_row(run_id, "dem_steps", i, np.int64(total - steps_seen["n"]))
+        steps_seen["n"] = total
+        if rec.D is not None:
+            store.set_history_row(run_id, "D", i, rec.D)
+            rows = detq_rows(rec.F, rec.P, rec.D, ref_holder["ref"])
+            if ref_holder["ref"] is None:
+                ref_holder["ref"] = rows["detq_min"]
+            for k, v in rows.items():
+                store.set_history_row(run_id, k, i, v)
+            store.set_history_row(run_id, "has_D", i, np.bool_(True))
+        else:
+            store.set_history_row(run_id, "has_D", i, np.bool_(False))
+        c = executor.counts
+        store.update_run(run_id, step=i, load_factor=rec.load_factor,
+                         tasks={"submitted": c.submitted + counts0["submitted"],
+                                "deduplicated": c.deduplicated + counts0["deduplicated"],
+                                "retried": c.retried + counts0["retried"]},
+                         wall_time_s=wall_before + time.perf_counter() - t_start)
+        report(step=i, load_factor=rec.load_factor, newton_iteration=0)
+        if should_stop and should_stop():
+            raise Cancelled(run_id)
+
+    def on_checkpoint(cpd: dict) -> None:
+        i = int(cpd["n_records"]) - 1
+        last = cpd["lam"] >= 1.0
+        if i % spec.farm.checkpoint_every != 0 and not last:
+            return
+        arrays = {k: cpd[k] for k in ("a", "P", "D", "D_keep") if cpd[k] is not None}
+        present = {k: cpd[k] is not None for k in ("a", "P", "D", "D_keep")}
+        cattrs = {"scalars": {k: v for k, v in cpd.items() if k not in ("a", "P", "D", "D_keep")},
+                  "present": present}
+        if dem:
+            arrays["mat_F_committed"] = material.F_committed
+            arrays["mat_F_prev"] = material.F_prev
+            cattrs["committed_keys"] = material.committed_keys
+        c = executor.counts
+        store.write_checkpoint(run_id, i, arrays, cattrs)
+        store.update_run(run_id, tasks={"submitted": c.submitted + counts0["submitted"],
+                                        "deduplicated": c.deduplicated + counts0["deduplicated"],
+                                        "retried": c.retried + counts0["retried"]},
+                         store_bytes=store.size_bytes())
+
+    class _Watch:
+        """Material proxy: polls cancellation and reports Newton progress between evaluations."""
+
+        def __init__(self, inner):
+            self.inner = inner
+            self.n_points = inner.n_points
+            self.calls = 0
+
+        def evaluate(self, F, need_tangent):
+            if should_stop and should_stop():
+                raise Cancelled(run_id)
+            self.calls += 1
+            r = self.inner.evaluate(F, need_tangent)
+            report(newton_iteration=prog.newton_iteration + 1)
+            return r
+
+        def commit(self):
+            self.inner.commit()
+
+    try:
+        result = solve(problem, _Watch(material), spec.solver, store_fields=True, callback=on_record,
+                       checkpoint=on_checkpoint, resume=resume_dict)
+    except Cancelled:
+        executor.cancel()
+        store.update_run(run_id, status="cancelled", wall_time_s=wall_before + time.perf_counter() - t_start)
+        raise
+    except Exception as exc:
+        executor.cancel()
+        store.update_run(run_id, status="failed", error=f"{type(exc).__name__}: {exc}",
+                         wall_time_s=wall_before + time.perf_counter() - t_start)
+        raise
+    twin = None
+    if twin_handle is not None:
+        tw = twin_handle.result()
+        store.update_run(run_id, twin=json.dumps(tw))
+    if "twin" in store.run_attrs(run_id):
+        twin = json.loads(store.run_attrs(run_id)["twin"])
+    wall = wall_before + time.perf_counter() - t_start
+    status = "finished" if result.status == "finished" else "failed"
+    store.update_run(run_id, status=status, wall_time_s=wall,
+                     error=None if status == "finished" else result.message)
+    doc = build_result(store, run_id, spec, twin)
+    store.update_run(run_id, result=json.dumps(doc))
+    return doc
+
+
+def build_result(store: RunStore, run_id: str, spec: SceneSpec, twin: dict | None) -> dict:
+    """``result.json`` of an FE2 run, from the store (DESIGN.md section 5)."""
+    attrs = store.run_attrs(run_id)
+    h = {name: store.history(run_id, name) for name in store.history_names(run_id)}
+    nrec = h["load"].shape[0]
+    curves = {
+        "load": h["load"].tolist(),
+        "E": h["E"].tolist(), "sigma": h["sigma"].tolist(), "p": h["p"].tolist(), "q": h["q"].tolist(),
+        "E_v": h["E_v"].tolist(), "reaction": h["reaction"].tolist(), "displacement": h["displacement"].tolist(),
+        "platen_stress": h["platen_stress"].tolist(),
+    }
+    detq = None
+    if "detq_min" in h:
+        has = h["has_D"].astype(bool) if "has_D" in h else np.ones(nrec, dtype=bool)
+        dm = h["detq_min"]
+        detq = {
+            "load": [h["load"][i] for i in range(nrec) if i < dm.shape[0] and has[i]],
+            "steps": [i for i in range(nrec) if i < dm.shape[0] and has[i]],
+            "min": [dm[i].tolist() for i in range(nrec) if i < dm.shape[0] and has[i]],
+            "angle": [h["detq_angle"][i].tolist() for i in range(nrec) if i < dm.shape[0] and has[i]],
+            "unstable": [h["unstable"][i].astype(bool).tolist() for i in range(nrec) if i < dm.shape[0] and has[i]],
+            "noise_band": [h["noise_band"][i].tolist() for i in range(nrec) if i < dm.shape[0] and has[i]],
+        }
+        ref = dm[0]
+        detq["normalised"] = [(dm[i] / np.where(ref != 0, ref, np.nan)).tolist()
+                              for i in range(nrec) if i < dm.shape[0] and has[i]]
+    prep = attrs.get("prep_dem_steps", 0)
+    dem_steps = int(prep + (h["dem_steps"].sum() if "dem_steps" in h else 0)) + (twin["dem_steps"] if twin else 0)
+    params = {"scene": spec.model_dump(mode="json", by_alias=True)}
+    if spec.material.kind == "dem":
+        params["dem"] = dem_params(spec).describe()
+        params["gauss"] = {k: v for k, v in gauss_options(spec).__dict__.items()}
+    return {
+        "kind": "fe2" if spec.material.kind == "dem" else "fem", "test": spec.scene, "name": spec.name,
+        "run_id": run_id, "status": attrs.get("status"), "message": attrs.get("error"),
+        "params": params, "curves": curves,
+        "dem_steps": dem_steps, "wall_time_s": float(attrs.get("wall_time_s", 0.0)),
+        "detq": detq, "newton": h["newton_iter"].tolist(),
+        "residuals": [[x for x in row if not math.isnan(x)] for row in h["residual"].tolist()],
+        "tasks": attrs.get("tasks", {}), "twin": None if twin is None else twin["curves"],
+        "twin_info": None if twin is None else {k: v for k, v in twin.items() if k != "curves"},
+        "samples": attrs.get("preparation"), "store_bytes": attrs.get("store_bytes"),
+    }

@@ -1,0 +1,178 @@
+"""A macro material whose Gauss points are DEM cells evaluated as tasks (serial or on dask).
+
+Per Newton iteration: for every distinct Gauss-point job one base task and, when the FEM asks for
+D, its tangent tasks (rate: one variation + four perturbations, all depending on the base task
+only; algorithmic: four runs from the committed state; condensed: one linearisation of B), all
+handed to the executor together; results are assembled by Gauss-point index. Trial states are
+kept by key; :meth:`commit` makes the base states of the last evaluation the committed ones.
+Variation and perturbation states are never stored.
+
+Jobs: two Gauss points share a job when their committed states have the same key and their
+gridded trial F (and, for the tangent, their previous F) are equal, or, with ``merge_tol > 0``,
+agree within it (the later point then runs at the first one's F: the error this introduces is
+at most the merge tolerance in F, reported in ``info['merge_max_dF']``).
+"""
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+
+from macro.material import MaterialResponse
+from worker import gauss
+
+from . import tasks
+from .executor import Dep, Job
+from .keys import grid_F, task_key
+
+KL = gauss.KL_ORDER
+
+
+class FarmMaterial:
+    """Implements :class:`macro.material.Material` on an executor.
+
+    Parameters
+    ----------
+    executor : SerialExecutor or DaskExecutor
+    store_url : str
+        Run store the tasks read and write states in.
+    model : str
+        RVE model name (``"dem"``, or ``"standin"`` for tests).
+    committed_keys : list of str
+        Store keys of the committed state of every Gauss point.
+    opts : worker.gauss.GaussOptions
+    f_grid : float
+        Grid of trial F components.
+    merge_tol : float
+        Tolerance for merging jobs of points with equal committed states (0: exact only).
+    F_committed, F_prev : (n, 2, 2), optional
+        Committed F and the one before it (defaults: identity).
+    """
+
+    def __init__(self, executor, store_url: str, model: str, committed_keys: list[str], opts: gauss.GaussOptions,
+                 f_grid: float = 1e-12, merge_tol: float = 0.0, F_committed=None, F_prev=None):
+        self.executor = executor
+        self.store_url = store_url
+        self.model = model
+        self.n_points = len(committed_keys)
+        self.committed_keys = list(committed_keys)
+        self.opts = opts
+        self.opts_kw = {f.name: getattr(opts, f.name) for f in dataclasses.fields(opts)}
+        self.f_grid = float(f_grid)
+        self.merge_tol = float(merge_tol)
+        eye = np.tile(np.eye(2), (self.n_points, 1, 1))
+        self.F_committed = eye.copy() if F_committed is None else np.array(F_committed, dtype=np.float64)
+        self.F_prev = eye.copy() if F_prev is None else np.array(F_prev, dtype=np.float64)
+        self._trial_keys: list[str] | None = None
+        self._trial_F: np.ndarray | None = None
+        self.dem_steps = 0
+        self.last_info: dict = {}
+
+    # ------------------------------------------------------------------ jobs
+    def _point_jobs(self, g: int, F_use: np.ndarray, need_tangent: bool) -> tuple[str, list[Job], list[str]]:
+        ck = self.committed_keys[g]
+        Fp = self.F_committed[g]  # F_n: the rate tangent follows F_{n+1} - F_n
+        bkey = task_key("base", self.model, ck, F_trial=F_use, opts=self.opts_kw)
+        jobs = [Job(bkey, tasks.base_task, (self.store_url, self.model, ck, F_use, self.opts_kw))]
+        tkeys: list[str] = []
+        if need_tangent:
+            m = self.opts.method
+            if m == "rate":
+                vkey = task_key("variation", self.model, bkey, F_trial=F_use, F_prev=Fp, opts=self.opts_kw)
+                jobs.append(Job(vkey, tasks.variation_task,
+                                (self.store_url, self.model, Dep(bkey), Fp, F_use, self.opts_kw)))
+                tkeys.append(vkey)
+                for kl in KL:
+                    pkey = task_key("perturbation", self.model, bkey, F_trial=F_use, F_prev=Fp, kl=kl,
+                                    opts=self.opts_kw)
+                    jobs.append(Job(pkey, tasks.perturbation_task,
+                                    (self.store_url, self.model, Dep(bkey), Fp, F_use, kl, self.opts_kw)))
+                    tkeys.append(pkey)
+            elif m == "algorithmic":
+                for kl in KL:
+                    akey = task_key("algorithmic", self.model, ck, F_trial=F_use, kl=kl, opts=self.opts_kw)
+                    jobs.append(Job(akey, tasks.algorithmic_task,
+                                    (self.store_url, self.model, ck, F_use, kl, self.opts_kw)))
+                    tkeys.append(akey)
+            else:
+                ckey = task_key("condensed", self.model, bkey, opts=self.opts_kw)
+                jobs.append(Job(ckey, tasks.condensed_task, (self.store_url, self.model, Dep(bkey))))
+                tkeys.append(ckey)
+        return bkey, jobs, tkeys
+
+    def _tangent(self, res: dict, bkey: str, tkeys: list[str]) -> np.ndarray:
+        m = self.opts.method
+        if m == "rate":
+            return gauss.assemble_rate_tangent(res[tkeys[0]]["P"], [res[k]["P"] for k in tkeys[1:]], self.opts.eps)
+        if m == "algorithmic":
+            return gauss.assemble_algorithmic_tangent(res[bkey]["P"], [res[k]["P"] for k in tkeys], self.opts.eps)
+        return np.asarray(res[tkeys[0]]["D"])
+
+    # ------------------------------------------------------------------ Material protocol
+    def evaluate(self, F: np.ndarray, need_tangent: bool) -> MaterialResponse:
+        F = np.asarray(F, dtype=np.float64)
+        if F.shape != (self.n_points, 2, 2):
+            raise ValueError(f"F must have shape ({self.n_points}, 2, 2), got {F.shape}")
+        Fg = grid_F(F, self.f_grid)
+        F_use = Fg.copy()
+        merged = 0
+        merge_dF = 0.0
+        if self.merge_tol > 0.0:
+            reps: list[int] = []
+            for g in range(self.n_points):
+                for r in reps:
+                    if (self.committed_keys[r] == self.committed_keys[g]
+                            and np.array_equal(self.F_committed[r], self.F_committed[g])
+                            and np.max(np.abs(Fg[g] - Fg[r])) <= self.merge_tol):
+                        merge_dF = max(merge_dF, float(np.max(np.abs(Fg[g] - Fg[r]))))
+                        F_use[g] = F_use[r]
+                        merged += 1
+                        break
+                else:
+                    reps.append(g)
+        jobs: list[Job] = []
+        per_point = []
+        for g in range(self.n_points):
+            bkey, pj, tkeys = self._point_jobs(g, F_use[g], need_tangent)
+            jobs.extend(pj)
+            per_point.append((bkey, tkeys))
+        before = dataclasses.replace(self.executor.counts)
+        res = self.executor.run(jobs)
+        after = self.executor.counts
+        new_keys = after.submitted - before.submitted
+        P = np.zeros((self.n_points, 2, 2))
+        D = np.zeros((self.n_points, 2, 2, 2, 2)) if need_tangent else None
+        conv = np.zeros(self.n_points, dtype=bool)
+        tconv = np.ones(self.n_points, dtype=bool)
+        for g, (bkey, tkeys) in enumerate(per_point):
+            b = res[bkey]
+            P[g] = b["P"]
+            conv[g] = b["converged"]
+            if need_tangent:
+                D[g] = self._tangent(res, bkey, tkeys)
+                tconv[g] = all(res[k]["converged"] for k in tkeys)
+        # DEM steps of the work done in this call (each distinct job once)
+        seen = set()
+        steps = 0
+        for j in jobs:
+            if j.key not in seen:
+                seen.add(j.key)
+                steps += int(res[j.key].get("dem_steps", 0))
+        self._trial_keys = [res[b]["state_key"] for b, _ in per_point]
+        self._trial_F = F_use
+        self.dem_steps += steps
+        self.last_info = {
+            "dem_steps": steps, "jobs": len(jobs), "distinct_jobs": len(seen), "new_tasks": new_keys,
+            "merged_points": merged, "merge_max_dF": merge_dF,
+            "tangent_converged": bool(tconv.all()),
+            "max_residual": float(max(res[b]["residual"] for b, _ in per_point)),
+        }
+        return MaterialResponse(P=P, D=D, converged=conv, info=dict(self.last_info))
+
+    def commit(self) -> None:
+        if self._trial_keys is None:
+            raise RuntimeError("commit() without a preceding evaluate()")
+        self.F_prev = self.F_committed
+        self.F_committed = self._trial_F.copy()
+        self.committed_keys = list(self._trial_keys)
+        self.executor.release()

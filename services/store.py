@@ -1,0 +1,245 @@
+"""The run store: zarr v3, a local directory by default, any fsspec URL accepted.
+
+Layout (declared once, here)::
+
+    <root>/
+      states/<sha256>/        one committed (or base) RVE state: the state's dict of typed
+                              numeric arrays; attribute "complete" written last, so a state a
+                              killed worker half wrote is never read (it is rewritten)
+      attempts/<task key>/    one empty array per attempt of a task (counts retries)
+      runs/<run id>/          attributes: spec (JSON), status, progress, timings, lock
+        history/<name>        per committed step (first axis), single writer: the run driver
+                              F, P (steps, ngp, 2, 2), D (steps, ngp, 2, 2, 2, 2), detq_min,
+                              detq_angle, unstable (steps, ngp), load (steps,), newton_iter (steps,),
+                              residual (steps, max_iter + 1) NaN padded, curves (JSON attribute)
+        checkpoints/<step>/   solver state arrays + attributes; "complete" last; the run's
+                              attribute "checkpoint" names the latest complete one
+        states                attribute list of committed state keys per Gauss point at each
+                              checkpoint
+
+Nothing stored is ever unpickled: states are numeric arrays, everything else JSON attributes.
+"""
+from __future__ import annotations
+
+import hashlib
+import json
+import logging
+import os
+import time
+import uuid
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import zarr
+
+log = logging.getLogger(__name__)
+
+_ALLOWED_KINDS = "biuf"  # bool, signed/unsigned integers, floats: never object arrays
+
+
+def hash_arrays(d: dict[str, np.ndarray]) -> str:
+    """SHA-256 of a dict of arrays (names, dtypes, shapes and bytes, sorted by name)."""
+    h = hashlib.sha256()
+    for k in sorted(d):
+        a = _c(d[k])
+        if a.dtype.kind not in _ALLOWED_KINDS:
+            raise ValueError(f"array {k!r} has dtype {a.dtype}: only numeric arrays are stored")
+        h.update(k.encode())
+        h.update(str(a.dtype).encode())
+        h.update(str(a.shape).encode())
+        h.update(a.tobytes())
+    return h.hexdigest()
+
+
+def _c(arr) -> np.ndarray:
+    """C-contiguous array keeping its shape (np.ascontiguousarray turns 0-d into 1-d)."""
+    a = np.asarray(arr)
+    return a if a.flags.c_contiguous else a.copy(order="C")
+
+
+def _chunks(shape):
+    return tuple(max(1, s) for s in shape) if shape else ()
+
+
+class RunStore:
+    """A zarr group holding states, runs, histories and checkpoints.
+
+    Parameters
+    ----------
+    url : str or path
+        Local directory (created) or an fsspec URL (``s3://...``, ``file://...``, ``memory://...``).
+    """
+
+    def __init__(self, url: str | os.PathLike):
+        self.url = str(url)
+        is_url = "://" in self.url
+        if not is_url:
+            path = Path(self.url)
+            try:
+                path.mkdir(parents=True, exist_ok=True)
+                probe = path / f".probe-{uuid.uuid4().hex}"
+                probe.write_bytes(b"")
+                probe.unlink()
+            except OSError as exc:
+                raise ValueError(f"store: {self.url!r} is not a writable directory ({exc.strerror})") from None
+        try:
+            self.root = zarr.open_group(store=self.url, mode="a")
+            for name in ("states", "runs", "attempts"):
+                if name not in self.root:
+                    self.root.create_group(name)
+        except (OSError, PermissionError) as exc:
+            raise ValueError(f"store: cannot open {self.url!r} for writing: {exc}") from None
+
+    # ------------------------------------------------------------------ states
+    def put_state(self, d: dict[str, np.ndarray]) -> str:
+        """Store a state's dict of arrays at its content address; returns the key (sha256)."""
+        key = hash_arrays(d)
+        path = f"states/{key}"
+        if path in self.root and self.root[path].attrs.get("complete", False):
+            return key
+        g = self.root.require_group(path)
+        for name, arr in d.items():
+            a = _c(arr)
+            z = g.create_array(name, shape=a.shape, dtype=a.dtype, chunks=_chunks(a.shape), overwrite=True)
+            if a.size:
+                z[...] = a
+        g.attrs["names"] = sorted(d)
+        g.attrs["complete"] = True  # written last
+        return key
+
+    def has_state(self, key: str) -> bool:
+        path = f"states/{key}"
+        return path in self.root and bool(self.root[path].attrs.get("complete", False))
+
+    def get_state(self, key: str) -> dict[str, np.ndarray]:
+        """The dict of arrays of a complete state; its hash is checked against the key."""
+        path = f"states/{key}"
+        if not self.has_state(key):
+            raise KeyError(f"store: no complete state {key}")
+        g = self.root[path]
+        out = {}
+        for name in g.attrs["names"]:
+            z = g[name]
+            if np.dtype(z.dtype).kind not in _ALLOWED_KINDS:
+                raise ValueError(f"store: state {key} array {name} has dtype {z.dtype}")
+            out[name] = np.asarray(z[...]) if z.size else np.zeros(z.shape, dtype=z.dtype)
+        if hash_arrays(out) != key:
+            raise ValueError(f"store: state {key} does not match its content hash (corrupt?)")
+        return out
+
+    def state_nbytes(self, key: str) -> int:
+        g = self.root[f"states/{key}"]
+        return int(sum(g[n].nbytes for n in g.attrs["names"]))
+
+    # ------------------------------------------------------------------ attempts
+    def mark_attempt(self, task_key: str) -> None:
+        """Record one attempt of a task (unique name per attempt: no write races)."""
+        g = self.root.require_group(f"attempts/{task_key}")
+        g.create_array(uuid.uuid4().hex, shape=(0,), dtype="i1", chunks=(1,))
+
+    def attempts(self, task_key: str) -> int:
+        path = f"attempts/{task_key}"
+        return len(list(self.root[path].array_keys())) if path in self.root else 0
+
+    # ------------------------------------------------------------------ runs
+    def run_group(self, run_id: str):
+        path = f"runs/{run_id}"
+        if path not in self.root:
+            raise KeyError(run_id)
+        return self.root[path]
+
+    def create_run(self, run_id: str, spec: dict, attrs: dict | None = None):
+        g = self.root.require_group(f"runs/{run_id}")
+        g.require_group("history")
+        g.require_group("checkpoints")
+        g.attrs.update({"spec": json.dumps(spec), "created": time.time(), "status": "queued", **(attrs or {})})
+        return g
+
+    def run_ids(self) -> list[str]:
+        return sorted(self.root["runs"].group_keys())
+
+    def run_attrs(self, run_id: str) -> dict:
+        return dict(self.run_group(run_id).attrs)
+
+    def update_run(self, run_id: str, **attrs) -> None:
+        attrs["updated"] = time.time()
+        self.run_group(run_id).attrs.update(attrs)
+
+    def spec(self, run_id: str) -> dict:
+        return json.loads(self.run_group(run_id).attrs["spec"])
+
+    # ------------------------------------------------------------------ histories
+    def set_history_row(self, run_id: str, name: str, step: int, value: np.ndarray) -> None:
+        """Write row ``step`` of history ``name`` (grown as needed); single writer per run."""
+        h = self.run_group(run_id)["history"]
+        v = np.asarray(value)
+        if name not in h:
+            z = h.create_array(name, shape=(0, *v.shape), dtype=v.dtype, chunks=(16, *_chunks(v.shape)),
+                               fill_value=np.nan if v.dtype.kind == "f" else 0)
+        else:
+            z = h[name]
+            if tuple(z.shape[1:]) != v.shape:
+                raise ValueError(f"history {name}: row shape {v.shape} != {tuple(z.shape[1:])}")
+        if z.shape[0] <= step:
+            z.resize((step + 1, *z.shape[1:]))
+        z[step] = v
+
+    def truncate_history(self, run_id: str, n_rows: int) -> None:
+        """Drop rows written after the last checkpoint (a resumed run rewrites them)."""
+        h = self.run_group(run_id)["history"]
+        for name in list(h.array_keys()):
+            z = h[name]
+            if z.shape[0] > n_rows:
+                z.resize((n_rows, *z.shape[1:]))
+
+    def history(self, run_id: str, name: str) -> np.ndarray | None:
+        h = self.run_group(run_id)["history"]
+        return np.asarray(h[name][...]) if name in h else None
+
+    def history_names(self, run_id: str) -> list[str]:
+        return sorted(self.run_group(run_id)["history"].array_keys())
+
+    # ------------------------------------------------------------------ checkpoints
+    def write_checkpoint(self, run_id: str, step: int, arrays: dict[str, np.ndarray], attrs: dict[str, Any]) -> None:
+        g = self.run_group(run_id)["checkpoints"].require_group(str(step))
+        for name, arr in arrays.items():
+            a = _c(arr)
+            z = g.create_array(name, shape=a.shape, dtype=a.dtype, chunks=_chunks(a.shape), overwrite=True)
+            if a.size:
+                z[...] = a
+        g.attrs.update({"arrays": sorted(arrays), "attrs": json.dumps(attrs), "complete": True})
+        self.update_run(run_id, checkpoint=int(step))
+
+    def read_checkpoint(self, run_id: str) -> tuple[int, dict[str, np.ndarray], dict] | None:
+        rg = self.run_group(run_id)
+        step = rg.attrs.get("checkpoint")
+        if step is None:
+            return None
+        g = rg["checkpoints"][str(step)]
+        if not g.attrs.get("complete", False):
+            raise ValueError(f"store: checkpoint {step} of run {run_id} is incomplete")
+        arrays = {}
+        for n in g.attrs["arrays"]:
+            z = g[n]
+            if np.dtype(z.dtype).kind not in _ALLOWED_KINDS:
+                raise ValueError(f"store: checkpoint array {n} has dtype {z.dtype}")
+            arrays[n] = np.asarray(z[...]) if z.size else np.zeros(z.shape, dtype=z.dtype)
+        return int(step), arrays, json.loads(g.attrs["attrs"])
+
+    def size_bytes(self) -> int:
+        """Bytes on disk (local stores only; 0 otherwise)."""
+        if "://" in self.url:
+            return 0
+        return sum(f.stat().st_size for f in Path(self.url).rglob("*") if f.is_file())
+
+
+_OPEN: dict[str, RunStore] = {}
+
+
+def open_store(url: str) -> RunStore:
+    """A per-process cache of open stores (workers reopen by URL, never receive store objects)."""
+    st = _OPEN.get(url)
+    if st is None:
+        st = _OPEN[url] = RunStore(url)
+    return st

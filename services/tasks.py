@@ -1,0 +1,99 @@
+"""Task functions run on the workers: one per DEM run of a Gauss-point evaluation.
+
+Each task opens the store by URL, reads the state it starts from by its content key, runs the
+very same :mod:`worker.gauss` function the serial path runs, writes the state it produces (only
+base states: variation and perturbation states are thrown away) and returns a small dict. Whole
+states never travel through the scheduler. Task keys come from :mod:`services.keys`.
+"""
+from __future__ import annotations
+
+import importlib
+import os
+
+import numpy as np
+
+from worker import gauss
+
+from .store import open_store
+
+# model -> (module, class) of its state type (all of them have to_dict / from_dict)
+STATE_TYPES = {"dem": ("worker.state", "RVEState"), "standin": ("worker.standin", "StandinState")}
+
+
+def _single_thread() -> None:
+    for var in ("NUMBA_NUM_THREADS", "OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
+        os.environ.setdefault(var, "1")
+
+
+def state_class(model: str):
+    try:
+        mod, cls = STATE_TYPES[model]
+    except KeyError:
+        raise ValueError(f"model: unknown RVE model {model!r}; known: {sorted(STATE_TYPES)}") from None
+    return getattr(importlib.import_module(mod), cls)
+
+
+def load(store_url: str, model: str, key: str):
+    return state_class(model).from_dict(open_store(store_url).get_state(key))
+
+
+def _diag(r) -> dict:
+    return {"dem_steps": int(r.dem_steps), "residual": float(r.residual), "converged": bool(r.converged),
+            "wall_time_s": float(r.wall_time_s), "contacts_gained": int(r.contacts_gained),
+            "contacts_lost": int(r.contacts_lost), "sliding_fraction": float(r.sliding_fraction)}
+
+
+def base_task(store_url: str, model: str, committed_key: str, F_trial, opts_kw: dict, task_key: str) -> dict:
+    """Base step S_n -> F_{n+1}: P, diagnostics and the key of the stored base state B."""
+    _single_thread()
+    store = open_store(store_url)
+    store.mark_attempt(task_key)
+    st = load(store_url, model, committed_key)
+    r = gauss.base_step(model, st, np.asarray(F_trial, dtype=np.float64), gauss.GaussOptions(**opts_kw))
+    key = store.put_state(r.state.to_dict())
+    return {"P": np.asarray(r.P), "sigma": np.asarray(r.sigma), "state_key": key, **_diag(r)}
+
+
+def variation_task(store_url: str, model: str, base: dict, F_prev, F_trial, opts_kw: dict, task_key: str) -> dict:
+    """Variation run from B to F_V = F_{n+1} + df (F_{n+1} - F_n)."""
+    _single_thread()
+    open_store(store_url).mark_attempt(task_key)
+    B = load(store_url, model, base["state_key"])
+    opts = gauss.GaussOptions(**opts_kw)
+    Fp, Ft = np.asarray(F_prev, dtype=np.float64), np.asarray(F_trial, dtype=np.float64)
+    n = gauss.tangent_nsteps(model, B, Fp, Ft, opts)
+    r = gauss.variation_run(model, B, Fp, Ft, opts, nsteps=n)
+    return {"P": np.asarray(r.P), "nsteps": n, **_diag(r)}
+
+
+def perturbation_task(store_url: str, model: str, base: dict, F_prev, F_trial, kl: str, opts_kw: dict,
+                      task_key: str) -> dict:
+    """Perturbation run kl from B to F_V + eps Delta^kl, as many steps as the variation run."""
+    _single_thread()
+    open_store(store_url).mark_attempt(task_key)
+    B = load(store_url, model, base["state_key"])
+    opts = gauss.GaussOptions(**opts_kw)
+    Fp, Ft = np.asarray(F_prev, dtype=np.float64), np.asarray(F_trial, dtype=np.float64)
+    F_V, _ = gauss.variation_target(Fp, Ft, opts)
+    n = gauss.tangent_nsteps(model, B, Fp, Ft, opts)
+    r = gauss.perturbation_run(model, B, F_V, kl, n, opts)
+    return {"P": np.asarray(r.P), "nsteps": n, **_diag(r)}
+
+
+def algorithmic_task(store_url: str, model: str, committed_key: str, F_trial, kl: str, opts_kw: dict,
+                     task_key: str) -> dict:
+    """Algorithmic run kl from S_n to F_{n+1} + eps Delta^kl."""
+    _single_thread()
+    open_store(store_url).mark_attempt(task_key)
+    st = load(store_url, model, committed_key)
+    r = gauss.algorithmic_run(model, st, np.asarray(F_trial, dtype=np.float64), kl, gauss.GaussOptions(**opts_kw))
+    return {"P": np.asarray(r.P), **_diag(r)}
+
+
+def condensed_task(store_url: str, model: str, base: dict, task_key: str) -> dict:
+    """Condensed tangent of B (no DEM run)."""
+    _single_thread()
+    open_store(store_url).mark_attempt(task_key)
+    B = load(store_url, model, base["state_key"])
+    return {"D": np.asarray(gauss.condensed_tangent(model, B)), "dem_steps": 0, "converged": True,
+            "residual": 0.0, "wall_time_s": 0.0, "contacts_gained": 0, "contacts_lost": 0, "sliding_fraction": 0.0}

@@ -1,0 +1,387 @@
+"""Condensed (static) tangent of a periodic DEM cell: the linearised contact network.
+
+DESIGN.md section 2, "Condensed tangent". No extra DEM runs: the contact network of the current
+(relaxed) state is linearised and the disc degrees of freedom are condensed onto F.
+
+Kinematics of a variation. Reduced coordinates s_i and reference branches are held, the cell
+follows h = F h_ref, and every disc gets a periodic fluctuation u_i (current configuration) and a
+rotation theta_i. A contact c between i and the image n of j (branch l = h (s_j + n - s_i), from
+i to j, reference branch L = F^-1 l = h_ref (s_j + n - s_i)) varies by
+
+    dl = dF L + u_j - u_i,                 dL = F^-1 (u_j - u_i).
+
+Contact law linearised exactly as :func:`worker.kernels.contact_forces` integrates it (static
+part; damping does not enter a static tangent). With n = l/|l|, t = (-n_y, n_x),
+f^c = -f_n n + f_t t (force on i from j), f_n = k_n (r_i + r_j - |l|) and the incremental
+tangential spring (scalar f_t carried by the current t):
+
+    df_n = -k_n n.dl
+    df_t = k_t (t.dl - r_i dtheta_i - r_j dtheta_j)         sticking, |f_t| < mu f_n
+    df_t = s mu df_n,  s = sign(f_t)                         sliding (continued sliding, the
+                                                             loading branch; non-symmetric)
+    dn = t (t.dl)/|l|,  dt = -n (t.dl)/|l|                   (rotation of the contact frame)
+    df^c = -df_n n + df_t t - (t.dl/|l|) (f_n t + f_t n)     (last term: geometric stiffness)
+
+so df^c = K_c dl + R_c (r_i dtheta_i + r_j dtheta_j) with, sticking,
+K_c = k_n n(x)n + k_t t(x)t - (f_n/|l|) t(x)t - (f_t/|l|) n(x)t and R_c = -k_t t; sliding,
+K_c = k_n n(x)n - s mu k_n t(x)n - (f_n/|l|) t(x)t - (f_t/|l|) n(x)t and R_c = 0. Disc i gets
++df^c, disc j -df^c, both get the torque r df_t. (The kernel's lever arms are the radii r_i, r_j,
+not the contact-point distances r - delta/2, so a rigid rotation of a pair with all spins equal
+changes f_t by -k_t delta dtheta; the linearisation keeps that, to match the DEM.)
+
+Stress. P = J sigma F^-T with J sigma = (1/S_ref) sum_c f^c (x) l, hence exactly
+
+    S_ref P = sum_c f^c (x) L^c                                                     (1)
+
+and its variation is
+
+    S_ref dP = sum_c [ df^c (x) L^c + f^c (x) F^-1 (u_j - u_i) ].                    (2)
+
+The "stress terms" of dP/dF are inside (1)-(2): written through sigma, dP = d(J sigma) F^-T +
+J sigma d(F^-T) with d(J sigma) = (1/S_ref) sum (df (x) l + f (x) dl) and d(F^-T) = -F^-T dF^T F^-T;
+the change of area is the J in J sigma = (1/S_ref) sum f (x) l, and the affine part of f (x) dl,
+(1/S_ref) sum f (x) (dF L) F^-T = J sigma F^-T dF^T F^-T, cancels the d(F^-T) term, which leaves (2).
+The initial-stress term (the spin identity D : W = W P at F = I for a skew W) comes from the
+rotation of the contact frame, -(t.dl/|l|)(f_n t + f_t n) = W f^c for dl = W l, and from the disc
+spins; the last term of (2) vanishes at equilibrium (it is -sum_i f_net,i (x) F^-1 u_i) and is kept
+for consistency.
+
+Condensation. Unknowns q = (u_i, w_i = r_i theta_i) of the retained discs, equations: the net
+force and torque / r_i of each disc (rows), and the four stress components S_ref P_iJ. With
+A = d(rows)/d(q, F) (numbers in N/m throughout, thanks to the scaling w = r theta), equilibrium
+d(rows_q) = 0 gives dq = -A_qq^-1 A_qF dF and
+
+    D_iJkL = dP_iJ/dF_kL = (A_FF - A_Fq A_qq^-1 A_qF)_{iJ,kL} / S_ref          [N/m],     (3)
+
+the DESIGN's (K_FF - K_Fp K_pp^-1 K_pF)/S_ref with K = -A on the disc rows (same Schur
+complement). Index order of F and P: xx, xy, yx, yy (2 k + L, as ``worker.gauss.KL_ORDER``).
+
+Null space removed before the solve: rattlers (discs with fewer than 2 overlapping contacts,
+peeled recursively: a dangling spring adds no stiffness), free spins (discs without a sticking
+contact, e.g. all at mu = 0 or k_t = 0), rigid translation (one disc pinned; exact, because
+every contact adds equal and opposite force rows). Remaining mechanisms (singular values of
+A_qq below ``mech_tol`` times its largest) are counted and projected out with a bordered
+system; if the load A_qF excites one, ``diagnostics['loaded_mechanism']`` says how much.
+"""
+from __future__ import annotations
+
+import logging
+import math
+
+import numpy as np
+import scipy.linalg
+import scipy.sparse as sp
+import scipy.sparse.linalg as spla
+
+from .state import RVEState
+
+__all__ = ["ContactNetwork", "contact_network", "assemble", "condensed_tangent", "SLIDING_MODES"]
+
+log = logging.getLogger(__name__)
+
+SLIDING_MODES = ("slide", "stick")
+"""Treatment of contacts at the Coulomb limit: continued sliding (loading branch) or sticking."""
+
+_DENSE_LIMIT = 3000   # unknowns up to which mechanisms are counted from a dense SVD
+
+
+class ContactNetwork:
+    """Force-carrying contacts of a state, as arrays over contacts c (all float64 unless said).
+
+    Attributes
+    ----------
+    i, j : (C,) int64, discs (i < j as in the pair list).
+    l : (C, 2) current branch from i to j [m]; ``L`` (C, 2) reference branch F^-1 l [m].
+    dist : (C,) |l| [m]; n, t : (C, 2) unit normal (i to j) and tangent (-n_y, n_x).
+    fn, ft : (C,) static normal force k_n delta and tangential force [N/m].
+    sliding : (C,) bool, |f_t| at the Coulomb limit (mu f_n); all True when mu = 0.
+    """
+
+    def __init__(self, **kw):
+        self.__dict__.update(kw)
+
+    @property
+    def size(self) -> int:
+        return int(self.i.shape[0])
+
+
+def contact_network(state: RVEState) -> ContactNetwork:
+    """Overlapping contacts of ``state`` with their geometry and static forces."""
+    p = state.params
+    u = state.s[state.pj] + state.pn - state.s[state.pi]
+    l = u @ state.h.T
+    dist = np.sqrt(np.sum(l * l, axis=1))
+    rs = state.radius[state.pi] + state.radius[state.pj]
+    act = dist < rs
+    l, dist, u = l[act], dist[act], u[act]
+    n = l / dist[:, None]
+    t = np.stack([-n[:, 1], n[:, 0]], axis=1)
+    fn = p.kn * (rs[act] - dist)
+    ft = state.pft[act].astype(np.float64)
+    cap = p.mu * np.abs(fn)
+    if p.mu == 0.0 or p.kt == 0.0:
+        sliding = np.ones(act.sum(), dtype=bool)
+        ft = np.zeros_like(ft)
+    else:
+        sliding = np.abs(ft) >= cap * (1.0 - 1e-12)
+    L = u @ state.h_ref.T
+    return ContactNetwork(i=state.pi[act].copy(), j=state.pj[act].copy(), l=l, L=L, dist=dist, n=n, t=t,
+                          fn=fn, ft=ft, sliding=sliding)
+
+
+def _contact_matrices(net: ContactNetwork, kn: float, kt: float, mu: float, sliding_mode: str):
+    """Per-contact K_c (C,2,2), R_c (C,2), T_c (C,2), r_c (C,): df = K dl + R wsum, df_t = T.dl + r wsum."""
+    n, t = net.n, net.t
+    nn = np.einsum("ca,cb->cab", n, n)
+    tt = np.einsum("ca,cb->cab", t, t)
+    tn = np.einsum("ca,cb->cab", t, n)
+    nt = np.einsum("ca,cb->cab", n, t)
+    geo = -(net.fn / net.dist)[:, None, None] * tt - (net.ft / net.dist)[:, None, None] * nt
+    slide = net.sliding if sliding_mode == "slide" else np.zeros_like(net.sliding)
+    if mu == 0.0 or kt == 0.0:
+        slide = np.ones_like(net.sliding)      # no tangential force at all
+    sgn = np.sign(net.ft)
+    mu_eff = mu if (mu > 0.0 and kt > 0.0) else 0.0
+    # sticking: df_t = k_t (t.dl - wsum); sliding: df_t = s mu (-k_n n.dl)
+    T = np.where(slide[:, None], -(sgn * mu_eff * kn)[:, None] * n, kt * t)
+    rc = np.where(slide, 0.0, -kt)
+    K = kn * nn + np.einsum("ca,cb->cab", t, T) + geo
+    R = rc[:, None] * t
+    del tn
+    return K, R, T, rc
+
+
+def _retained(net: ContactNetwork, nd: int, sticking: np.ndarray):
+    """Discs kept (>= 2 contacts, peeled recursively), contacts kept, discs whose spin is a dof."""
+    keep_c = np.ones(net.size, dtype=bool)
+    while True:
+        cnt = np.bincount(net.i[keep_c], minlength=nd) + np.bincount(net.j[keep_c], minlength=nd)
+        disc = cnt >= 2
+        new = keep_c & disc[net.i] & disc[net.j]
+        if np.array_equal(new, keep_c):
+            break
+        keep_c = new
+    st = keep_c & sticking
+    spin = (np.bincount(net.i[st], minlength=nd) + np.bincount(net.j[st], minlength=nd)) > 0
+    return disc, keep_c, spin & disc
+
+
+def assemble(state: RVEState, *, sliding: str = "slide"):
+    """Sparse Jacobian blocks of the linearised network (module docstring, eq. 2-3).
+
+    Returns
+    -------
+    A_qq : scipy.sparse.csc_matrix (m, m); A_qF : (m, 4); A_Fq : (4, m); A_FF : (4, 4)
+        d(net force, torque / r of retained discs; S_ref P) / d(u, r theta; F) [N/m].
+    info : dict
+        ``dof_disc`` (m,) disc of each unknown, ``dof_kind`` (m,) 0 u_x, 1 u_y, 2 r theta,
+        counts of rattlers, free spins, contacts, sliding contacts, the network itself.
+    """
+    if sliding not in SLIDING_MODES:
+        raise ValueError(f"sliding: must be one of {SLIDING_MODES}, got {sliding!r}")
+    p = state.params
+    nd = state.n
+    net = contact_network(state)
+    kn, kt, mu = p.kn, p.kt, p.mu
+    K, R, T, rc = _contact_matrices(net, kn, kt, mu, sliding)
+    slide_eff = (rc == 0.0)
+    disc, keep_c, spin = _retained(net, nd, ~slide_eff)
+    Finv = np.linalg.inv(state.F)
+
+    # unknown numbering: u_x, u_y of every retained disc but the pinned one, then r theta of spinning discs
+    kept = np.flatnonzero(disc)
+    pinned = int(kept[0]) if kept.size else -1
+    idx_u = -np.ones((nd, 2), dtype=np.int64)
+    movable = kept[kept != pinned]
+    idx_u[movable, 0] = 2 * np.arange(movable.size)
+    idx_u[movable, 1] = 2 * np.arange(movable.size) + 1
+    nu = 2 * movable.size
+    spinning = np.flatnonzero(spin)
+    idx_w = -np.ones(nd, dtype=np.int64)
+    idx_w[spinning] = nu + np.arange(spinning.size)
+    m = nu + spinning.size
+    dof_disc = np.concatenate([np.repeat(movable, 2), spinning]).astype(np.int64)
+    dof_kind = np.concatenate([np.tile([0, 1], movable.size), np.full(spinning.size, 2)]).astype(np.int64)
+
+    c = np.flatnonzero(keep_c)
+    i, j = net.i[c], net.j[c]
+    Kc, Rc, Tc, rcc, L, f = K[c], R[c], T[c], rc[c], net.L[c], (-net.fn[c, None] * net.n[c] + net.ft[c, None] * net.t[c])
+    C = c.size
+    # local unknowns per contact: u_i (2), u_j (2), w_i, w_j ; local rows: f_i (2), f_j (2), m_i, m_j
+    Bm = np.zeros((2, 6))
+    Bm[:, 0:2] = -np.eye(2)
+    Bm[:, 2:4] = np.eye(2)
+    bw = np.array([0, 0, 0, 0, 1.0, 1.0])
+    Om = np.zeros((6, 2))
+    Om[0:2] = np.eye(2)
+    Om[2:4] = -np.eye(2)
+    e = np.array([0, 0, 0, 0, 1.0, 1.0])
+    dfdx = np.einsum("cab,bk->cak", Kc, Bm) + Rc[:, :, None] * bw[None, None, :]      # (C,2,6)
+    dtdx = np.einsum("cb,bk->ck", Tc, Bm) + rcc[:, None] * bw[None, :]                  # (C,6)
+    loc_qq = np.einsum("ra,cak->crk", Om, dfdx) + e[None, :, None] * dtdx[:, None, :]  # (C,6,6)
+    # G_c: dl = G dF_vec, G[a, 2k+L] = delta_ak L_L
+    G = np.zeros((C, 2, 4))
+    G[:, 0, 0] = L[:, 0]
+    G[:, 0, 1] = L[:, 1]
+    G[:, 1, 2] = L[:, 0]
+    G[:, 1, 3] = L[:, 1]
+    dfdF = np.einsum("cab,cbk->cak", Kc, G)                                             # (C,2,4)
+    dtdF = np.einsum("cb,cbk->ck", Tc, G)                                               # (C,4)
+    loc_qF = np.einsum("ra,cak->crk", Om, dfdF) + e[None, :, None] * dtdF[:, None, :]  # (C,6,4)
+    # stress rows iJ = 2 i + J: df_i L_J + f_i (F^-1 (u_j - u_i))_J
+    FinvB = Finv @ Bm                                                                    # (2,6)
+    loc_Fq = (np.einsum("cik,cJ->ciJk", dfdx, L) + np.einsum("ci,Jk->ciJk", f, FinvB)).reshape(C, 4, 6)
+    A_FF = np.einsum("cik,cJ->iJk", dfdF, L).reshape(4, 4)
+
+    gidx = np.stack([idx_u[i, 0], idx_u[i, 1], idx_u[j, 0], idx_u[j, 1], idx_w[i], idx_w[j]], axis=1)  # (C,6)
+    ok = gidx >= 0
+    rr = np.broadcast_to(gidx[:, :, None], (C, 6, 6))
+    cc = np.broadcast_to(gidx[:, None, :], (C, 6, 6))
+    mk = ok[:, :, None] & ok[:, None, :]
+    A_qq = sp.coo_matrix((loc_qq[mk], (rr[mk], cc[mk])), shape=(m, m)).tocsc()
+    rq = np.broadcast_to(gidx[:, :, None], (C, 6, 4))
+    cF = np.broadcast_to(np.arange(4)[None, None, :], (C, 6, 4))
+    mq = np.broadcast_to(ok[:, :, None], (C, 6, 4))
+    A_qF = sp.coo_matrix((loc_qF[mq], (rq[mq], cF[mq])), shape=(m, 4)).toarray()
+    rF = np.broadcast_to(np.arange(4)[None, :, None], (C, 4, 6))
+    cq = np.broadcast_to(gidx[:, None, :], (C, 4, 6))
+    mF = np.broadcast_to(ok[:, None, :], (C, 4, 6))
+    A_Fq = sp.coo_matrix((loc_Fq[mF], (rF[mF], cq[mF])), shape=(4, m)).toarray()
+
+    info = {
+        "dof_disc": dof_disc, "dof_kind": dof_kind, "network": net,
+        "contacts": int(net.size), "contacts_used": int(C),
+        "sliding_contacts": int(np.sum(net.sliding & keep_c)) if (mu > 0.0 and kt > 0.0) else 0,
+        "rattlers": int(nd - disc.sum()),
+        "free_spins": int(disc.sum() - spinning.size),
+        "pinned_disc": pinned,
+        "unknowns": int(m),
+    }
+    return A_qq, A_qF, A_Fq, A_FF, info
+
+
+def _mechanisms(A_qq, mech_tol: float, scale: float, dense_limit: int):
+    """Null vectors V (m, k) of A_qq (right singular vectors below mech_tol * scale) and diagnostics."""
+    m = A_qq.shape[0]
+    out = {"method": None, "sigma_min": None, "sigma_max": None}
+    if m == 0:
+        return np.zeros((0, 0)), out
+    if m <= dense_limit:
+        Ad = A_qq.toarray()
+        _, s, vt = scipy.linalg.svd(Ad)
+        small = s < mech_tol * scale
+        out.update(method="dense-svd", sigma_min=float(s[-1]), sigma_max=float(s[0]),
+                   condition=float(s[0] / s[-1]) if s[-1] > 0 else math.inf)
+        # stiffness K = -A (A: d force / d displacement); unstable modes: negative eigenvalues of sym(K)
+        ev = scipy.linalg.eigvalsh(-0.5 * (Ad + Ad.T))
+        out["negative_modes"] = int(np.sum(ev < -mech_tol * scale))
+        out["min_eig_sym"] = float(ev[0])
+        return vt[small].T.copy(), out
+    # large systems: a few singular values nearest to zero (shift-invert on A^T A would square
+    # the condition number; eigs of A with a tiny negative shift is enough to see mechanisms)
+    out["method"] = "sparse-eigs"
+    shift = -1e-6 * scale
+    try:
+        k = min(8, m - 2)
+        vals, vecs = spla.eigs(A_qq, k=k, sigma=shift, which="LM")
+        small = np.abs(vals) < mech_tol * scale
+        out["min_abs_eig"] = float(np.min(np.abs(vals)))
+        V = np.real(vecs[:, small])
+        if V.size:
+            V, _ = np.linalg.qr(V)
+        return V, out
+    except Exception as exc:  # noqa: BLE001 - ARPACK failures only mean "no estimate"
+        log.warning("condensed tangent: mechanism search failed (%s)", exc)
+        out["error"] = str(exc)
+        return np.zeros((m, 0)), out
+
+
+def condensed_tangent(state: RVEState, *, report: bool = False, sliding: str = "slide",
+                      mech_tol: float = 1e-9, dense_limit: int = _DENSE_LIMIT):
+    """Static tangent D = dP/dF of the linearised contact network, (2, 2, 2, 2) [N/m].
+
+    D_iJkL = (A_FF - A_Fq A_qq^-1 A_qF)_{iJ,kL} / S_ref, from S_ref P = sum_c f^c (x) F^-1 l^c
+    (module docstring, eq. 1-3; the change of area and of F^-T in P = J sigma F^-T are inside
+    that expression). Valid in the elastic regime of the current contact network (no contact
+    opens or closes); sliding contacts follow df_t = sign(f_t) mu df_n (``sliding="slide"``,
+    default) or are treated as sticking (``sliding="stick"``).
+
+    Parameters
+    ----------
+    state : RVEState
+        A relaxed state (the tangent assumes equilibrium; R is not checked here).
+    report : bool
+        Also return a diagnostics dict.
+    sliding : {"slide", "stick"}
+    mech_tol : float
+        Singular values of A_qq below ``mech_tol * k_n`` count as mechanisms.
+    dense_limit : int
+        Unknowns up to which mechanisms and the condition number come from a dense SVD;
+        beyond it, sparse eigenvalues near 0 and a 1-norm condition estimate.
+
+    Returns
+    -------
+    D : (2, 2, 2, 2) float64, D[i, J, k, L] = dP_iJ / dF_kL [N/m]
+    diagnostics : dict, only with ``report=True``: ``mechanisms`` (remaining after the removals),
+        ``rattlers`` (discs removed), ``free_spins`` (rotations removed), ``sliding_contacts``,
+        ``contacts``, ``contacts_used``, ``unknowns``, ``condition`` (estimate of cond(A_qq)),
+        ``negative_modes`` and ``min_eig_sym`` (dense path: negative eigenvalues and the
+        smallest eigenvalue [N/m] of the symmetric part of the stiffness K = -A_qq: unstable
+        modes of the network, e.g. the buckling of a compressed chain), ``loaded_mechanism`` (|V^T A_qF| / |A_qF|), ``solver``.
+    """
+    if not isinstance(state, RVEState):
+        raise ValueError(f"state: must be an RVEState, got {type(state).__name__}")
+    A_qq, A_qF, A_Fq, A_FF, info = assemble(state, sliding=sliding)
+    p = state.params
+    S_ref = float(abs(np.linalg.det(state.h_ref)))
+    m = A_qq.shape[0]
+    V, mech = _mechanisms(A_qq, mech_tol, p.kn, dense_limit)
+    k = V.shape[1] if V.ndim == 2 else 0
+    loaded = 0.0
+    if m == 0:
+        X = np.zeros((0, 4))
+        solver = "none"
+    elif k == 0:
+        lu = spla.splu(A_qq)
+        X = lu.solve(A_qF)
+        solver = "splu"
+        if mech.get("condition") is None:
+            # 1-norm condition estimate with the LU solves
+            inv = spla.LinearOperator((m, m), matvec=lu.solve, rmatvec=lambda b: lu.solve(b, trans="T"),
+                                      dtype=np.float64)
+            try:
+                mech["condition"] = float(spla.onenormest(inv) * spla.norm(A_qq, 1))
+            except Exception:  # noqa: BLE001
+                mech["condition"] = None
+    else:
+        # bordered system [[A, V], [V^T, 0]] [x; lam] = [b; 0]: x has no mechanism component
+        Vs = sp.csc_matrix(V)
+        Ab = sp.bmat([[A_qq, Vs], [Vs.T, None]], format="csc")
+        rhs = np.vstack([A_qF, np.zeros((k, 4))])
+        X = spla.splu(Ab).solve(rhs)[:m]
+        nb = np.linalg.norm(A_qF)
+        loaded = float(np.linalg.norm(V.T @ A_qF) / nb) if nb > 0 else 0.0
+        solver = "bordered-splu"
+        if loaded > 1e-6:
+            log.warning("condensed tangent: the load excites %d mechanism(s) (relative %.3g)", k, loaded)
+    schur = A_FF - A_Fq @ X
+    D = (schur / S_ref).reshape(2, 2, 2, 2)
+    if not report:
+        return D
+    diag = {
+        "mechanisms": int(k),
+        "rattlers": info["rattlers"],
+        "free_spins": info["free_spins"],
+        "sliding_contacts": info["sliding_contacts"],
+        "contacts": info["contacts"],
+        "contacts_used": info["contacts_used"],
+        "unknowns": info["unknowns"],
+        "condition": mech.get("condition"),
+        "negative_modes": mech.get("negative_modes"),
+        "min_eig_sym": mech.get("min_eig_sym"),
+        "loaded_mechanism": loaded,
+        "solver": solver,
+        "mechanism_method": mech.get("method"),
+        "sliding_mode": sliding,
+    }
+    return D, diag
