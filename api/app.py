@@ -13,15 +13,19 @@ builds a dask client itself (``rvefarm serve`` does, see :mod:`api.commands.serv
 from __future__ import annotations
 
 import logging
+import re
 from contextlib import asynccontextmanager
 
 from fastapi import FastAPI, Request
-from fastapi.exception_handlers import request_validation_exception_handler
+from fastapi.exception_handlers import http_exception_handler, request_validation_exception_handler
 from fastapi.exceptions import HTTPException, RequestValidationError
+from fastapi.openapi.utils import get_openapi
 from fastapi.responses import JSONResponse
 from fastapi.security import HTTPAuthorizationCredentials
 from fastapi.staticfiles import StaticFiles
+from starlette.exceptions import HTTPException as StarletteHTTPException
 
+from macro.spec import SceneSpec
 from services.protocol import RunManagerProtocol, UnknownRun
 
 from .deps import require_token
@@ -89,6 +93,16 @@ class BodySizeLimit:
         await response(scope, receive, send)
 
 
+def _allowed_methods(app: FastAPI, path: str) -> list[str]:
+    """Methods the OpenAPI schema documents for a concrete path (``/runs/abc`` -> DELETE, GET)."""
+    methods: set[str] = set()
+    for template, item in app.openapi().get("paths", {}).items():
+        pattern = "^" + re.sub(r"\\\{[^/]+?\\\}", "[^/]+", re.escape(template)) + "$"
+        if re.match(pattern, path):
+            methods |= {m.upper() for m in item if m in ("get", "post", "put", "patch", "delete")}
+    return sorted(methods)
+
+
 def create_app(manager: RunManagerProtocol, settings: Settings | None = None, *,
                close_manager: bool = True) -> FastAPI:
     """Build the app.
@@ -120,6 +134,20 @@ def create_app(manager: RunManagerProtocol, settings: Settings | None = None, *,
     app.state.manager = manager
     app.state.settings = settings
 
+    def openapi() -> dict:
+        # The scene body is read by a dependency (strict validation after the token check), so
+        # FastAPI does not know its model: add SceneSpec and the models it refers to.
+        if app.openapi_schema is None:
+            schema = get_openapi(title=app.title, version=app.version, description=app.description,
+                                 routes=app.routes)
+            scene = SceneSpec.model_json_schema(ref_template="#/components/schemas/{model}")
+            comps = schema.setdefault("components", {}).setdefault("schemas", {})
+            comps.update(scene.pop("$defs", {}))
+            comps["SceneSpec"] = scene
+            app.openapi_schema = schema
+        return app.openapi_schema
+
+    app.openapi = openapi
     app.include_router(health.router)
     app.include_router(runs.router)
     app.include_router(dashboard.router)
@@ -145,6 +173,16 @@ def create_app(manager: RunManagerProtocol, settings: Settings | None = None, *,
                 return JSONResponse({"detail": denied.detail}, status_code=denied.status_code,
                                     headers=denied.headers)
         return await request_validation_exception_handler(request, exc)
+
+    @app.exception_handler(StarletteHTTPException)
+    async def _http_error(request: Request, exc: StarletteHTTPException):
+        if exc.status_code == 405:
+            # Starlette lists only the methods of the first route matching the path; list all the
+            # documented ones (the OpenAPI schema is the one place that knows them all).
+            allowed = _allowed_methods(app, request.url.path)
+            if allowed:
+                exc = StarletteHTTPException(405, exc.detail, headers={"Allow": ", ".join(allowed)})
+        return await http_exception_handler(request, exc)
 
     @app.exception_handler(RecursionError)
     async def _too_deep(request: Request, exc: RecursionError) -> JSONResponse:

@@ -15,7 +15,7 @@ from pydantic import BaseModel, ConfigDict, Field
 from services.protocol import STATUSES, RunInfo
 
 __all__ = ["RunCreated", "RunOut", "RunList", "DetQOut", "CurvesOut", "Health", "ServiceInfo",
-           "ErrorOut", "finite", "run_out", "columns"]
+           "ErrorOut", "ValidationErrorOut", "finite", "run_out", "columns"]
 
 Status = Literal[STATUSES]  # type: ignore[valid-type]
 
@@ -117,6 +117,18 @@ class ServiceInfo(_Out):
 
 class ErrorOut(_Out):
     detail: Any
+
+
+class ValidationErrorItem(BaseModel):
+    loc: list[str | int] = Field(description="where: body, then the field path (body.mesh.width)")
+    msg: str = Field(description="why, naming the bound when a size limit is exceeded")
+    type: str
+    input: Any = None
+    ctx: dict[str, Any] | None = None
+
+
+class ValidationErrorOut(_Out):
+    detail: list[ValidationErrorItem]
 
 
 def run_out(info: RunInfo | dict) -> RunOut:

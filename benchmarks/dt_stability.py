@@ -263,6 +263,8 @@ def main(argv=None) -> int:
     ap.add_argument("--chunk", type=int, default=1000, help="steps between energy checks")
     ap.add_argument("--growth", type=float, default=10.0, help="fluctuation-energy growth factor = unstable")
     ap.add_argument("--resolution", type=float, default=0.002)
+    ap.add_argument("--chain-n", type=int, default=16, help="discs in the chain (even: the alternating mode exists)")
+    ap.add_argument("--patch-size", type=int, nargs=2, default=[8, 8], metavar=("NX", "NY"))
     ap.add_argument("--packing-n", type=int, default=400)
     ap.add_argument("--packing-seed", type=int, default=1)
     ap.add_argument("--workdir", default=os.environ.get("RVEFARM_BENCH_DIR", os.path.join(tempfile.gettempdir(), "rvefarm-bench")),
@@ -284,7 +286,7 @@ def main(argv=None) -> int:
         tr = Trial(chain_system(), 10, 10, a.growth)
         tr.run("gear", 0.98, 0.01)
         out["first_call_s"] = time.perf_counter() - t0
-        builders = dict(chain=chain_system, patch=patch_system,
+        builders = dict(chain=lambda: chain_system(a.chain_n), patch=lambda: patch_system(*a.patch_size),
                         packing=lambda: packing_system(a.workdir, a.packing_n, a.packing_seed))
         for name in a.systems:
             sysd = builders[name]()
@@ -299,12 +301,21 @@ def main(argv=None) -> int:
                                wall_s=time.perf_counter() - t0, n_trials=len(b["trials"]),
                                trials=[dict(f=f, stable=ok, **inf) for f, ok, inf in b["trials"]])
                     if name == "chain":
-                        row["theory"] = chain_theory_limit(integ, zeta)
+                        row["theory"] = chain_theory_limit(integ, zeta, a.chain_n)
                         out["theory_chain"][f"{integ}_{zeta:g}"] = row["theory"]
                     out["results"].append(row)
                     th = f"  theory {row['theory']:.4f}" if "theory" in row else ""
                     print(f"{name:8s} {integ:6s} zeta={zeta:<5g} stable {b['stable']}  unstable {b['unstable']}{th}"
                           f"  ({row['wall_s']:.2f} s, {row['n_trials']} trials)", flush=True)
+                # the shipped fractions themselves, at the default damping
+                zdef = DemParams().damping
+                for label, f in (("default", wparams.DT_DEFAULT[integ]), ("limit", saved[integ])):
+                    ok, info = trial.run(integ, zdef, f)
+                    out.setdefault("shipped", []).append(dict(system=name, integrator=integ, zeta=zdef, which=label,
+                                                              f=f, stable=ok, **info))
+                    print(f"{name:8s} {integ:6s} zeta={zdef:<5g} DT_{label.upper()} = {f}: "
+                          f"{'stable' if ok else 'UNSTABLE'} ({info['reason']}, {info['steps']} steps, "
+                          f"max energy ratio {info['ratio_max']:.3g})", flush=True)
     finally:
         wparams.DT_LIMIT.clear()
         wparams.DT_LIMIT.update(saved)
@@ -339,6 +350,9 @@ def main(argv=None) -> int:
                   f"({verdict} DT_LIMIT), default {wparams.DT_DEFAULT[integ]}")
             out.setdefault("verdict", {})[integ] = dict(min_stable_zeta098=worst, dt_limit=saved[integ],
                                                          dt_limit_safe=worst >= saved[integ])
+    for r in out.get("shipped", []):
+        if not r["stable"]:
+            print(f"WARNING: {r['system']} {r['integrator']} at DT_{r['which'].upper()} = {r['f']} (zeta {r['zeta']}) is unstable")
     print(f"total wall time {out['wall_s']:.1f} s (first call incl. compile/cache load {out['first_call_s']:.2f} s)")
     if a.json:
         with open(a.json, "w") as fh:

@@ -24,10 +24,10 @@ def start_local_cluster(n_workers: int = 2, processes: bool = True, dashboard: b
         raise ValueError(f"workers must be >= 1, got {n_workers}")
     for k, v in worker_env().items():
         os.environ.setdefault(k, v)
+    kw = {"host": "127.0.0.1", "env": worker_env()} if processes else {}  # in-process: inproc://, no network
     with dask.config.set({"distributed.worker.daemon": False}):
         cluster = LocalCluster(n_workers=n_workers, threads_per_worker=1, processes=processes,
-                               host="127.0.0.1", dashboard_address="127.0.0.1:0" if dashboard else None,
-                               env=worker_env() if processes else None)
+                               dashboard_address="127.0.0.1:0" if dashboard else ":0", **kw)
     return cluster, Client(cluster)
 
 

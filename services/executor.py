@@ -83,6 +83,11 @@ class _Lazy:
         pass
 
 
+def _suspicious(dask_scheduler=None, keys=()):
+    tasks = dask_scheduler.tasks
+    return sum(int(tasks[k].suspicious) for k in keys if k in tasks)
+
+
 class DaskExecutor:
     """Submits jobs to a ``distributed.Client`` it is handed (and never creates).
 
@@ -142,6 +147,11 @@ class DaskExecutor:
                     log.warning("task %s lost (%s): resubmitting (%d/%d)", job.key, exc, attempt, self.retries)
                     self.counts.retried += 1
                     self._resubmit_chain(job.key, by_key, attempt)
+        # tasks rescheduled by dask after their worker died ("suspicious" on the scheduler)
+        try:
+            self.counts.retried += int(self.client.run_on_scheduler(_suspicious, keys=[j.key for j in new]))
+        except Exception:  # counting must never break a run
+            log.debug("could not read task retries from the scheduler", exc_info=True)
         return out
 
     def _resubmit_chain(self, key: str, by_key: dict, attempt: int) -> None:

@@ -109,7 +109,7 @@ def prepare_task(store_url: str, params_json: str, task_key: str) -> dict:
     from .store import open_store
 
     store = open_store(store_url)
-    store.mark_attempt(task_key)
+    log.debug("task %s", task_key)
     st, info = rve.prepare(DemParams.from_json(params_json))
     key = store.put_state(st.to_dict())
     ms = rve.measure(st)
@@ -126,7 +126,7 @@ def twin_task(store_url: str, state_key: str, test: str, strain: float, points: 
     from .store import open_store
 
     store = open_store(store_url)
-    store.mark_attempt(task_key)
+    log.debug("task %s", task_key)
     st = RVEState.from_dict(store.get_state(state_key))
     res = element.run_test(st, test, strain, points=points)
     return {"curves": element.columns(res["curves"]), "dem_steps": res["dem_steps"],

@@ -6,7 +6,6 @@ Layout (declared once, here)::
       states/<sha256>/        one committed (or base) RVE state: the state's dict of typed
                               numeric arrays; attribute "complete" written last, so a state a
                               killed worker half wrote is never read (it is rewritten)
-      attempts/<task key>/    one empty array per attempt of a task (counts retries)
       runs/<run id>/          attributes: spec (JSON), status, progress, timings, lock
         history/<name>        per committed step (first axis), single writer: the run driver
                               F, P (steps, ngp, 2, 2), D (steps, ngp, 2, 2, 2, 2), detq_min,
@@ -85,7 +84,7 @@ class RunStore:
                 raise ValueError(f"store: {self.url!r} is not a writable directory ({exc.strerror})") from None
         try:
             self.root = zarr.open_group(store=self.url, mode="a")
-            for name in ("states", "runs", "attempts"):
+            for name in ("states", "runs"):
                 if name not in self.root:
                     self.root.create_group(name)
         except (OSError, PermissionError) as exc:
@@ -93,19 +92,33 @@ class RunStore:
 
     # ------------------------------------------------------------------ states
     def put_state(self, d: dict[str, np.ndarray]) -> str:
-        """Store a state's dict of arrays at its content address; returns the key (sha256)."""
+        """Store a state's dict of arrays at its content address; returns the key (sha256).
+
+        The arrays are packed by dtype into a few typed arrays (one per dtype: float64, int64,
+        uint8...) with the layout (name, dtype, shape, offset) in the group's attributes, so a
+        state is a handful of files, not one per field.
+        """
         key = hash_arrays(d)
-        path = f"states/{key}"
-        if path in self.root and self.root[path].attrs.get("complete", False):
+        if self.has_state(key):
             return key
-        g = self.root.require_group(path)
-        for name, arr in d.items():
-            a = _c(arr)
-            z = g.create_array(name, shape=a.shape, dtype=a.dtype, chunks=_chunks(a.shape), overwrite=True)
-            if a.size:
-                z[...] = a
-        g.attrs["names"] = sorted(d)
-        g.attrs["complete"] = True  # written last
+        packs: dict[str, list] = {}
+        layout = []
+        for name in sorted(d):
+            a = _c(d[name])
+            dt = a.dtype.str
+            lst = packs.setdefault(dt, [])
+            off = sum(x.size for x in lst)
+            lst.append(a.reshape(-1))
+            layout.append([name, dt, list(a.shape), int(off), int(a.size)])
+        g = self.root.require_group(f"states/{key}")
+        for dt, parts in packs.items():
+            flat = np.concatenate(parts) if parts else np.zeros(0, dtype=dt)
+            z = g.create_array(_pack_name(dt), shape=flat.shape, dtype=flat.dtype, chunks=_chunks(flat.shape),
+                               overwrite=True)
+            if flat.size:
+                z[...] = flat
+        g.attrs.update({"layout": layout, "complete": True})  # one metadata write, last
+        _STATE_CACHE.put(key, {k: np.array(v, copy=True) for k, v in d.items()})
         return key
 
     def has_state(self, key: str) -> bool:
@@ -113,34 +126,36 @@ class RunStore:
         return path in self.root and bool(self.root[path].attrs.get("complete", False))
 
     def get_state(self, key: str) -> dict[str, np.ndarray]:
-        """The dict of arrays of a complete state; its hash is checked against the key."""
-        path = f"states/{key}"
+        """The dict of arrays of a complete state; its hash is checked against the key.
+
+        A small per-process cache (by content key, so never stale) saves re-reading a state
+        several tasks on one worker start from (the base state of five tangent runs).
+        """
+        hit = _STATE_CACHE.get(key)
+        if hit is not None:
+            return {k: v.copy() for k, v in hit.items()}
         if not self.has_state(key):
             raise KeyError(f"store: no complete state {key}")
-        g = self.root[path]
+        g = self.root[f"states/{key}"]
+        flats = {}
         out = {}
-        for name in g.attrs["names"]:
-            z = g[name]
-            if np.dtype(z.dtype).kind not in _ALLOWED_KINDS:
-                raise ValueError(f"store: state {key} array {name} has dtype {z.dtype}")
-            out[name] = np.asarray(z[...]) if z.size else np.zeros(z.shape, dtype=z.dtype)
+        for name, dt, shape, off, size in g.attrs["layout"]:
+            if np.dtype(dt).kind not in _ALLOWED_KINDS:
+                raise ValueError(f"store: state {key} array {name} has dtype {dt}")
+            if dt not in flats:
+                z = g[_pack_name(dt)]
+                if np.dtype(z.dtype) != np.dtype(dt):
+                    raise ValueError(f"store: state {key} pack {dt} has dtype {z.dtype}")
+                flats[dt] = np.asarray(z[...]) if z.size else np.zeros(0, dtype=dt)
+            out[name] = flats[dt][off:off + size].reshape(shape).copy()
         if hash_arrays(out) != key:
             raise ValueError(f"store: state {key} does not match its content hash (corrupt?)")
+        _STATE_CACHE.put(key, {k: v.copy() for k, v in out.items()})
         return out
 
     def state_nbytes(self, key: str) -> int:
         g = self.root[f"states/{key}"]
-        return int(sum(g[n].nbytes for n in g.attrs["names"]))
-
-    # ------------------------------------------------------------------ attempts
-    def mark_attempt(self, task_key: str) -> None:
-        """Record one attempt of a task (unique name per attempt: no write races)."""
-        g = self.root.require_group(f"attempts/{task_key}")
-        g.create_array(uuid.uuid4().hex, shape=(0,), dtype="i1", chunks=(1,))
-
-    def attempts(self, task_key: str) -> int:
-        path = f"attempts/{task_key}"
-        return len(list(self.root[path].array_keys())) if path in self.root else 0
+        return int(sum(np.dtype(dt).itemsize * size for _, dt, _, _, size in g.attrs["layout"]))
 
     # ------------------------------------------------------------------ runs
     def run_group(self, run_id: str):
@@ -234,6 +249,31 @@ class RunStore:
         return sum(f.stat().st_size for f in Path(self.url).rglob("*") if f.is_file())
 
 
+def _pack_name(dt: str) -> str:
+    return "pack_" + np.dtype(dt).name
+
+
+class _LRU:
+    """Least-recently-used cache of states by content key (per process)."""
+
+    def __init__(self, size: int = 64):
+        self.size = size
+        self.data: dict[str, dict] = {}
+
+    def get(self, key):
+        v = self.data.pop(key, None)
+        if v is not None:
+            self.data[key] = v
+        return v
+
+    def put(self, key, value):
+        self.data.pop(key, None)
+        self.data[key] = value
+        while len(self.data) > self.size:
+            self.data.pop(next(iter(self.data)))
+
+
+_STATE_CACHE = _LRU()
 _OPEN: dict[str, RunStore] = {}
 
 

@@ -3,11 +3,12 @@
 Each task opens the store by URL, reads the state it starts from by its content key, runs the
 very same :mod:`worker.gauss` function the serial path runs, writes the state it produces (only
 base states: variation and perturbation states are thrown away) and returns a small dict. Whole
-states never travel through the scheduler. Task keys come from :mod:`services.keys`.
+states never travel through the scheduler. Task keys come from :mod:`services.keys`; every task receives its own key last (for logs).
 """
 from __future__ import annotations
 
 import importlib
+import logging
 import os
 
 import numpy as np
@@ -15,6 +16,8 @@ import numpy as np
 from worker import gauss
 
 from .store import open_store
+
+log = logging.getLogger(__name__)
 
 # model -> (module, class) of its state type (all of them have to_dict / from_dict)
 STATE_TYPES = {"dem": ("worker.state", "RVEState"), "standin": ("worker.standin", "StandinState")}
@@ -47,7 +50,7 @@ def base_task(store_url: str, model: str, committed_key: str, F_trial, opts_kw: 
     """Base step S_n -> F_{n+1}: P, diagnostics and the key of the stored base state B."""
     _single_thread()
     store = open_store(store_url)
-    store.mark_attempt(task_key)
+    log.debug("task %s", task_key)
     st = load(store_url, model, committed_key)
     r = gauss.base_step(model, st, np.asarray(F_trial, dtype=np.float64), gauss.GaussOptions(**opts_kw))
     key = store.put_state(r.state.to_dict())
@@ -57,7 +60,6 @@ def base_task(store_url: str, model: str, committed_key: str, F_trial, opts_kw: 
 def variation_task(store_url: str, model: str, base: dict, F_prev, F_trial, opts_kw: dict, task_key: str) -> dict:
     """Variation run from B to F_V = F_{n+1} + df (F_{n+1} - F_n)."""
     _single_thread()
-    open_store(store_url).mark_attempt(task_key)
     B = load(store_url, model, base["state_key"])
     opts = gauss.GaussOptions(**opts_kw)
     Fp, Ft = np.asarray(F_prev, dtype=np.float64), np.asarray(F_trial, dtype=np.float64)
@@ -70,7 +72,6 @@ def perturbation_task(store_url: str, model: str, base: dict, F_prev, F_trial, k
                       task_key: str) -> dict:
     """Perturbation run kl from B to F_V + eps Delta^kl, as many steps as the variation run."""
     _single_thread()
-    open_store(store_url).mark_attempt(task_key)
     B = load(store_url, model, base["state_key"])
     opts = gauss.GaussOptions(**opts_kw)
     Fp, Ft = np.asarray(F_prev, dtype=np.float64), np.asarray(F_trial, dtype=np.float64)
@@ -84,7 +85,6 @@ def algorithmic_task(store_url: str, model: str, committed_key: str, F_trial, kl
                      task_key: str) -> dict:
     """Algorithmic run kl from S_n to F_{n+1} + eps Delta^kl."""
     _single_thread()
-    open_store(store_url).mark_attempt(task_key)
     st = load(store_url, model, committed_key)
     r = gauss.algorithmic_run(model, st, np.asarray(F_trial, dtype=np.float64), kl, gauss.GaussOptions(**opts_kw))
     return {"P": np.asarray(r.P), **_diag(r)}
@@ -93,7 +93,6 @@ def algorithmic_task(store_url: str, model: str, committed_key: str, F_trial, kl
 def condensed_task(store_url: str, model: str, base: dict, task_key: str) -> dict:
     """Condensed tangent of B (no DEM run)."""
     _single_thread()
-    open_store(store_url).mark_attempt(task_key)
     B = load(store_url, model, base["state_key"])
     return {"D": np.asarray(gauss.condensed_tangent(model, B)), "dem_steps": 0, "converged": True,
             "residual": 0.0, "wall_time_s": 0.0, "contacts_gained": 0, "contacts_lost": 0, "sliding_fraction": 0.0}

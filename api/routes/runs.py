@@ -2,24 +2,32 @@
 
 Thin routes: read from the run manager, shape into the response models, return. The request body
 of ``POST /runs`` is the scene spec itself (:class:`macro.spec.SceneSpec`, the shape of the scene
-files), validated by FastAPI (422 naming the field), then checked against the size limits of the
-settings (422 naming the field and the bound), then handed to the manager as a plain dict.
+files), validated strictly as JSON (a JSON ``false`` or ``"10"`` is no integer; 422 naming the field),
+then checked against the size limits of the settings (422 naming the field and the bound), then
+handed to the manager as a plain dict.
+
+The body is read by the :func:`scene_body` dependency, after the token check, rather than declared
+as a FastAPI body parameter: FastAPI parses declared bodies leniently (pydantic's lax mode) and
+before any dependency runs. The OpenAPI schema still documents it as ``SceneSpec``
+(:data:`SCENE_BODY_OPENAPI`, completed by :func:`api.app.create_app`).
 """
 from __future__ import annotations
 
 import logging
 from typing import Annotated, Any
 
-from fastapi import APIRouter, HTTPException, Path, Response, status
+from fastapi import APIRouter, Depends, HTTPException, Path, Request, Response, status
 from fastapi.exceptions import RequestValidationError
+from pydantic import ValidationError
 
 from macro.spec import SceneSpec
 
 from ..deps import ManagerDep, SettingsDep, TokenDep
-from ..models import CurvesOut, DetQOut, ErrorOut, RunCreated, RunList, RunOut, columns, finite, run_out
+from ..models import (CurvesOut, DetQOut, ErrorOut, RunCreated, RunList, RunOut, ValidationErrorOut, columns,
+                      finite, run_out)
 from ..settings import Settings
 
-__all__ = ["router", "check_limits"]
+__all__ = ["router", "check_limits", "scene_body", "SCENE_BODY_OPENAPI"]
 
 log = logging.getLogger(__name__)
 
@@ -27,10 +35,41 @@ router = APIRouter(prefix="/runs", tags=["runs"])
 
 # Run ids are made by the manager; this pattern only keeps path tricks and junk out.
 RunId = Annotated[str, Path(description="run id, as answered by POST /runs",
-                            pattern=r"^[A-Za-z0-9][A-Za-z0-9._:-]{0,199}$")]
+                            pattern=r"^\w[\w.:-]{0,199}$")]
 
+SCENE_BODY_OPENAPI = {"requestBody": {
+    "required": True, "description": "a scene spec: the same typed spec as the scene files (scenes/*.toml), as JSON",
+    "content": {"application/json": {"schema": {"$ref": "#/components/schemas/SceneSpec"}}}}}
+
+_INVALID = {422: {"model": ValidationErrorOut, "description": "invalid spec, or a size limit exceeded"}}
 _NOT_FOUND = {404: {"model": ErrorOut, "description": "no run with this id"}}
 _UNAUTHORIZED = {401: {"model": ErrorOut, "description": "missing or wrong bearer token"}}
+
+
+def _jsonable_ctx(ctx: dict | None) -> dict | None:
+    if not ctx:
+        return None
+    return {k: v if isinstance(v, (str, int, float, bool, type(None))) else str(v) for k, v in ctx.items()}
+
+
+async def scene_body(request: Request) -> SceneSpec:
+    """The request body validated strictly as a :class:`SceneSpec` (422 naming the field)."""
+    raw = await request.body()
+    try:
+        return SceneSpec.model_validate_json(raw, strict=True)
+    except ValidationError as exc:
+        errors = []
+        for e in exc.errors(include_url=False):
+            item = {"type": e["type"], "loc": ("body", *e["loc"]), "msg": e["msg"], "input": e.get("input")}
+            if e.get("ctx"):
+                item["ctx"] = _jsonable_ctx(e["ctx"])
+            if e["type"] == "json_invalid":
+                item["input"] = None  # not echoing undecodable bytes
+            errors.append(item)
+        raise RequestValidationError(errors) from None
+
+
+SceneBody = Annotated[SceneSpec, Depends(scene_body)]
 
 
 def _default_discs() -> int:
@@ -72,10 +111,10 @@ def check_limits(spec: SceneSpec, settings: Settings) -> None:
         raise RequestValidationError(errors)
 
 
-@router.post("", status_code=status.HTTP_202_ACCEPTED, response_model=RunCreated,
-             summary="Submit a run", responses={**_UNAUTHORIZED, 413: {"model": ErrorOut,
-                                                                        "description": "body too large"}})
-def submit_run(spec: SceneSpec, manager: ManagerDep, settings: SettingsDep, _auth: TokenDep,
+@router.post("", status_code=status.HTTP_202_ACCEPTED, response_model=RunCreated, summary="Submit a run",
+             openapi_extra=SCENE_BODY_OPENAPI,
+             responses={**_UNAUTHORIZED, **_INVALID, 413: {"model": ErrorOut, "description": "body too large"}})
+def submit_run(_auth: TokenDep, spec: SceneBody, manager: ManagerDep, settings: SettingsDep,
                response: Response) -> RunCreated:
     """Queue a run of a scene spec (the same typed spec as the scene files, as JSON).
 

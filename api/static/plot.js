@@ -128,6 +128,11 @@
     // legend (first entries only: a 16-point det Q plot would otherwise hide itself)
     const shown = series.filter(s => s.label).slice(0, opts.legendMax || 8);
     g.textAlign = "left"; g.textBaseline = "middle"; g.font = "11px system-ui, sans-serif";
+    if (shown.length) {
+      const more = series.filter(s => s.label).length > shown.length ? 1 : 0;
+      g.fillStyle = "rgba(255, 255, 255, 0.85)";
+      g.fillRect(m.l + pw - 116, m.t + 2, 112, 14 * (shown.length + more) + 4);
+    }
     shown.forEach((s, k) => {
       const color = s.color || PALETTE[series.indexOf(s) % PALETTE.length];
       const y = m.t + 10 + 14 * k, x = m.l + pw - 110;

@@ -167,3 +167,41 @@ def processes(tmp_path):
 
 def rvefarm_argv(*args: str) -> list[str]:
     return [sys.executable, "-m", "api.cli", *args]
+
+
+def http_json(method: str, url: str, **kw):
+    """One HTTP request with a bounded timeout; returns (status, json or text)."""
+    import httpx
+    r = httpx.request(method, url, timeout=kw.pop("timeout", 10.0), **kw)
+    try:
+        return r.status_code, r.json()
+    except ValueError:
+        return r.status_code, r.text
+
+
+def wait_http_ok(url: str, timeout: float, what: str, procs: Processes | None = None, proc=None):
+    """Wait for ``GET url`` to answer 200; fail early, with the logs, if ``proc`` died."""
+    import httpx
+
+    def ok():
+        if proc is not None and proc.poll() is not None:
+            raise AssertionError(f"{what}: process exited with {proc.returncode}\n" + (procs.logs() if procs else ""))
+        try:
+            return httpx.get(url, timeout=2.0).status_code == 200
+        except httpx.HTTPError:
+            return False
+    try:
+        wait_for(ok, timeout, what, 0.2)
+    except AssertionError as exc:
+        if procs is not None and "process exited" not in str(exc):
+            raise AssertionError(f"{exc}\n{procs.logs()}") from None
+        raise
+
+
+def wait_run(base: str, run_id: str, timeout: float, until=("finished", "failed", "cancelled")) -> dict:
+    """Poll GET /runs/{id} until its status is in ``until``; returns the run."""
+    def done():
+        code, body = http_json("GET", f"{base}/runs/{run_id}")
+        assert code == 200, body
+        return body if body["status"] in until else None
+    return wait_for(done, timeout, f"run {run_id} to reach {until}", 0.2)

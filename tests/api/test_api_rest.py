@@ -162,6 +162,9 @@ def test_manager_swapped_through_dependency_overrides(make_app, spec):
     (("mesh", "width"), -1.0, ["body", "mesh", "width"], "greater than 0"),
     (("scene",), "triaxial", ["body", "scene"], "oedometer"),
     (("loading", "steps"), "ten", ["body", "loading", "steps"], "integer"),
+    (("loading", "steps"), "10", ["body", "loading", "steps"], "integer"),   # strict: no coercion
+    (("loading", "steps"), True, ["body", "loading", "steps"], "integer"),
+    (("sigma0",), "1e5", ["body", "sigma0"], "number"),
     (("loading", "bogus"), 1, ["body", "loading", "bogus"], "Extra inputs"),
     (("tangent", "method"), "secant", ["body", "tangent", "method"], "rate"),
 ])
@@ -175,6 +178,13 @@ def test_bad_spec_is_422_naming_the_field(client, spec, path, value, field, word
     assert r.status_code == 422, r.text
     errors = r.json()["detail"]
     assert any(e["loc"] == field and words in e["msg"] for e in errors), errors
+
+
+def test_body_must_be_a_json_object(client):
+    for raw in (b"{bad", b"[1, 2]", b"\x80", b""):
+        r = client.post("/runs", content=raw, headers={**AUTH, "Content-Type": "application/json"})
+        assert r.status_code == 422, (raw, r.text)
+        assert r.json()["detail"][0]["loc"][0] == "body"
 
 
 def test_missing_required_field_and_scene_rules(client, spec):

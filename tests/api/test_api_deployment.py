@@ -1,0 +1,113 @@
+"""The compose deployment without a container engine: its three commands as local processes.
+
+``dask scheduler``, ``dask worker tcp://...`` and ``rvefarm serve --scheduler tcp://... --store ...``
+(with RVEFARM_TOKEN) run as separate processes on 127.0.0.1, on free ports; a run is pushed through
+the REST API and finishes; the healthcheck URLs of docker-compose.yml answer; then the API process is
+killed (SIGKILL, a crash) mid-run and started again against the same scheduler and store, and the
+run resumes and finishes. Every process is stopped by PID (its process group) in a finally block.
+"""
+from __future__ import annotations
+
+import shutil
+import signal
+import sys
+from pathlib import Path
+
+import pytest
+import yaml
+
+from conftest import (AUTH, HAVE_MANAGER, NO_MANAGER, ROOT, TOKEN, free_port, http_json, load_spec, rvefarm_argv,
+                      wait_for, wait_http_ok, wait_run)
+
+
+def progressed(base: str, run_id: str, steps: int, timeout: float = 60) -> dict:
+    """The run once it has committed ``steps`` steps, or ended."""
+    def check():
+        body = http_json("GET", f"{base}/runs/{run_id}")[1]
+        return body if body["step"] >= steps or body["status"] in ("finished", "failed", "cancelled") else None
+    return wait_for(check, timeout, f"run {run_id} to commit {steps} steps", 0.05)
+
+
+def _dask_cli() -> str | None:
+    local = Path(sys.executable).with_name("dask")
+    return str(local) if local.exists() else shutil.which("dask")
+
+
+def test_compose_file_runs_the_projects_commands():
+    compose = yaml.safe_load((ROOT / "docker-compose.yml").read_text())
+    svc = compose["services"]
+    assert svc["scheduler"]["command"][:2] == ["dask", "scheduler"]
+    assert svc["worker"]["command"][:3] == ["dask", "worker", "tcp://scheduler:8786"]
+    assert svc["api"]["command"] == ["rvefarm", "serve", "--host", "0.0.0.0", "--scheduler",
+                                     "tcp://scheduler:8786", "--store", "/data/store"]
+    assert "RVEFARM_TOKEN" in svc["api"]["environment"] and ":?" in svc["api"]["environment"]["RVEFARM_TOKEN"]
+    for name in ("scheduler", "worker", "api"):
+        assert "healthcheck" in svc[name], name
+        assert "store:/data" in compose["x-rvefarm"]["volumes"]
+    # the scheduler and its dashboard stay on the internal network
+    assert "ports" not in svc["scheduler"] and "ports" not in svc["worker"]
+    assert svc["api"]["ports"] == ["8000:8000"]
+
+
+def test_serve_refuses_a_public_address_without_a_token(processes):
+    proc = processes.start("serve-public", rvefarm_argv("serve", "--host", "0.0.0.0", "--port", "0"),
+                           env={"RVEFARM_TOKEN": ""})  # empty: no token
+    assert proc.wait(timeout=60) == 2
+    assert "refusing to bind '0.0.0.0'" in processes.log(proc) and "RVEFARM_TOKEN" in processes.log(proc)
+
+
+@pytest.mark.distributed
+@pytest.mark.skipif(not HAVE_MANAGER, reason=NO_MANAGER)
+@pytest.mark.skipif(_dask_cli() is None, reason="the dask command line is not installed")
+def test_scheduler_worker_and_serve_as_separate_processes(processes, tmp_path):
+    dask = _dask_cli()
+    s_port, s_dash, w_dash, api_port = (free_port() for _ in range(4))
+    scheduler = f"tcp://127.0.0.1:{s_port}"
+    base = f"http://127.0.0.1:{api_port}"
+
+    sched = processes.start("scheduler", [dask, "scheduler", "--host", "127.0.0.1", "--port", str(s_port),
+                                          "--dashboard-address", f"127.0.0.1:{s_dash}"])
+    wait_http_ok(f"http://127.0.0.1:{s_dash}/health", 60, "the scheduler's /health", processes, sched)
+    worker = processes.start("worker", [dask, "worker", scheduler, "--nthreads", "1", "--host", "127.0.0.1",
+                                        "--dashboard-address", f"127.0.0.1:{w_dash}",
+                                        "--local-directory", str(tmp_path / "dask-worker")])
+    wait_http_ok(f"http://127.0.0.1:{w_dash}/health", 60, "the worker's /health", processes, worker)
+
+    argv = rvefarm_argv("serve", "--host", "127.0.0.1", "--port", str(api_port), "--scheduler", scheduler,
+                        "--store", str(tmp_path / "store"))
+    env = {"RVEFARM_TOKEN": TOKEN}
+    api = processes.start("api-1", argv, env=env)
+    wait_http_ok(f"{base}/health", 60, "rvefarm serve's /health", processes, api)
+    printed = processes.log(api)
+    assert f"{base}/" in printed and "dask" in printed and scheduler in printed, printed
+
+    spec = load_spec("shear-small", steps=8)
+    code, _ = http_json("POST", f"{base}/runs", json=spec)
+    assert code == 401
+    code, body = http_json("POST", f"{base}/runs", json=spec, headers=AUTH)
+    assert code == 202, body
+    info = wait_run(base, body["id"], 90)
+    assert info["status"] == "finished", (info, processes.logs())
+    code, detq = http_json("GET", f"{base}/runs/{body['id']}/detq")
+    assert code == 200 and len(detq["min"]) == len(detq["load"])
+    code, curves = http_json("GET", f"{base}/runs/{body['id']}/curves")
+    assert code == 200 and len(curves["curves"]["E"]) == 9
+    code, page = http_json("GET", f"{base}/")
+    assert code == 200 and "/static/app.js" in page
+
+    # a crash of the API service mid-run; the scheduler, the workers and the store stay
+    long_spec = load_spec("oedometer-small", steps=120)
+    code, body = http_json("POST", f"{base}/runs", json=long_spec, headers=AUTH)
+    assert code == 202, body
+    run_id = body["id"]
+    before = progressed(base, run_id, 3)
+    assert before["status"] == "running", before
+    processes.stop(api, sig=signal.SIGKILL)
+    api = processes.start("api-2", argv, env=env)
+    wait_http_ok(f"{base}/health", 60, "rvefarm serve (after the crash) to answer /health", processes, api)
+    code, again = http_json("GET", f"{base}/runs/{run_id}")
+    assert code == 200 and again["step"] >= before["step"] - 1, (before, again)  # at most the step in flight
+    info = wait_run(base, run_id, 120)
+    assert info["status"] == "finished", (info, processes.logs())
+    _, curves = http_json("GET", f"{base}/runs/{run_id}/curves")
+    assert len(curves["curves"]["E"]) == 121

@@ -1,0 +1,167 @@
+"""The REST API on the real run manager (services.manager.RunManager on dask + zarr).
+
+- the REST flow on an in-process dask cluster: submit, poll to finished, det Q and curves,
+  cancel, 404, 401, 422;
+- a restart of ``rvefarm serve`` mid-run: the run resumes from the store and finishes, and its
+  curves equal those of an uninterrupted run of the same spec (nothing lost, nothing doubled).
+
+Scenes use the neo-hookean stand-in (no DEM: seconds per run). Skipped, with the reason, while
+``services.manager`` is absent.
+"""
+from __future__ import annotations
+
+import copy
+import math
+
+import pytest
+from fastapi.testclient import TestClient
+
+from conftest import (AUTH, HAVE_MANAGER, NO_MANAGER, TOKEN, free_port, http_json, load_spec, rvefarm_argv,
+                      wait_for, wait_http_ok, wait_run)
+from test_api_deployment import progressed
+
+pytestmark = [pytest.mark.distributed, pytest.mark.skipif(not HAVE_MANAGER, reason=NO_MANAGER)]
+
+TERMINAL = ("finished", "failed", "cancelled")
+
+
+@pytest.fixture(scope="module")
+def dask_client():
+    from services.cluster import start_local_cluster
+    cluster, client = start_local_cluster(1, processes=False, dashboard=False)
+    try:
+        yield client
+    finally:
+        client.close()
+        cluster.close()
+
+
+@pytest.fixture
+def real_app(dask_client, tmp_path):
+    from api.app import create_app
+    from api.settings import Settings
+    from services.manager import RunManager
+
+    manager = RunManager(dask_client, str(tmp_path / "store"), max_concurrent=2)
+    return create_app(manager, Settings(token=TOKEN, store=str(tmp_path / "store")))
+
+
+def _poll(c: TestClient, run_id: str, timeout: float, until=TERMINAL) -> dict:
+    def done():
+        r = c.get(f"/runs/{run_id}")
+        assert r.status_code == 200, r.text
+        return r.json() if r.json()["status"] in until else None
+    return wait_for(done, timeout, f"run {run_id} to reach {until}", 0.1)
+
+
+def _check_histories(c: TestClient, run_id: str, spec: dict) -> tuple[dict, dict]:
+    steps = spec["loading"]["steps"]
+    curves = c.get(f"/runs/{run_id}/curves")
+    assert curves.status_code == 200, curves.text
+    cv = curves.json()["curves"]
+    assert len(cv["E"]) == len(cv["sigma"]) == steps + 1, {k: len(v) for k, v in cv.items()}
+    detq = c.get(f"/runs/{run_id}/detq")
+    assert detq.status_code == 200, detq.text
+    dq = detq.json()
+    n_gp = 4 * spec["mesh"]["nx"] * spec["mesh"]["ny"]
+    assert len(dq["load"]) == len(dq["min"]) == len(dq["unstable"])
+    assert all(len(row) == n_gp for row in dq["min"])
+    return cv, dq
+
+
+def test_rest_flow_on_the_real_manager(real_app):
+    spec = load_spec("oedometer-small")
+    with TestClient(real_app) as c:
+        assert c.post("/runs", json=spec).status_code == 401
+        bad = copy.deepcopy(spec)
+        bad["mesh"]["width"] = 0
+        r = c.post("/runs", json=bad, headers=AUTH)
+        assert r.status_code == 422 and r.json()["detail"][0]["loc"] == ["body", "mesh", "width"]
+        bad = copy.deepcopy(spec)
+        bad["material"] = {"kind": "dem", "dem": {"n": 30, "frobnicate": 1}}
+        r = c.post("/runs", json=bad, headers=AUTH)
+        assert r.status_code == 422 and "frobnicate" in r.text
+
+        r = c.post("/runs", json=spec, headers=AUTH)
+        assert r.status_code == 202, r.text
+        run_id = r.json()["id"]
+        assert run_id in [x["id"] for x in c.get("/runs").json()["runs"]]
+        info = _poll(c, run_id, 90)
+        assert info["status"] == "finished", info
+        assert info["step"] == info["steps"] == spec["loading"]["steps"] and info["progress"] == 1.0
+        _check_histories(c, run_id, spec)
+
+        assert c.get("/runs/no-such-run").status_code == 404
+        assert c.get("/runs/no-such-run/detq").status_code == 404
+        assert c.delete("/runs/no-such-run", headers=AUTH).status_code == 404
+        assert c.delete(f"/runs/{run_id}", headers=AUTH).status_code == 409  # finished: nothing to cancel
+
+
+def test_cancel_on_the_real_manager(real_app):
+    spec = load_spec("oedometer-small", steps=5000)
+    spec["name"] = "to-cancel"
+    with TestClient(real_app) as c:
+        run_id = c.post("/runs", json=spec, headers=AUTH).json()["id"]
+        assert c.delete(f"/runs/{run_id}").status_code == 401
+        r = c.delete(f"/runs/{run_id}", headers=AUTH)
+        assert r.status_code == 200, r.text
+        info = _poll(c, run_id, 30)
+        assert info["status"] == "cancelled", info
+        assert info["step"] < info["steps"]
+        # the store is kept: what was committed stays readable
+        assert c.get(f"/runs/{run_id}/curves").status_code == 200
+        assert c.get(f"/runs/{run_id}/detq").status_code == 200
+
+
+RESTART_STEPS = 120
+
+
+def test_restart_of_serve_mid_run_resumes_and_loses_nothing(processes, tmp_path):
+    store = tmp_path / "store"
+    port = free_port()
+    base = f"http://127.0.0.1:{port}"
+    argv = rvefarm_argv("serve", "--port", str(port), "--workers", "1", "--store", str(store))
+
+    serve = processes.start("serve-1", argv)
+    wait_http_ok(f"{base}/health", 60, "rvefarm serve to answer /health", processes, serve)
+    spec = load_spec("oedometer-small", steps=RESTART_STEPS)
+    code, body = http_json("POST", f"{base}/runs", json=spec)
+    assert code == 202, body
+    run_id = body["id"]
+
+    before = progressed(base, run_id, 3)
+    assert before["status"] == "running", (f"the run ended ({before['status']}) before the restart: raise "
+                                           f"RESTART_STEPS", before)
+    processes.stop(serve)  # SIGTERM, as Ctrl-C: the service goes away mid-run
+
+    serve = processes.start("serve-2", argv)
+    wait_http_ok(f"{base}/health", 60, "rvefarm serve (restarted) to answer /health", processes, serve)
+    code, again = http_json("GET", f"{base}/runs/{run_id}")
+    assert code == 200, again
+    assert again["status"] in ("queued", "running", "finished"), again
+    assert again["step"] >= before["step"], (before, again)  # committed steps survive the restart
+    info = wait_run(base, run_id, 120)
+    assert info["status"] == "finished", (info, processes.logs())
+    assert info["step"] == RESTART_STEPS
+
+    # nothing lost, nothing doubled: the resumed run's curves equal an uninterrupted run's
+    code, curves = http_json("GET", f"{base}/runs/{run_id}/curves")
+    assert code == 200
+    ref_spec = dict(spec, name="reference")
+    code, body = http_json("POST", f"{base}/runs", json=ref_spec)
+    assert code == 202, body
+    assert wait_run(base, body["id"], 120)["status"] == "finished"
+    _, ref = http_json("GET", f"{base}/runs/{body['id']}/curves")
+    for key in ("E", "sigma", "p", "q", "E_v"):
+        a, b = curves["curves"][key], ref["curves"][key]
+        assert len(a) == len(b) == RESTART_STEPS + 1, key
+        flat_a, flat_b = _flatten(a), _flatten(b)
+        assert all(math.isclose(x, y, rel_tol=1e-9, abs_tol=1e-9) for x, y in zip(flat_a, flat_b)), key
+    code, dq = http_json("GET", f"{base}/runs/{run_id}/detq")
+    assert code == 200 and len(dq["load"]) == len(dq["min"])
+
+
+def _flatten(x):
+    if isinstance(x, list):
+        return [v for item in x for v in _flatten(item)]
+    return [x]

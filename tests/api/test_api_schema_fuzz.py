@@ -1,0 +1,44 @@
+"""The OpenAPI schema fuzzed with schemathesis: no 500 on any generated input, and every answer
+conforms to the documented schema (status codes, response bodies, content types, ``Allow``), and
+schema-violating bodies are refused. The stub run manager is used: fuzzing starts no real run.
+
+One default check is left out: ``positive_data_acceptance`` (schema-valid bodies must be accepted).
+The scene spec has cross-field rules that JSON schema cannot state (``solver.floor_tol >=
+solver.tol``, ``platen`` only for oedometer and biaxial, ``loading.strain < 1`` in compression) and
+size limits from the settings, so a schema-valid body may rightly get 422.
+
+Bounded: a fixed number of examples per operation, derandomized, so it runs in well under a minute.
+"""
+from __future__ import annotations
+
+import pytest
+
+schemathesis = pytest.importorskip("schemathesis", reason="schemathesis is not installed (pip install -e '.[test]')")
+
+from hypothesis import HealthCheck, settings  # noqa: E402
+from schemathesis.checks import not_a_server_error, positive_data_acceptance  # noqa: E402
+
+from api.app import create_app  # noqa: E402
+from api.settings import Settings  # noqa: E402
+from conftest import AUTH, TOKEN  # noqa: E402
+from stub_manager import StubManager  # noqa: E402
+
+MAX_EXAMPLES = 40
+
+app = create_app(StubManager(step_s=0.01), Settings(token=TOKEN))
+schema = schemathesis.openapi.from_asgi("/openapi.json", app)
+
+
+@schema.parametrize()
+@settings(max_examples=MAX_EXAMPLES, deadline=None, derandomize=True, suppress_health_check=list(HealthCheck))
+def test_no_server_error_and_schema_conformance(case):
+    case.call_and_validate(headers=AUTH, excluded_checks=[positive_data_acceptance])
+
+
+@schema.parametrize()
+@settings(max_examples=10, deadline=None, derandomize=True, suppress_health_check=list(HealthCheck))
+def test_no_server_error_without_the_token(case):
+    response = case.call()
+    case.validate_response(response, checks=[not_a_server_error])
+    if case.method.upper() in ("POST", "DELETE") and case.method.upper() == case.operation.method.upper():
+        assert response.status_code in (401, 413), response.text

@@ -1,0 +1,238 @@
+"""The task farm: farmed equals serial, dedup, store round trips, resume, worker loss, early errors."""
+import os
+import signal
+import threading
+import time
+
+import numpy as np
+import pytest
+
+from macro.spec import parse_scene
+from services import fe2
+from services.executor import DaskExecutor, SerialExecutor
+from services.store import RunStore, hash_arrays
+
+HIST = ("F", "P", "D", "detq_min", "detq_angle", "sigma", "E")
+
+
+def scene(**over):
+    d = {
+        "name": "oedo-rough-tiny", "scene": "oedometer", "platen": "rough", "sigma0": 1.0e5,
+        "mesh": {"width": 0.05, "height": 0.05, "nx": 1, "ny": 1},
+        "loading": {"strain": 0.002, "steps": 2},
+        "material": {"kind": "dem", "samples": "shared", "dem": {"n": 40, "seed": 1}},
+        "solver": {"tol": 1e-4, "floor_tol": 1e-2},
+        "farm": {"twin_points": 4},
+    }
+    for k, v in over.items():
+        if isinstance(v, dict):
+            d[k] = {**d.get(k, {}), **v}
+        else:
+            d[k] = v
+    return d
+
+
+def histories(store, run_id):
+    return {k: store.history(run_id, k) for k in HIST}
+
+
+@pytest.fixture(scope="module")
+def serial_oedo(tmp_path_factory):
+    store = RunStore(tmp_path_factory.mktemp("serial") / "store")
+    doc = fe2.run_scene(parse_scene(scene()), store, "oedo", executor=SerialExecutor())
+    return store, doc
+
+
+@pytest.fixture(scope="module")
+def inproc_client():
+    from distributed import Client, LocalCluster
+
+    # in-process: the scheduler and workers talk through inproc://, no network at all
+    cluster = LocalCluster(n_workers=2, threads_per_worker=1, processes=False, dashboard_address=None)
+    client = Client(cluster)
+    yield client
+    client.close()
+    cluster.close()
+
+
+@pytest.mark.distributed
+def test_farmed_equals_serial_bit_for_bit_and_matches_twin(serial_oedo, inproc_client, tmp_path):
+    s_store, s_doc = serial_oedo
+    store = RunStore(tmp_path / "store")
+    doc = fe2.run_scene(parse_scene(scene()), store, "oedo", executor=DaskExecutor(inproc_client))
+    a, b = histories(s_store, "oedo"), histories(store, "oedo")
+    for k in HIST:
+        np.testing.assert_array_equal(a[k], b[k], err_msg=k)
+    assert doc["curves"] == s_doc["curves"] and doc["detq"] == s_doc["detq"]
+    assert doc["tasks"]["submitted"] == s_doc["tasks"]["submitted"]
+    # the rough oedometer prescribes the whole field: every Gauss point follows the twin's path;
+    # FE2 relaxes at each step (I = 1.5e-3) where the twin drives continuously (I = 1e-3):
+    # rate effects at these inertial numbers are about 1 % of the stress increment
+    syy = -np.array(doc["curves"]["sigma"])[:, 1, 1]
+    tw = -np.array(doc["twin"]["sigma"])[:, 1, 1]
+    assert abs(syy[-1] - tw[-1]) / (tw[-1] - tw[0]) < 0.02
+    assert doc["kind"] == "fe2" and doc["dem_steps"] > 0 and doc["newton"][0] == 0
+
+
+def test_rough_oedometer_one_job_per_distinct_state(serial_oedo):
+    _, doc = serial_oedo
+    steps = 2
+    # one preparation, then per evaluation one base and five tangent tasks for all 4 points
+    assert doc["tasks"]["submitted"] == 1 + 6 * (steps + 1)
+    assert doc["tasks"]["deduplicated"] == 3 * 6 * (steps + 1)
+
+
+def test_per_point_samples_never_merge(tmp_path):
+    store = RunStore(tmp_path / "store")
+    doc = fe2.run_scene(parse_scene(scene(material={"samples": "per-point"}, loading={"steps": 1},
+                                          farm={"twin": False})), store, "pp", executor=SerialExecutor())
+    assert doc["tasks"]["submitted"] == 4 + 4 * 6 * 2
+    assert doc["tasks"]["deduplicated"] == 0
+    P = store.history("pp", "P")[-1]
+    assert len({p.tobytes() for p in P}) == 4  # four different samples, four answers
+
+
+def test_merge_tolerance_merges_only_within_its_bound(tmp_path):
+    from services.material import FarmMaterial
+    from worker import gauss, standin
+
+    store = RunStore(tmp_path / "store")
+    key = store.put_state(standin.initial_state().to_dict())
+    F = np.tile(np.eye(2), (4, 1, 1))
+    F[:, 1, 1] = 1 - 1e-3
+    F[1, 1, 1] += 5e-8      # within 1e-7 of point 0
+    F[2, 1, 1] += 5e-6      # beyond it
+    opts = gauss.GaussOptions()
+    for tol, distinct in ((0.0, 3), (1e-7, 2), (1e-4, 1)):
+        ex = SerialExecutor()
+        m = FarmMaterial(ex, store.url, "standin", [key] * 4, opts, merge_tol=tol)
+        r = m.evaluate(F, need_tangent=False)
+        assert ex.counts.submitted == distinct, tol
+        assert r.info["merge_max_dF"] <= tol
+    # merged points got the representative's answer, exactly
+    ex = SerialExecutor()
+    m = FarmMaterial(ex, store.url, "standin", [key] * 4, opts, merge_tol=1e-7)
+    r = m.evaluate(F, need_tangent=False)
+    np.testing.assert_array_equal(r.P[1], r.P[0])
+    assert not np.array_equal(r.P[2], r.P[0])
+
+
+def test_store_round_trip_lossless_and_never_unpickles(tmp_path, prepared):
+    store = RunStore(tmp_path / "store")
+    st = prepared(40)
+    d = st.to_dict()
+    key = store.put_state(d)
+    assert key == hash_arrays(d)
+    from services.store import _STATE_CACHE
+
+    _STATE_CACHE.data.clear()  # read from disk, not from the cache
+    back = store.get_state(key)
+    assert set(back) == set(d)
+    for k in d:
+        assert back[k].dtype == d[k].dtype and back[k].shape == d[k].shape
+        np.testing.assert_array_equal(back[k], d[k])
+    from worker.state import RVEState
+
+    assert RVEState.from_dict(back).content_hash() == st.content_hash()
+    with pytest.raises(ValueError, match="numeric"):
+        store.put_state({"x": np.array([object()], dtype=object)})
+    # a corrupted stored state is detected by its content hash
+    g = store.root[f"states/{key}"]
+    z = g["pack_float64"]
+    z[0] = z[0] + 1.0
+    _STATE_CACHE.data.clear()
+    with pytest.raises(ValueError, match="content hash"):
+        store.get_state(key)
+
+
+def biaxial_tiny(**over):
+    return scene(name="biax-tiny", scene="biaxial", platen="smooth", loading={"strain": 0.002, "steps": 3},
+                 solver={"tol": 1e-3, "floor_tol": 1e-2}, farm={"twin": False}, **over)
+
+
+def test_resume_after_interruption_gives_the_same_history(tmp_path):
+    spec = parse_scene(biaxial_tiny())
+    ref_store = RunStore(tmp_path / "ref")
+    ref = fe2.run_scene(spec, ref_store, "r", executor=SerialExecutor())
+    assert ref["status"] == "finished" and len(ref["newton"]) == 4 and max(ref["newton"]) > 0
+    store = RunStore(tmp_path / "store")
+    calls = {"n": 0}
+
+    def stop():  # interrupt in the middle of the third step's Newton iterations
+        calls["n"] += 1
+        return calls["n"] > 2 + sum(ref["newton"][:2]) + 2
+
+    with pytest.raises(fe2.Cancelled):
+        fe2.run_scene(spec, store, "r", executor=SerialExecutor(), should_stop=stop)
+    assert store.run_attrs("r")["status"] == "cancelled"
+    doc = fe2.run_scene(None, store, "r", executor=SerialExecutor(), resume=True)
+    a, b = histories(ref_store, "r"), histories(store, "r")
+    for k in HIST:
+        np.testing.assert_array_equal(a[k], b[k], err_msg=k)
+    assert doc["curves"] == ref["curves"] and doc["newton"] == ref["newton"]
+    assert doc["dem_steps"] == ref["dem_steps"]
+
+
+@pytest.mark.distributed
+def test_killing_a_worker_loses_nothing(tmp_path, serial_oedo):
+    from services.cluster import start_local_cluster
+
+    s_store, s_doc = serial_oedo
+    cluster, client = start_local_cluster(2, dashboard=False)
+    try:
+        store = RunStore(tmp_path / "store")
+        out = {}
+        spec = parse_scene(scene(farm={"twin": False}))
+
+        def go():
+            try:
+                out["doc"] = fe2.run_scene(spec, store, "oedo", executor=DaskExecutor(client))
+            except Exception as exc:  # pragma: no cover - reported below
+                out["exc"] = exc
+
+        th = threading.Thread(target=go)
+        th.start()
+        pids = client.run(os.getpid)
+        # wait until tasks are running, then kill one worker process (it was started here)
+        deadline = time.time() + 60
+        while time.time() < deadline and not any(client.processing().values()):
+            time.sleep(0.05)
+        victim = sorted(pids.values())[0]
+        assert th.is_alive()  # the run is in progress when its worker dies
+        os.kill(victim, signal.SIGKILL)
+        th.join(timeout=300)
+        assert not th.is_alive()
+        assert "exc" not in out, out.get("exc")
+        a, b = histories(s_store, "oedo"), histories(store, "oedo")
+        for k in HIST:
+            np.testing.assert_array_equal(a[k], b[k], err_msg=k)
+    finally:
+        client.close()
+        cluster.close()
+
+
+@pytest.mark.parametrize("over,msg", [
+    ({"material": {"dem": {"n": 1}}}, "material.dem"),
+    ({"material": {"dem": {"bogus": 1}}}, "material.dem"),
+    ({"mesh": {"nx": 0}}, "mesh.nx"),
+    ({"loading": {"steps": 0}}, "loading.steps"),
+    ({"tangent": {"eps": -1.0}}, "tangent.eps"),
+])
+def test_bad_scene_refused_before_any_task(over, msg, tmp_path):
+    with pytest.raises(ValueError, match=msg):
+        fe2.validate(scene(**over))
+
+
+def test_unwritable_store_refused(tmp_path):
+    ro = tmp_path / "ro"
+    ro.mkdir()
+    os.chmod(ro, 0o500)
+    try:
+        if os.geteuid() == 0:
+            target = "/proc/rvefarm-store"  # root can write anywhere but /proc
+        else:
+            target = str(ro / "store")
+        with pytest.raises(ValueError, match="writable|cannot open"):
+            RunStore(target)
+    finally:
+        os.chmod(ro, 0o700)

@@ -1,0 +1,549 @@
+"""Micro-scale stability study: det Q of the DEM tangent along direct element tests.
+
+Paper section 4 (figures 5 to 8) and DESIGN.md section 2. A direct DEM element test (biaxial by
+default; any of ``worker.element.TESTS``) is run from a prepared sample as a continuous
+quasi-static drive and sampled every reference increment dE of its loading parameter (axial
+strain, or shear strain for ``shear``). At M of the K = strain / dE samples, k, the path state
+S_k is taken as the committed state and the next sample's deformation gradient as the trial,
+
+    F_n = F(S_k),   F_{n+1} = F(S_{k+1})      (the full F observed along the mixed-control path),
+
+and the Gauss-point recipe of :mod:`worker.gauss` is applied: a base run S_k -> F_{n+1} (relaxed),
+then, per setting (df, eps), the rate tangent (paper eq. 2.12-2.13) from the base state,
+
+    F_V = F_{n+1} + df (F_{n+1} - F_n),   D_iJkL = (P(F_V + eps Delta^kL) - P(F_V)) / eps,
+
+so in this study the variation step df is relative to dE: the variation is df * dE in the
+loading parameter. The acoustic tensor's minimum (``worker.acoustic.min_detq``) flags a point
+unstable when min det Q <= noise band. The base run does not depend on (df, eps) and is shared by
+all settings of a point; the tangent runs are the farm decomposition of
+:func:`worker.gauss.evaluate_point` and give the same bits.
+
+Settings swept (defaults follow the paper): specimen size N (400, 1024, 3025, 4900) at df = 0.01,
+eps = 2e-5 (fig. 5, 6); df in (0.05 .. 1) at eps = 2e-6 (fig. 7) and eps in (2e-6 .. 2e-3) at
+df = 0.01 (fig. 8), both on one size (paper: 3025). A stress test of the tangent itself repeats
+two points (the first one, elastic, and the one nearest the peak of q/p) with other
+perturbations eps, inertial numbers, relaxation tolerances, and compares seeds.
+
+Per point the study also records the micro-structure of the base state: coordination, sliding
+fraction, the fabric tensor of contact normals phi = <n (x) n> over force-carrying contacts with
+its anisotropy a = 2 (phi_1 - phi_2) (phi = (I + a [[cos 2t, sin 2t], [sin 2t, -cos 2t]]) / 2,
+Rothenburg & Bathurst) and major direction, and the condensed tangent (:mod:`worker.condensed`)
+with its det Q as the elastic reference.
+"""
+from __future__ import annotations
+
+import dataclasses
+import logging
+import math
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+from . import acoustic, element, gauss, rve
+from .state import RVEState
+
+__all__ = ["StudySettings", "LOAD_DIRECTION", "fabric", "point_indices", "element_path", "evaluate_points",
+           "stress_test", "run_study", "setting_label", "count_unstable", "estimate_wall_time"]
+
+log = logging.getLogger(__name__)
+
+LOAD_DIRECTION = {
+    "oedometer": ((0.0, 0.0), (0.0, -1.0)),
+    "biaxial": ((0.0, 0.0), (0.0, -1.0)),
+    "isochoric": ((1.0, 0.0), (0.0, -1.0)),
+    "shear": ((0.0, 1.0), (0.0, 0.0)),
+}
+"""Loading direction of each element test (the Gauss options' fallback direction)."""
+
+
+def _tuple_of(name, vals, typ, positive=True):
+    try:
+        out = tuple(typ(v) for v in vals)
+    except (TypeError, ValueError):
+        raise ValueError(f"{name}: must be a list of {typ.__name__}s, got {vals!r}") from None
+    if not out:
+        raise ValueError(f"{name}: must not be empty")
+    for v in out:
+        if typ is float and not math.isfinite(v):
+            raise ValueError(f"{name}: entries must be finite, got {v}")
+        if positive and not v > 0:
+            raise ValueError(f"{name}: entries must be > 0, got {v}")
+    return out
+
+
+@dataclass(frozen=True)
+class StudySettings:
+    """Settings of the stability study (validated on construction; SI units, strains [-]).
+
+    Attributes
+    ----------
+    test : element test, one of ``worker.element.TESTS`` (default "biaxial").
+    strain : final loading parameter (axial or shear strain), magnitude, in (0, 0.9).
+    dE : reference increment of the loading parameter between samples (default 1e-3: 100
+        samples to 10 %, the step of a 100-step FE2 run); df is relative to it.
+    points : M, number of sample points at which tangents are computed (evenly spaced).
+    sizes, seeds : specimen sizes N and sample seeds of the size sweep (every N with every seed).
+    df, eps : the size sweep's setting (paper: 0.01, 2e-5).
+    df_list, df_list_eps : the variation sweep (paper fig. 7: 0.05 .. 1 at eps = 2e-6).
+    eps_list, eps_list_df : the perturbation sweep (paper fig. 8: 2e-6 .. 2e-3 at df = 0.01).
+    sweep_n : size of the df and eps sweeps and of the stress test (paper: 3025), first seed.
+    inertial_iter, inertial_tangent : inertial numbers of base and tangent runs.
+    tol : relaxation tolerance of every run (None: the DEM parameter ``tol``).
+    condensed : also compute the condensed tangent at every base state.
+    stress : run the stress test of the tangent.
+    stress_eps, stress_inertial, stress_tol : its variants (inertial: tangent inertial numbers,
+        the iteration one is 10 times larger, as in the paper's ranges).
+    rel_noise : noise band of det Q relative to max|D|^2 (``worker.acoustic``).
+    """
+
+    test: str = "biaxial"
+    strain: float = 0.1
+    dE: float = 1.0e-3
+    points: int = 20
+    sizes: tuple = (400, 1024, 3025, 4900)
+    seeds: tuple = (1,)
+    df: float = 0.01
+    eps: float = 2.0e-5
+    df_list: tuple = (0.05, 0.1, 0.2, 0.5, 1.0)
+    df_list_eps: float = 2.0e-6
+    eps_list: tuple = (2.0e-6, 2.0e-5, 2.0e-4, 2.0e-3)
+    eps_list_df: float = 0.01
+    sweep_n: int = 3025
+    inertial_iter: float = 1.5e-3
+    inertial_tangent: float = 1.5e-4
+    tol: float | None = None
+    condensed: bool = True
+    stress: bool = True
+    stress_eps: tuple = (2.0e-7, 2.0e-6, 2.0e-5, 2.0e-4)
+    stress_inertial: tuple = (5.0e-5, 1.2e-4, 1.5e-4, 2.1e-4, 5.0e-4)
+    stress_tol: tuple = (1.0e-4, 1.0e-5, 1.0e-6, 1.0e-7)
+    rel_noise: float = acoustic.DEFAULT_REL_NOISE
+
+    def __post_init__(self):
+        if self.test not in element.TESTS:
+            raise ValueError(f"test: must be one of {element.TESTS}, got {self.test!r}")
+        for name in ("strain", "dE", "df", "eps", "df_list_eps", "eps_list_df", "inertial_iter",
+                     "inertial_tangent", "rel_noise"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or not v > 0:
+                raise ValueError(f"{name}: must be a finite number > 0, got {v!r}")
+            object.__setattr__(self, name, float(v))
+        if not self.strain < 0.9:
+            raise ValueError(f"strain: must be < 0.9, got {self.strain}")
+        K = self.strain / self.dE
+        if abs(K - round(K)) > 1e-6 * K or round(K) < 2:
+            raise ValueError(f"dE: strain / dE must be an integer >= 2, got {self.strain} / {self.dE} = {K:.6g}")
+        if isinstance(self.points, bool) or not isinstance(self.points, (int, np.integer)) or self.points < 1:
+            raise ValueError(f"points: must be an integer >= 1, got {self.points!r}")
+        object.__setattr__(self, "points", int(self.points))
+        for name in ("sizes", "seeds"):
+            vals = _tuple_of(name, getattr(self, name), int, positive=(name == "sizes"))
+            object.__setattr__(self, name, tuple(sorted(set(vals), key=vals.index)))
+        for name in ("df_list", "eps_list", "stress_eps", "stress_inertial", "stress_tol"):
+            object.__setattr__(self, name, _tuple_of(name, getattr(self, name), float))
+        if isinstance(self.sweep_n, bool) or not isinstance(self.sweep_n, (int, np.integer)) or self.sweep_n < 2:
+            raise ValueError(f"sweep_n: must be an integer >= 2, got {self.sweep_n!r}")
+        if self.tol is not None:
+            if not (isinstance(self.tol, (int, float)) and math.isfinite(self.tol) and self.tol > 0):
+                raise ValueError(f"tol: must be None or a finite number > 0, got {self.tol!r}")
+            object.__setattr__(self, "tol", float(self.tol))
+
+    @property
+    def increments(self) -> int:
+        """K = strain / dE, the number of sample increments of the path."""
+        return int(round(self.strain / self.dE))
+
+    def default_setting(self) -> tuple[float, float]:
+        return (self.df, self.eps)
+
+    def sweep_settings(self) -> list[tuple[float, float]]:
+        """(df, eps) of the df sweep then the eps sweep (duplicates removed, order kept)."""
+        out = [(d, self.df_list_eps) for d in self.df_list] + [(self.eps_list_df, e) for e in self.eps_list]
+        seen = []
+        for s in out:
+            if s not in seen:
+                seen.append(s)
+        return seen
+
+    def describe(self) -> dict:
+        d = dataclasses.asdict(self)
+        return {k: (list(v) if isinstance(v, tuple) else v) for k, v in d.items()}
+
+
+def setting_label(df: float, eps: float) -> str:
+    """Key of a (df, eps) setting in the results, e.g. ``"df=0.01,eps=2e-05"``."""
+    return f"df={df:g},eps={eps:g}"
+
+
+# --------------------------------------------------------------------------- micro-structure
+def fabric(state: RVEState) -> dict:
+    """Fabric tensor of contact normals over force-carrying contacts, its anisotropy and direction.
+
+    Returns ``{"tensor": (2,2) list, "anisotropy": a = 2 (phi_1 - phi_2), "angle": major direction
+    [rad] in [0, pi), "contacts": count}``.
+    """
+    _, _, _, _, pfn, pft = rve.contact_state(state)
+    act = (pfn != 0.0) | (pft != 0.0)
+    u = state.s[state.pj[act]] + state.pn[act] - state.s[state.pi[act]]
+    l = u @ state.h.T
+    if l.shape[0] == 0:
+        return {"tensor": [[0.0, 0.0], [0.0, 0.0]], "anisotropy": 0.0, "angle": float("nan"), "contacts": 0}
+    n = l / np.linalg.norm(l, axis=1)[:, None]
+    phi = np.einsum("ca,cb->ab", n, n) / n.shape[0]
+    w, v = np.linalg.eigh(phi)
+    ang = math.atan2(v[1, 1], v[0, 1]) % math.pi
+    return {"tensor": phi.tolist(), "anisotropy": float(2.0 * (w[1] - w[0])), "angle": float(ang),
+            "contacts": int(n.shape[0])}
+
+
+def _micro(state: RVEState) -> dict:
+    ms = rve.measure(state)
+    return {"z": ms.z, "z_nr": ms.z_nr, "rattlers": ms.rattlers, "sliding_fraction": ms.sliding_fraction,
+            "phi": ms.phi, "fabric": fabric(state)}
+
+
+# --------------------------------------------------------------------------- path
+def point_indices(K: int, M: int) -> list[int]:
+    """M sample indices k in [0, K-1] (each has a next sample), evenly spaced, distinct."""
+    if K < 1 or M < 1:
+        raise ValueError(f"point_indices: K and M must be >= 1, got {K}, {M}")
+    return [int(k) for k in np.unique(np.round(np.linspace(0, K - 1, min(M, K))).astype(int))]
+
+
+def element_path(state: RVEState, test: str, strain: float, dE: float, keep, *,
+                 inertial_number: float | None = None, progress=None) -> dict:
+    """Run a direct element test sampled every dE (as :func:`worker.element.run_test`), keeping states.
+
+    Returns ``{"curves": K + 1 curve points, "states": {k: state}, "F": (K+1, 2, 2),
+    "dem_steps", "wall_time_s", "steps_per_sample"}``.
+    """
+    t0 = time.perf_counter()
+    p = state.params
+    I = p.inertial_number if inertial_number is None else float(inertial_number)
+    K = int(round(strain / dE))
+    n = max(1, int(math.ceil(dE / rve.strain_per_step(state, I))))
+    keep = set(int(k) for k in keep)
+    curves = [element.curve_point(state)]
+    F = [state.F]
+    states = {0: state.copy()} if 0 in keep else {}
+    steps = 0
+    st = state
+    for k in range(1, K + 1):
+        st, info = rve.advance(st, element.control_for(test, k * dE, p.sigma0), n)
+        steps += info.steps
+        curves.append(element.curve_point(st, info))
+        F.append(st.F)
+        if k in keep:
+            states[k] = st
+        if progress:
+            progress("path", k, K)
+    return {"curves": curves, "states": states, "F": np.array(F), "dem_steps": steps,
+            "wall_time_s": time.perf_counter() - t0, "steps_per_sample": n}
+
+
+# --------------------------------------------------------------------------- tangents at points
+def _opts(study: StudySettings, tol: float, df: float, eps: float, **kw) -> gauss.GaussOptions:
+    base = dict(method="rate", df=df, eps=eps, inertial_iter=study.inertial_iter,
+                inertial_tangent=study.inertial_tangent, tol=tol,
+                fallback_direction=LOAD_DIRECTION[study.test], fallback_floor=0.01 * study.dE)
+    base.update(kw)
+    return gauss.GaussOptions(**base)
+
+
+def _detq_entry(D, F, sigma, rel_noise) -> dict:
+    ac = acoustic.min_detq(D, F, sigma, rel_noise=rel_noise)
+    return {"min": float(ac.min), "theta": float(ac.theta), "angle_to_major": ac.angle_to_major,
+            "n": ac.n.tolist(), "unstable": bool(ac.unstable), "noise_band": float(ac.noise_band),
+            "method": ac.method}
+
+
+def _rate_tangent(base: "gauss.DriveResult", F_n, F_n1, opts: gauss.GaussOptions) -> dict:
+    """Variation and perturbation runs from the base state; same bits as ``evaluate_point``."""
+    t0 = time.perf_counter()
+    F_V, fallback = gauss.variation_target(F_n, F_n1, opts)
+    ratio = None if fallback else gauss.eps_ratio(F_n, F_n1, opts)
+    nsteps = gauss.tangent_nsteps("dem", base.state, F_n, F_n1, opts)
+    var = gauss.variation_run("dem", base.state, F_n, F_n1, opts, nsteps)
+    perts = [gauss.perturbation_run("dem", base.state, F_V, kl, nsteps, opts) for kl in gauss.KL_ORDER]
+    D = gauss.assemble_rate_tangent(var.P, [r.P for r in perts], opts.eps)
+    runs = [var] + perts
+    return {"D": D, "eps_ratio": ratio, "fallback_used": bool(fallback), "nsteps": int(nsteps),
+            "converged": all(r.converged for r in runs), "residual": max(r.residual for r in runs),
+            "contacts_changed": int(sum(r.contacts_gained + r.contacts_lost for r in runs)),
+            "sliding_fraction_variation": float(var.sliding_fraction),
+            "dem_steps": int(sum(r.dem_steps for r in runs)), "wall_time_s": time.perf_counter() - t0}
+
+
+def evaluate_points(path: dict, indices, settings, study: StudySettings, tol: float, *,
+                    progress=None) -> list[dict]:
+    """Base run and the rate tangents of every (df, eps) setting at each sample index k.
+
+    Returns one dict per point: ``k``, ``strain`` (E at S_k), ``stress`` (path sigma at S_k),
+    ``F``, ``F_next``, ``base`` (P, sigma, residual, converged, micro-structure), ``settings``
+    (label -> D, detq, eps_ratio, ...) and ``condensed`` (D and detq) when asked.
+    """
+    out = []
+    total = len(indices) * (1 + len(settings))
+    done = 0
+    for k in indices:
+        S = path["states"][k]
+        F_n = path["F"][k]
+        F_n1 = path["F"][k + 1]
+        t0 = time.perf_counter()
+        opts0 = _opts(study, tol, study.df, study.eps)
+        base = gauss.base_step("dem", S, F_n1, opts0)
+        t_base = time.perf_counter() - t0
+        done += 1
+        if progress:
+            progress("tangents", done, total)
+        c = path["curves"][k]
+        pt = {
+            "k": int(k), "strain": c["E"], "stress": c["sigma"], "p": c["p"], "q": c["q"],
+            "sliding_fraction_path": c["sliding_fraction"], "z_path": c["z"],
+            "F": F_n.tolist(), "F_next": F_n1.tolist(),
+            "base": {"P": base.P.tolist(), "sigma": base.sigma.tolist(), "residual": float(base.residual),
+                     "converged": bool(base.converged), "dem_steps": int(base.dem_steps),
+                     "wall_time_s": t_base, **_micro(base.state)},
+            "settings": {},
+        }
+        for df, eps in settings:
+            opts = _opts(study, tol, df, eps)
+            r = _rate_tangent(base, F_n, F_n1, opts)
+            D = r.pop("D")
+            pt["settings"][setting_label(df, eps)] = {
+                "df": df, "eps": eps, "D": D.tolist(),
+                "detq": _detq_entry(D, base.F, base.sigma, study.rel_noise), **r}
+            done += 1
+            if progress:
+                progress("tangents", done, total)
+        if study.condensed:
+            from .condensed import condensed_tangent
+
+            t1 = time.perf_counter()
+            Dc, diag = condensed_tangent(base.state, report=True)
+            pt["condensed"] = {"D": Dc.tolist(), "detq": _detq_entry(Dc, base.F, base.sigma, study.rel_noise),
+                               "wall_time_s": time.perf_counter() - t1,
+                               **{k2: v for k2, v in diag.items() if k2 in (
+                                   "mechanisms", "rattlers", "free_spins", "sliding_contacts", "condition",
+                                   "negative_modes")}}
+        out.append(pt)
+    _normalise(out)
+    return out
+
+
+def _normalise(points: list[dict]) -> None:
+    """det Q normalised at the first point: ``normalised`` by the same setting's value there,
+    ``relative`` by one common reference for all settings (the condensed tangent's value there,
+    else the first setting's), so that settings can be compared on one scale."""
+    if not points:
+        return
+    labels = list(points[0]["settings"])
+    if "condensed" in points[0]:
+        common = points[0]["condensed"]["detq"]["min"]
+    else:
+        common = points[0]["settings"][labels[0]]["detq"]["min"] if labels else 0.0
+    entries = [(lab, [pt["settings"][lab]["detq"] for pt in points]) for lab in labels]
+    if "condensed" in points[0]:
+        entries.append(("condensed", [pt["condensed"]["detq"] for pt in points]))
+    for _, ds in entries:
+        ref = ds[0]["min"]
+        for d in ds:
+            d["normalised"] = d["min"] / ref if ref != 0 else None
+            d["relative"] = d["min"] / common if common != 0 else None
+
+
+def count_unstable(points: list[dict]) -> dict:
+    """Unstable points per setting label (and ``"condensed"``)."""
+    out = {}
+    if not points:
+        return out
+    for label in points[0]["settings"]:
+        out[label] = int(sum(pt["settings"][label]["detq"]["unstable"] for pt in points))
+    if "condensed" in points[0]:
+        out["condensed"] = int(sum(pt["condensed"]["detq"]["unstable"] for pt in points))
+    return out
+
+
+# --------------------------------------------------------------------------- stress test
+def stress_test(path: dict, k: int, study: StudySettings, tol: float, *, progress=None) -> list[dict]:
+    """Scatter of D and min det Q at sample k with eps, the inertial numbers and the tolerance.
+
+    Each variant changes one knob from the default setting (df, eps, inertial numbers, tol);
+    returns one dict per variant: ``knob``, ``value``, ``D``, ``detq``, ``eps_ratio``,
+    ``converged``, ``dem_steps``, ``wall_time_s``.
+    """
+    S = path["states"][k]
+    F_n, F_n1 = path["F"][k], path["F"][k + 1]
+    variants = [("eps", e) for e in study.stress_eps] + [("inertial_tangent", i) for i in study.stress_inertial] \
+        + [("tol", t) for t in study.stress_tol]
+    out = []
+    base_default = None
+    for idx, (knob, val) in enumerate(variants):
+        t0 = time.perf_counter()
+        if knob == "eps":
+            steps0 = 0     # the eps variants share one base run, counted once
+            if base_default is None:
+                base_default = gauss.base_step("dem", S, F_n1, _opts(study, tol, study.df, study.eps))
+                steps0 = base_default.dem_steps
+            base = base_default
+            opts = _opts(study, tol, study.df, val)
+        elif knob == "inertial_tangent":
+            opts = _opts(study, tol, study.df, study.eps, inertial_tangent=val, inertial_iter=10.0 * val)
+            base = gauss.base_step("dem", S, F_n1, opts)
+            steps0 = base.dem_steps
+        else:
+            opts = _opts(study, val, study.df, study.eps)
+            base = gauss.base_step("dem", S, F_n1, opts)
+            steps0 = base.dem_steps
+        r = _rate_tangent(base, F_n, F_n1, opts)
+        D = r.pop("D")
+        out.append({"knob": knob, "value": float(val), "D": D.tolist(),
+                    "detq": _detq_entry(D, base.F, base.sigma, study.rel_noise),
+                    "base_residual": float(base.residual), "base_converged": bool(base.converged),
+                    "eps_ratio": r["eps_ratio"], "converged": r["converged"] and base.converged,
+                    "contacts_changed": r["contacts_changed"],
+                    "dem_steps": int(r["dem_steps"] + steps0), "wall_time_s": time.perf_counter() - t0})
+        if progress:
+            progress(f"stress test k={k}", idx + 1, len(variants))
+    return out
+
+
+# --------------------------------------------------------------------------- the study
+def _peak_index(curves, indices) -> int:
+    qp = np.array([c["q_over_p"] if c["p"] > 0 else -np.inf for c in curves])
+    kpk = int(np.argmax(qp))
+    return min(indices, key=lambda k: (abs(k - kpk), k))
+
+
+def run_study(study: StudySettings, params, *, get_sample, progress=None) -> dict:
+    """The whole study; ``get_sample(params) -> (state, prep_info or None)`` prepares or loads samples.
+
+    Returns the ``result.json`` dictionary (``kind: "stability"``), without the states.
+    """
+    t0 = time.perf_counter()
+    tol = params.tol if study.tol is None else study.tol
+    K = study.increments
+    indices = point_indices(K, study.points)
+    keep = set(indices)
+    cases_spec = []   # (n, seed, settings)
+    for n in study.sizes:
+        for seed in study.seeds:
+            settings = [study.default_setting()]
+            if n == study.sweep_n and seed == study.seeds[0]:
+                settings += [s for s in study.sweep_settings() if s not in settings]
+            cases_spec.append((n, seed, settings))
+    if study.sweep_n not in study.sizes:
+        cases_spec.append((study.sweep_n, study.seeds[0],
+                           [study.default_setting()] + [s for s in study.sweep_settings() if s != study.default_setting()]))
+    cases = []
+    dem_steps = 0
+    for n, seed, settings in cases_spec:
+        tc = time.perf_counter()
+        p = params.replace(n=int(n), seed=int(seed))
+        state, info = get_sample(p)
+        prep_steps = 0 if info is None else int(info.dem_steps)
+        prep_time = None if info is None else float(info.wall_time_s)
+        cb = (lambda stage, i, tot, _n=n, _s=seed: progress(f"N={_n} seed={_s} {stage}", i, tot)) if progress else None
+        path = element_path(state, study.test, study.strain, study.dE, keep, progress=cb)
+        pts = evaluate_points(path, indices, settings, study, tol, progress=cb)
+        case = {
+            "n": int(n), "seed": int(seed), "settings": [setting_label(*s) for s in settings],
+            "curves": path["curves"], "points": pts, "unstable": count_unstable(pts),
+            "costs": {"prep_dem_steps": prep_steps, "prep_wall_time_s": prep_time,
+                      "path_dem_steps": int(path["dem_steps"]), "path_wall_time_s": float(path["wall_time_s"]),
+                      "steps_per_sample": int(path["steps_per_sample"]),
+                      "base_wall_time_s": [pt["base"]["wall_time_s"] for pt in pts],
+                      "tangent_wall_time_s": {lab: [pt["settings"][lab]["wall_time_s"] for pt in pts]
+                                              for lab in pts[0]["settings"]}},
+        }
+        if study.stress and n == study.sweep_n and seed == study.seeds[0]:
+            ks = [indices[0], _peak_index(path["curves"], indices)]
+            ks = sorted(set(ks), key=ks.index)
+            case["stress_test"] = {str(k): stress_test(path, k, study, tol, progress=cb) for k in ks}
+        steps = prep_steps + path["dem_steps"] + sum(
+            pt["base"]["dem_steps"] + sum(s["dem_steps"] for s in pt["settings"].values()) for pt in pts)
+        if "stress_test" in case:
+            steps += sum(v["dem_steps"] for vs in case["stress_test"].values() for v in vs)
+        case["dem_steps"] = int(steps)
+        case["wall_time_s"] = time.perf_counter() - tc
+        dem_steps += steps
+        cases.append(case)
+        log.info("stability: N=%d seed=%d done in %.1f s, unstable %s", n, seed, case["wall_time_s"], case["unstable"])
+    ref = next(c for c in cases if c["n"] == study.sweep_n and c["seed"] == study.seeds[0])
+    default = setting_label(*study.default_setting())
+    summary = {
+        "points": len(indices), "indices": indices,
+        "by_size": [{"n": c["n"], "seed": c["seed"], "inv_sqrt_n": 1.0 / math.sqrt(c["n"]),
+                     "unstable": c["unstable"][default]} for c in cases if c["n"] in study.sizes],
+        "by_df": [{"df": d, "eps": study.df_list_eps, "unstable": ref["unstable"][setting_label(d, study.df_list_eps)]}
+                  for d in study.df_list],
+        "by_eps": [{"df": study.eps_list_df, "eps": e, "unstable": ref["unstable"][setting_label(study.eps_list_df, e)]}
+                   for e in study.eps_list],
+        "condensed": [{"n": c["n"], "seed": c["seed"], "unstable": c["unstable"].get("condensed")} for c in cases],
+        "unstable_per_setting": {f"N={c['n']},seed={c['seed']}": c["unstable"] for c in cases},
+    }
+    return {
+        "kind": "stability", "test": study.test,
+        "params": {**params.describe(), "study": study.describe(), "tol_used": tol,
+                   "units": {"D": "N/m", "detq": "(N/m)^2", "stress": "N/m", "strain": "1"}},
+        "curves": ref["curves"], "reference_case": {"n": ref["n"], "seed": ref["seed"]},
+        "cases": cases, "summary": summary,
+        "dem_steps": int(dem_steps), "wall_time_s": time.perf_counter() - t0,
+    }
+
+
+# --------------------------------------------------------------------------- cost model
+def estimate_wall_time(result: dict, study: StudySettings) -> dict:
+    """Expected wall time of ``study`` from the per-run costs measured in ``result``.
+
+    Costs per case are fitted as a power law of N (path, one base run, one tangent setting =
+    five runs, one stress-test variant); with a single measured size the exponent is taken as 1
+    (cost per DEM step grows as N, steps per run assumed constant) and the estimate says so.
+    Returns ``{"total_s", "per_case": [...], "fit": {...}}``.
+    """
+    rows = []
+    for c in result["cases"]:
+        co = c["costs"]
+        tang = [t for ts in co["tangent_wall_time_s"].values() for t in ts]
+        st = [v["wall_time_s"] for vs in c.get("stress_test", {}).values() for v in vs]
+        rows.append((c["n"], co["path_wall_time_s"] / max(1, len(c["curves"]) - 1),
+                     float(np.mean(co["base_wall_time_s"])), float(np.mean(tang)),
+                     float(np.mean(st)) if st else None))
+    ns = np.array([r[0] for r in rows], dtype=float)
+
+    def fit(vals):
+        v = np.array(vals, dtype=float)
+        ok = np.isfinite(v) & (v > 0)
+        if len(set(ns[ok])) >= 2:
+            b, a = np.polyfit(np.log(ns[ok]), np.log(v[ok]), 1)
+            return float(math.exp(a)), float(b)
+        if ok.any():
+            return float(np.mean(v[ok] / ns[ok])), 1.0
+        return 0.0, 1.0
+
+    f_path = fit([r[1] for r in rows])
+    f_base = fit([r[2] for r in rows])
+    f_tan = fit([r[3] for r in rows])
+    f_st = fit([r[4] if r[4] is not None else np.nan for r in rows])
+    K = study.increments
+    M = len(point_indices(K, study.points))
+    per_case = []
+    total = 0.0
+    specs = [(n, s, 1 + (len(study.sweep_settings()) if (n == study.sweep_n and s == study.seeds[0]) else 0))
+             for n in study.sizes for s in study.seeds]
+    if study.sweep_n not in study.sizes:
+        specs.append((study.sweep_n, study.seeds[0], 1 + len(study.sweep_settings())))
+    nst = len(study.stress_eps) + len(study.stress_inertial) + len(study.stress_tol)
+    for n, s, nset in specs:
+        t = (f_path[0] * n ** f_path[1] * K + M * (f_base[0] * n ** f_base[1] + nset * f_tan[0] * n ** f_tan[1]))
+        if study.stress and n == study.sweep_n and s == study.seeds[0]:
+            t += 2 * nst * f_st[0] * n ** f_st[1]
+        per_case.append({"n": n, "seed": s, "settings": nset, "wall_time_s": t})
+        total += t
+    return {"total_s": total, "per_case": per_case,
+            "fit": {"path_per_sample": f_path, "base_run": f_base, "tangent_setting": f_tan,
+                    "stress_variant": f_st, "form": "a * N**b seconds, (a, b)",
+                    "sizes_measured": sorted(set(int(n) for n in ns))},
+            "excludes": "sample preparation (cached samples assumed)"}
