@@ -84,7 +84,9 @@ class DetQOut(BaseModel):
                                             "theta of the minimum [rad]")
     unstable: list[list[bool | None]] = Field(default_factory=list, description="[step][gauss point] "
                                               "det Q <= 0 (beyond the noise band)")
-    noise_band: float | None = Field(None, description="det Q within this band of 0 is noise")
+    noise_band: float | list[float | None] | list[list[float | None]] | None = Field(
+        None, description="det Q within this band of 0 is noise: one value, one per step, or one per "
+        "step and Gauss point")
 
 
 class CurvesOut(BaseModel):

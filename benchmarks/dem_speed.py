@@ -11,10 +11,13 @@ Speed. For each N (400, 1024, 3025, 4900 by default; N = n_side^2 for LAMMPS):
    (LAMMPS: in.shear.lmp with rampI = 1e-2, as ``--protocol timing`` of the harness; ours:
    F_xy imposed, F_xx = 1, F_yx = 0, sigma_yy = -sigma0 servo, velocity Verlet at 0.15).
 3. Timing at I = 1e-3 from the pre-sheared states, interleaved: every repetition runs LAMMPS
-   (``time_shear``, one run: 1000 untimed + ``--steps`` timed steps, its own "Loop time"),
-   ours with Gear at dt = 0.05 t_c and ours with velocity Verlet at 0.15 t_c (each: ``--steps``
-   steps of :func:`worker.rve.advance` timed with perf_counter, after an untimed warm-up of
-   1000 steps and a first call that loads or compiles the numba kernels), in a rotating order.
+   (``time_shear``, one run: ``--nwarm`` (4000) untimed + ``--steps`` (20000) timed steps, its
+   own "Loop time"), ours with Gear at dt = 0.05 t_c and ours with velocity Verlet at 0.15 t_c
+   (each: ``--steps`` steps of :func:`worker.rve.advance` timed with perf_counter, from a state
+   advanced by ``--nwarm`` untimed steps at I = 1e-3, after a first call that loads or compiles
+   the numba kernels), in an order rotating with the repetition. A run counts as clean when
+   its process had >= 95 % of a core (LAMMPS's "% CPU use"; ours: own CPU / wall); the table
+   quotes medians over all runs, the clean-only medians are printed and stored beside them.
    t_c = sqrt(m_min / k_n); LAMMPS runs at 0.15 t_c.
    Figures: ns per particle-step (median over repetitions) and seconds per unit of strain at
    I = 1e-3 (ns per particle-step x N x steps per unit strain; steps per unit strain =
@@ -224,9 +227,11 @@ def time_ours(st: RVEState, nsteps: int):
                 rebuilds=info.rebuilds, flips=info.flips, pairs=int(st2.pi.shape[0]))
 
 
-def profile_ours(st: RVEState, reps: int = 200):
-    """cost split of one step: contact_forces and build_pairs timed in isolation (Python call
-    overhead measured with empty pair arrays and subtracted), rebuilds from the timed runs"""
+def profile_ours(st: RVEState, nsteps: int = 2000, reps: int = 3):
+    """cost split of one step, all measured here back to back (medians of ``reps``): a plain
+    advance of ``nsteps`` steps (step time and rebuild rate), contact_forces and build_pairs
+    timed in isolation (the Python call overhead, measured with empty pair arrays, subtracted);
+    the rest (integrator, list check, servo) is the difference"""
     p = st.params
     n = st.n
     f, t, nc, stress = np.zeros((n, 2)), np.zeros(n), np.zeros(n, np.int64), np.zeros((2, 2))
@@ -239,24 +244,35 @@ def profile_ours(st: RVEState, reps: int = 200):
     e0 = np.zeros(0, np.int64)
     e2 = np.zeros((0, 2), np.int64)
     ef = np.zeros(0)
-    K.contact_forces(*args, st.pi, st.pj, st.pn, pft, pfn, *tail)
-    K.contact_forces(*args, e0, e0, e2, ef, ef, *tail)
+    s = np.mod(st.s, 1.0)
+    ncf = max(20, int(2e6 / max(st.pi.shape[0], 1)) // 10)
 
     def tm(fn, k):
+        fn()
         t0 = time.perf_counter()
         for _ in range(k):
             fn()
         return (time.perf_counter() - t0) / k
 
-    t_cf = tm(lambda: K.contact_forces(*args, st.pi, st.pj, st.pn, pft, pfn, *tail), reps)
-    t_empty = tm(lambda: K.contact_forces(*args, e0, e0, e2, ef, ef, *tail), reps)
-    s = np.mod(st.s, 1.0)
-    K.build_pairs(s, st.radius, st.h, p.skin)
-    t_bp = tm(lambda: K.build_pairs(s, st.radius, st.h, p.skin), max(5, reps // 10))
-    mf, _, ncs, _, pfn2, _ = rve.contact_state(st)
-    return dict(contact_forces_us=(t_cf - t_empty) * 1e6, call_overhead_us=t_empty * 1e6,
-                build_pairs_us=t_bp * 1e6, pairs_per_disc=st.pi.shape[0] / n,
-                contacts_per_disc=float(np.count_nonzero(pfn2)) / n)
+    step, cf, em, bp, rb = [], [], [], [], []
+    for _ in range(reps):
+        r = time_ours(st, nsteps)
+        step.append(r["wall_s"] / nsteps)
+        rb.append(r["rebuilds"] / nsteps)
+        cf.append(tm(lambda: K.contact_forces(*args, st.pi, st.pj, st.pn, pft, pfn, *tail), ncf))
+        em.append(tm(lambda: K.contact_forces(*args, e0, e0, e2, ef, ef, *tail), ncf))
+        bp.append(tm(lambda: K.build_pairs(s, st.radius, st.h, p.skin), 5))
+    step_us, cf_us, em_us, bp_us = (statistics.median(x) * 1e6 for x in (step, cf, em, bp))
+    rb_per_step = statistics.median(rb)
+    _, _, _, _, pfn2, _ = rve.contact_state(st)
+    out = dict(step_us=step_us, contact_forces_us=cf_us - em_us, call_overhead_us=em_us, build_pairs_us=bp_us,
+               rebuilds_per_1000_steps=1000 * rb_per_step, pairs_per_disc=st.pi.shape[0] / n,
+               contacts_per_disc=float(np.count_nonzero(pfn2)) / n)
+    out["share_contact_forces"] = out["contact_forces_us"] / step_us
+    out["share_rebuild"] = rb_per_step * bp_us / step_us
+    out["share_rest"] = 1.0 - out["share_contact_forces"] - out["share_rebuild"]
+    out["ns_per_pair_contact_forces"] = out["contact_forces_us"] * 1e3 / max(st.pi.shape[0], 1)
+    return out
 
 
 def compile_check():
@@ -306,7 +322,7 @@ def speed_for_n(N, a, wd, have_lammps):
     for integ in a.integrators:
         s = with_integrator(st1, integ)
         t0 = time.perf_counter()
-        s, _ = rve.advance(s, shear_ctrl(s.F[0, 1] + 1000 * rve.strain_per_step(s, TIME_I)), 1000)
+        s, _ = rve.advance(s, shear_ctrl(s.F[0, 1] + a.nwarm * rve.strain_per_step(s, TIME_I)), a.nwarm)
         warm[integ] = s
         res.setdefault("warmup_s", {})[integ] = time.perf_counter() - t0
     # interleaved timing
@@ -316,7 +332,7 @@ def speed_for_n(N, a, wd, have_lammps):
         order = codes[k % len(codes):] + codes[:k % len(codes)]
         for c in order:
             if c == "lammps":
-                t = la.time_shear(s1, I=TIME_I, nsteps=a.steps, nwarm=1000, reps=1, workdir=wd)
+                t = la.time_shear(s1, I=TIME_I, nsteps=a.steps, nwarm=a.nwarm, reps=1, workdir=wd)
                 r0 = t["runs"][0]
                 runs[c].append(dict(ns_per_particle_step=r0["ns_per_particle_step"], other_cores=r0["other_cores"],
                                     cpu_pct=r0["cpu_pct"], neigh_builds=r0["neigh_builds"], ave_neighs=r0["ave_neighs"],
@@ -369,14 +385,7 @@ def speed_for_n(N, a, wd, have_lammps):
             summ[c]["goal_per_strain"] = summ[c]["ratio_per_strain"] <= 0.5
     res["summary"] = summ
     if a.profile:
-        res["profile"] = {c: profile_ours(warm[c]) for c in a.integrators[:1]}
-        pr = res["profile"][a.integrators[0]]
-        step_us = summ[a.integrators[0]]["ns_median"] * N * 1e-3
-        rb = summ[a.integrators[0]]["rebuilds_per_1000_steps"] / 1000.0
-        pr["step_us"] = step_us
-        pr["share_contact_forces"] = pr["contact_forces_us"] / step_us
-        pr["share_rebuild"] = rb * pr["build_pairs_us"] / step_us
-        pr["share_rest"] = 1.0 - pr["share_contact_forces"] - pr["share_rebuild"]
+        res["profile"] = {c: profile_ours(warm[c]) for c in a.integrators}
     return res
 
 
@@ -574,9 +583,11 @@ def print_tables(R):
             if "profile" in r:
                 for c, pr in r["profile"].items():
                     print(f"profile N={r['N']} {c}: step {pr['step_us']:.1f} us = contact_forces {pr['contact_forces_us']:.1f} us "
-                          f"({100 * pr['share_contact_forces']:.0f} %) + rebuilds {100 * pr['share_rebuild']:.0f} % "
-                          f"(build_pairs {pr['build_pairs_us']:.0f} us) + integration/list check {100 * pr['share_rest']:.0f} %; "
-                          f"pairs/disc {pr['pairs_per_disc']:.2f}, contacts/disc {pr['contacts_per_disc']:.2f}")
+                          f"({100 * pr['share_contact_forces']:.0f} %, {pr['ns_per_pair_contact_forces']:.1f} ns/pair) "
+                          f"+ rebuilds {100 * pr['share_rebuild']:.0f} % ({pr['rebuilds_per_1000_steps']:.2f}/1000 steps x "
+                          f"build_pairs {pr['build_pairs_us']:.0f} us) + integration/list check/servo {100 * pr['share_rest']:.0f} %; "
+                          f"pairs/disc {pr['pairs_per_disc']:.2f}, contacts/disc {pr['contacts_per_disc']:.2f}, "
+                          f"call overhead {pr['call_overhead_us']:.1f} us")
     if R.get("base_step"):
         print("\n## Base RVE step: N = 400, strain increment 1e-3 at I = 1e-3, relaxation to R < 1e-5\n")
         print("| integrator | increment | wall s (median, min-max) | drive steps | relax steps | R | converged |")
@@ -616,6 +627,7 @@ def main(argv=None) -> int:
     ap.add_argument("--n", type=int, nargs="+", default=[400, 1024, 3025, 4900])
     ap.add_argument("--reps", type=int, default=5)
     ap.add_argument("--steps", type=int, default=20000, help="timed steps per run (LAMMPS and ours)")
+    ap.add_argument("--nwarm", type=int, default=4000, help="untimed warm-up steps before each timed run (both codes)")
     ap.add_argument("--seed", type=int, default=12345, help="LAMMPS prep seed")
     ap.add_argument("--pre-strain", type=float, default=PRE_STRAIN)
     ap.add_argument("--integrators", nargs="+", default=["gear", "verlet"], choices=["gear", "verlet"])
@@ -635,7 +647,7 @@ def main(argv=None) -> int:
     ap.add_argument("--json")
     a = ap.parse_args(argv)
     if a.quick:
-        a.n, a.reps, a.steps, a.pre_strain = [400], 2, 4000, 0.3
+        a.n, a.reps, a.steps, a.pre_strain, a.nwarm = [400], 2, 4000, 0.3, 1000
         a.physics_integrators, a.prep_seeds, a.base_reps, a.no_compile = ["verlet"], 2, 1, True
     wd = os.path.abspath(a.workdir)
     os.makedirs(wd, exist_ok=True)

@@ -329,10 +329,12 @@ def run_scene(spec: SceneSpec | dict, store: RunStore, run_id: str | None = None
             cattrs["committed_keys"] = material.committed_keys
         c = executor.counts
         store.write_checkpoint(run_id, i, arrays, cattrs)
+        nbytes = store.size_bytes()
+        store.set_history_row(run_id, "store_bytes", i, np.int64(nbytes))
         store.update_run(run_id, tasks={"submitted": c.submitted + counts0["submitted"],
                                         "deduplicated": c.deduplicated + counts0["deduplicated"],
                                         "retried": c.retried + counts0["retried"]},
-                         store_bytes=store.size_bytes())
+                         store_bytes=nbytes)
 
     class _Watch:
         """Material proxy: polls cancellation and reports Newton progress between evaluations."""
@@ -422,4 +424,5 @@ def build_result(store: RunStore, run_id: str, spec: SceneSpec, twin: dict | Non
         "tasks": attrs.get("tasks", {}), "twin": None if twin is None else twin["curves"],
         "twin_info": None if twin is None else {k: v for k, v in twin.items() if k != "curves"},
         "samples": attrs.get("preparation"), "store_bytes": attrs.get("store_bytes"),
+        "store_bytes_per_step": h["store_bytes"].tolist() if "store_bytes" in h else None,
     }

@@ -58,7 +58,9 @@ complement). Index order of F and P: xx, xy, yx, yy (2 k + L, as ``worker.gauss.
 
 Null space removed before the solve: rattlers (discs with fewer than 2 overlapping contacts,
 peeled recursively: a dangling spring adds no stiffness), free spins (discs without a sticking
-contact, e.g. all at mu = 0 or k_t = 0), rigid translation (one disc pinned; exact, because
+contact, e.g. all at mu = 0 or k_t = 0: rotation and torque equation are dropped together; at
+mu = 0 the torque equation is void, for a disc whose contacts all slide its torque rate is left
+unbalanced, a limitation of the static picture), rigid translation (one disc pinned; exact, because
 every contact adds equal and opposite force rows). Remaining mechanisms (singular values of
 A_qq below ``mech_tol`` times its largest) are counted and projected out with a bordered
 system; if the load A_qF excites one, ``diagnostics['loaded_mechanism']`` says how much.
@@ -134,7 +136,6 @@ def _contact_matrices(net: ContactNetwork, kn: float, kt: float, mu: float, slid
     n, t = net.n, net.t
     nn = np.einsum("ca,cb->cab", n, n)
     tt = np.einsum("ca,cb->cab", t, t)
-    tn = np.einsum("ca,cb->cab", t, n)
     nt = np.einsum("ca,cb->cab", n, t)
     geo = -(net.fn / net.dist)[:, None, None] * tt - (net.ft / net.dist)[:, None, None] * nt
     slide = net.sliding if sliding_mode == "slide" else np.zeros_like(net.sliding)
@@ -147,7 +148,6 @@ def _contact_matrices(net: ContactNetwork, kn: float, kt: float, mu: float, slid
     rc = np.where(slide, 0.0, -kt)
     K = kn * nn + np.einsum("ca,cb->cab", t, T) + geo
     R = rc[:, None] * t
-    del tn
     return K, R, T, rc
 
 

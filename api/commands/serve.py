@@ -13,9 +13,12 @@ only: whoever reaches the dask scheduler can run any code on the workers, so kee
 from __future__ import annotations
 
 import argparse
+import contextlib
 import logging
+import signal
 import socket
 import sys
+import threading
 
 log = logging.getLogger(__name__)
 
@@ -60,6 +63,28 @@ def _bind(host: str, port: int) -> socket.socket:
     return sock
 
 
+def _server(app):
+    """A uvicorn server that stops on SIGINT/SIGTERM and then returns (uvicorn would re-raise the
+    signal after its own shutdown, killing the process before the run manager and the dask cluster
+    are closed)."""
+    import uvicorn
+
+    class Server(uvicorn.Server):
+        @contextlib.contextmanager
+        def capture_signals(self):
+            if threading.current_thread() is not threading.main_thread():
+                yield
+                return
+            previous = {sig: signal.signal(sig, self.handle_exit) for sig in (signal.SIGINT, signal.SIGTERM)}
+            try:
+                yield
+            finally:
+                for sig, handler in previous.items():
+                    signal.signal(sig, handler)
+
+    return Server(uvicorn.Config(app, log_level="warning", lifespan="on", access_log=False))
+
+
 def _url(host: str, port: int) -> str:
     shown = "127.0.0.1" if host in ("0.0.0.0", "") else ("[::1]" if host == "::" else host)
     if ":" in shown and not shown.startswith("["):
@@ -83,12 +108,11 @@ def connect(settings):
 def make_manager(client, settings):
     """The run manager on the settings' store (it resumes the runs it finds there)."""
     from services.manager import RunManager
-    return RunManager(client, settings.store, max_concurrent=settings.max_concurrent)
+    limits = {k: v for k, v in settings.limits.items() if k != "max_body_bytes"}
+    return RunManager(client, settings.store, max_concurrent=settings.max_concurrent, limits=limits)
 
 
 def run(args: argparse.Namespace) -> int:
-    import uvicorn
-
     from ..app import create_app
     from ..settings import Settings, check_bind
 
@@ -114,9 +138,7 @@ def run(args: argparse.Namespace) -> int:
                  f"rvefarm serve: store      {settings.store}",
                  f"rvefarm serve: token      {'required on mutating requests' if settings.token_value else 'none (loopback only)'}"]
         print("\n".join(lines), flush=True)
-        config = uvicorn.Config(app, log_level="warning", lifespan="on", access_log=False)
-        server = uvicorn.Server(config)
-        server.run(sockets=[sock])
+        _server(app).run(sockets=[sock])
     finally:
         sock.close()
         if manager is not None:

@@ -113,7 +113,8 @@ def check_limits(spec: SceneSpec, settings: Settings) -> None:
 
 @router.post("", status_code=status.HTTP_202_ACCEPTED, response_model=RunCreated, summary="Submit a run",
              openapi_extra=SCENE_BODY_OPENAPI,
-             responses={**_UNAUTHORIZED, **_INVALID, 413: {"model": ErrorOut, "description": "body too large"}})
+             responses={**_UNAUTHORIZED, **_INVALID, 413: {"model": ErrorOut, "description": "body too large"},
+                        503: {"model": ErrorOut, "description": "the service is shutting down"}})
 def submit_run(_auth: TokenDep, spec: SceneBody, manager: ManagerDep, settings: SettingsDep,
                response: Response) -> RunCreated:
     """Queue a run of a scene spec (the same typed spec as the scene files, as JSON).
@@ -127,6 +128,8 @@ def submit_run(_auth: TokenDep, spec: SceneBody, manager: ManagerDep, settings: 
         # The manager validates what the spec leaves free (the DEM parameters, ...).
         raise RequestValidationError([{"type": "value_error", "loc": ("body",), "msg": str(exc),
                                        "input": None}]) from None
+    except RuntimeError as exc:  # the manager is shutting down
+        raise HTTPException(status_code=status.HTTP_503_SERVICE_UNAVAILABLE, detail=str(exc)) from None
     response.headers["Location"] = f"/runs/{run_id}"
     log.info("submitted run %s (%s)", run_id, spec.name)
     return RunCreated(id=str(run_id))

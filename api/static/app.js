@@ -179,7 +179,11 @@
       label: "gp " + g, x: load, y: mins.map(r => r ? r[g] : null),
       marks: unstable.map(r => !!(r && r[g])), width: 1.2,
     }));
-    const nb = (typeof detq.noise_band === "number") ? ` (noise band ${detq.noise_band.toExponential(1)})` : "";
+    let band = detq.noise_band;
+    // one value, one per step or one per step and Gauss point: show the latest, largest
+    if (Array.isArray(band)) band = band.length ? band[band.length - 1] : null;
+    if (Array.isArray(band)) band = band.filter(v => typeof v === "number").reduce((a, b) => Math.max(a, b), -Infinity);
+    const nb = (typeof band === "number" && isFinite(band)) ? ` (noise band ${band.toExponential(1)})` : "";
     const nUnstable = unstable.length ? unstable[unstable.length - 1].filter(Boolean).length : 0;
     Plot.draw($("plot-detq"), {
       title: `min det Q per Gauss point${nb}` + (nGp > gps.length ? `, lowest ${gps.length} of ${nGp}` : ""),

@@ -125,23 +125,36 @@
     }
     g.restore();
 
-    // legend (first entries only: a 16-point det Q plot would otherwise hide itself)
+    // legend (first entries only: a 16-point det Q plot would otherwise hide itself), in the
+    // corner of the plot that holds the fewest data points
     const shown = series.filter(s => s.label).slice(0, opts.legendMax || 8);
-    g.textAlign = "left"; g.textBaseline = "middle"; g.font = "11px system-ui, sans-serif";
+    const more = series.filter(s => s.label).length > shown.length ? 1 : 0;
     if (shown.length) {
-      const more = series.filter(s => s.label).length > shown.length ? 1 : 0;
-      g.fillStyle = "rgba(255, 255, 255, 0.85)";
-      g.fillRect(m.l + pw - 116, m.t + 2, 112, 14 * (shown.length + more) + 4);
-    }
-    shown.forEach((s, k) => {
-      const color = s.color || PALETTE[series.indexOf(s) % PALETTE.length];
-      const y = m.t + 10 + 14 * k, x = m.l + pw - 110;
-      g.strokeStyle = color; g.lineWidth = 2; g.setLineDash(s.dash || []);
-      g.beginPath(); g.moveTo(x, y); g.lineTo(x + 18, y); g.stroke(); g.setLineDash([]);
-      g.fillStyle = "#1d232a"; g.fillText(s.label, x + 22, y);
-    });
-    if (series.filter(s => s.label).length > shown.length) {
-      g.fillStyle = "#66707a"; g.fillText("…", m.l + pw - 88, m.t + 10 + 14 * shown.length);
+      const bw = 112, bh = 14 * (shown.length + more) + 4;
+      const corners = [[m.l + pw - bw - 4, m.t + 2], [m.l + 4, m.t + 2],
+                       [m.l + pw - bw - 4, m.t + ph - bh - 2], [m.l + 4, m.t + ph - bh - 2]];
+      const inside = ([x0, y0]) => {
+        let n = 0;
+        for (const s of series) for (let i = 0; i < Math.min(s.x.length, s.y.length); i++) {
+          if (!finite(s.x[i]) || !finite(s.y[i])) continue;
+          const px = X(s.x[i]), py = Y(s.y[i]);
+          if (px >= x0 && px <= x0 + bw && py >= y0 && py <= y0 + bh) n++;
+        }
+        return n;
+      };
+      let best = corners[0], fewest = Infinity;
+      for (const c of corners) { const n = inside(c); if (n < fewest) { fewest = n; best = c; } }
+      const [lx, ly] = best;
+      g.fillStyle = "rgba(255, 255, 255, 0.85)"; g.fillRect(lx, ly, bw, bh);
+      g.textAlign = "left"; g.textBaseline = "middle"; g.font = "11px system-ui, sans-serif";
+      shown.forEach((s, k) => {
+        const color = s.color || PALETTE[series.indexOf(s) % PALETTE.length];
+        const y = ly + 9 + 14 * k, x = lx + 4;
+        g.strokeStyle = color; g.lineWidth = 2; g.setLineDash(s.dash || []);
+        g.beginPath(); g.moveTo(x, y); g.lineTo(x + 18, y); g.stroke(); g.setLineDash([]);
+        g.fillStyle = "#1d232a"; g.fillText(s.label, x + 22, y);
+      });
+      if (more) { g.fillStyle = "#66707a"; g.fillText("…", lx + 26, ly + 9 + 14 * shown.length); }
     }
     canvas.dataset.points = String(points);
     canvas.dataset.marked = String(marked);

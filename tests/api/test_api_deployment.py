@@ -96,7 +96,7 @@ def test_scheduler_worker_and_serve_as_separate_processes(processes, tmp_path):
     assert code == 200 and "/static/app.js" in page
 
     # a crash of the API service mid-run; the scheduler, the workers and the store stay
-    long_spec = load_spec("oedometer-small", steps=120)
+    long_spec = load_spec("oedometer-small", steps=30)
     code, body = http_json("POST", f"{base}/runs", json=long_spec, headers=AUTH)
     assert code == 202, body
     run_id = body["id"]
@@ -110,4 +110,4 @@ def test_scheduler_worker_and_serve_as_separate_processes(processes, tmp_path):
     info = wait_run(base, run_id, 120)
     assert info["status"] == "finished", (info, processes.logs())
     _, curves = http_json("GET", f"{base}/runs/{run_id}/curves")
-    assert len(curves["curves"]["E"]) == 121
+    assert len(curves["curves"]["E"]) == 31

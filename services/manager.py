@@ -1,0 +1,247 @@
+"""The run manager: queues FE2 runs, executes a bounded number at once, survives restarts.
+
+Implements :class:`services.protocol.RunManagerProtocol` on a run store and an optional dask
+client it is handed (None: tasks run in the manager's own threads, serially per run).
+
+Restarts: every run lives in the store (spec, status, histories, checkpoints). On start the
+manager lists the store and takes over the runs that were ``queued`` or ``running`` and whose
+lock is free or stale (no heartbeat for ``lock_timeout`` seconds): a run that was running
+resumes from its last checkpoint. A manager holds the lock of each run it drives and renews its
+heartbeat, so two services on one store never drive the same run.
+"""
+from __future__ import annotations
+
+import json
+import logging
+import threading
+import time
+import uuid
+from concurrent.futures import ThreadPoolExecutor
+
+import numpy as np
+
+from . import fe2
+from .executor import DaskExecutor, SerialExecutor
+from .protocol import RunInfo, UnknownRun
+from .store import RunStore
+
+log = logging.getLogger(__name__)
+
+DEFAULT_LIMITS = {"max_discs": 5000, "max_elements": 4096, "max_steps": 10000}
+
+
+class _Interrupted(Exception):
+    """The manager is shutting down: the run stays resumable."""
+
+
+class RunManager:
+    """Queue and execute runs.
+
+    Parameters
+    ----------
+    client : distributed.Client or None
+        Cluster to farm tasks to (never created here); None runs tasks in-process.
+    store_url : str
+        Run store (directory or fsspec URL).
+    max_concurrent : int
+        Runs executed at once (>= 1).
+    limits : dict, optional
+        ``max_discs``, ``max_elements``, ``max_steps`` checked on submit.
+    resume : bool
+        Take over queued/running runs found in the store on start.
+    lock_timeout : float
+        Seconds without heartbeat after which another manager's lock is stale.
+    """
+
+    def __init__(self, client, store_url: str, max_concurrent: int = 2, limits: dict | None = None,
+                 resume: bool = True, lock_timeout: float = 15.0, heartbeat: float = 2.0):
+        if max_concurrent < 1:
+            raise ValueError(f"max_concurrent must be >= 1, got {max_concurrent}")
+        self.client = client
+        self.store = RunStore(store_url)
+        self.limits = {**DEFAULT_LIMITS, **(limits or {})}
+        self.owner = uuid.uuid4().hex
+        self.lock_timeout = float(lock_timeout)
+        self._pool = ThreadPoolExecutor(max_workers=max_concurrent, thread_name_prefix="rvefarm-run")
+        self._lock = threading.Lock()
+        self._progress: dict[str, fe2.Progress] = {}
+        self._cancel: set[str] = set()
+        self._driving: set[str] = set()
+        self._closing = False
+        self._hb_period = float(heartbeat)
+        self._hb = threading.Thread(target=self._heartbeat, daemon=True, name="rvefarm-heartbeat")
+        self._hb.start()
+        if resume:
+            self._take_over()
+
+    # ------------------------------------------------------------------ locking
+    def _lock_free(self, run_id: str) -> bool:
+        lk = self.store.run_attrs(run_id).get("lock")
+        return not lk or lk.get("owner") == self.owner or time.time() - float(lk.get("heartbeat", 0)) > self.lock_timeout
+
+    def _acquire(self, run_id: str) -> bool:
+        if not self._lock_free(run_id):
+            return False
+        self.store.update_run(run_id, lock={"owner": self.owner, "heartbeat": time.time()})
+        time.sleep(0.05)
+        lk = self.store.run_attrs(run_id).get("lock") or {}
+        return lk.get("owner") == self.owner
+
+    def _release(self, run_id: str) -> None:
+        try:
+            lk = self.store.run_attrs(run_id).get("lock") or {}
+            if lk.get("owner") == self.owner:
+                self.store.update_run(run_id, lock=None)
+        except KeyError:
+            pass
+
+    def _heartbeat(self) -> None:
+        while not self._closing:
+            with self._lock:
+                runs = list(self._driving)
+            for rid in runs:
+                try:
+                    self.store.update_run(rid, lock={"owner": self.owner, "heartbeat": time.time()})
+                except Exception:  # the store may be briefly unavailable; the next beat retries
+                    log.debug("heartbeat failed for %s", rid, exc_info=True)
+            time.sleep(self._hb_period)
+
+    def _take_over(self) -> None:
+        for rid in self.store.run_ids():
+            a = self.store.run_attrs(rid)
+            if a.get("status") in ("queued", "running") and self._lock_free(rid):
+                log.info("run %s was %s: taking it over", rid, a.get("status"))
+                self._enqueue(rid, resume=a.get("status") == "running" or "samples" in a)
+
+    # ------------------------------------------------------------------ protocol
+    def submit(self, spec: dict) -> str:
+        if self._closing:
+            raise RuntimeError("the run manager is shutting down")
+        sp = fe2.validate(spec, self.limits)
+        run_id = fe2.new_run_id(sp.name)
+        self.store.create_run(run_id, sp.model_dump(mode="json", by_alias=True), {"name": sp.name, "scene": sp.scene,
+                                                                                  "steps": sp.loading.steps})
+        self._enqueue(run_id, resume=False)
+        return run_id
+
+    def _enqueue(self, run_id: str, resume: bool) -> None:
+        with self._lock:
+            self._progress[run_id] = fe2.Progress(steps=int(self.store.run_attrs(run_id).get("steps", 0)))
+        self._pool.submit(self._execute, run_id, resume)
+
+    def _execute(self, run_id: str, resume: bool) -> None:
+        if run_id in self._cancel:
+            self.store.update_run(run_id, status="cancelled")
+            return
+        if self._closing:
+            return
+        if not self._acquire(run_id):
+            log.info("run %s is driven by another manager", run_id)
+            return
+        with self._lock:
+            self._driving.add(run_id)
+        executor = DaskExecutor(self.client) if self.client is not None else SerialExecutor()
+
+        def progress(p: fe2.Progress) -> None:
+            with self._lock:
+                self._progress[run_id] = fe2.Progress(p.step, p.steps, p.load_factor, p.newton_iteration, dict(p.tasks))
+
+        def should_stop() -> bool:
+            if self._closing:
+                raise _Interrupted(run_id)
+            return run_id in self._cancel
+
+        try:
+            has_cp = self.store.run_attrs(run_id).get("checkpoint") is not None
+            fe2.run_scene(None if (resume and has_cp) else fe2.parse_scene(self.store.spec(run_id)), self.store,
+                          run_id, executor=executor, resume=resume and has_cp, progress=progress,
+                          should_stop=should_stop)
+        except fe2.Cancelled:
+            log.info("run %s cancelled", run_id)
+        except _Interrupted:
+            executor.cancel()
+            self.store.update_run(run_id, status="running", error=None)  # resumable by the next manager
+        except Exception:
+            log.exception("run %s failed", run_id)
+        finally:
+            with self._lock:
+                self._driving.discard(run_id)
+            self._release(run_id)
+
+    def list_runs(self) -> list[RunInfo]:
+        return [self.get(r) for r in self.store.run_ids()]
+
+    def get(self, run_id: str) -> RunInfo:
+        try:
+            a = self.store.run_attrs(run_id)
+        except KeyError:
+            raise UnknownRun(run_id) from None
+        with self._lock:
+            p = self._progress.get(run_id)
+        tasks = a.get("tasks", {}) or {}
+        live = p is not None and a.get("status") == "running"
+        return RunInfo(
+            id=run_id, name=str(a.get("name", "")), scene=str(a.get("scene", "")), status=str(a.get("status", "queued")),
+            step=int(p.step if live else max(int(a.get("step", 0)), 0)), steps=int(a.get("steps", 0)),
+            newton_iteration=int(p.newton_iteration if live else 0),
+            tasks_done=int(p.tasks.get("done", 0) if live else tasks.get("submitted", 0)),
+            tasks_submitted=int(p.tasks.get("submitted", 0) if live else tasks.get("submitted", 0)),
+            tasks_deduplicated=int(tasks.get("deduplicated", 0)), tasks_retried=int(tasks.get("retried", 0)),
+            created=float(a.get("created", 0.0)), updated=float(a.get("updated", 0.0)),
+            wall_time_s=float(a.get("wall_time_s", 0.0)), error=a.get("error"),
+            timings={"wall_time_s": float(a.get("wall_time_s", 0.0))},
+        )
+
+    def detq(self, run_id: str) -> dict:
+        self.get(run_id)
+        s = self.store
+        load = s.history(run_id, "load")
+        if load is None or s.history(run_id, "detq_min") is None:
+            return {"load": [], "steps": [], "min": [], "angle": [], "unstable": [], "noise_band": []}
+        dm = s.history(run_id, "detq_min")
+        has = s.history(run_id, "has_D")
+        n = min(dm.shape[0], load.shape[0])
+        idx = [i for i in range(n) if has is None or bool(has[i])]
+        return {"load": [float(load[i]) for i in idx], "steps": idx,
+                "min": [dm[i].tolist() for i in idx],
+                "angle": [s.history(run_id, "detq_angle")[i].tolist() for i in idx],
+                "unstable": [s.history(run_id, "unstable")[i].astype(bool).tolist() for i in idx],
+                "noise_band": [s.history(run_id, "noise_band")[i].tolist() for i in idx]}
+
+    def curves(self, run_id: str) -> dict:
+        self.get(run_id)
+        s = self.store
+        out = {}
+        for name in ("load", "E", "sigma", "p", "q", "E_v", "reaction", "displacement"):
+            h = s.history(run_id, name)
+            out[name] = [] if h is None else np.nan_to_num(h, nan=0.0).tolist()
+        tw = s.run_attrs(run_id).get("twin")
+        return {"curves": out, "twin": json.loads(tw)["curves"] if tw else None}
+
+    def result(self, run_id: str) -> dict | None:
+        self.get(run_id)
+        r = self.store.run_attrs(run_id).get("result")
+        return json.loads(r) if r else None
+
+    def cancel(self, run_id: str) -> RunInfo:
+        info = self.get(run_id)
+        if info.status in ("queued", "running"):
+            self._cancel.add(run_id)
+            if info.status == "queued":
+                self.store.update_run(run_id, status="cancelled")
+        return self.get(run_id)
+
+    def wait(self, run_id: str, timeout: float = 600.0) -> RunInfo:
+        """Block until the run leaves queued/running (tests and scripts)."""
+        t0 = time.time()
+        while time.time() - t0 < timeout:
+            info = self.get(run_id)
+            if info.status not in ("queued", "running"):
+                return info
+            time.sleep(0.1)
+        raise TimeoutError(f"run {run_id} still {self.get(run_id).status} after {timeout} s")
+
+    def close(self, wait: bool = True) -> None:
+        """Stop: running runs are interrupted and stay resumable; nothing is cancelled."""
+        self._closing = True
+        self._pool.shutdown(wait=wait, cancel_futures=True)

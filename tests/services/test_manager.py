@@ -1,0 +1,94 @@
+"""The run manager: queue, status, cancel, restart with resume, locking."""
+import time
+
+import numpy as np
+import pytest
+
+from services.manager import RunManager
+from services.protocol import UnknownRun
+from services.store import RunStore
+
+from .test_farm import biaxial_tiny
+
+
+def nh_scene(steps=4):
+    return {"name": "nh", "scene": "biaxial", "platen": "smooth", "sigma0": 1e5,
+            "mesh": {"nx": 2, "ny": 2}, "loading": {"strain": 0.01, "steps": steps},
+            "material": {"kind": "neo-hookean"}}
+
+
+def test_submit_status_detq_curves_cancel(tmp_path):
+    m = RunManager(None, str(tmp_path / "store"), max_concurrent=1)
+    try:
+        rid = m.submit(nh_scene())
+        info = m.wait(rid, 60)
+        assert info.status == "finished" and info.step == 4 and info.steps == 4
+        dq = m.detq(rid)
+        assert len(dq["min"]) == 5 and len(dq["min"][0]) == 16
+        assert all(x > 0 for x in dq["min"][-1])  # neo-Hookean stays elliptic
+        cv = m.curves(rid)
+        assert len(cv["curves"]["sigma"]) == 5 and cv["twin"] is None
+        with pytest.raises(UnknownRun):
+            m.get("nope")
+        with pytest.raises(ValueError, match="loading.steps"):
+            m.submit({**nh_scene(), "loading": {"steps": 0}})
+        with pytest.raises(ValueError, match="limit"):
+            m.submit({**nh_scene(), "mesh": {"nx": 100, "ny": 100}})
+        # a long run and a queued one behind it: cancel both
+        long = m.submit(nh_scene(steps=2000))
+        queued = m.submit(nh_scene())
+        assert m.cancel(queued).status == "cancelled"
+        time.sleep(0.3)
+        m.cancel(long)
+        assert m.wait(long, 60).status == "cancelled"
+        assert m.get(queued).status == "cancelled"
+        assert {r.id for r in m.list_runs()} == {rid, long, queued}
+    finally:
+        m.close()
+
+
+def test_restart_mid_run_resumes_and_finishes(tmp_path):
+    from services import fe2
+    from services.executor import SerialExecutor
+    from macro.spec import parse_scene
+
+    spec = biaxial_tiny()
+    ref_store = RunStore(tmp_path / "ref")
+    fe2.run_scene(parse_scene(spec), ref_store, "ref", executor=SerialExecutor())
+    url = str(tmp_path / "store")
+    m1 = RunManager(None, url, lock_timeout=1.0, heartbeat=0.2)
+    rid = m1.submit(spec)
+    t0 = time.time()
+    while m1.get(rid).step < 1 and time.time() - t0 < 120:
+        time.sleep(0.05)
+    assert m1.get(rid).status == "running"
+    m1.close()  # the service stops mid-run
+    assert m1.store.run_attrs(rid)["status"] == "running"
+    time.sleep(1.2)  # the lock goes stale
+    m2 = RunManager(None, url, lock_timeout=1.0, heartbeat=0.2)
+    try:
+        info = m2.wait(rid, 300)
+        assert info.status == "finished"
+        for k in ("F", "P", "D", "detq_min"):
+            np.testing.assert_array_equal(ref_store.history("ref", k), m2.store.history(rid, k), err_msg=k)
+    finally:
+        m2.close()
+
+
+def test_two_managers_never_drive_one_run(tmp_path):
+    url = str(tmp_path / "store")
+    m1 = RunManager(None, url, lock_timeout=30.0, heartbeat=0.2)
+    try:
+        rid = m1.submit(nh_scene(steps=30))
+        t0 = time.time()
+        while m1.get(rid).status != "running" and time.time() - t0 < 30:
+            time.sleep(0.02)
+        m2 = RunManager(None, url, lock_timeout=30.0, heartbeat=0.2)
+        try:
+            assert rid not in m2._driving
+            assert m1.wait(rid, 120).status == "finished"
+            assert rid not in m2._driving
+        finally:
+            m2.close()
+    finally:
+        m1.close()

@@ -1,0 +1,125 @@
+"""The micro-scale stability study (paper section 4) on a tiny cell: structure, bookkeeping, bits."""
+import json
+
+import numpy as np
+import pytest
+
+from worker import acoustic, gauss
+from worker.stability import (StudySettings, element_path, estimate_wall_time, fabric, point_indices, run_study,
+                              setting_label)
+
+TINY = dict(strain=0.01, dE=2e-3, points=3, sizes=(100,), sweep_n=100, df_list=(1.0,), df_list_eps=2e-6,
+            eps_list=(2e-3,), eps_list_df=0.01, stress_eps=(2e-6,), stress_inertial=(5e-4,), stress_tol=(1e-6,))
+
+
+@pytest.fixture(scope="module")
+def tiny(prepared):
+    study = StudySettings(**TINY)
+    from worker.params import DemParams
+
+    res = run_study(study, DemParams(), get_sample=lambda p: (prepared(p.n, p.seed), None))
+    return study, res
+
+
+def test_result_structure_and_counts(tiny):
+    study, res = tiny
+    json.dumps(res)          # plain JSON
+    assert res["kind"] == "stability" and res["test"] == "biaxial"
+    assert res["params"]["study"]["dE"] == 2e-3 and res["params"]["kappa"]["value"] == 1000.0
+    assert {"E", "sigma", "p", "q", "E_v", "phi", "z"} <= set(res["curves"][0])
+    assert len(res["curves"]) == study.increments + 1 == 6
+    assert res["dem_steps"] > 0 and res["wall_time_s"] > 0
+    (case,) = res["cases"]
+    labels = [setting_label(0.01, 2e-5), setting_label(1.0, 2e-6), setting_label(0.01, 2e-3)]
+    assert case["settings"] == labels
+    assert [pt["k"] for pt in case["points"]] == point_indices(5, 3) == [0, 2, 4]
+    for pt in case["points"]:
+        assert {"strain", "stress", "base", "settings", "condensed"} <= set(pt)
+        assert {"z", "z_nr", "sliding_fraction", "fabric"} <= set(pt["base"])
+        for lab in labels:
+            s = pt["settings"][lab]
+            assert np.array(s["D"]).shape == (2, 2, 2, 2)
+            assert {"min", "theta", "angle_to_major", "unstable", "normalised", "relative"} <= set(s["detq"])
+    for lab in labels:
+        assert case["unstable"][lab] == sum(pt["settings"][lab]["detq"]["unstable"] for pt in case["points"])
+    assert res["summary"]["by_df"][0]["unstable"] == case["unstable"][labels[1]]
+    assert res["summary"]["by_eps"][0]["unstable"] == case["unstable"][labels[2]]
+    assert res["summary"]["by_size"] == [{"n": 100, "seed": 1, "inv_sqrt_n": 0.1, "unstable": case["unstable"][labels[0]]}]
+    # stress test at the first point and at the one nearest the peak of q/p
+    st = case["stress_test"]
+    assert "0" in st and all(len(v) == 3 for v in st.values())
+    assert {v["knob"] for v in st["0"]} == {"eps", "inertial_tangent", "tol"}
+
+
+def test_eps_ratio_and_stable_start(tiny):
+    study, res = tiny
+    case = res["cases"][0]
+    pt = case["points"][0]
+    inc = np.max(np.abs(np.array(pt["F_next"]) - np.array(pt["F"])))
+    s = pt["settings"][setting_label(0.01, 2e-5)]
+    assert s["eps_ratio"] == pytest.approx(2e-5 / (0.01 * inc), rel=1e-12)
+    assert not s["fallback_used"]
+    # the first point is stable; the condensed tangent (of the relaxed, all-sticking network) is
+    # stable everywhere and stiffer than the perturbation tangent, whose variation run slides
+    # contacts: after one increment dE = 2e-3 the sample is no longer elastic (q/p ~ 0.3)
+    assert not s["detq"]["unstable"] and s["detq"]["normalised"] == 1.0
+    assert all(p["condensed"]["detq"]["min"] > 0 for p in case["points"])
+    Dc = np.array(pt["condensed"]["D"])
+    D = np.array(s["D"])
+    assert D[0, 0, 0, 0] < Dc[0, 0, 0, 0] and D[1, 1, 1, 1] < Dc[1, 1, 1, 1]
+
+
+def test_points_reproduce_evaluate_point_bits(tiny, prepared):
+    study, res = tiny
+    k = 2
+    path = element_path(prepared(100), study.test, study.strain, study.dE, {k})
+    assert path["curves"][k]["sigma"] == res["cases"][0]["points"][1]["stress"]
+    opts = gauss.GaussOptions(df=study.df, eps=study.eps, inertial_iter=study.inertial_iter,
+                              inertial_tangent=study.inertial_tangent, tol=1e-5,
+                              fallback_direction=((0, 0), (0, -1)), fallback_floor=0.01 * study.dE)
+    r = gauss.evaluate_point("dem", path["states"][k], path["F"][k], path["F"][k + 1], opts)
+    D = np.array(res["cases"][0]["points"][1]["settings"][setting_label(study.df, study.eps)]["D"])
+    assert r.D.tobytes() == D.tobytes()
+    ac = acoustic.min_detq(r.D, r.base.F, r.base.sigma)
+    assert ac.min == res["cases"][0]["points"][1]["settings"][setting_label(study.df, study.eps)]["detq"]["min"]
+
+
+def test_fabric_of_isotropic_sample(prepared):
+    fb = fabric(prepared(400))
+    phi = np.array(fb["tensor"])
+    assert np.trace(phi) == pytest.approx(1.0)
+    assert fb["anisotropy"] < 0.1 and fb["contacts"] > 700
+
+
+def test_estimate_wall_time(tiny):
+    study, res = tiny
+    est = estimate_wall_time(res, StudySettings())
+    assert est["total_s"] > 0 and len(est["per_case"]) == 4
+    assert est["fit"]["sizes_measured"] == [100]
+
+
+@pytest.mark.parametrize("kw, field", [
+    (dict(test="triaxial"), "test"), (dict(strain=0.01, dE=3e-3), "dE"), (dict(points=0), "points"),
+    (dict(sizes=()), "sizes"), (dict(df_list=(0.1, -1.0)), "df_list"), (dict(eps=0.0), "eps"),
+    (dict(tol=-1.0), "tol"), (dict(sweep_n=1), "sweep_n")])
+def test_bad_settings_name_the_field(kw, field):
+    with pytest.raises(ValueError, match=field):
+        StudySettings(**kw)
+
+
+def test_command_line(tmp_path, sample_cache, prepared):
+    from api.cli import main
+
+    prepared(100)     # makes sure the cached sample exists in sample_cache
+    out = tmp_path / "stab"
+    rc = main(["stability", "--sizes", "100", "--strain", "0.004", "--de", "2e-3", "--points", "2",
+               "--df-list", "0.01", "--df-list-eps", "2e-5", "--eps-list", "2e-5", "--stress-eps", "2e-6",
+               "--stress-inertial", "5e-4", "--stress-tol", "1e-6", "--sample-cache", str(sample_cache),
+               "--out", str(out), "--no-progress"])
+    assert rc == 0
+    res = json.loads((out / "result.json").read_text())
+    assert res["kind"] == "stability" and res["cases"][0]["settings"] == [setting_label(0.01, 2e-5)]
+    for name in ("stress_strain", "size", "df", "eps", "detq", "stress_test"):
+        assert (out / f"{name}.png").stat().st_size > 1000
+    assert main(["stability", "--estimate-from", str(out / "result.json"), "--sizes", "400", "1024"]) == 0
+    assert main(["stability", "--sizes", "100", "--points", "0", "--out", str(out)]) == 2
