@@ -42,16 +42,19 @@ class SerialExecutor:
 
     def __init__(self):
         self.memo: dict[str, Any] = {}
+        self.last_new: list[str] = []  # keys run by the last ``run`` call (not deduplicated)
         self.counts = Counts()
         self.on_progress: Callable[[Counts], None] | None = None
 
     def run(self, jobs: list[Job]) -> dict[str, Any]:
+        self.last_new = []
         for job in jobs:
             if job.key in self.memo:
                 self.counts.deduplicated += 1
                 continue
             args = tuple(self.memo[a.key] if isinstance(a, Dep) else a for a in job.args)
             self.counts.submitted += 1
+            self.last_new.append(job.key)
             self.memo[job.key] = job.fn(*args, job.key)
             self.counts.done += 1
             if self.on_progress:
@@ -101,6 +104,7 @@ class DaskExecutor:
         self.client = client
         self.retries = int(retries)
         self.futures: dict[str, Any] = {}
+        self.last_new: list[str] = []
         self.counts = Counts()
         self.on_progress: Callable[[Counts], None] | None = None
 
@@ -123,6 +127,7 @@ class DaskExecutor:
         from distributed import KilledWorker
 
         new = []
+        self.last_new = []
         for job in jobs:
             if job.key in self.futures:
                 self.counts.deduplicated += 1
@@ -130,6 +135,7 @@ class DaskExecutor:
             self.futures[job.key] = self._submit(job, job.key)
             self.counts.submitted += 1
             new.append(job)
+            self.last_new.append(job.key)
         out = {}
         by_key = {j.key: j for j in jobs}
         for job in jobs:

@@ -272,7 +272,7 @@ def run_scene(spec: SceneSpec | dict, store: RunStore, run_id: str | None = None
     ref_detq = None if ref_detq is None or ref_detq.shape[0] == 0 else ref_detq[0]
     ref_holder = {"ref": ref_detq}
     last_index = {"i": -1}
-    steps_seen = {"n": 0}
+    steps_seen = {"n": 0, "t": 0.0}
 
     def on_record(rec) -> None:
         i = rec.index
@@ -294,6 +294,9 @@ def run_scene(spec: SceneSpec | dict, store: RunStore, run_id: str | None = None
         total = int(getattr(material, "dem_steps", 0))
         store.set_history_row(run_id, "dem_steps", i, np.int64(total - steps_seen["n"]))
         steps_seen["n"] = total
+        tt = float(getattr(material, "task_time_s", 0.0))
+        store.set_history_row(run_id, "task_time_s", i, np.float64(tt - steps_seen["t"]))
+        steps_seen["t"] = tt
         if rec.D is not None:
             store.set_history_row(run_id, "D", i, rec.D)
             rows = detq_rows(rec.F, rec.P, rec.D, ref_holder["ref"])
@@ -423,6 +426,8 @@ def build_result(store: RunStore, run_id: str, spec: SceneSpec, twin: dict | Non
         "residuals": [[x for x in row if not math.isnan(x)] for row in h["residual"].tolist()],
         "tasks": attrs.get("tasks", {}), "twin": None if twin is None else twin["curves"],
         "twin_info": None if twin is None else {k: v for k, v in twin.items() if k != "curves"},
+        "timings": {"wall_time_s": float(attrs.get("wall_time_s", 0.0)),
+                    "dem_task_time_s": float(h["task_time_s"].sum()) if "task_time_s" in h else 0.0},
         "samples": attrs.get("preparation"), "store_bytes": attrs.get("store_bytes"),
         "store_bytes_per_step": h["store_bytes"].tolist() if "store_bytes" in h else None,
     }

@@ -66,6 +66,7 @@ class FarmMaterial:
         self._trial_keys: list[str] | None = None
         self._trial_F: np.ndarray | None = None
         self.dem_steps = 0
+        self.task_time_s = 0.0  # wall time spent inside DEM drives by the tasks of this material
         self.last_info: dict = {}
 
     # ------------------------------------------------------------------ jobs
@@ -151,18 +152,16 @@ class FarmMaterial:
             if need_tangent:
                 D[g] = self._tangent(res, bkey, tkeys)
                 tconv[g] = all(res[k]["converged"] for k in tkeys)
-        # DEM steps of the work done in this call (each distinct job once)
-        seen = set()
-        steps = 0
-        for j in jobs:
-            if j.key not in seen:
-                seen.add(j.key)
-                steps += int(res[j.key].get("dem_steps", 0))
+        # DEM steps and task time of the work done in this call (each job run once)
+        seen = {j.key for j in jobs}
+        steps = sum(int(res[k].get("dem_steps", 0)) for k in self.executor.last_new)
+        task_s = sum(float(res[k].get("wall_time_s", 0.0)) for k in self.executor.last_new)
+        self.task_time_s += task_s
         self._trial_keys = [res[b]["state_key"] for b, _ in per_point]
         self._trial_F = F_use
         self.dem_steps += steps
         self.last_info = {
-            "dem_steps": steps, "jobs": len(jobs), "distinct_jobs": len(seen), "new_tasks": new_keys,
+            "dem_steps": steps, "task_time_s": task_s, "jobs": len(jobs), "distinct_jobs": len(seen), "new_tasks": new_keys,
             "merged_points": merged, "merge_max_dF": merge_dF,
             "tangent_converged": bool(tconv.all()),
             "max_residual": float(max(res[b]["residual"] for b, _ in per_point)),

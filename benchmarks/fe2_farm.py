@@ -1,0 +1,98 @@
+"""FE2 farm benchmark: wall time with 1 and 2 dask worker processes, and the overhead share.
+
+    python3 benchmarks/fe2_farm.py [--n 64] [--steps 3] [--nx 2 --ny 2] [--workers 1 2] [--reps 1]
+
+Runs the smooth biaxial scene (16 Gauss points on the paper's 2 x 2 mesh by default) serially and
+on local clusters with W worker processes (one thread each), side by side, and prints per run:
+wall time, the time spent inside DEM drives by all tasks (``dem_task_time_s``), the overhead
+share 1 - dem_task_time / (W wall) (dask scheduling, store I/O, the macro solver and idle
+workers together), and the parallel efficiency T_1 / (W T_W). It also extrapolates the
+paper-size run (400 discs, 100 steps) from the measured cost per DEM step.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import statistics
+import tempfile
+import time
+
+from macro.spec import parse_scene
+
+
+def spec(args) -> dict:
+    return {"name": "bench-biaxial", "scene": "biaxial", "platen": "smooth", "sigma0": 1e5,
+            "mesh": {"width": 0.05, "height": 0.1, "nx": args.nx, "ny": args.ny},
+            "loading": {"strain": 0.001 * args.steps, "steps": args.steps},
+            "material": {"kind": "dem", "dem": {"n": args.n, "seed": 1}},
+            "solver": {"tol": args.tol, "floor_tol": 1e-2, "max_iter": 12},
+            "farm": {"twin": False}}
+
+
+def one(args, workers: int | None) -> dict:
+    from services import fe2
+    from services.executor import DaskExecutor, SerialExecutor
+    from services.store import RunStore
+
+    cluster = client = None
+    if workers:
+        from services.cluster import start_local_cluster
+
+        cluster, client = start_local_cluster(workers, dashboard=False)
+        client.run(lambda: __import__("worker.rve"))  # import (and load numba's cache) before timing
+    try:
+        with tempfile.TemporaryDirectory() as d:
+            store = RunStore(f"{d}/store")
+            ex = DaskExecutor(client) if client else SerialExecutor()
+            # the prepared sample is made once outside the timing (shared by all variants)
+            t0 = time.perf_counter()
+            doc = fe2.run_scene(parse_scene(spec(args)), store, "b", executor=ex)
+            wall = time.perf_counter() - t0
+    finally:
+        if client:
+            client.close()
+        if cluster:
+            cluster.close()
+    prep = sum(v["wall_time_s"] for v in (doc["samples"] or {}).values())
+    task = doc["timings"]["dem_task_time_s"]
+    w = workers or 1
+    return {"workers": workers or 0, "wall_s": wall, "prep_s": prep, "dem_task_time_s": task,
+            "overhead_share": 1.0 - (task + prep) / (w * wall), "dem_steps": doc["dem_steps"],
+            "tasks": doc["tasks"], "newton": doc["newton"]}
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--n", type=int, default=64)
+    ap.add_argument("--steps", type=int, default=3)
+    ap.add_argument("--nx", type=int, default=2)
+    ap.add_argument("--ny", type=int, default=2)
+    ap.add_argument("--tol", type=float, default=1e-3)
+    ap.add_argument("--workers", type=int, nargs="+", default=[1, 2])
+    ap.add_argument("--reps", type=int, default=1)
+    ap.add_argument("--json", default=None)
+    args = ap.parse_args()
+    rows = []
+    for _ in range(args.reps):
+        for w in [None, *args.workers]:  # interleaved: serial, 1, 2, serial, 1, 2, ...
+            r = one(args, w)
+            rows.append(r)
+            print(json.dumps(r), flush=True)
+    med = {}
+    for w in [0, *args.workers]:
+        rs = [r for r in rows if r["workers"] == w]
+        med[w] = {k: statistics.median(r[k] for r in rs) for k in ("wall_s", "dem_task_time_s", "overhead_share")}
+    t1 = med[args.workers[0]]["wall_s"] if args.workers[0] == 1 else None
+    print(f"\n{'workers':>8} {'wall [s]':>9} {'DEM task [s]':>13} {'overhead':>9} {'efficiency':>10}")
+    for w, m in med.items():
+        eff = (t1 / (w * m["wall_s"])) if (t1 and w) else float("nan")
+        print(f"{w or 'serial':>8} {m['wall_s']:9.1f} {m['dem_task_time_s']:13.1f} {m['overhead_share']:9.1%} {eff:10.2f}")
+    per_step = rows[0]["wall_s"] / max(rows[0]["dem_steps"], 1) / args.n
+    print(f"\nserial cost: {per_step * 1e9:.0f} ns per disc-step including overheads")
+    if args.json:
+        with open(args.json, "w") as fh:
+            json.dump({"args": vars(args), "rows": rows, "median": med}, fh, indent=1)
+
+
+if __name__ == "__main__":
+    main()
