@@ -269,12 +269,32 @@ def carry_history(oi, oj, on, oft, ni, nj, nn):
 
 
 @njit(cache=True)
+def pair_damping(pi, pj, mass, eta_fac):
+    """eta_n of every listed pair: eta_fac sqrt(m_i m_j / (m_i + m_j)), eta_fac = 2 zeta sqrt(k_n)."""
+    peta = np.empty(pi.shape[0])
+    for c in range(pi.shape[0]):
+        mi = mass[pi[c]]
+        mj = mass[pj[c]]
+        peta[c] = eta_fac * np.sqrt(mi * mj / (mi + mj))
+    return peta
+
+
+@njit(cache=True)
 def contact_forces(s, v, w, radius, mass, h, hdot, pi, pj, pn, pft, pfn,
                    kn, kt, eta_fac, mu, attractive, dt, update_history, f, t, ncont, stress):
+    """Contact forces, torques, counts and Love stress sum: see :func:`contact_forces_p`."""
+    return contact_forces_p(s, v, w, radius, mass, h, hdot, pi, pj, pn, pft, pfn, kn, kt, eta_fac, mu,
+                            attractive, dt, update_history, f, t, ncont, stress, np.zeros(0))
+
+
+@njit(cache=True)
+def contact_forces_p(s, v, w, radius, mass, h, hdot, pi, pj, pn, pft, pfn,
+                     kn, kt, eta_fac, mu, attractive, dt, update_history, f, t, ncont, stress, peta):
     """Contact forces, torques, force-carrying contact counts and Love stress sum (unnormalised).
 
     ``pft`` (tangential force, history) is advanced by k_t v_t dt when ``update_history``;
-    ``pfn`` receives the normal force of each pair (0 when not touching).
+    ``pfn`` receives the normal force of each pair (0 when not touching). ``peta`` holds the
+    damping coefficient of every pair (:func:`pair_damping`); an empty array computes it here.
     Returns the number of sliding contacts.
     """
     n = s.shape[0]
@@ -310,8 +330,11 @@ def contact_forces(s, v, w, radius, mass, h, hdot, pi, pj, pn, pft, pfn,
         vy = v[j, 1] - v[i, 1] + hdot[1, 0] * u0 + hdot[1, 1] * u1
         vn = vx * nx + vy * ny
         vt = vx * tx + vy * ty - (w[i] * radius[i] + w[j] * radius[j])
-        meff = mass[i] * mass[j] / (mass[i] + mass[j])
-        fn = kn * (rs - d) - eta_fac * np.sqrt(meff) * vn
+        if peta.shape[0] == pi.shape[0]:
+            eta = peta[c]
+        else:
+            eta = eta_fac * np.sqrt(mass[i] * mass[j] / (mass[i] + mass[j]))
+        fn = kn * (rs - d) - eta * vn
         if not attractive and fn < 0.0:
             fn = 0.0
         ft = pft[c]
@@ -437,8 +460,9 @@ def advance(s, v, a, b, w, wa, wb, radius, mass, inertia, h, h_ref,
 
     # stress at the current state (servo needs it before the first step)
     sig = np.zeros((2, 2))
-    contact_forces(s, v, w, radius, mass, h, hdot, pi, pj, pn, pft.copy(), pfn,
-                   kn, kt, eta_fac, mu, attractive, dt, False, f, tq, ncont, stress)
+    peta = pair_damping(pi, pj, mass, eta_fac)
+    contact_forces_p(s, v, w, radius, mass, h, hdot, pi, pj, pn, pft.copy(), pfn,
+                     kn, kt, eta_fac, mu, attractive, dt, False, f, tq, ncont, stress, peta)
     area = abs(h[0, 0] * h[1, 1] - h[0, 1] * h[1, 0])
     for r in range(2):
         for q in range(2):
@@ -533,6 +557,7 @@ def advance(s, v, a, b, w, wa, wb, radius, mass, inertia, h, h_ref,
             pft = carry_history(pi, pj, pn, pft, ni, nj, nn)
             pi, pj, pn = ni, nj, nn
             pfn = np.zeros(pi.shape[0])
+            peta = pair_damping(pi, pj, mass, eta_fac)
             for i in range(n):
                 s_build[i, 0] = s[i, 0]
                 s_build[i, 1] = s[i, 1]
@@ -544,8 +569,8 @@ def advance(s, v, a, b, w, wa, wb, radius, mass, inertia, h, h_ref,
             rebuilds += 1
 
         # ---- forces at the new (predicted) state
-        nslide = contact_forces(s, v, w, radius, mass, h, hdot, pi, pj, pn, pft, pfn,
-                                kn, kt, eta_fac, mu, attractive, dt, True, f, tq, ncont, stress)
+        nslide = contact_forces_p(s, v, w, radius, mass, h, hdot, pi, pj, pn, pft, pfn,
+                                  kn, kt, eta_fac, mu, attractive, dt, True, f, tq, ncont, stress, peta)
         area = abs(h[0, 0] * h[1, 1] - h[0, 1] * h[1, 0])
         for r in range(2):
             for q in range(2):
