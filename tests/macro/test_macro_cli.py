@@ -24,7 +24,7 @@ def test_fem_command_writes_result_and_plot(tmp_path, capsys):
     doc = json.loads((out / "result.json").read_text())
     assert doc["kind"] == "fem" and doc["test"] == "biaxial" and doc["dem_steps"] == 0
     assert doc["params"]["material"]["kind"] == "neo-hookean"
-    assert doc["params"]["loading"]["steps"] == 4 and doc["params"]["solver"]["tol"] == 1e-6
+    assert doc["params"]["loading"]["steps"] == 4 and doc["params"]["solver"]["tol"] == 1e-4  # from the scene file
     assert doc["params"]["units"]["sigma0"] == "N/m"
     c = doc["curves"]
     n = len(c["E"])

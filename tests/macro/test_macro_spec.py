@@ -71,6 +71,8 @@ def test_example_scene_files_validate():
 def test_small_scene_files_run_with_the_analytic_material(stem):
     data = load_scene(SCENES / f"{stem}.toml").model_dump(by_alias=True)
     data["material"]["kind"] = "neo-hookean"
+    # the files' tolerance sits above DEM noise; the analytic material can be solved tightly
+    data["solver"].update(tol=1e-9, floor_tol=1e-6)
     spec = parse_scene(data)
     res = run_scene(spec)
     assert res.finished
