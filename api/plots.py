@@ -100,13 +100,17 @@ def plot_fe2(doc: dict, out: str | Path) -> None:
         M = np.array(dq["min"])
         U = np.array(dq["unstable"])
         fig, ax = plt.subplots(figsize=(7, 4))
-        im = ax.imshow(np.sign(M.T) * np.log10(1 + np.abs(M.T) / max(np.abs(M).max(), 1e-300) * 1e6), aspect="auto",
-                       origin="lower", cmap="RdBu", extent=(0, len(dq["load"]), -0.5, M.shape[1] - 0.5))
+        ref = np.where(M[0] != 0, np.abs(M[0]), 1.0)
+        Nrm = np.clip(M / ref, -1.0, 1.0)  # det Q / |det Q at the start|: 1 elastic start, <= 0 unstable
+        im = ax.imshow(Nrm.T, aspect="auto", origin="lower", cmap="RdBu", vmin=-1.0, vmax=1.0,
+                       extent=(-0.5, len(dq["load"]) - 0.5, -0.5, M.shape[1] - 0.5))
         ys, xs = np.nonzero(U.T)
-        ax.plot(xs + 0.5, ys, "kx", ms=4, label="det Q <= noise band")
-        ax.set_xlabel("committed step (load " + (f"{dq['load'][0]:.3g} .. {dq['load'][-1]:.3g})" if dq["load"] else ")"))
+        ax.plot(xs, ys, "kx", ms=6, label="det Q <= noise band")
+        ax.set_xlabel("output point with a tangent (load " + (f"{dq['load'][0]:.3g} .. {dq['load'][-1]:.3g})" if dq["load"] else ")"))
         ax.set_ylabel("Gauss point")
-        ax.set_title("min det Q per Gauss point (signed log scale)")
+        ax.set_title("min det Q / |min det Q at the start| per Gauss point (clipped to [-1, 1])")
+        if xs.size:
+            ax.legend(fontsize=8)
         fig.colorbar(im, ax=ax)
         fig.tight_layout()
         fig.savefig(out / "detq.png", dpi=90)
