@@ -223,12 +223,13 @@ def time_ours(st: RVEState, nsteps: int):
     with CpuMeter() as cm:
         st2, info = rve.advance(st, shear_ctrl(gamma), nsteps)
     return dict(ns_per_particle_step=cm.wall / nsteps / st.n * 1e9, wall_s=cm.wall, other_cores=cm.other,
-                cpu_pct=100.0 * cm.own_cpu / cm.wall,
+                cpu_pct=100.0 * cm.own_cpu / cm.wall, ns_cpu=cm.own_cpu / nsteps / st.n * 1e9, cpu_s=cm.own_cpu,
                 rebuilds=info.rebuilds, flips=info.flips, pairs=int(st2.pi.shape[0]))
 
 
 def profile_ours(st: RVEState, nsteps: int = 2000, reps: int = 3):
-    """cost split of one step, all measured here back to back (medians of ``reps``): a plain
+    """cost split of one step in CPU time of this process (robust to a busy second core), all
+    measured here back to back (medians of ``reps``): a plain
     advance of ``nsteps`` steps (step time and rebuild rate), contact_forces and build_pairs
     timed in isolation (the Python call overhead, measured with empty pair arrays, subtracted);
     the rest (integrator, list check, servo) is the difference"""
@@ -249,15 +250,15 @@ def profile_ours(st: RVEState, nsteps: int = 2000, reps: int = 3):
 
     def tm(fn, k):
         fn()
-        t0 = time.perf_counter()
+        t0 = time.process_time()
         for _ in range(k):
             fn()
-        return (time.perf_counter() - t0) / k
+        return (time.process_time() - t0) / k
 
     step, cf, em, bp, rb = [], [], [], [], []
     for _ in range(reps):
         r = time_ours(st, nsteps)
-        step.append(r["wall_s"] / nsteps)
+        step.append(r["cpu_s"] / nsteps)
         rb.append(r["rebuilds"] / nsteps)
         cf.append(tm(lambda: K.contact_forces(*args, st.pi, st.pj, st.pn, pft, pfn, *tail), ncf))
         em.append(tm(lambda: K.contact_forces(*args, e0, e0, e2, ef, ef, *tail), ncf))
@@ -334,7 +335,9 @@ def speed_for_n(N, a, wd, have_lammps):
             if c == "lammps":
                 t = la.time_shear(s1, I=TIME_I, nsteps=a.steps, nwarm=a.nwarm, reps=1, workdir=wd)
                 r0 = t["runs"][0]
+                cpu = r0["cpu_pct"] / 100.0 if r0.get("cpu_pct") else None
                 runs[c].append(dict(ns_per_particle_step=r0["ns_per_particle_step"], other_cores=r0["other_cores"],
+                                    ns_cpu=r0["ns_per_particle_step"] * cpu if cpu else None,
                                     cpu_pct=r0["cpu_pct"], neigh_builds=r0["neigh_builds"], ave_neighs=r0["ave_neighs"],
                                     sections_pct=r0["sections_pct"], wall_s=r0["wall_s"], command=r0["command"]))
             else:
@@ -361,6 +364,7 @@ def speed_for_n(N, a, wd, have_lammps):
         m = statistics.median(ns)
         summ[c] = dict(ns_median=m, ns_min=min(ns), ns_max=max(ns), dt_factor=dtf, steps_per_strain=sps,
                        ns_median_clean=med(ns_clean), n_clean=len(ns_clean), n_runs=len(ns),
+                       ns_cpu_median=med([r.get("ns_cpu") for r in runs[c]]),
                        s_per_strain=m * 1e-9 * N * sps, other_cores_median=med([r["other_cores"] for r in runs[c]]))
         if c != "lammps":
             summ[c]["rebuilds_per_1000_steps"] = 1000.0 * med([r["rebuilds"] for r in runs[c]]) / a.steps
@@ -379,6 +383,9 @@ def speed_for_n(N, a, wd, have_lammps):
             rc = [o["ns_per_particle_step"] / l["ns_per_particle_step"] for o, l in zip(runs[c], runs["lammps"])
                   if o["clean"] and l["clean"]]
             summ[c]["ratio_per_step_clean"] = med(rc)
+            rcpu = [o["ns_cpu"] / l["ns_cpu"] for o, l in zip(runs[c], runs["lammps"]) if o.get("ns_cpu") and l.get("ns_cpu")]
+            summ[c]["ratio_per_step_cpu"] = med(rcpu)
+            summ[c]["ratio_per_strain_cpu"] = med(rcpu) * f_strain if rcpu else None
             summ[c]["n_clean_pairs"] = len(rc)
             summ[c]["ratio_per_strain"] = statistics.median(rat) * f_strain
             summ[c]["goal_per_step"] = summ[c]["ratio_per_step"] <= 0.5
@@ -575,6 +582,10 @@ def print_tables(R):
             rcl = ", ".join(f"{c}/LAMMPS {fmt(s[c].get('ratio_per_step_clean'), 2)} ({s[c].get('n_clean_pairs')} pairs)"
                             for c in integ if "ratio_per_step_clean" in s[c])
             print(f"N={r['N']} clean runs (CPU >= 95 %): {cl}; clean ratios per step: {rcl}")
+            cpu = ", ".join(f"{c} {fmt(s[c]['ns_cpu_median'])}" for c in s)
+            rcpu = ", ".join(f"{c}/LAMMPS per step {fmt(s[c].get('ratio_per_step_cpu'), 2)} per strain "
+                             f"{fmt(s[c].get('ratio_per_strain_cpu'), 2)}" for c in integ if "ratio_per_step_cpu" in s[c])
+            print(f"N={r['N']} CPU-time ns/particle-step (medians): {cpu}; CPU-time ratios: {rcpu}")
             for c in integ:
                 parts.append(f"{c} {fmt(s[c]['rebuilds_per_1000_steps'], 2)} rebuilds/1000 steps, "
                              f"{fmt(s[c]['pairs_per_disc'], 2)} pairs/disc")

@@ -67,8 +67,10 @@ class RunManager:
         self._progress: dict[str, fe2.Progress] = {}
         self._cancel: set[str] = set()
         self._driving: set[str] = set()
+        self._queued: set[str] = set()
         self._closing = False
         self._hb_period = float(heartbeat)
+        self._resume = bool(resume)
         self._hb = threading.Thread(target=self._heartbeat, daemon=True, name="rvefarm-heartbeat")
         self._hb.start()
         if resume:
@@ -96,7 +98,14 @@ class RunManager:
             pass
 
     def _heartbeat(self) -> None:
+        last_scan = time.time()
         while not self._closing:
+            if self._resume and time.time() - last_scan > self.lock_timeout / 2:
+                last_scan = time.time()
+                try:  # a crashed service's runs: their locks go stale, take them over
+                    self._take_over()
+                except Exception:
+                    log.debug("take-over scan failed", exc_info=True)
             with self._lock:
                 runs = list(self._driving)
             for rid in runs:
@@ -108,6 +117,9 @@ class RunManager:
 
     def _take_over(self) -> None:
         for rid in self.store.run_ids():
+            with self._lock:
+                if rid in self._queued or rid in self._driving:
+                    continue
             a = self.store.run_attrs(rid)
             if a.get("status") in ("queued", "running") and self._lock_free(rid):
                 log.info("run %s was %s: taking it over", rid, a.get("status"))
@@ -125,11 +137,16 @@ class RunManager:
         return run_id
 
     def _enqueue(self, run_id: str, resume: bool) -> None:
+        a = self.store.run_attrs(run_id)
         with self._lock:
-            self._progress[run_id] = fe2.Progress(steps=int(self.store.run_attrs(run_id).get("steps", 0)))
+            self._queued.add(run_id)
+            self._progress[run_id] = fe2.Progress(step=max(int(a.get("step", 0)), 0), steps=int(a.get("steps", 0)),
+                                                  load_factor=float(a.get("load_factor", 0.0)))
         self._pool.submit(self._execute, run_id, resume)
 
     def _execute(self, run_id: str, resume: bool) -> None:
+        with self._lock:
+            self._queued.discard(run_id)
         if run_id in self._cancel:
             self.store.update_run(run_id, status="cancelled")
             return
@@ -137,6 +154,9 @@ class RunManager:
             return
         if not self._acquire(run_id):
             log.info("run %s is driven by another manager", run_id)
+            return
+        if self.store.run_attrs(run_id).get("status") not in ("queued", "running"):
+            self._release(run_id)  # another manager finished it meanwhile
             return
         with self._lock:
             self._driving.add(run_id)
@@ -184,6 +204,7 @@ class RunManager:
             id=run_id, name=str(a.get("name", "")), scene=str(a.get("scene", "")), status=str(a.get("status", "queued")),
             step=int(p.step if live else max(int(a.get("step", 0)), 0)), steps=int(a.get("steps", 0)),
             newton_iteration=int(p.newton_iteration if live else 0),
+            load_factor=float(p.load_factor if live else a.get("load_factor", 0.0)),
             tasks_done=int(p.tasks.get("done", 0) if live else tasks.get("submitted", 0)),
             tasks_submitted=int(p.tasks.get("submitted", 0) if live else tasks.get("submitted", 0)),
             tasks_deduplicated=int(tasks.get("deduplicated", 0)), tasks_retried=int(tasks.get("retried", 0)),

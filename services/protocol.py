@@ -22,6 +22,7 @@ class RunInfo:
     step: int = 0                    # committed macro steps
     steps: int = 0                   # planned macro steps
     newton_iteration: int = 0        # current Newton iteration of the step in progress
+    load_factor: float = 0.0         # committed load factor in [0, 1] (true progress: cut-backs add records)
     tasks_done: int = 0
     tasks_submitted: int = 0
     tasks_deduplicated: int = 0
@@ -53,8 +54,8 @@ class RunManagerProtocol(Protocol):
         """Raises UnknownRun."""
 
     def detq(self, run_id: str) -> dict:
-        """{"load": [...per step...], "min": [[per gp] per step], "angle": [...], "unstable": [...],
-        "noise_band": float}. Raises UnknownRun."""
+        """{"load": [...per step with a tangent...], "steps": [...], "min": [[per gp] per step],
+        "angle": [...], "unstable": [...], "noise_band": [[per gp] per step]}. Raises UnknownRun."""
 
     def curves(self, run_id: str) -> dict:
         """{"curves": [...per output point, DESIGN.md section 5 keys...], "twin": {...} | None}."""

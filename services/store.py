@@ -72,6 +72,7 @@ class RunStore:
 
     def __init__(self, url: str | os.PathLike):
         self.url = str(url)
+        self._rows: dict[tuple, int] = {}  # rows written per history array (cache of its "rows" attribute)
         is_url = "://" in self.url
         if not is_url:
             path = Path(self.url)
@@ -196,21 +197,31 @@ class RunStore:
             z = h[name]
             if tuple(z.shape[1:]) != v.shape:
                 raise ValueError(f"history {name}: row shape {v.shape} != {tuple(z.shape[1:])}")
-        if z.shape[0] <= step:
-            z.resize((step + 1, *z.shape[1:]))
+        if z.shape[0] <= step:  # grow geometrically: few metadata rewrites
+            z.resize((max(step + 1, 2 * z.shape[0], 16), *z.shape[1:]))
         z[step] = v
+        rows = self._rows.get((run_id, name), None)
+        if rows is None or step + 1 > rows:
+            self._rows[(run_id, name)] = step + 1
+            z.attrs["rows"] = step + 1
 
     def truncate_history(self, run_id: str, n_rows: int) -> None:
         """Drop rows written after the last checkpoint (a resumed run rewrites them)."""
         h = self.run_group(run_id)["history"]
         for name in list(h.array_keys()):
             z = h[name]
-            if z.shape[0] > n_rows:
-                z.resize((n_rows, *z.shape[1:]))
+            if int(z.attrs.get("rows", z.shape[0])) > n_rows:
+                z.attrs["rows"] = n_rows
+                self._rows[(run_id, name)] = n_rows
+                if z.shape[0] > n_rows:
+                    z[n_rows:] = z.fill_value  # stale rows of the interrupted attempt
 
     def history(self, run_id: str, name: str) -> np.ndarray | None:
         h = self.run_group(run_id)["history"]
-        return np.asarray(h[name][...]) if name in h else None
+        if name not in h:
+            return None
+        z = h[name]
+        return np.asarray(z[: int(z.attrs.get("rows", z.shape[0]))])
 
     def history_names(self, run_id: str) -> list[str]:
         return sorted(self.run_group(run_id)["history"].array_keys())

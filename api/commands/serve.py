@@ -123,9 +123,9 @@ def run(args: argparse.Namespace) -> int:
     sock = _bind(settings.host, settings.port)
     port = sock.getsockname()[1]
 
-    cluster, client = connect(settings)
-    manager = None
+    cluster = client = manager = None
     try:
+        cluster, client = connect(settings)
         dask_dashboard = settings.dask_dashboard or getattr(client, "dashboard_link", None)
         settings = settings.model_copy(update={"port": port, "dask_dashboard": dask_dashboard})
         manager = make_manager(client, settings)
@@ -146,7 +146,8 @@ def run(args: argparse.Namespace) -> int:
                 manager.close()
             except Exception:
                 log.exception("closing the run manager failed")
-        client.close()
+        if client is not None:
+            client.close()
         if cluster is not None:
             cluster.close()
     print("rvefarm serve: stopped", file=sys.stderr, flush=True)

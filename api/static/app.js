@@ -254,6 +254,7 @@
     $("submit-button").addEventListener("click", submit);
     $("token").value = sessionStorage.getItem("rvefarm-token") || "";
     $("token").addEventListener("change", () => sessionStorage.setItem("rvefarm-token", token()));
+    $("token-box").addEventListener("submit", ev => ev.preventDefault());
     const m = /^#run=(.+)$/.exec(location.hash);
     if (m) state.selected = decodeURIComponent(m[1]);
     try {

@@ -57,7 +57,7 @@
     g.clearRect(0, 0, W, H);
     g.font = "12px system-ui, sans-serif";
     g.fillStyle = "#1d232a";
-    const m = {l: 70, r: 12, t: opts.title ? 24 : 10, b: 42};
+    const m = {l: 84, r: 12, t: opts.title ? 24 : 10, b: 42};
     const pw = W - m.l - m.r, ph = H - m.t - m.b;
     if (opts.title) { g.textAlign = "center"; g.fillText(opts.title, m.l + pw / 2, 16); }
 
@@ -82,7 +82,7 @@
       g.fillText(fmt(t, bx[1] - bx[0]), X(t), m.t + ph + 4);
     }
     g.textAlign = "right"; g.textBaseline = "middle";
-    for (const t of ticks(by[0], by[1], 5)) {
+    for (const t of ticks(by[0], by[1], 6)) {
       g.beginPath(); g.moveTo(m.l, Y(t)); g.lineTo(m.l + pw, Y(t)); g.stroke();
       g.fillText(fmt(t, by[1] - by[0]), m.l - 4, Y(t));
     }
@@ -94,7 +94,7 @@
     // axis labels
     g.fillStyle = "#1d232a"; g.textAlign = "center"; g.textBaseline = "alphabetic";
     if (opts.xlabel) g.fillText(opts.xlabel, m.l + pw / 2, H - 6);
-    if (opts.ylabel) { g.save(); g.translate(14, m.t + ph / 2); g.rotate(-Math.PI / 2); g.fillText(opts.ylabel, 0, 0); g.restore(); }
+    if (opts.ylabel) { g.save(); g.translate(13, m.t + ph / 2); g.rotate(-Math.PI / 2); g.fillText(opts.ylabel, 0, 0); g.restore(); }
 
     // lines, then marks on top
     g.save(); g.beginPath(); g.rect(m.l, m.t, pw, ph); g.clip();

@@ -205,3 +205,20 @@ def wait_run(base: str, run_id: str, timeout: float, until=("finished", "failed"
         assert code == 200, body
         return body if body["status"] in until else None
     return wait_for(done, timeout, f"run {run_id} to reach {until}", 0.2)
+
+
+def progressed(base: str, run_id: str, steps: int, timeout: float = 60) -> dict:
+    """The run (GET /runs/{id}) once it has committed ``steps`` steps, or ended."""
+    def check():
+        body = http_json("GET", f"{base}/runs/{run_id}")[1]
+        return body if body["step"] >= steps or body["status"] in ("finished", "failed", "cancelled") else None
+    return wait_for(check, timeout, f"run {run_id} to commit {steps} steps", 0.05)
+
+
+def uninterrupted_curves(spec: dict) -> dict:
+    """Curves of a neo-hookean spec solved in this process in one go, as JSON would carry them."""
+    import json
+
+    from macro.run import run_scene
+    from macro.spec import parse_scene
+    return json.loads(json.dumps(run_scene(parse_scene(spec), store_fields=False).curves()))

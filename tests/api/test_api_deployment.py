@@ -3,29 +3,28 @@
 ``dask scheduler``, ``dask worker tcp://...`` and ``rvefarm serve --scheduler tcp://... --store ...``
 (with RVEFARM_TOKEN) run as separate processes on 127.0.0.1, on free ports; a run is pushed through
 the REST API and finishes; the healthcheck URLs of docker-compose.yml answer; then the API process is
-killed (SIGKILL, a crash) mid-run and started again against the same scheduler and store, and the
-run resumes and finishes. Every process is stopped by PID (its process group) in a finally block.
+killed (SIGKILL, a crash) mid-run and started again against the same scheduler and store (once the
+dead service's lock on the run is stale), and the run resumes and finishes. Every process is stopped by PID (its process group) in a finally block.
 """
 from __future__ import annotations
 
 import shutil
 import signal
 import sys
+import time
 from pathlib import Path
 
 import pytest
 import yaml
 
-from conftest import (AUTH, HAVE_MANAGER, NO_MANAGER, ROOT, TOKEN, free_port, http_json, load_spec, rvefarm_argv,
-                      wait_for, wait_http_ok, wait_run)
+from conftest import (AUTH, HAVE_MANAGER, NO_MANAGER, ROOT, TOKEN, free_port, http_json, load_spec, progressed,
+                      rvefarm_argv, uninterrupted_curves, wait_http_ok, wait_run)
 
 
-def progressed(base: str, run_id: str, steps: int, timeout: float = 60) -> dict:
-    """The run once it has committed ``steps`` steps, or ended."""
-    def check():
-        body = http_json("GET", f"{base}/runs/{run_id}")[1]
-        return body if body["step"] >= steps or body["status"] in ("finished", "failed", "cancelled") else None
-    return wait_for(check, timeout, f"run {run_id} to commit {steps} steps", 0.05)
+def _lock_timeout() -> float:
+    import inspect
+    from services.manager import RunManager
+    return float(inspect.signature(RunManager).parameters["lock_timeout"].default)
 
 
 def _dask_cli() -> str | None:
@@ -95,7 +94,7 @@ def test_scheduler_worker_and_serve_as_separate_processes(processes, tmp_path):
     code, page = http_json("GET", f"{base}/")
     assert code == 200 and "/static/app.js" in page
 
-    # a crash of the API service mid-run; the scheduler, the workers and the store stay
+    # a crash of the API service mid-run (SIGKILL: no shutdown at all); scheduler, worker and store stay
     long_spec = load_spec("oedometer-small", steps=30)
     code, body = http_json("POST", f"{base}/runs", json=long_spec, headers=AUTH)
     assert code == 202, body
@@ -103,11 +102,16 @@ def test_scheduler_worker_and_serve_as_separate_processes(processes, tmp_path):
     before = progressed(base, run_id, 3)
     assert before["status"] == "running", before
     processes.stop(api, sig=signal.SIGKILL)
+    # The dead service's lock on the run goes stale after the manager's lock_timeout; the manager
+    # takes runs over when it starts, so start the new service once the lock is stale.
+    time.sleep(_lock_timeout() + 1.0)
     api = processes.start("api-2", argv, env=env)
     wait_http_ok(f"{base}/health", 60, "rvefarm serve (after the crash) to answer /health", processes, api)
-    code, again = http_json("GET", f"{base}/runs/{run_id}")
-    assert code == 200 and again["step"] >= before["step"] - 1, (before, again)  # at most the step in flight
-    info = wait_run(base, run_id, 120)
-    assert info["status"] == "finished", (info, processes.logs())
+    info = wait_run(base, run_id, 90)
+    assert info["status"] == "finished" and info["step"] == 30, (info, processes.logs())
     _, curves = http_json("GET", f"{base}/runs/{run_id}/curves")
     assert len(curves["curves"]["E"]) == 31
+    loads = curves["curves"]["load"]
+    assert all(b > a for a, b in zip(loads, loads[1:])), loads  # no step lost or doubled
+    ref = uninterrupted_curves(long_spec)
+    assert all(curves["curves"][k] == ref[k] for k in ("E", "sigma", "p", "q", "E_v"))

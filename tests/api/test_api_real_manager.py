@@ -11,14 +11,12 @@ Scenes use the neo-hookean stand-in (no DEM: seconds per run). Skipped, with the
 from __future__ import annotations
 
 import copy
-import math
 
 import pytest
 from fastapi.testclient import TestClient
 
-from conftest import (AUTH, HAVE_MANAGER, NO_MANAGER, TOKEN, free_port, http_json, load_spec, rvefarm_argv,
-                      wait_for, wait_http_ok, wait_run)
-from test_api_deployment import progressed
+from conftest import (AUTH, HAVE_MANAGER, NO_MANAGER, TOKEN, free_port, http_json, load_spec, progressed,
+                      rvefarm_argv, uninterrupted_curves, wait_for, wait_http_ok, wait_run)
 
 pytestmark = [pytest.mark.distributed, pytest.mark.skipif(not HAVE_MANAGER, reason=NO_MANAGER)]
 
@@ -113,7 +111,26 @@ def test_cancel_on_the_real_manager(real_app):
         assert c.get(f"/runs/{run_id}/detq").status_code == 200
 
 
+@pytest.mark.slow
+def test_tiny_dem_run_through_the_api(real_app):
+    """A real FE2 run: 30-disc cells at 4 Gauss points, 2 steps, with its direct-DEM twin."""
+    spec = load_spec("oedometer-small", kind="dem", steps=2)
+    spec["material"]["dem"] = {"n": 30, "seed": 1}
+    spec["farm"] = {"twin_points": 5}
+    with TestClient(real_app) as c:
+        r = c.post("/runs", json=spec, headers=AUTH)
+        assert r.status_code == 202, r.text
+        info = _poll(c, r.json()["id"], 240)
+        assert info["status"] == "finished", info
+        assert info["tasks_submitted"] > 0
+        _, dq = _check_histories(c, info["id"], spec)
+        assert dq["load"] and all(v is not None for row in dq["min"] for v in row)
+        twin = c.get(f"/runs/{info['id']}/curves").json()["twin"]
+        assert twin is not None and len(twin["sigma"]) == len(twin["E"]) > 1
+
+
 RESTART_STEPS = 30
+NO_TOKEN = {"RVEFARM_TOKEN": ""}  # whatever the developer's environment says
 
 
 def test_restart_of_serve_mid_run_resumes_and_loses_nothing(processes, tmp_path):
@@ -122,7 +139,7 @@ def test_restart_of_serve_mid_run_resumes_and_loses_nothing(processes, tmp_path)
     base = f"http://127.0.0.1:{port}"
     argv = rvefarm_argv("serve", "--port", str(port), "--workers", "1", "--store", str(store))
 
-    serve = processes.start("serve-1", argv)
+    serve = processes.start("serve-1", argv, env=NO_TOKEN)
     wait_http_ok(f"{base}/health", 60, "rvefarm serve to answer /health", processes, serve)
     spec = load_spec("oedometer-small", steps=RESTART_STEPS)
     code, body = http_json("POST", f"{base}/runs", json=spec)
@@ -134,38 +151,28 @@ def test_restart_of_serve_mid_run_resumes_and_loses_nothing(processes, tmp_path)
                                            f"RESTART_STEPS", before)
     processes.stop(serve)  # SIGTERM, as Ctrl-C: the service goes away mid-run
 
-    serve = processes.start("serve-2", argv)
+    serve = processes.start("serve-2", argv, env=NO_TOKEN)
     wait_http_ok(f"{base}/health", 60, "rvefarm serve (restarted) to answer /health", processes, serve)
     code, again = http_json("GET", f"{base}/runs/{run_id}")
     assert code == 200, again
     assert again["status"] in ("queued", "running", "finished"), again
-    import time; print("T restart", time.monotonic())
-    # committed steps survive the restart
-    assert again["step"] >= before["step"] or again["status"] == "running", (before, again)
+    # the committed steps survived the restart (histories are in the store) ...
+    code, partial = http_json("GET", f"{base}/runs/{run_id}/curves")
+    assert code == 200 and len(partial["curves"]["E"]) >= before["step"] + 1, (before, partial)
+    # ... and the run goes on from there, not from step 0
+    progressed(base, run_id, before["step"] + 1, timeout=60)
     info = wait_run(base, run_id, 120)
-    print("T finished", time.monotonic(), info)
     assert info["status"] == "finished", (info, processes.logs())
     assert info["step"] == RESTART_STEPS
 
-    # nothing lost, nothing doubled: the resumed run's curves equal an uninterrupted run's
+    # nothing lost, nothing doubled: the resumed run's curves equal, bit for bit, those of an
+    # uninterrupted solve of the same spec (the FE2 driver with the analytic material is the FEM's
+    # own Newton on the same numbers)
     code, curves = http_json("GET", f"{base}/runs/{run_id}/curves")
     assert code == 200
-    ref_spec = dict(spec, name="reference")
-    code, body = http_json("POST", f"{base}/runs", json=ref_spec)
-    assert code == 202, body
-    assert wait_run(base, body["id"], 120)["status"] == "finished"
-    print("T ref", time.monotonic())
-    _, ref = http_json("GET", f"{base}/runs/{body['id']}/curves")
+    ref = uninterrupted_curves(spec)
     for key in ("E", "sigma", "p", "q", "E_v"):
-        a, b = curves["curves"][key], ref["curves"][key]
-        assert len(a) == len(b) == RESTART_STEPS + 1, key
-        flat_a, flat_b = _flatten(a), _flatten(b)
-        assert all(math.isclose(x, y, rel_tol=1e-9, abs_tol=1e-9) for x, y in zip(flat_a, flat_b)), key
+        assert len(curves["curves"][key]) == RESTART_STEPS + 1, key
+        assert curves["curves"][key] == ref[key], key
     code, dq = http_json("GET", f"{base}/runs/{run_id}/detq")
     assert code == 200 and len(dq["load"]) == len(dq["min"])
-
-
-def _flatten(x):
-    if isinstance(x, list):
-        return [v for item in x for v in _flatten(item)]
-    return [x]

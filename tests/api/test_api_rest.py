@@ -246,6 +246,7 @@ def test_dashboard_and_its_scripts_are_served_by_the_package(client):
         assert src in page.text
         assert client.get(src).status_code == 200
     assert "http://" not in page.text and "https://" not in page.text  # no CDN
+    assert "script-src 'self'" in page.headers["content-security-policy"]
 
 
 def test_info_has_no_secret(client):

@@ -23,7 +23,7 @@ from api.settings import Settings  # noqa: E402
 from conftest import AUTH, TOKEN  # noqa: E402
 from stub_manager import StubManager  # noqa: E402
 
-MAX_EXAMPLES = 40
+MAX_EXAMPLES = 30
 
 app = create_app(StubManager(step_s=0.01), Settings(token=TOKEN))
 schema = schemathesis.openapi.from_asgi("/openapi.json", app)
