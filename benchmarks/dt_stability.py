@@ -28,7 +28,11 @@ dict at runtime (in this process only; the file is untouched) and restores it at
 For the chain a modal analysis gives the exact linear answer to compare with: the chain's
 stiffness and damping matrices are both proportional to the graph Laplacian (eigenvalues
 lambda in (0, 4]), so mode lambda is the scalar oscillator x'' = -lambda w0^2 x - sqrt(2) zeta
-lambda w0 x' (w0 = sqrt(k_n/m), m_eff = m/2, modal damping ratio zeta sqrt(lambda/2)). The script
+lambda w0 x' (w0 = sqrt(k_n/m), m_eff = m/2, modal damping ratio zeta sqrt(lambda/2)). The
+same holds for the normal springs of the equal-disc patch (its 2D stiffness sum n n^T has
+lambda_max = 6 for the hexagonal crystal, modal damping ratio up to 1.7 zeta); that "theory"
+neglects the tangential springs and the spins, which the mu = 0 variant (``--mu 0``) shows
+do not set the limit there. The script
 builds the one-step amplification matrix of each integrator as DESIGN.md section 6 describes it
 (Gear: 4-value predictor, forces incl. the dashpot at the predicted state, corrector
 c = (1/6, 5/6, 1, 1/3); velocity Verlet: half kick, drift, dashpot at the half-step velocity,
@@ -129,7 +133,8 @@ def packing_system(workdir: str, n: int = 400, seed: int = 1):
 class Trial:
     """A system with fixed perturbation; ``run(integrator, zeta, f)`` -> (stable, info)."""
 
-    def __init__(self, sysd: dict, steps: int, chunk: int, growth: float, seed: int = 7):
+    def __init__(self, sysd: dict, steps: int, chunk: int, growth: float, seed: int = 7, mu: float = 0.5):
+        self.mu = mu
         self.sys = sysd
         self.steps = steps
         self.chunk = chunk
@@ -154,7 +159,7 @@ class Trial:
 
     def run(self, integrator: str, zeta: float, f: float):
         n = len(self.sys["radius"])
-        p = _base_params(n=n, integrator=integrator, damping=zeta, dt_factor=f)
+        p = _base_params(n=n, integrator=integrator, damping=zeta, dt_factor=f, mu=self.mu)
         st0 = rve.make_state(self.sys["x"], self.sys["radius"], self.sys["h"], p)
         e_ref = rve.energy(st0)["total"]
         st = rve.make_state(self.sys["x"], self.sys["radius"], self.sys["h"], p, v=self.v, w=self.w)
@@ -240,9 +245,34 @@ def chain_spectral_radius(integrator: str, zeta: float, f: float, lambdas=None) 
     return rho
 
 
-def chain_theory_limit(integrator: str, zeta: float, m_discs: int = 16, tol: float = 1e-9) -> float:
-    """largest f with spectral radius <= 1 + tol over the chain's modes (lambda = 4 sin^2(pi k / M))"""
-    lambdas = np.array([4.0 * math.sin(math.pi * k / m_discs) ** 2 for k in range(1, m_discs // 2 + 1)])
+def normal_laplacian_eigs(sysd: dict, dims: int) -> np.ndarray:
+    """eigenvalues (units k_n/m) of the normal-spring stiffness of an equal-disc system:
+    K = sum over touching pairs of n n^T blocks (``dims`` = 1: x only, for the chain). With
+    equal masses the linearised dashpots give C = (eta_n / k_n) K, so every mode is the scalar
+    oscillator of the chain formula (geometric stiffness f_n/d is neglected: 1e-3 k_n here)"""
+    p = _base_params(n=len(sysd["radius"]))
+    st = rve.make_state(sysd["x"], sysd["radius"], sysd["h"], p)
+    n = st.n
+    Kmat = np.zeros((dims * n, dims * n))
+    for i, j, img in zip(st.pi, st.pj, st.pn):
+        l = st.h @ (st.s[j] + img - st.s[i])
+        d = float(np.hypot(*l))
+        if d >= st.radius[i] + st.radius[j]:
+            continue
+        nv = (l / d)[:dims]
+        B = np.outer(nv, nv)
+        for a_, b_, sg in ((i, i, 1), (j, j, 1), (i, j, -1), (j, i, -1)):
+            Kmat[dims * a_:dims * a_ + dims, dims * b_:dims * b_ + dims] += sg * B
+    lam = np.linalg.eigvalsh(Kmat)
+    lam = np.unique(np.round(lam[lam > 1e-9], 9))
+    return lam
+
+
+def chain_theory_limit(integrator: str, zeta: float, m_discs: int = 16, tol: float = 1e-9, lambdas=None) -> float:
+    """largest f with spectral radius <= 1 + tol over the modes (default: the chain's,
+    lambda = 4 sin^2(pi k / M)); ``lambdas`` in units of k_n/m for other equal-disc systems"""
+    if lambdas is None:
+        lambdas = np.array([4.0 * math.sin(math.pi * k / m_discs) ** 2 for k in range(1, m_discs // 2 + 1)])
     lo, hi = 1e-3, 3.0
     for _ in range(60):
         mid = 0.5 * (lo + hi)
@@ -265,6 +295,8 @@ def main(argv=None) -> int:
     ap.add_argument("--resolution", type=float, default=0.002)
     ap.add_argument("--chain-n", type=int, default=16, help="discs in the chain (even: the alternating mode exists)")
     ap.add_argument("--patch-size", type=int, nargs=2, default=[8, 8], metavar=("NX", "NY"))
+    ap.add_argument("--mu", type=float, default=0.5,
+                    help="friction during the trials (0: no tangential springs, normal contacts only)")
     ap.add_argument("--packing-n", type=int, default=400)
     ap.add_argument("--packing-seed", type=int, default=1)
     ap.add_argument("--workdir", default=os.environ.get("RVEFARM_BENCH_DIR", os.path.join(tempfile.gettempdir(), "rvefarm-bench")),
@@ -278,7 +310,7 @@ def main(argv=None) -> int:
     saved = dict(wparams.DT_LIMIT)
     wparams.DT_LIMIT.update({k: 10.0 for k in wparams.DT_LIMIT})   # runtime only, restored below
     t_start = time.perf_counter()
-    out = dict(dt_limit_in_params=saved, dt_default_in_params=dict(wparams.DT_DEFAULT), steps=a.steps, chunk=a.chunk,
+    out = dict(mu=a.mu, dt_limit_in_params=saved, dt_default_in_params=dict(wparams.DT_DEFAULT), steps=a.steps, chunk=a.chunk,
                growth=a.growth, resolution=a.resolution, results=[], systems={}, theory_chain={})
     try:
         # warm-up (numba compile or cache load), reported separately
@@ -292,7 +324,7 @@ def main(argv=None) -> int:
             sysd = builders[name]()
             out["systems"][name] = {k: v for k, v in sysd.items() if k in ("desc", "prep_wall_s", "cache")}
             print(f"# {name}: {sysd['desc']}", flush=True)
-            trial = Trial(sysd, a.steps, a.chunk, a.growth)
+            trial = Trial(sysd, a.steps, a.chunk, a.growth, mu=a.mu)
             for integ in a.integrators:
                 for zeta in a.zetas:
                     t0 = time.perf_counter()
@@ -303,6 +335,12 @@ def main(argv=None) -> int:
                     if name == "chain":
                         row["theory"] = chain_theory_limit(integ, zeta, a.chain_n)
                         out["theory_chain"][f"{integ}_{zeta:g}"] = row["theory"]
+                    elif name == "patch":
+                        if "lambdas" not in sysd:
+                            sysd["lambdas"] = normal_laplacian_eigs(sysd, 2)
+                            out["systems"][name]["lambda_max"] = float(sysd["lambdas"].max())
+                        row["theory"] = chain_theory_limit(integ, zeta, lambdas=sysd["lambdas"])
+                        out.setdefault("theory_patch", {})[f"{integ}_{zeta:g}"] = row["theory"]
                     out["results"].append(row)
                     th = f"  theory {row['theory']:.4f}" if "theory" in row else ""
                     print(f"{name:8s} {integ:6s} zeta={zeta:<5g} stable {b['stable']}  unstable {b['unstable']}{th}"
