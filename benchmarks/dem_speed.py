@@ -107,14 +107,13 @@ class CpuMeter:
     """Wall time and the CPU used by other processes (cores) during a block."""
 
     def __enter__(self):
-        self.j0, self.c0, self.t0 = la._cpu_jiffies(), os.times(), time.perf_counter()
+        self.j0, self.p0, self.t0 = la._cpu_jiffies(), time.process_time(), time.perf_counter()
         return self
 
     def __exit__(self, *exc):
         self.wall = time.perf_counter() - self.t0
-        j1, c1 = la._cpu_jiffies(), os.times()
-        own = (c1.user + c1.system + c1.children_user + c1.children_system) - \
-              (self.c0.user + self.c0.system + self.c0.children_user + self.c0.children_system)
+        own = time.process_time() - self.p0      # this process only (ns resolution; os.times ticks at 10 ms)
+        j1 = la._cpu_jiffies()
         self.own_cpu = own
         self.other = None
         if self.j0 and j1 and self.wall > 0:
@@ -227,7 +226,7 @@ def time_ours(st: RVEState, nsteps: int):
                 rebuilds=info.rebuilds, flips=info.flips, pairs=int(st2.pi.shape[0]))
 
 
-def profile_ours(st: RVEState, nsteps: int = 2000, reps: int = 3):
+def profile_ours(st: RVEState, nsteps: int = 5000, reps: int = 3):
     """cost split of one step in CPU time of this process (robust to a busy second core), all
     measured here back to back (medians of ``reps``): a plain
     advance of ``nsteps`` steps (step time and rebuild rate), contact_forces and build_pairs

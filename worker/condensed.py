@@ -84,7 +84,7 @@ log = logging.getLogger(__name__)
 SLIDING_MODES = ("slide", "stick")
 """Treatment of contacts at the Coulomb limit: continued sliding (loading branch) or sticking."""
 
-_DENSE_LIMIT = 3000   # unknowns up to which mechanisms are counted from a dense SVD
+_DENSE_LIMIT = 600    # unknowns up to which mechanisms are counted from a dense SVD (exact, O(m^3))
 
 
 class ContactNetwork:
@@ -281,19 +281,27 @@ def _mechanisms(A_qq, mech_tol: float, scale: float, dense_limit: int):
     # the condition number; eigs of A with a tiny negative shift is enough to see mechanisms)
     out["method"] = "sparse-eigs"
     shift = -1e-6 * scale
+    k = min(8, m - 2)
+    V = np.zeros((m, 0))
     try:
-        k = min(8, m - 2)
         vals, vecs = spla.eigs(A_qq, k=k, sigma=shift, which="LM")
         small = np.abs(vals) < mech_tol * scale
         out["min_abs_eig"] = float(np.min(np.abs(vals)))
         V = np.real(vecs[:, small])
         if V.size:
             V, _ = np.linalg.qr(V)
-        return V, out
     except Exception as exc:  # noqa: BLE001 - ARPACK failures only mean "no estimate"
         log.warning("condensed tangent: mechanism search failed (%s)", exc)
         out["error"] = str(exc)
-        return np.zeros((m, 0)), out
+    try:
+        # the k eigenvalues of sym(K) = -sym(A) nearest 0: negative ones are unstable modes (a lower
+        # bound of their number; unstable modes of a packing are soft, so they sit near 0)
+        ev = spla.eigsh(-0.5 * (A_qq + A_qq.T).tocsc(), k=k, sigma=shift, which="LM", return_eigenvectors=False)
+        out["negative_modes"] = int(np.sum(ev < -mech_tol * scale))
+        out["min_eig_sym"] = float(np.min(ev))
+    except Exception as exc:  # noqa: BLE001
+        log.warning("condensed tangent: unstable-mode search failed (%s)", exc)
+    return V, out
 
 
 def condensed_tangent(state: RVEState, *, report: bool = False, sliding: str = "slide",
@@ -325,9 +333,10 @@ def condensed_tangent(state: RVEState, *, report: bool = False, sliding: str = "
     diagnostics : dict, only with ``report=True``: ``mechanisms`` (remaining after the removals),
         ``rattlers`` (discs removed), ``free_spins`` (rotations removed), ``sliding_contacts``,
         ``contacts``, ``contacts_used``, ``unknowns``, ``condition`` (estimate of cond(A_qq)),
-        ``negative_modes`` and ``min_eig_sym`` (dense path: negative eigenvalues and the
-        smallest eigenvalue [N/m] of the symmetric part of the stiffness K = -A_qq: unstable
-        modes of the network, e.g. the buckling of a compressed chain), ``loaded_mechanism`` (|V^T A_qF| / |A_qF|), ``solver``.
+        ``negative_modes`` and ``min_eig_sym`` (negative eigenvalues and the smallest eigenvalue
+        [N/m] of the symmetric part of the stiffness K = -A_qq: unstable modes of the network,
+        e.g. the buckling of a compressed chain; all of them on the dense path, among the 8
+        nearest 0 on the sparse path), ``loaded_mechanism`` (|V^T A_qF| / |A_qF|), ``solver``.
     """
     if not isinstance(state, RVEState):
         raise ValueError(f"state: must be an RVEState, got {type(state).__name__}")
@@ -345,7 +354,7 @@ def condensed_tangent(state: RVEState, *, report: bool = False, sliding: str = "
         lu = spla.splu(A_qq)
         X = lu.solve(A_qF)
         solver = "splu"
-        if mech.get("condition") is None:
+        if report and mech.get("condition") is None:
             # 1-norm condition estimate with the LU solves
             inv = spla.LinearOperator((m, m), matvec=lu.solve, rmatvec=lambda b: lu.solve(b, trans="T"),
                                       dtype=np.float64)

@@ -25,6 +25,11 @@ df = 0.01 (fig. 8), both on one size (paper: 3025). A stress test of the tangent
 two points (the first one, elastic, and the one nearest the peak of q/p) with other
 perturbations eps, inertial numbers, relaxation tolerances, and compares seeds.
 
+A base run relaxes the flowing path state at fixed F. Near the critical state a relaxed cell can
+unjam there (its pressure drops to about 0, z to about 0): D is then about 0 and det Q <= noise
+although no band forms. Such points are ``collapsed`` (base pressure < collapse_p sigma0) and
+counted apart: ``unstable`` counts every det Q <= noise, ``unstable_rigid`` only rigid base states.
+
 Per point the study also records the micro-structure of the base state: coordination, sliding
 fraction, the fabric tensor of contact normals phi = <n (x) n> over force-carrying contacts with
 its anisotropy a = 2 (phi_1 - phi_2) (phi = (I + a [[cos 2t, sin 2t], [sin 2t, -cos 2t]]) / 2,
@@ -45,7 +50,8 @@ from . import acoustic, element, gauss, rve
 from .state import RVEState
 
 __all__ = ["StudySettings", "LOAD_DIRECTION", "fabric", "point_indices", "element_path", "evaluate_points",
-           "stress_test", "run_study", "setting_label", "count_unstable", "estimate_wall_time"]
+           "stress_test", "run_study", "setting_label", "classify_points", "count_unstable", "summarise",
+           "estimate_wall_time"]
 
 log = logging.getLogger(__name__)
 
@@ -96,6 +102,9 @@ class StudySettings:
     stress_eps, stress_inertial, stress_tol : its variants (inertial: tangent inertial numbers,
         the iteration one is 10 times larger, as in the paper's ranges).
     rel_noise : noise band of det Q relative to max|D|^2 (``worker.acoustic``).
+    collapse_p : a base state whose pressure after relaxation is below collapse_p * sigma0 is
+        ``collapsed`` (it unjammed at fixed F); its det Q <= noise is counted apart
+        (``unstable_rigid`` excludes it).
     """
 
     test: str = "biaxial"
@@ -120,12 +129,13 @@ class StudySettings:
     stress_inertial: tuple = (5.0e-5, 1.2e-4, 1.5e-4, 2.1e-4, 5.0e-4)
     stress_tol: tuple = (1.0e-4, 1.0e-5, 1.0e-6, 1.0e-7)
     rel_noise: float = acoustic.DEFAULT_REL_NOISE
+    collapse_p: float = 0.1
 
     def __post_init__(self):
         if self.test not in element.TESTS:
             raise ValueError(f"test: must be one of {element.TESTS}, got {self.test!r}")
         for name in ("strain", "dE", "df", "eps", "df_list_eps", "eps_list_df", "inertial_iter",
-                     "inertial_tangent", "rel_noise"):
+                     "inertial_tangent", "rel_noise", "collapse_p"):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or not v > 0:
                 raise ValueError(f"{name}: must be a finite number > 0, got {v!r}")
@@ -354,16 +364,75 @@ def _normalise(points: list[dict]) -> None:
             d["relative"] = d["min"] / common if common != 0 else None
 
 
-def count_unstable(points: list[dict]) -> dict:
-    """Unstable points per setting label (and ``"condensed"``)."""
+def _p_of(sigma) -> float:
+    return rve.principal(np.asarray(sigma, dtype=np.float64))[0]
+
+
+def classify_points(points: list[dict], sigma0: float, collapse_p: float) -> None:
+    """Mark collapsed base states and split the unstable flags (in place, from stored data only).
+
+    A base state is ``collapsed`` when its pressure after the relaxation is below
+    ``collapse_p * sigma0``: the cell lost rigidity at fixed F (it unjammed), D is about 0 and
+    det Q <= noise says nothing about a band. ``unstable_rigid`` = unstable and not collapsed.
+    """
+    for pt in points:
+        pb = _p_of(pt["base"]["sigma"])
+        pt["base"]["p"] = pb
+        col = bool(pb < collapse_p * sigma0)
+        pt["base"]["collapsed"] = col
+        entries = list(pt["settings"].values()) + ([pt["condensed"]] if "condensed" in pt else [])
+        for e in entries:
+            e["detq"]["unstable_rigid"] = bool(e["detq"]["unstable"] and not col)
+
+
+def count_unstable(points: list[dict], key: str = "unstable") -> dict:
+    """Points flagged ``key`` ("unstable" or "unstable_rigid") per setting label (and ``"condensed"``)."""
     out = {}
     if not points:
         return out
     for label in points[0]["settings"]:
-        out[label] = int(sum(pt["settings"][label]["detq"]["unstable"] for pt in points))
+        out[label] = int(sum(pt["settings"][label]["detq"][key] for pt in points))
     if "condensed" in points[0]:
-        out["condensed"] = int(sum(pt["condensed"]["detq"]["unstable"] for pt in points))
+        out["condensed"] = int(sum(pt["condensed"]["detq"][key] for pt in points))
     return out
+
+
+def summarise(result: dict) -> dict:
+    """(Re)compute the classification, the per-case counts and ``result["summary"]`` in place.
+
+    Depends only on the stored points, so an older ``result.json`` can be re-summarised.
+    """
+    st = result["params"]["study"]
+    sigma0 = result["params"]["sigma0"]["value"]
+    collapse_p = st.get("collapse_p", 0.1)
+    cases = result["cases"]
+    for c in cases:
+        classify_points(c["points"], sigma0, collapse_p)
+        c["unstable"] = count_unstable(c["points"])
+        c["unstable_rigid"] = count_unstable(c["points"], "unstable_rigid")
+        c["collapsed"] = int(sum(pt["base"]["collapsed"] for pt in c["points"]))
+    seed0 = st["seeds"][0]
+    ref = next(c for c in cases if c["n"] == st["sweep_n"] and c["seed"] == seed0)
+    default = setting_label(st["df"], st["eps"])
+
+    def row(c, lab, **kw):
+        return {**kw, "unstable": c["unstable"][lab], "unstable_rigid": c["unstable_rigid"][lab],
+                "collapsed": c["collapsed"]}
+
+    indices = [pt["k"] for pt in ref["points"]]
+    result["summary"] = {
+        "points": len(indices), "indices": indices, "collapse_p": collapse_p,
+        "by_size": [row(c, default, n=c["n"], seed=c["seed"], inv_sqrt_n=1.0 / math.sqrt(c["n"]))
+                    for c in cases if c["n"] in st["sizes"]],
+        "by_df": [row(ref, setting_label(d, st["df_list_eps"]), df=d, eps=st["df_list_eps"]) for d in st["df_list"]],
+        "by_eps": [row(ref, setting_label(st["eps_list_df"], e), df=st["eps_list_df"], eps=e) for e in st["eps_list"]],
+        "condensed": [{"n": c["n"], "seed": c["seed"], "unstable": c["unstable"].get("condensed"),
+                       "unstable_rigid": c["unstable_rigid"].get("condensed")} for c in cases],
+        "unstable_per_setting": {f"N={c['n']},seed={c['seed']}": c["unstable"] for c in cases},
+        "unstable_rigid_per_setting": {f"N={c['n']},seed={c['seed']}": c["unstable_rigid"] for c in cases},
+        "collapsed_per_case": {f"N={c['n']},seed={c['seed']}": c["collapsed"] for c in cases},
+    }
+    return result
 
 
 # --------------------------------------------------------------------------- stress test
@@ -450,7 +519,7 @@ def run_study(study: StudySettings, params, *, get_sample, progress=None) -> dic
         pts = evaluate_points(path, indices, settings, study, tol, progress=cb)
         case = {
             "n": int(n), "seed": int(seed), "settings": [setting_label(*s) for s in settings],
-            "curves": path["curves"], "points": pts, "unstable": count_unstable(pts),
+            "curves": path["curves"], "points": pts,
             "costs": {"prep_dem_steps": prep_steps, "prep_wall_time_s": prep_time,
                       "path_dem_steps": int(path["dem_steps"]), "path_wall_time_s": float(path["wall_time_s"]),
                       "steps_per_sample": int(path["steps_per_sample"]),
@@ -470,28 +539,18 @@ def run_study(study: StudySettings, params, *, get_sample, progress=None) -> dic
         case["wall_time_s"] = time.perf_counter() - tc
         dem_steps += steps
         cases.append(case)
-        log.info("stability: N=%d seed=%d done in %.1f s, unstable %s", n, seed, case["wall_time_s"], case["unstable"])
+        log.info("stability: N=%d seed=%d done in %.1f s, unstable %s", n, seed, case["wall_time_s"],
+                 count_unstable(pts))
     ref = next(c for c in cases if c["n"] == study.sweep_n and c["seed"] == study.seeds[0])
-    default = setting_label(*study.default_setting())
-    summary = {
-        "points": len(indices), "indices": indices,
-        "by_size": [{"n": c["n"], "seed": c["seed"], "inv_sqrt_n": 1.0 / math.sqrt(c["n"]),
-                     "unstable": c["unstable"][default]} for c in cases if c["n"] in study.sizes],
-        "by_df": [{"df": d, "eps": study.df_list_eps, "unstable": ref["unstable"][setting_label(d, study.df_list_eps)]}
-                  for d in study.df_list],
-        "by_eps": [{"df": study.eps_list_df, "eps": e, "unstable": ref["unstable"][setting_label(study.eps_list_df, e)]}
-                   for e in study.eps_list],
-        "condensed": [{"n": c["n"], "seed": c["seed"], "unstable": c["unstable"].get("condensed")} for c in cases],
-        "unstable_per_setting": {f"N={c['n']},seed={c['seed']}": c["unstable"] for c in cases},
-    }
-    return {
+    result = {
         "kind": "stability", "test": study.test,
         "params": {**params.describe(), "study": study.describe(), "tol_used": tol,
                    "units": {"D": "N/m", "detq": "(N/m)^2", "stress": "N/m", "strain": "1"}},
         "curves": ref["curves"], "reference_case": {"n": ref["n"], "seed": ref["seed"]},
-        "cases": cases, "summary": summary,
+        "cases": cases,
         "dem_steps": int(dem_steps), "wall_time_s": time.perf_counter() - t0,
     }
+    return summarise(result)
 
 
 # --------------------------------------------------------------------------- cost model
@@ -546,4 +605,5 @@ def estimate_wall_time(result: dict, study: StudySettings) -> dict:
             "fit": {"path_per_sample": f_path, "base_run": f_base, "tangent_setting": f_tan,
                     "stress_variant": f_st, "form": "a * N**b seconds, (a, b)",
                     "sizes_measured": sorted(set(int(n) for n in ns))},
-            "excludes": "sample preparation (cached samples assumed)"}
+            "excludes": "sample preparation (cached samples assumed) and the condensed tangent (sparse path: "
+                        "about 0.02 s at N = 400, 0.08 s at N = 1024 per point)"}

@@ -44,6 +44,8 @@ def register(sub) -> None:
     g.add_argument("--inertial-tangent", type=float, default=1.5e-4,
                    help="inertial number of variation / perturbation runs (default 1.5e-4)")
     g.add_argument("--rel-noise", type=float, default=1e-6, help="det Q noise band / max|D|^2 (default 1e-6)")
+    g.add_argument("--collapse-p", type=float, default=0.1,
+                   help="base states with p < collapse_p sigma0 after relaxation count as collapsed (default 0.1)")
     g.add_argument("--no-condensed", action="store_true", help="skip the condensed tangent at the base states")
     g.add_argument("--no-stress-test", action="store_true", help="skip the stress test of the tangent")
     g.add_argument("--stress-eps", type=float, nargs="+", default=[2e-7, 2e-6, 2e-5, 2e-4])
@@ -52,6 +54,8 @@ def register(sub) -> None:
     g.add_argument("--stress-tol", type=float, nargs="+", default=[1e-4, 1e-5, 1e-6, 1e-7])
     p.add_argument("--sample-cache", default=None,
                    help="directory of cached prepared samples (prepared once per parameter set)")
+    p.add_argument("--replot", default=None, metavar="RESULT",
+                   help="re-summarise an earlier result.json (classification, counts) and redraw its plots next to it")
     p.add_argument("--estimate-from", default=None,
                    help="print the expected wall time of this study from the costs in an earlier result.json and exit")
     p.add_argument("--out", default="out/stability", help="output directory (result.json, PNG plots)")
@@ -71,15 +75,25 @@ def study_from_args(args):
         eps_list=tuple(args.eps_list), eps_list_df=args.eps_list_df, sweep_n=sweep_n,
         inertial_iter=args.inertial_iter, inertial_tangent=args.inertial_tangent, tol=None,
         condensed=not args.no_condensed, stress=not args.no_stress_test, stress_eps=tuple(args.stress_eps),
-        stress_inertial=tuple(args.stress_inertial), stress_tol=tuple(args.stress_tol), rel_noise=args.rel_noise)
+        stress_inertial=tuple(args.stress_inertial), stress_tol=tuple(args.stress_tol), rel_noise=args.rel_noise,
+        collapse_p=args.collapse_p)
 
 
 def run(args) -> int:
     from worker import rve
     from worker.io import cached_prepare
-    from worker.stability import estimate_wall_time, run_study
+    from worker.stability import estimate_wall_time, run_study, summarise
 
     t0 = time.perf_counter()
+    if args.replot:
+        path = Path(args.replot)
+        res = json.loads(path.read_text())
+        res["params"]["study"].setdefault("collapse_p", args.collapse_p)
+        summarise(res)
+        path.write_text(json.dumps(res, indent=1))
+        plot_all(res, path.parent)
+        print(json.dumps({"out": str(path.parent), "summary": res["summary"]}))
+        return 0
     params = params_from_args(args)    # n and seed are set per case
     study = study_from_args(args)
     if args.estimate_from:
@@ -102,7 +116,7 @@ def run(args) -> int:
 
         state = {"stage": None}
 
-        def progress(stage, i, total):
+        def _progress(stage, i, total):
             nonlocal bar
             if state["stage"] != stage:
                 if bar:
@@ -112,6 +126,8 @@ def run(args) -> int:
             bar.n = i
             bar.refresh()
 
+        progress = _progress
+
     result = run_study(study, params, get_sample=get_sample, progress=progress)
     if bar:
         bar.close()
@@ -119,6 +135,8 @@ def run(args) -> int:
     (out / "result.json").write_text(json.dumps(result, indent=1))
     plot_all(result, out)
     print(json.dumps({"out": str(out), "unstable": result["summary"]["unstable_per_setting"],
+                      "unstable_rigid": result["summary"]["unstable_rigid_per_setting"],
+                      "collapsed": result["summary"]["collapsed_per_case"],
                       "dem_steps": result["dem_steps"], "wall_time_s": result["wall_time_s"]}))
     return 0
 
@@ -171,10 +189,14 @@ def plot_stress_strain(result, path):
         pts = c["points"]
         xs = np.array([strain(pt["strain"]) for pt in pts])
         ys = np.array([stress(pt["stress"], None) for pt in pts])
-        un = np.array([pt["settings"][lab]["detq"]["unstable"] for pt in pts])
-        ax.plot(xs[~un], ys[~un], "o", mfc="none", color="C0", ms=4, label="stable")
+        un = np.array([pt["settings"][lab]["detq"]["unstable_rigid"] for pt in pts], dtype=bool)
+        col = np.array([pt["base"]["collapsed"] for pt in pts], dtype=bool)
+        ok = ~un & ~col
+        ax.plot(xs[ok], ys[ok], "o", mfc="none", color="C0", ms=4, label="stable")
         ax.plot(xs[un], ys[un], "k*", ms=9, label="det Q <= noise")
-        ax.set_title(f"N = {c['n']}: {int(un.sum())} / {len(pts)} unstable", fontsize=9)
+        if col.any():
+            ax.plot(xs[col], ys[col], "x", color="C3", ms=7, label="base state collapsed (p ~ 0)")
+        ax.set_title(f"N = {c['n']}: {int(un.sum())} / {len(pts)} unstable, {int(col.sum())} collapsed", fontsize=9)
         ax.set_xlabel(xl)
         ax.set_ylabel(yl)
         ax.legend(fontsize=7)
@@ -191,10 +213,12 @@ def plot_size(result, path):
     M = result["summary"]["points"]
     fig, ax = plt.subplots(figsize=(5, 4))
     x = np.array([r["inv_sqrt_n"] for r in rows])
-    y = np.array([r["unstable"] for r in rows])
-    ax.plot(x, y, "o", label="per seed")
+    y = np.array([r["unstable_rigid"] for r in rows])
+    ya = np.array([r["unstable"] for r in rows])
+    ax.plot(x, ya, "x", color="C3", label="det Q <= noise, all (incl. collapsed)")
+    ax.plot(x, y, "o", label="det Q <= noise, rigid base states")
     xs = sorted(set(x.tolist()))
-    ax.plot(xs, [y[x == v].mean() for v in xs], "k-", label="mean over seeds")
+    ax.plot(xs, [y[x == v].mean() for v in xs], "k-", label="mean over seeds (rigid)")
     for r in rows:
         ax.annotate(str(r["n"]), (r["inv_sqrt_n"], r["unstable"]), fontsize=7, xytext=(3, 3),
                     textcoords="offset points")
@@ -218,7 +242,9 @@ def _sweep_plot(result, path, key, rows_key, title):
     case = next(c for c in result["cases"] if c["n"] == ref["n"] and c["seed"] == ref["seed"])
     M = result["summary"]["points"]
     fig, ax = plt.subplots(1, 2, figsize=(10, 4))
-    ax[0].semilogx([r[key] for r in rows], [r["unstable"] for r in rows], "o-")
+    ax[0].semilogx([r[key] for r in rows], [r["unstable"] for r in rows], "x--", color="C3", label="all")
+    ax[0].semilogx([r[key] for r in rows], [r["unstable_rigid"] for r in rows], "o-", label="rigid base states")
+    ax[0].legend(fontsize=7)
     ax[0].set_xlabel(key)
     ax[0].set_ylabel(f"unstable points (of M = {M})")
     ax[0].set_ylim(bottom=-0.5)

@@ -5,8 +5,8 @@ import numpy as np
 import pytest
 
 from worker import acoustic, gauss
-from worker.stability import (StudySettings, element_path, estimate_wall_time, fabric, point_indices, run_study,
-                              setting_label)
+from worker.stability import (StudySettings, classify_points, count_unstable, element_path, estimate_wall_time,
+                              fabric, point_indices, run_study, setting_label, summarise)
 
 TINY = dict(strain=0.01, dE=2e-3, points=3, sizes=(100,), sweep_n=100, df_list=(1.0,), df_list_eps=2e-6,
             eps_list=(2e-3,), eps_list_df=0.01, stress_eps=(2e-6,), stress_inertial=(5e-4,), stress_tol=(1e-6,))
@@ -35,16 +35,23 @@ def test_result_structure_and_counts(tiny):
     assert [pt["k"] for pt in case["points"]] == point_indices(5, 3) == [0, 2, 4]
     for pt in case["points"]:
         assert {"strain", "stress", "base", "settings", "condensed"} <= set(pt)
-        assert {"z", "z_nr", "sliding_fraction", "fabric"} <= set(pt["base"])
+        assert {"z", "z_nr", "sliding_fraction", "fabric", "collapsed", "p"} <= set(pt["base"])
         for lab in labels:
             s = pt["settings"][lab]
             assert np.array(s["D"]).shape == (2, 2, 2, 2)
-            assert {"min", "theta", "angle_to_major", "unstable", "normalised", "relative"} <= set(s["detq"])
+            assert {"min", "theta", "angle_to_major", "unstable", "unstable_rigid", "normalised",
+                    "relative"} <= set(s["detq"])
     for lab in labels:
         assert case["unstable"][lab] == sum(pt["settings"][lab]["detq"]["unstable"] for pt in case["points"])
+    assert case["collapsed"] == sum(pt["base"]["collapsed"] for pt in case["points"])
     assert res["summary"]["by_df"][0]["unstable"] == case["unstable"][labels[1]]
-    assert res["summary"]["by_eps"][0]["unstable"] == case["unstable"][labels[2]]
-    assert res["summary"]["by_size"] == [{"n": 100, "seed": 1, "inv_sqrt_n": 0.1, "unstable": case["unstable"][labels[0]]}]
+    assert res["summary"]["by_eps"][0]["unstable_rigid"] == case["unstable_rigid"][labels[2]]
+    assert res["summary"]["by_size"] == [{"n": 100, "seed": 1, "inv_sqrt_n": 0.1, "unstable": case["unstable"][labels[0]],
+                                          "unstable_rigid": case["unstable_rigid"][labels[0]],
+                                          "collapsed": case["collapsed"]}]
+    # the summary is a pure function of the stored points
+    again = summarise(json.loads(json.dumps(res)))
+    assert again["summary"] == res["summary"]
     # stress test at the first point and at the one nearest the peak of q/p
     st = case["stress_test"]
     assert "0" in st and all(len(v) == 3 for v in st.values())
@@ -84,6 +91,18 @@ def test_points_reproduce_evaluate_point_bits(tiny, prepared):
     assert ac.min == res["cases"][0]["points"][1]["settings"][setting_label(study.df, study.eps)]["detq"]["min"]
 
 
+def test_collapsed_base_states_are_counted_apart():
+    def point(p, unstable):
+        d = {"detq": {"unstable": unstable}}
+        return {"base": {"sigma": [[-p, 0.0], [0.0, -p]]}, "settings": {"a": d}, "condensed": {"detq": {"unstable": unstable}}}
+
+    pts = [point(1e5, False), point(1e5, True), point(5e3, True)]
+    classify_points(pts, 1e5, 0.1)
+    assert [pt["base"]["collapsed"] for pt in pts] == [False, False, True]
+    assert count_unstable(pts) == {"a": 2, "condensed": 2}
+    assert count_unstable(pts, "unstable_rigid") == {"a": 1, "condensed": 1}
+
+
 def test_fabric_of_isotropic_sample(prepared):
     fb = fabric(prepared(400))
     phi = np.array(fb["tensor"])
@@ -101,7 +120,7 @@ def test_estimate_wall_time(tiny):
 @pytest.mark.parametrize("kw, field", [
     (dict(test="triaxial"), "test"), (dict(strain=0.01, dE=3e-3), "dE"), (dict(points=0), "points"),
     (dict(sizes=()), "sizes"), (dict(df_list=(0.1, -1.0)), "df_list"), (dict(eps=0.0), "eps"),
-    (dict(tol=-1.0), "tol"), (dict(sweep_n=1), "sweep_n")])
+    (dict(tol=-1.0), "tol"), (dict(sweep_n=1), "sweep_n"), (dict(collapse_p=0.0), "collapse_p")])
 def test_bad_settings_name_the_field(kw, field):
     with pytest.raises(ValueError, match=field):
         StudySettings(**kw)
@@ -122,4 +141,7 @@ def test_command_line(tmp_path, sample_cache, prepared):
     for name in ("stress_strain", "size", "df", "eps", "detq", "stress_test"):
         assert (out / f"{name}.png").stat().st_size > 1000
     assert main(["stability", "--estimate-from", str(out / "result.json"), "--sizes", "400", "1024"]) == 0
+    (out / "size.png").unlink()
+    assert main(["stability", "--replot", str(out / "result.json")]) == 0
+    assert (out / "size.png").exists()
     assert main(["stability", "--sizes", "100", "--points", "0", "--out", str(out)]) == 2
