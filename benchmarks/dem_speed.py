@@ -26,6 +26,10 @@ Speed. For each N (400, 1024, 3025, 4900 by default; N = n_side^2 for LAMMPS):
    the issue: ratio <= 0.5 per particle-step and per unit strain at every N.
    ``other_cores`` is the CPU used by other processes during each run (/proc/stat minus our
    own CPU time): near 1 means the second core of this 2-core box was busy.
+4. Profile (``--no-profile`` to skip): CPU time of one of our steps split into the force kernel
+   (as ``advance`` calls it), list rebuilds (build_pairs x rebuild rate) and the rest.
+Without LAMMPS (or with ``--no-lammps``) our DEM is timed alone on samples from rve.prepare.
+The cold numba compile (fresh cache, subprocess) is measured separately (``--no-compile``).
 
 Base RVE step: 400 discs prepared by :func:`worker.rve.prepare` (seed 1, sigma0 = 1e4),
 :func:`worker.rve.drive` by a strain increment 1e-3 at I = 1e-3 (compression F_yy = 0.999 and
@@ -49,14 +53,16 @@ phi 0.807-0.810; compaction phi 0.848-0.850. PASS when the value lies within the
 range widened by 2 standard errors (ours) plus a margin: mu* 0.010, phi 0.003, z_nr 0.03,
 compacted phi 0.003 (allowance for the sample-to-sample spread of N = 400 cells and the
 different servo and preparation protocols). By default the physics runs with velocity Verlet
-at 0.15 t_c (like for like with LAMMPS, 1.35e6 steps) and with Gear at 0.05 t_c (3x the steps).
+at 0.15 t_c (like for like with LAMMPS, 1.35e6 steps, about 30 s) and with Gear at 0.05 t_c
+(3x the steps, about 1.5-3 min); ``--lammps-physics`` adds the same protocol in LAMMPS on the
+same packing (about 2 min).
 
 Usage (one heavy process at a time; states and LAMMPS restarts are cached in --workdir)::
 
     NUMBA_CACHE_DIR=.numba_cache NUMBA_NUM_THREADS=1 OMP_NUM_THREADS=1 \\
         python3 benchmarks/dem_speed.py [--n 400 1024 3025 4900] [--reps 5] [--steps 20000] \\
         [--quick] [--json OUT] [--workdir DIR] [--no-physics] [--no-base-step] [--no-compile] \\
-        [--only-physics] [--no-lammps]
+        [--only-physics] [--lammps-physics] [--no-lammps] [--nwarm 4000] [--no-profile]
 """
 from __future__ import annotations
 
@@ -254,18 +260,29 @@ def profile_ours(st: RVEState, nsteps: int = 5000, reps: int = 3):
             fn()
         return (time.process_time() - t0) / k
 
+    # the force kernel as advance calls it: with per-pair damping precomputed at list builds
+    # when the kernels offer it (contact_forces_p / pair_damping), else the plain one
+    if hasattr(K, "contact_forces_p") and hasattr(K, "pair_damping"):
+        peta = K.pair_damping(st.pi, st.pj, st.mass, eta)
+        cf_call = lambda: K.contact_forces_p(*args, st.pi, st.pj, st.pn, pft, pfn, *tail, peta)   # noqa: E731
+        em_call = lambda: K.contact_forces_p(*args, e0, e0, e2, ef, ef, *tail, ef)                # noqa: E731
+        kernel = "contact_forces_p"
+    else:
+        cf_call = lambda: K.contact_forces(*args, st.pi, st.pj, st.pn, pft, pfn, *tail)          # noqa: E731
+        em_call = lambda: K.contact_forces(*args, e0, e0, e2, ef, ef, *tail)                     # noqa: E731
+        kernel = "contact_forces"
     step, cf, em, bp, rb = [], [], [], [], []
     for _ in range(reps):
         r = time_ours(st, nsteps)
         step.append(r["cpu_s"] / nsteps)
         rb.append(r["rebuilds"] / nsteps)
-        cf.append(tm(lambda: K.contact_forces(*args, st.pi, st.pj, st.pn, pft, pfn, *tail), ncf))
-        em.append(tm(lambda: K.contact_forces(*args, e0, e0, e2, ef, ef, *tail), ncf))
+        cf.append(tm(cf_call, ncf))
+        em.append(tm(em_call, ncf))
         bp.append(tm(lambda: K.build_pairs(s, st.radius, st.h, p.skin), 5))
     step_us, cf_us, em_us, bp_us = (statistics.median(x) * 1e6 for x in (step, cf, em, bp))
     rb_per_step = statistics.median(rb)
     _, _, _, _, pfn2, _ = rve.contact_state(st)
-    out = dict(step_us=step_us, contact_forces_us=cf_us - em_us, call_overhead_us=em_us, build_pairs_us=bp_us,
+    out = dict(kernel=kernel, step_us=step_us, contact_forces_us=cf_us - em_us, call_overhead_us=em_us, build_pairs_us=bp_us,
                rebuilds_per_1000_steps=1000 * rb_per_step, pairs_per_disc=st.pi.shape[0] / n,
                contacts_per_disc=float(np.count_nonzero(pfn2)) / n)
     out["share_contact_forces"] = out["contact_forces_us"] / step_us
@@ -692,7 +709,11 @@ def main(argv=None) -> int:
     if a.json:
         with open(a.json, "w") as fh:
             json.dump(R, fh, indent=1, default=lambda o: o.tolist() if isinstance(o, np.ndarray) else float(o))
-    return 0
+    fails = [c for c in R.get("physics", {}).get("checks", []) if c["status"] != "PASS"]
+    if R.get("physics"):
+        print(f"physics: {len(R['physics']['checks']) - len(fails)} PASS, {len(fails)} FAIL"
+              + (" (quick run: windows too short to be steady, status informative only)" if a.quick else ""))
+    return 1 if fails and not a.quick else 0
 
 
 if __name__ == "__main__":

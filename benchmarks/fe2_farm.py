@@ -71,15 +71,16 @@ def main() -> None:
     ap.add_argument("--workers", type=int, nargs="+", default=[1, 2])
     ap.add_argument("--reps", type=int, default=1)
     ap.add_argument("--json", default=None)
+    ap.add_argument("--no-serial", action="store_true", help="skip the serial (no dask) variant")
     args = ap.parse_args()
     rows = []
     for _ in range(args.reps):
-        for w in [None, *args.workers]:  # interleaved: serial, 1, 2, serial, 1, 2, ...
+        for w in ([] if args.no_serial else [None]) + list(args.workers):  # interleaved: serial, 1, 2, serial, ...
             r = one(args, w)
             rows.append(r)
             print(json.dumps(r), flush=True)
     med = {}
-    for w in [0, *args.workers]:
+    for w in ([] if args.no_serial else [0]) + list(args.workers):
         rs = [r for r in rows if r["workers"] == w]
         med[w] = {k: statistics.median(r[k] for r in rs) for k in ("wall_s", "dem_task_time_s", "overhead_share")}
     t1 = med[args.workers[0]]["wall_s"] if args.workers[0] == 1 else None

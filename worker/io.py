@@ -9,7 +9,7 @@ from pathlib import Path
 import numpy as np
 
 from .params import DemParams
-from .state import RVEState
+from .state import STATE_VERSION, RVEState
 
 
 def save_state(path: str | os.PathLike, state: RVEState) -> None:
@@ -35,7 +35,7 @@ def load_state(path: str | os.PathLike) -> RVEState:
 
 def prep_key(params: DemParams) -> str:
     """Content key of a preparation: every parameter that changes the prepared sample."""
-    return hashlib.sha256(params.to_json().encode()).hexdigest()[:16]
+    return hashlib.sha256(f"v{STATE_VERSION}:{params.to_json()}".encode()).hexdigest()[:16]
 
 
 def cached_prepare(params: DemParams, cache_dir: str | os.PathLike):

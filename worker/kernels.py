@@ -417,7 +417,7 @@ def _stored_residuals(s, v, w, radius, mass, h, pi, pj, pn, pft, kn, kt, eta_fac
 def advance(s, v, a, b, w, wa, wb, radius, mass, inertia, h, h_ref,
             pi, pj, pn, pft, pfn, s_build, h_build,
             kn, kt, eta_fac, mu, attractive, dt, skin, integrator,
-            mode, F_start, F_end, target, sigma0, t_inertial, gain, max_rate, sint, t_integral,
+            mode, F_start, F_end, target, sigma0, t_inertial, gain, max_rate, sint, t_integral, hdot_out,
             nsteps, relax, tol, servo_tol, check_every, flip_thresh):
     """Integrate the cell for up to ``nsteps`` steps, entirely in compiled code.
 
@@ -428,7 +428,9 @@ def advance(s, v, a, b, w, wa, wb, radius, mass, inertia, h, h_ref,
 
     Arrays s, v, a, b (N,2), w, wa, wb (N,), h, h_ref (2,2), pft, pfn (M,), s_build (N,2),
     h_build (2,2) are updated in place. The pair list may be rebuilt, so the (possibly new)
-    arrays pi, pj, pn, pft, pfn are returned with a results vector (see RES_*).
+    arrays pi, pj, pn, pft, pfn are returned with a results vector (see RES_*). ``hdot_out``
+    (2,2) receives the cell rate of the last step (the affine velocity field enters the dashpots
+    of the stored state).
     """
     n = s.shape[0]
     f = np.zeros((n, 2))
@@ -641,6 +643,9 @@ def advance(s, v, a, b, w, wa, wb, radius, mass, inertia, h, h_ref,
                 e = abs(0.5 * (sig[r, q] + sig[q, r]) - target[c]) / sigma0
                 if e > serr:
                     serr = e
+    for r in range(2):
+        for q in range(2):
+            hdot_out[r, q] = hdot[r, q] if step > 0 else hdot_out[r, q]
     res[RES_STEPS] = step
     res[RES_STATUS] = status
     res[RES_RF] = rf

@@ -14,11 +14,13 @@ from dataclasses import dataclass, field
 INTEGRATORS = ("gear", "verlet")
 
 # Stable time-step fractions of t_c = sqrt(m_min / k_n) with near-critical normal damping
-# (zeta ~ 1), measured with ``benchmarks/dt_stability.py`` (DESIGN.md section 6): Gear's
+# (zeta = 0.98), measured with ``benchmarks/dt_stability.py`` on a patch of the smallest discs
+# (largest stable / smallest unstable: gear 0.064 / 0.066, verlet 0.217 / 0.218; docs/benchmarks.md;
+# DESIGN.md section 6 quoted 0.065 and 0.22): Gear's
 # predictor-corrector evaluates the dashpot at predicted velocities and is stable only far
 # below velocity Verlet. Defaults sit below the limits with a margin.
 DT_DEFAULT = {"gear": 0.05, "verlet": 0.15}
-DT_LIMIT = {"gear": 0.065, "verlet": 0.22}
+DT_LIMIT = {"gear": 0.064, "verlet": 0.215}
 
 
 @dataclass(frozen=True)

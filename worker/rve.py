@@ -59,7 +59,7 @@ def make_gas(params: DemParams) -> RVEState:
     z1 = np.zeros(p.n)
     pi, pj, pn = K.build_pairs(s, radius, h, p.skin)
     st = RVEState(s=s, v=z2.copy(), a=z2.copy(), b=z2.copy(), w=z1.copy(), wa=z1.copy(), wb=z1.copy(),
-                  radius=radius, h=h, h_ref=h.copy(), pi=pi, pj=pj, pn=pn,
+                  radius=radius, h=h, h_ref=h.copy(), hdot=np.zeros((2, 2)), pi=pi, pj=pj, pn=pn,
                   pft=np.zeros(pi.shape[0]), pfn=np.zeros(pi.shape[0]),
                   s_build=s.copy(), h_build=h.copy(), servo_int=np.zeros(4),
                   servo_target=np.full(4, np.nan), params=p)
@@ -87,7 +87,7 @@ def make_state(x, radius, h, params: DemParams, v=None, w=None) -> RVEState:
     z1 = np.zeros(n)
     return RVEState(s=s, v=z2.copy() if v is None else np.array(v, dtype=np.float64), a=z2.copy(), b=z2.copy(),
                     w=z1.copy() if w is None else np.array(w, dtype=np.float64), wa=z1.copy(), wb=z1.copy(),
-                    radius=radius.copy(), h=h.copy(), h_ref=h.copy(), pi=pi, pj=pj, pn=pn,
+                    radius=radius.copy(), h=h.copy(), h_ref=h.copy(), hdot=np.zeros((2, 2)), pi=pi, pj=pj, pn=pn,
                     pft=np.zeros(pi.shape[0]), pfn=np.zeros(pi.shape[0]), s_build=s.copy(), h_build=h.copy(),
                     servo_int=np.zeros(4), servo_target=np.full(4, np.nan), params=params)
 
@@ -183,12 +183,17 @@ def advance(state: RVEState, control: dict, nsteps: int, *, relax: bool = False,
     tI = st.t_inertial
     max_rate = p.servo_max_i / tI
     eta_fac = 2.0 * p.damping * math.sqrt(p.kn)
-    pi, pj, pn, pft, pfn, res = K.advance(
-        st.s, st.v, st.a, st.b, st.w, st.wa, st.wb, st.radius, m, st.inertia, st.h, st.h_ref,
-        st.pi, st.pj, st.pn, st.pft, st.pfn, st.s_build, st.h_build,
-        p.kn, p.kt, eta_fac, mu_, bool(p.attractive), st.dt, p.skin, integ,
-        mode, F0, F_end, target, p.sigma0, tI, p.servo_gain, max_rate, st.servo_int, float(p.servo_ti),
-        int(nsteps), bool(relax), float(tol_), float(p.servo_tol), int(p.check_every), float(p.flip_tilt))
+    try:
+        pi, pj, pn, pft, pfn, res = K.advance(
+            st.s, st.v, st.a, st.b, st.w, st.wa, st.wb, st.radius, m, st.inertia, st.h, st.h_ref,
+            st.pi, st.pj, st.pn, st.pft, st.pfn, st.s_build, st.h_build,
+            p.kn, p.kt, eta_fac, mu_, bool(p.attractive), st.dt, p.skin, integ,
+            mode, F0, F_end, target, p.sigma0, tI, p.servo_gain, max_rate, st.servo_int, float(p.servo_ti),
+            st.hdot, int(nsteps), bool(relax), float(tol_), float(p.servo_tol), int(p.check_every),
+            float(p.flip_tilt))
+    except ZeroDivisionError:
+        raise FloatingPointError("DEM integration blew up (division by zero): time step too large for the "
+                                 "contact law?") from None
     st.pi, st.pj, st.pn, st.pft, st.pfn = pi, pj, pn, pft, pfn
     info = AdvanceInfo(steps=int(res[K.RES_STEPS]), status=int(res[K.RES_STATUS]),
                        residual_force=float(res[K.RES_RF]), residual_torque=float(res[K.RES_RT]),
@@ -223,8 +228,13 @@ class Measures:
     residual_torque: float
 
 
-def contact_state(state: RVEState):
-    """Forces at the stored state (no history update): f (N,2), torque (N,), ncont, sigma, pfn, pft."""
+def contact_state(state: RVEState, static: bool = False):
+    """Forces at the stored state (no history update): f (N,2), torque (N,), ncont, sigma, pfn, pft.
+
+    The dashpots see the stored fluctuating velocities and the last cell rate ``state.hdot`` (the
+    affine field): the stress of a state in motion includes its viscous part, as the kernel's.
+    ``static`` leaves the cell rate out (the contact network's elastic and fluctuation forces).
+    """
     p = state.params
     n = state.n
     f = np.zeros((n, 2))
@@ -233,7 +243,8 @@ def contact_state(state: RVEState):
     stress = np.zeros((2, 2))
     pft = state.pft.copy()
     pfn = np.zeros_like(state.pfn)
-    K.contact_forces(state.s, state.v, state.w, state.radius, state.mass, state.h, np.zeros((2, 2)),
+    K.contact_forces(state.s, state.v, state.w, state.radius, state.mass, state.h,
+                     np.zeros((2, 2)) if static else state.hdot,
                      state.pi, state.pj, state.pn, pft, pfn, p.kn, p.kt, 2.0 * p.damping * math.sqrt(p.kn),
                      p.mu, bool(p.attractive), state.dt, False, f, t, nc, stress)
     return f, t, nc, stress / state.area, pfn, pft
@@ -247,8 +258,8 @@ def principal(sigma: np.ndarray) -> tuple[float, float]:
     return -c, r
 
 
-def measure(state: RVEState) -> Measures:
-    f, t, nc, sigma, pfn, pft = contact_state(state)
+def measure(state: RVEState, static: bool = False) -> Measures:
+    f, t, nc, sigma, pfn, pft = contact_state(state, static)
     F = state.F
     J = float(np.linalg.det(F))
     P = J * sigma @ np.linalg.inv(F).T
@@ -310,7 +321,7 @@ def prepare(params: DemParams, *, progress=None) -> tuple[RVEState, PrepInfo]:
         st, info = advance(st, {"xx": F[0, 0] * shrink, "yy": F[1, 1] * shrink, "xy": F[0, 1], "yx": F[1, 0]},
                            chunk, mu=p.mu_prep)
         steps += info.steps
-        ms = measure(st)
+        ms = measure(st, static=True)  # the network's pressure, not the compaction's viscous part
         if progress:
             progress("compaction", ms)
         if ms.p >= p.sigma0:

@@ -13,7 +13,7 @@ import numpy as np
 
 from .params import DemParams
 
-STATE_VERSION = 1
+STATE_VERSION = 2
 
 # name -> (dtype, shape with "n" for discs and "m" for pairs)
 _ARRAYS = {
@@ -27,6 +27,7 @@ _ARRAYS = {
     "radius": ("f8", ("n",)),    # [m]
     "h": ("f8", (2, 2)),         # cell, columns = cell vectors [m]
     "h_ref": ("f8", (2, 2)),     # reference cell (F = I)
+    "hdot": ("f8", (2, 2)),      # cell rate of the last step [m/s] (0 after a relaxation at fixed F)
     "pi": ("i8", ("m",)),        # pair list: i < j, image n, tangential force history [N/m]
     "pj": ("i8", ("m",)),
     "pn": ("i8", ("m", 2)),
@@ -53,6 +54,7 @@ class RVEState:
     radius: np.ndarray
     h: np.ndarray
     h_ref: np.ndarray
+    hdot: np.ndarray
     pi: np.ndarray
     pj: np.ndarray
     pn: np.ndarray

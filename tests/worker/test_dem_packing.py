@@ -82,6 +82,7 @@ def test_rigid_rotation_rotates_stress(prepared):
     ro = st.copy()
     ro.h = R @ st.h
     ro.v = st.v @ R.T
+    ro.hdot = R @ st.hdot
     _, _, s1 = _forces(ro)
     np.testing.assert_allclose(s1, R @ s0 @ R.T, rtol=0, atol=1e-10 * np.abs(s0).max())
 
@@ -96,7 +97,7 @@ def test_cell_reduction_changes_no_force(prepared):
     sh.pi, sh.pj, sh.pn, sh.pft, sh.pfn = ni, nj, nn, np.zeros(len(ni)), np.zeros(len(ni))
     f0, t0, s0 = _forces(sh)
     red = sh.copy()
-    flips = K.reduce_cell(red.h, red.h_ref, red.h.copy(), np.zeros((2, 2)), red.s, red.pn, 0.6)
+    flips = K.reduce_cell(red.h, red.h_ref, red.h.copy(), red.hdot, red.s, red.pn, 0.6)
     assert flips == 1
     K.wrap(red.s, red.pi, red.pj, red.pn)
     f1, t1, s1 = _forces(red)
