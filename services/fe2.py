@@ -224,12 +224,21 @@ def run_scene(spec: SceneSpec | dict, store: RunStore, run_id: str | None = None
             from .executor import Job
 
             jobs = {}
+            by_seed = {}
+            known = store.prepared()
             for s in uniq:
                 pj = params.replace(seed=s).to_json()
                 key = "prepare-" + hash_arrays({"p": np.frombuffer(pj.encode(), dtype=np.uint8)})[:24]
-                jobs[s] = Job(key, prepare_task, (store.url, pj))
-            res = executor.run(list(jobs.values()))
-            by_seed = {s: res[j.key] for s, j in jobs.items()}
+                hit = known.get(key)
+                if hit is not None and store.has_state(hit["state_key"]):
+                    by_seed[s] = {**hit, "dem_steps": 0, "reused": True}  # prepared by an earlier run
+                else:
+                    jobs[s] = Job(key, prepare_task, (store.url, pj))
+            if jobs:
+                res = executor.run(list(jobs.values()))
+                for s, j in jobs.items():
+                    by_seed[s] = res[j.key]
+                    store.add_prepared(j.key, res[j.key])
             for s, r in by_seed.items():
                 if not r["converged"]:
                     log.warning("sample seed %d: preparation ended at R = %.3g", s, r["residual"])

@@ -3,6 +3,7 @@
 Layout (declared once, here)::
 
     <root>/
+      states/                 attribute "prepared": preparation key -> prepared sample (reused)
       states/<sha256>/        one committed (or base) RVE state: the state's dict of typed
                               numeric arrays; attribute "complete" written last, so a state a
                               killed worker half wrote is never read (it is rewritten)
@@ -157,6 +158,16 @@ class RunStore:
     def state_nbytes(self, key: str) -> int:
         g = self.root[f"states/{key}"]
         return int(sum(np.dtype(dt).itemsize * size for _, dt, _, _, size in g.attrs["layout"]))
+
+    # ------------------------------------------------------------------ prepared samples
+    def prepared(self) -> dict:
+        """Preparation key -> summary (with ``state_key``) of samples prepared in this store."""
+        return dict(self.root["states"].attrs.get("prepared", {}))
+
+    def add_prepared(self, key: str, summary: dict) -> None:
+        d = self.prepared()
+        d[key] = {k: v for k, v in summary.items() if isinstance(v, (int, float, str, bool))}
+        self.root["states"].attrs["prepared"] = d
 
     # ------------------------------------------------------------------ runs
     def run_group(self, run_id: str):

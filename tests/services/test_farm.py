@@ -237,3 +237,14 @@ def test_unwritable_store_refused(tmp_path):
             RunStore(target)
     finally:
         os.chmod(ro, 0o700)
+
+
+def test_second_run_reuses_the_prepared_sample(tmp_path):
+    store = RunStore(tmp_path / "store")
+    spec = parse_scene(scene(loading={"steps": 1}, farm={"twin": False}))
+    a = fe2.run_scene(spec, store, "a", executor=SerialExecutor())
+    b = fe2.run_scene(spec, store, "b", executor=SerialExecutor())
+    assert b["tasks"]["submitted"] == a["tasks"]["submitted"] - 1  # no preparation task
+    assert all(v.get("reused") for v in b["samples"].values())
+    assert store.run_attrs("a")["samples"] == store.run_attrs("b")["samples"]
+    np.testing.assert_array_equal(store.history("a", "P"), store.history("b", "P"))
