@@ -16,18 +16,17 @@ f^c = -f_n n + f_t t (force on i from j), f_n = k_n (r_i + r_j - |l|) and the in
 tangential spring (scalar f_t carried by the current t):
 
     df_n = -k_n n.dl
-    df_t = k_t (t.dl - r_i dtheta_i - r_j dtheta_j)         sticking, |f_t| < mu f_n
+    df_t = k_t (t.dl - a_i dtheta_i - a_j dtheta_j)         sticking, |f_t| < mu f_n
     df_t = s mu df_n,  s = sign(f_t)                         sliding (continued sliding, the
                                                              loading branch; non-symmetric)
     dn = t (t.dl)/|l|,  dt = -n (t.dl)/|l|                   (rotation of the contact frame)
     df^c = -df_n n + df_t t - (t.dl/|l|) (f_n t + f_t n)     (last term: geometric stiffness)
 
-so df^c = K_c dl + R_c (r_i dtheta_i + r_j dtheta_j) with, sticking,
+so df^c = K_c dl + R_c (a_i dtheta_i + a_j dtheta_j) with, sticking,
 K_c = k_n n(x)n + k_t t(x)t - (f_n/|l|) t(x)t - (f_t/|l|) n(x)t and R_c = -k_t t; sliding,
 K_c = k_n n(x)n - s mu k_n t(x)n - (f_n/|l|) t(x)t - (f_t/|l|) n(x)t and R_c = 0. Disc i gets
-+df^c, disc j -df^c, both get the torque r df_t. (The kernel's lever arms are the radii r_i, r_j,
-not the contact-point distances r - delta/2, so a rigid rotation of a pair with all spins equal
-changes f_t by -k_t delta dtheta; the linearisation keeps that, to match the DEM.)
++df^c, disc j -df^c, both get the torque a df_t + f_t da, with the kernel's lever arms to the
+contact point a_i = r_i - delta/2, a_j = r_j - delta/2 (a_i + a_j = |l|) and da = (n.dl)/2.
 
 Stress. P = J sigma F^-T with J sigma = (1/S_ref) sum_c f^c (x) l, hence exactly
 
@@ -211,14 +210,27 @@ def assemble(state: RVEState, *, sliding: str = "slide"):
     Bm = np.zeros((2, 6))
     Bm[:, 0:2] = -np.eye(2)
     Bm[:, 2:4] = np.eye(2)
-    bw = np.array([0, 0, 0, 0, 1.0, 1.0])
     Om = np.zeros((6, 2))
     Om[0:2] = np.eye(2)
     Om[2:4] = -np.eye(2)
-    e = np.array([0, 0, 0, 0, 1.0, 1.0])
-    dfdx = np.einsum("cab,bk->cak", Kc, Bm) + Rc[:, :, None] * bw[None, None, :]      # (C,2,6)
-    dtdx = np.einsum("cb,bk->ck", Tc, Bm) + rcc[:, None] * bw[None, :]                  # (C,6)
-    loc_qq = np.einsum("ra,cak->crk", Om, dfdx) + e[None, :, None] * dtdx[:, None, :]  # (C,6,6)
+    # lever arms to the contact point a = r - delta/2 (as the kernel); unknowns w = r theta, torque
+    # rows divided by r: wsum = (a_i/r_i) w_i + (a_j/r_j) w_j, torque_i / r_i = (a_i/r_i) f_t, and
+    # d a_i = d a_j = (n . dl) / 2 adds f_t (n . dl) / (2 r) to both torque rows
+    ri, rj = state.radius[i], state.radius[j]
+    half = 0.5 * (ri + rj - net.dist[c])
+    bw = np.zeros((C, 6))
+    bw[:, 4] = (ri - half) / ri
+    bw[:, 5] = (rj - half) / rj
+    e = bw
+    e2 = np.zeros((C, 6))
+    e2[:, 4] = net.ft[c] / (2.0 * ri)
+    e2[:, 5] = net.ft[c] / (2.0 * rj)
+    nc_ = net.n[c]
+    dfdx = np.einsum("cab,bk->cak", Kc, Bm) + Rc[:, :, None] * bw[:, None, :]          # (C,2,6)
+    dtdx = np.einsum("cb,bk->ck", Tc, Bm) + rcc[:, None] * bw                           # (C,6)
+    ndl_x = np.einsum("ca,ak->ck", nc_, Bm)                                              # (C,6)
+    loc_qq = (np.einsum("ra,cak->crk", Om, dfdx) + e[:, :, None] * dtdx[:, None, :]
+              + e2[:, :, None] * ndl_x[:, None, :])                                      # (C,6,6)
     # G_c: dl = G dF_vec, G[a, 2k+L] = delta_ak L_L
     G = np.zeros((C, 2, 4))
     G[:, 0, 0] = L[:, 0]
@@ -227,7 +239,9 @@ def assemble(state: RVEState, *, sliding: str = "slide"):
     G[:, 1, 3] = L[:, 1]
     dfdF = np.einsum("cab,cbk->cak", Kc, G)                                             # (C,2,4)
     dtdF = np.einsum("cb,cbk->ck", Tc, G)                                               # (C,4)
-    loc_qF = np.einsum("ra,cak->crk", Om, dfdF) + e[None, :, None] * dtdF[:, None, :]  # (C,6,4)
+    ndl_F = np.einsum("ca,cak->ck", nc_, G)                                              # (C,4)
+    loc_qF = (np.einsum("ra,cak->crk", Om, dfdF) + e[:, :, None] * dtdF[:, None, :]
+              + e2[:, :, None] * ndl_F[:, None, :])                                      # (C,6,4)
     # stress rows iJ = 2 i + J: df_i L_J + f_i (F^-1 (u_j - u_i))_J
     FinvB = Finv @ Bm                                                                    # (2,6)
     loc_Fq = (np.einsum("cik,cJ->ciJk", dfdx, L) + np.einsum("ci,Jk->ciJk", f, FinvB)).reshape(C, 4, 6)

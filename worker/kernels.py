@@ -11,12 +11,16 @@ so a change of the drive rate gives no kick to the discs. A contact between i an
 j shifted by the integer vector n has branch l = h (s_j + n - s_i) (from i to j) and relative
 velocity of j's contact point with respect to i's
 
-    v_rel = v~_j - v~_i + dh/dt (s_j + n - s_i) - (w_i r_i + w_j r_j) t,   t = (-n_y, n_x).
+    v_rel = v~_j - v~_i + dh/dt (s_j + n - s_i) - (w_i a_i + w_j a_j) t,   t = (-n_y, n_x),
+
+with the lever arms a = r - d/2 to the contact point (d the overlap).
 
 Contact law (Cundall & Strack; paper section 3): overlap d = r_i + r_j - |l| > 0,
 f_n = k_n d - eta_n (v_rel . n) with eta_n = 2 zeta sqrt(m_eff k_n) (optionally clipped at 0);
 incremental tangential spring f_t += k_t (v_rel . t) dt, capped |f_t| <= mu |f_n|. The force on
-i from j is f^c = -f_n n + f_t t; the torques on both discs are r f_t.
+i from j is f^c = -f_n n + f_t t; the torques on both discs are a f_t with the lever arms to the
+contact point a_i = r_i - d/2, a_j = r_j - d/2 (a_i + a_j = |l|, as LAMMPS), which also enter the
+spin part of v_rel: - (w_i a_i + w_j a_j) t.
 
 Love stress (paper eq. 2.1): sigma_ab = (1/S) sum_c f^c_a l^c_b, each contact once, S = det h:
 tension positive, so a compressed packing has negative diagonal.
@@ -329,7 +333,12 @@ def contact_forces_p(s, v, w, radius, mass, h, hdot, pi, pj, pn, pft, pfn,
         vx = v[j, 0] - v[i, 0] + hdot[0, 0] * u0 + hdot[0, 1] * u1
         vy = v[j, 1] - v[i, 1] + hdot[1, 0] * u0 + hdot[1, 1] * u1
         vn = vx * nx + vy * ny
-        vt = vx * tx + vy * ty - (w[i] * radius[i] + w[j] * radius[j])
+        # lever arms to the contact point, a_i + a_j = |l| (as LAMMPS: r - delta/2), so torque
+        # balance and force balance make the Love stress symmetric at equilibrium
+        half = 0.5 * (rs - d)
+        ai = radius[i] - half
+        aj = radius[j] - half
+        vt = vx * tx + vy * ty - (w[i] * ai + w[j] * aj)
         if peta.shape[0] == pi.shape[0]:
             eta = peta[c]
         else:
@@ -355,8 +364,8 @@ def contact_forces_p(s, v, w, radius, mass, h, hdot, pi, pj, pn, pft, pfn,
         f[i, 1] += fy
         f[j, 0] -= fx
         f[j, 1] -= fy
-        t[i] += radius[i] * ft
-        t[j] += radius[j] * ft
+        t[i] += ai * ft
+        t[j] += aj * ft
         if fn != 0.0 or ft != 0.0:
             ncont[i] += 1
             ncont[j] += 1

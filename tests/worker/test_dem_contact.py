@@ -96,9 +96,11 @@ def test_coulomb_limit_exact():
     assert pfn[0] == pytest.approx(fn, rel=1e-12)
     assert ft_hist[0] == pytest.approx(p.kt * vt * dt, rel=1e-12)
     assert ft_hist[-1] == pytest.approx(p.mu * pfn[0], rel=1e-14)
-    # force on i points along j's motion (+y), torques r f_t on both discs
+    # force on i points along the motion of j (+y)
     assert f[0, 1] == pytest.approx(p.mu * fn, rel=1e-12) and f[1, 1] == pytest.approx(-p.mu * fn, rel=1e-12)
-    assert t[0] == pytest.approx(r * p.mu * fn, rel=1e-12) and t[1] == pytest.approx(r * p.mu * fn, rel=1e-12)
+    # torques a f_t on both discs, a = r - d/2 the lever arm to the contact point
+    a = r - 0.5 * d
+    assert t[0] == pytest.approx(a * p.mu * pfn[0], rel=1e-9) and t[1] == pytest.approx(a * p.mu * pfn[0], rel=1e-9)
 
 
 def test_sliding_disc_under_integration_slides_at_mu_fn():

@@ -159,3 +159,13 @@ def test_simple_shear_through_flips(prepared):
     # steady shear: q/p >= mu* = |sigma_xy|/p, which LAMMPS gives as 0.29 for N = 400 at I = 1e-3
     assert 0.25 < qp < 0.45
     assert abs(res["state"].h_ref[0, 1]) > 0  # the reference cell was reduced along the way
+
+
+def test_love_stress_symmetric_at_equilibrium(prepared):
+    # torque balance with the lever arms to the contact point makes the skew part vanish with R
+    st = prepared(100)
+    r = rve.drive(st, np.array([[1.0, 0.0], [0.0, 0.998]]), tol=1e-9)
+    ms = rve.measure(r.state)
+    assert r.converged and ms.sliding_fraction >= 0.0
+    assert np.any(r.state.pft != 0.0)  # tangential forces are present
+    assert abs(ms.skew) < 1e-7 * st.params.sigma0

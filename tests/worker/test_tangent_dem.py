@@ -9,9 +9,10 @@ dP/dF has no minor symmetries. At F = I, with S = P = sigma (the initial stress)
 - spin identity: a rigid rotation W (skew) gives dP = W sigma, D_iJkL W_kL = W_ik sigma_kJ.
 Away from F = I: D : (W F) = W P, and d(P F^T) is symmetric.
 
-The kernel's tangential law uses the radii r_i, r_j as lever arms (not r - delta/2), so a rigid
-rotation with equal spins changes f_t by -k_t delta dtheta: the spin identity then holds to
-about 1 % of |W sigma| with friction (k_t = k_n), exactly at mu = 0. The tests state that.
+The kernel's tangential law uses the lever arms to the contact point a = r - delta/2 (as LAMMPS),
+so torque and force balance make the Love stress symmetric at equilibrium and the spin identity
+holds to the solver's precision for the condensed tangent (with the radii as lever arms it was
+off by about 1 % of |W sigma| with friction).
 """
 import numpy as np
 import pytest
@@ -73,13 +74,15 @@ def test_contact_linearisation_matches_kernel(sliding):
     n, t = net.n[0], net.t[0]
 
     def force(dl, wsum):
-        # move j by dl (i fixed), spin i and j so that r_i dth_i + r_j dth_j = wsum, over one step dt
+        # move j by dl (i fixed), spin i and j so that a_i dth_i + a_j dth_j = wsum, over one step dt,
+        # a = r - delta/2 the kernel's lever arms to the contact point
         dt = 1.0
         s = st.s.copy()
         s[1] += np.linalg.solve(h, dl)
         v = np.zeros((2, 2))
         v[1] = dl / dt
-        w = np.array([0.5 * wsum / r[0], 0.5 * wsum / r[1]]) / dt
+        a = r - 0.5 * 2e-5
+        w = np.array([0.5 * wsum / a[0], 0.5 * wsum / a[1]]) / dt
         f = np.zeros((2, 2))
         tq = np.zeros(2)
         pft = st.pft.copy()
@@ -167,13 +170,15 @@ def test_symmetries_at_identity(elastic400, which):
     m = _identities_at_identity(D, sigma)
     # D itself has no minor symmetry: its defect is the initial stress, about sigma0
     assert m["D_minor"] > 0.5
-    # in units of sigma0 (|W sigma| = sigma0, max|D| = 0.9 k_n = 900 sigma0). Reached: major 1e-6
-    # (condensed) / 3e-3 (perturbation, its noise); minor and spin 1e-2 from the lever arms r_i
-    # (module docstring) plus the perturbation's noise.
+    # in units of sigma0 (|W sigma| = sigma0, max|D| = 0.9 k_n = 900 sigma0). Reached with the
+    # contact-point lever arms a = r - delta/2: major 3e-7 (condensed) / 1e-3 (perturbation: its
+    # relaxation noise over eps, about sigma0/k_n); minor and spin 1e-10 (condensed) / 5e-5
+    # (perturbation).
     assert m["major"] < 0.02
-    assert m["minor_first"] < 0.03
-    assert m["minor_second"] < 0.03
-    assert m["spin"] < 0.03
+    tol = 1e-8 if which == "condensed" else 1e-3
+    assert m["minor_first"] < tol
+    assert m["minor_second"] < tol
+    assert m["spin"] < tol
 
 
 def test_spin_identity_exact_without_friction(elastic400):
