@@ -87,6 +87,34 @@ def _inv2(h, out):
 
 
 @njit(cache=True)
+def _flip(h, h_ref, hmid, hdot, s, pn, a, b, k):
+    """Elementary unimodular change of cell basis: column b -= k column a, s_a += k s_b, n_a += k n_b."""
+    for r in range(2):
+        h[r, b] -= k * h[r, a]
+        h_ref[r, b] -= k * h_ref[r, a]
+        hmid[r, b] -= k * hmid[r, a]
+        hdot[r, b] -= k * hdot[r, a]
+    for i in range(s.shape[0]):
+        s[i, a] += k * s[i, b]
+    for c in range(pn.shape[0]):
+        pn[c, a] += np.int64(k) * pn[c, b]
+
+
+@njit(cache=True)
+def _servo_error(mode, sig, target, sigma0):
+    """Largest |sym(sigma)_c - target_c| / sigma0 over the servo-controlled components."""
+    serr = 0.0
+    for c in range(4):
+        if mode[c] == 1:
+            r = c // 2
+            q = c % 2
+            e = abs(0.5 * (sig[r, q] + sig[q, r]) - target[c]) / sigma0
+            if e > serr:
+                serr = e
+    return serr
+
+
+@njit(cache=True)
 def reduce_cell(h, h_ref, hmid, hdot, s, pn, thresh):
     """Lagrange-Gauss reduction of the cell columns when a tilt exceeds ``thresh`` (> 0.5).
 
@@ -100,33 +128,14 @@ def reduce_cell(h, h_ref, hmid, hdot, s, pn, thresh):
         t21 = (a1x * a2x + a1y * a2y) / (a1x * a1x + a1y * a1y)
         t12 = (a1x * a2x + a1y * a2y) / (a2x * a2x + a2y * a2y)
         if abs(t21) > thresh:
-            k = np.floor(t21 + 0.5)
             # a2 <- a2 - k a1 ; M = [[1,-k],[0,1]], M^-1 = [[1,k],[0,1]]
-            for r in range(2):
-                h[r, 1] -= k * h[r, 0]
-                h_ref[r, 1] -= k * h_ref[r, 0]
-                hmid[r, 1] -= k * hmid[r, 0]
-                hdot[r, 1] -= k * hdot[r, 0]
-            for i in range(s.shape[0]):
-                s[i, 0] += k * s[i, 1]
-            for c in range(pn.shape[0]):
-                pn[c, 0] += np.int64(k) * pn[c, 1]
-            flips += 1
+            _flip(h, h_ref, hmid, hdot, s, pn, 0, 1, np.floor(t21 + 0.5))
         elif abs(t12) > thresh:
-            k = np.floor(t12 + 0.5)
             # a1 <- a1 - k a2 ; M = [[1,0],[-k,1]], M^-1 = [[1,0],[k,1]]
-            for r in range(2):
-                h[r, 0] -= k * h[r, 1]
-                h_ref[r, 0] -= k * h_ref[r, 1]
-                hmid[r, 0] -= k * hmid[r, 1]
-                hdot[r, 0] -= k * hdot[r, 1]
-            for i in range(s.shape[0]):
-                s[i, 1] += k * s[i, 0]
-            for c in range(pn.shape[0]):
-                pn[c, 1] += np.int64(k) * pn[c, 0]
-            flips += 1
+            _flip(h, h_ref, hmid, hdot, s, pn, 1, 0, np.floor(t12 + 0.5))
         else:
             break
+        flips += 1
     return flips
 
 
@@ -628,30 +637,17 @@ def advance(s, v, a, b, w, wa, wb, radius, mass, inertia, h, h_ref,
                 # residual of the stored (corrected) state, not of the predicted one
                 rf, rt = _stored_residuals(s, v, w, radius, mass, h, pi, pj, pn, pft, kn, kt, eta_fac, mu,
                                            attractive, dt)
-                serr = 0.0
-                for c in range(4):
-                    if mode[c] == 1:
-                        r = c // 2
-                        q = c % 2
-                        e = abs(0.5 * (sig[r, q] + sig[q, r]) - target[c]) / sigma0
-                        if e > serr:
-                            serr = e
+                serr = _servo_error(mode, sig, target, sigma0)
                 if rf < tol and rt < tol and serr < servo_tol:
                     status = 0
                     break
     if not relax and status == 1 and step == nsteps:
         status = 0
-    if status != 3 and status != 2:
+    # a relaxation checked its last step already; a drive reports the residual it ends with
+    if not relax and status != 3 and status != 2:
         rf, rt = _stored_residuals(s, v, w, radius, mass, h, pi, pj, pn, pft, kn, kt, eta_fac, mu,
                                    attractive, dt)
-        serr = 0.0
-        for c in range(4):
-            if mode[c] == 1:
-                r = c // 2
-                q = c % 2
-                e = abs(0.5 * (sig[r, q] + sig[q, r]) - target[c]) / sigma0
-                if e > serr:
-                    serr = e
+        serr = _servo_error(mode, sig, target, sigma0)
     for r in range(2):
         for q in range(2):
             hdot_out[r, q] = hdot[r, q] if step > 0 else hdot_out[r, q]

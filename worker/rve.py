@@ -258,8 +258,9 @@ def principal(sigma: np.ndarray) -> tuple[float, float]:
     return -c, r
 
 
-def measure(state: RVEState, static: bool = False) -> Measures:
-    f, t, nc, sigma, pfn, pft = contact_state(state, static)
+def measure(state: RVEState, static: bool = False, forces=None) -> Measures:
+    """Stress, structure and residuals of a state; ``forces``: its :func:`contact_state`, if known."""
+    f, t, nc, sigma, pfn, pft = contact_state(state, static) if forces is None else forces
     F = state.F
     J = float(np.linalg.det(F))
     P = J * sigma @ np.linalg.inv(F).T
@@ -281,9 +282,9 @@ def measure(state: RVEState, static: bool = False) -> Measures:
                     kinetic_energy=ke, residual_force=float(rf), residual_torque=float(rt))
 
 
-def contact_keys(state: RVEState) -> set:
+def contact_keys(state: RVEState, forces=None) -> set:
     """Keys (i, j) of force-carrying contacts (one image per pair: the cell is wide enough)."""
-    _, _, _, _, pfn, pft = contact_state(state)
+    _, _, _, _, pfn, pft = contact_state(state) if forces is None else forces
     act = (pfn != 0.0) | (pft != 0.0)
     return set(zip(state.pi[act].tolist(), state.pj[act].tolist()))
 
@@ -412,8 +413,9 @@ def drive(state: RVEState, F_target, *, nsteps: int | None = None, inertial_numb
     control = {c: Ft.reshape(4)[k] for c, k in _COMP_INDEX.items()}
     st, info = advance(state, control, n)
     st, rinfo = advance(st, control, int(max_relax_steps or p.max_relax_steps), relax=True, tol=tol)
-    after = contact_keys(st)
-    ms = measure(st)
+    forces = contact_state(st)  # one force evaluation serves the contact changes and the measures
+    after = contact_keys(st, forces)
+    ms = measure(st, forces=forces)
     return DriveResult(state=st, F=ms.F, P=ms.P, sigma=ms.sigma,
                        residual=rinfo.residual, converged=rinfo.status == 0,
                        dem_steps=info.steps + rinfo.steps, wall_time_s=time.perf_counter() - t0,
