@@ -196,13 +196,17 @@ def run_scene(spec: SceneSpec | dict, store: RunStore, run_id: str | None = None
     counts0 = attrs.get("tasks", {"submitted": 0, "deduplicated": 0, "retried": 0}) if resume else \
         {"submitted": 0, "deduplicated": 0, "retried": 0}
 
+    def totals() -> dict:
+        """Task counts of this run, those before a resume included."""
+        c = executor.counts
+        return {"submitted": c.submitted + counts0["submitted"],
+                "deduplicated": c.deduplicated + counts0["deduplicated"],
+                "retried": c.retried + counts0["retried"]}
+
     def report(**kw):
         for k, v in kw.items():
             setattr(prog, k, v)
-        c = executor.counts
-        prog.tasks = {"done": c.done + counts0.get("done", 0), "submitted": c.submitted + counts0["submitted"],
-                      "deduplicated": c.deduplicated + counts0["deduplicated"],
-                      "retried": c.retried + counts0["retried"]}
+        prog.tasks = {"done": executor.counts.done + counts0.get("done", 0), **totals()}
         if progress:
             progress(prog)
 
@@ -316,11 +320,7 @@ def run_scene(spec: SceneSpec | dict, store: RunStore, run_id: str | None = None
             store.set_history_row(run_id, "has_D", i, np.bool_(True))
         else:
             store.set_history_row(run_id, "has_D", i, np.bool_(False))
-        c = executor.counts
-        store.update_run(run_id, step=i, load_factor=rec.load_factor,
-                         tasks={"submitted": c.submitted + counts0["submitted"],
-                                "deduplicated": c.deduplicated + counts0["deduplicated"],
-                                "retried": c.retried + counts0["retried"]},
+        store.update_run(run_id, step=i, load_factor=rec.load_factor, tasks=totals(),
                          wall_time_s=wall_before + time.perf_counter() - t_start)
         report(step=i, load_factor=rec.load_factor, newton_iteration=0)
         if should_stop and should_stop():
@@ -339,14 +339,10 @@ def run_scene(spec: SceneSpec | dict, store: RunStore, run_id: str | None = None
             arrays["mat_F_committed"] = material.F_committed
             arrays["mat_F_prev"] = material.F_prev
             cattrs["committed_keys"] = material.committed_keys
-        c = executor.counts
         store.write_checkpoint(run_id, i, arrays, cattrs)
         nbytes = store.size_bytes()
         store.set_history_row(run_id, "store_bytes", i, np.int64(nbytes))
-        store.update_run(run_id, tasks={"submitted": c.submitted + counts0["submitted"],
-                                        "deduplicated": c.deduplicated + counts0["deduplicated"],
-                                        "retried": c.retried + counts0["retried"]},
-                         store_bytes=nbytes)
+        store.update_run(run_id, tasks=totals(), store_bytes=nbytes)
 
     class _Watch:
         """Material proxy: polls cancellation and reports Newton progress between evaluations."""
@@ -394,6 +390,21 @@ def run_scene(spec: SceneSpec | dict, store: RunStore, run_id: str | None = None
     return doc
 
 
+def detq_history(store: RunStore, run_id: str) -> dict | None:
+    """det Q per output point that has a tangent: load, step index, per Gauss point min det Q,
+    its angle, the unstable flag and the noise band; None before the first tangent."""
+    load, dm = store.history(run_id, "load"), store.history(run_id, "detq_min")
+    if load is None or dm is None:
+        return None
+    has = store.history(run_id, "has_D")
+    angle, unstable, band = (store.history(run_id, k) for k in ("detq_angle", "unstable", "noise_band"))
+    idx = [i for i in range(min(dm.shape[0], load.shape[0])) if has is None or bool(has[i])]
+    return {"load": [float(load[i]) for i in idx], "steps": idx,
+            "min": [dm[i].tolist() for i in idx], "angle": [angle[i].tolist() for i in idx],
+            "unstable": [unstable[i].astype(bool).tolist() for i in idx],
+            "noise_band": [band[i].tolist() for i in idx]}
+
+
 def build_result(store: RunStore, run_id: str, spec: SceneSpec, twin: dict | None) -> dict:
     """``result.json`` of an FE2 run, from the store (DESIGN.md section 5)."""
     attrs = store.run_attrs(run_id)
@@ -405,21 +416,11 @@ def build_result(store: RunStore, run_id: str, spec: SceneSpec, twin: dict | Non
         "E_v": h["E_v"].tolist(), "reaction": h["reaction"].tolist(), "displacement": h["displacement"].tolist(),
         "platen_stress": h["platen_stress"].tolist(),
     }
-    detq = None
-    if "detq_min" in h:
-        has = h["has_D"].astype(bool) if "has_D" in h else np.ones(nrec, dtype=bool)
+    detq = detq_history(store, run_id)
+    if detq is not None:
         dm = h["detq_min"]
-        detq = {
-            "load": [h["load"][i] for i in range(nrec) if i < dm.shape[0] and has[i]],
-            "steps": [i for i in range(nrec) if i < dm.shape[0] and has[i]],
-            "min": [dm[i].tolist() for i in range(nrec) if i < dm.shape[0] and has[i]],
-            "angle": [h["detq_angle"][i].tolist() for i in range(nrec) if i < dm.shape[0] and has[i]],
-            "unstable": [h["unstable"][i].astype(bool).tolist() for i in range(nrec) if i < dm.shape[0] and has[i]],
-            "noise_band": [h["noise_band"][i].tolist() for i in range(nrec) if i < dm.shape[0] and has[i]],
-        }
-        ref = dm[0]
-        detq["normalised"] = [(dm[i] / np.where(ref != 0, ref, np.nan)).tolist()
-                              for i in range(nrec) if i < dm.shape[0] and has[i]]
+        ref = np.where(dm[0] != 0, dm[0], np.nan)
+        detq["normalised"] = [(dm[i] / ref).tolist() for i in detq["steps"]]
     prep = attrs.get("prep_dem_steps", 0)
     dem_steps = int(prep + (h["dem_steps"].sum() if "dem_steps" in h else 0)) + (twin["dem_steps"] if twin else 0)
     params = {"scene": spec.model_dump(mode="json", by_alias=True)}

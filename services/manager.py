@@ -215,19 +215,8 @@ class RunManager:
 
     def detq(self, run_id: str) -> dict:
         self.get(run_id)
-        s = self.store
-        load = s.history(run_id, "load")
-        if load is None or s.history(run_id, "detq_min") is None:
-            return {"load": [], "steps": [], "min": [], "angle": [], "unstable": [], "noise_band": []}
-        dm = s.history(run_id, "detq_min")
-        has = s.history(run_id, "has_D")
-        n = min(dm.shape[0], load.shape[0])
-        idx = [i for i in range(n) if has is None or bool(has[i])]
-        return {"load": [float(load[i]) for i in idx], "steps": idx,
-                "min": [dm[i].tolist() for i in idx],
-                "angle": [s.history(run_id, "detq_angle")[i].tolist() for i in idx],
-                "unstable": [s.history(run_id, "unstable")[i].astype(bool).tolist() for i in idx],
-                "noise_band": [s.history(run_id, "noise_band")[i].tolist() for i in idx]}
+        return fe2.detq_history(self.store, run_id) or {"load": [], "steps": [], "min": [], "angle": [],
+                                                         "unstable": [], "noise_band": []}
 
     def curves(self, run_id: str) -> dict:
         self.get(run_id)
