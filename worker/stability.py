@@ -39,10 +39,14 @@ with its det Q as the elastic reference.
 from __future__ import annotations
 
 import dataclasses
+import hashlib
+import json
 import logging
 import math
+import os
 import time
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 
@@ -51,7 +55,7 @@ from .state import RVEState
 
 __all__ = ["StudySettings", "LOAD_DIRECTION", "fabric", "point_indices", "element_path", "evaluate_points",
            "stress_test", "run_study", "setting_label", "classify_points", "count_unstable", "summarise",
-           "estimate_wall_time"]
+           "estimate_wall_time", "PartCache"]
 
 log = logging.getLogger(__name__)
 
@@ -287,13 +291,19 @@ def _rate_tangent(base: "gauss.DriveResult", F_n, F_n1, opts: gauss.GaussOptions
 
 
 def evaluate_points(path: dict, indices, settings, study: StudySettings, tol: float, *,
-                    progress=None) -> list[dict]:
+                    progress=None, cache: "PartCache | None" = None, case=None) -> list[dict]:
     """Base run and the rate tangents of every (df, eps) setting at each sample index k.
 
     Returns one dict per point: ``k``, ``strain`` (E at S_k), ``stress`` (path sigma at S_k),
     ``F``, ``F_next``, ``base`` (P, sigma, residual, converged, micro-structure), ``settings``
     (label -> D, detq, eps_ratio, ...) and ``condensed`` (D and detq) when asked.
+
+    With a ``cache`` (and the ``case`` key (n, seed) it files entries under), finished entries
+    are read back instead of recomputed and new ones are written as soon as they are done; the
+    base run is repeated only when a setting of its point is missing (it is deterministic, so a
+    resumed study has the same bits as an uninterrupted one).
     """
+    cache = cache if cache is not None else PartCache(None)
     out = []
     total = len(indices) * (1 + len(settings))
     done = 0
@@ -301,10 +311,23 @@ def evaluate_points(path: dict, indices, settings, study: StudySettings, tol: fl
         S = path["states"][k]
         F_n = path["F"][k]
         F_n1 = path["F"][k + 1]
-        t0 = time.perf_counter()
-        opts0 = _opts(study, tol, study.df, study.eps)
-        base = gauss.base_step("dem", S, F_n1, opts0)
-        t_base = time.perf_counter() - t0
+        labels = [setting_label(df, eps) for df, eps in settings]
+        entries = {lab: cache.get(case, k, lab) for lab in labels}
+        base_entry = cache.get(case, k, "base")
+        cond_entry = cache.get(case, k, "condensed") if study.condensed else None
+        need = any(e is None for e in entries.values()) or base_entry is None or (
+            study.condensed and cond_entry is None)
+        base = None
+        if need:
+            t0 = time.perf_counter()
+            opts0 = _opts(study, tol, study.df, study.eps)
+            base = gauss.base_step("dem", S, F_n1, opts0)
+            t_base = time.perf_counter() - t0
+            if base_entry is None:
+                base_entry = {"P": base.P.tolist(), "sigma": base.sigma.tolist(), "residual": float(base.residual),
+                              "converged": bool(base.converged), "dem_steps": int(base.dem_steps),
+                              "wall_time_s": t_base, **_micro(base.state)}
+                cache.put(case, k, "base", base_entry)
         done += 1
         if progress:
             progress("tangents", done, total)
@@ -313,34 +336,101 @@ def evaluate_points(path: dict, indices, settings, study: StudySettings, tol: fl
             "k": int(k), "strain": c["E"], "stress": c["sigma"], "p": c["p"], "q": c["q"],
             "sliding_fraction_path": c["sliding_fraction"], "z_path": c["z"],
             "F": F_n.tolist(), "F_next": F_n1.tolist(),
-            "base": {"P": base.P.tolist(), "sigma": base.sigma.tolist(), "residual": float(base.residual),
-                     "converged": bool(base.converged), "dem_steps": int(base.dem_steps),
-                     "wall_time_s": t_base, **_micro(base.state)},
+            "base": base_entry,
             "settings": {},
         }
-        for df, eps in settings:
-            opts = _opts(study, tol, df, eps)
-            r = _rate_tangent(base, F_n, F_n1, opts)
-            D = r.pop("D")
-            pt["settings"][setting_label(df, eps)] = {
-                "df": df, "eps": eps, "D": D.tolist(),
-                "detq": _detq_entry(D, base.F, base.sigma, study.rel_noise), **r}
+        for (df, eps), lab in zip(settings, labels):
+            if entries[lab] is None:
+                opts = _opts(study, tol, df, eps)
+                r = _rate_tangent(base, F_n, F_n1, opts)
+                D = r.pop("D")
+                entries[lab] = {"df": df, "eps": eps, "D": D.tolist(),
+                                "detq": _detq_entry(D, base.F, base.sigma, study.rel_noise), **r}
+                cache.put(case, k, lab, entries[lab])
+            pt["settings"][lab] = entries[lab]
             done += 1
             if progress:
                 progress("tangents", done, total)
         if study.condensed:
-            from .condensed import condensed_tangent
+            if cond_entry is None:
+                from .condensed import condensed_tangent
 
-            t1 = time.perf_counter()
-            Dc, diag = condensed_tangent(base.state, report=True)
-            pt["condensed"] = {"D": Dc.tolist(), "detq": _detq_entry(Dc, base.F, base.sigma, study.rel_noise),
-                               "wall_time_s": time.perf_counter() - t1,
-                               **{k2: v for k2, v in diag.items() if k2 in (
-                                   "mechanisms", "rattlers", "free_spins", "sliding_contacts", "condition",
-                                   "negative_modes")}}
+                t1 = time.perf_counter()
+                Dc, diag = condensed_tangent(base.state, report=True)
+                cond_entry = {"D": Dc.tolist(), "detq": _detq_entry(Dc, base.F, base.sigma, study.rel_noise),
+                              "wall_time_s": time.perf_counter() - t1,
+                              **{k2: v for k2, v in diag.items() if k2 in (
+                                  "mechanisms", "rattlers", "free_spins", "sliding_contacts", "condition",
+                                  "negative_modes")}}
+                cache.put(case, k, "condensed", cond_entry)
+            pt["condensed"] = cond_entry
         out.append(pt)
     _normalise(out)
     return out
+
+
+class PartCache:
+    """Finished pieces of a study (one point's base run, one setting's tangent, one stress-test
+    variant), kept so that an interrupted study resumes where it stopped.
+
+    Entries are JSON files ``<fingerprint>-N<n>-s<seed>-k<k>-<what>.json`` in ``root``, written to
+    a temporary file and renamed (a half-written entry is never read). The fingerprint hashes
+    everything an entry depends on: the DEM parameters of the case (with n and seed), the study's
+    path and tangent settings (test, strain, dE, inertial numbers, tolerance, noise band) and the
+    state layout version. JSON keeps floats exactly (``repr`` round trip), so an entry read back
+    has the bits it was computed with. ``root=None`` keeps entries in memory only.
+    """
+
+    VERSION = 1
+
+    def __init__(self, root, fingerprints: dict | None = None):
+        self.root = None if root is None else Path(root)
+        if self.root is not None:
+            self.root.mkdir(parents=True, exist_ok=True)
+        self._fp = dict(fingerprints or {})
+        self._mem: dict = {}
+        self.hits = 0       # entries read from disk (earlier runs)
+        self.writes = 0
+
+    @staticmethod
+    def fingerprint(params, study: "StudySettings", tol: float) -> str:
+        from .state import STATE_VERSION
+
+        d = {"version": PartCache.VERSION, "state_version": STATE_VERSION, "params": params.describe(),
+             "tol": tol, **{k: getattr(study, k) for k in (
+                 "test", "strain", "dE", "inertial_iter", "inertial_tangent", "rel_noise")}}
+        return hashlib.sha256(json.dumps(d, sort_keys=True, default=str).encode()).hexdigest()[:16]
+
+    def bind(self, case, fingerprint: str) -> None:
+        self._fp[case] = fingerprint
+
+    def _name(self, case, k, what) -> str:
+        n, seed = case if case is not None else (0, 0)
+        safe = str(what).replace("/", "_").replace(" ", "")
+        return f"{self._fp.get(case, 'nofp')}-N{n}-s{seed}-k{k}-{safe}.json"
+
+    def get(self, case, k, what):
+        name = self._name(case, k, what)
+        if name in self._mem:
+            return json.loads(self._mem[name])
+        if self.root is not None:
+            f = self.root / name
+            if f.is_file():
+                txt = f.read_text()
+                self._mem[name] = txt
+                self.hits += 1
+                return json.loads(txt)
+        return None
+
+    def put(self, case, k, what, value) -> None:
+        name = self._name(case, k, what)
+        txt = json.dumps(value)
+        self._mem[name] = txt
+        self.writes += 1
+        if self.root is not None:
+            tmp = self.root / (name + f".tmp{os.getpid()}")
+            tmp.write_text(txt)
+            os.replace(tmp, self.root / name)
 
 
 def _normalise(points: list[dict]) -> None:
@@ -436,7 +526,8 @@ def summarise(result: dict) -> dict:
 
 
 # --------------------------------------------------------------------------- stress test
-def stress_test(path: dict, k: int, study: StudySettings, tol: float, *, progress=None) -> list[dict]:
+def stress_test(path: dict, k: int, study: StudySettings, tol: float, *, progress=None,
+                cache: "PartCache | None" = None, case=None) -> list[dict]:
     """Scatter of D and min det Q at sample k with eps, the inertial numbers and the tolerance.
 
     Each variant changes one knob from the default setting (df, eps, inertial numbers, tol);
@@ -447,16 +538,23 @@ def stress_test(path: dict, k: int, study: StudySettings, tol: float, *, progres
     F_n, F_n1 = path["F"][k], path["F"][k + 1]
     variants = [("eps", e) for e in study.stress_eps] + [("inertial_tangent", i) for i in study.stress_inertial] \
         + [("tol", t) for t in study.stress_tol]
+    cache = cache if cache is not None else PartCache(None)
     out = []
     base_default = None
     for idx, (knob, val) in enumerate(variants):
+        what = f"stress-{knob}-{float(val)!r}"
+        hit = cache.get(case, k, what)
+        if hit is not None:
+            out.append(hit)
+            if progress:
+                progress(f"stress test k={k}", idx + 1, len(variants))
+            continue
         t0 = time.perf_counter()
         if knob == "eps":
-            steps0 = 0     # the eps variants share one base run, counted once
-            if base_default is None:
+            if base_default is None:    # the eps variants share one base run, counted with the first
                 base_default = gauss.base_step("dem", S, F_n1, _opts(study, tol, study.df, study.eps))
-                steps0 = base_default.dem_steps
             base = base_default
+            steps0 = base.dem_steps if idx == 0 else 0
             opts = _opts(study, tol, study.df, val)
         elif knob == "inertial_tangent":
             opts = _opts(study, tol, study.df, study.eps, inertial_tangent=val, inertial_iter=10.0 * val)
@@ -474,6 +572,7 @@ def stress_test(path: dict, k: int, study: StudySettings, tol: float, *, progres
                     "eps_ratio": r["eps_ratio"], "converged": r["converged"] and base.converged,
                     "contacts_changed": r["contacts_changed"],
                     "dem_steps": int(r["dem_steps"] + steps0), "wall_time_s": time.perf_counter() - t0})
+        cache.put(case, k, what, out[-1])
         if progress:
             progress(f"stress test k={k}", idx + 1, len(variants))
     return out
@@ -486,8 +585,13 @@ def _peak_index(curves, indices) -> int:
     return min(indices, key=lambda k: (abs(k - kpk), k))
 
 
-def run_study(study: StudySettings, params, *, get_sample, progress=None) -> dict:
+def run_study(study: StudySettings, params, *, get_sample, progress=None, cache_dir=None) -> dict:
     """The whole study; ``get_sample(params) -> (state, prep_info or None)`` prepares or loads samples.
+
+    Work is done in two passes so that the cheap, most wanted results come first: the default
+    setting (df, eps) at every size (figures 5 and 6), then the df / eps sweeps and the stress
+    test on ``sweep_n`` (figures 7 and 8). With ``cache_dir`` every finished piece is kept there
+    (:class:`PartCache`) and a rerun of the same study resumes, with the same bits.
 
     Returns the ``result.json`` dictionary (``kind: "stability"``), without the states.
     """
@@ -506,17 +610,37 @@ def run_study(study: StudySettings, params, *, get_sample, progress=None) -> dic
     if study.sweep_n not in study.sizes:
         cases_spec.append((study.sweep_n, study.seeds[0],
                            [study.default_setting()] + [s for s in study.sweep_settings() if s != study.default_setting()]))
+    cache = PartCache(cache_dir)
+    loaded = {}
+
+    def case_path(n, seed):
+        """Sample and path of a case, computed once per process (both are deterministic)."""
+        if (n, seed) not in loaded:
+            tc = time.perf_counter()
+            p = params.replace(n=int(n), seed=int(seed))
+            cache.bind((n, seed), PartCache.fingerprint(p, study, tol))
+            state, info = get_sample(p)
+            cb = (lambda stage, i, tot, _n=n, _s=seed: progress(f"N={_n} seed={_s} {stage}", i, tot)) if progress else None
+            path = element_path(state, study.test, study.strain, study.dE, keep, progress=cb)
+            loaded[(n, seed)] = (path, info, cb, time.perf_counter() - tc)
+        return loaded[(n, seed)]
+
+    def is_stress(n, seed):
+        return study.stress and n == study.sweep_n and seed == study.seeds[0]
+
+    # first pass: the default setting everywhere (figures 5, 6); cached, so the second pass reads it back
+    for n, seed, settings in cases_spec:
+        path, _, cb, _ = case_path(n, seed)
+        evaluate_points(path, indices, settings[:1], study, tol, progress=cb, cache=cache, case=(n, seed))
+        log.info("stability: N=%d seed=%d default setting done", n, seed)
     cases = []
     dem_steps = 0
     for n, seed, settings in cases_spec:
         tc = time.perf_counter()
-        p = params.replace(n=int(n), seed=int(seed))
-        state, info = get_sample(p)
+        path, info, cb, t_path = case_path(n, seed)
         prep_steps = 0 if info is None else int(info.dem_steps)
         prep_time = None if info is None else float(info.wall_time_s)
-        cb = (lambda stage, i, tot, _n=n, _s=seed: progress(f"N={_n} seed={_s} {stage}", i, tot)) if progress else None
-        path = element_path(state, study.test, study.strain, study.dE, keep, progress=cb)
-        pts = evaluate_points(path, indices, settings, study, tol, progress=cb)
+        pts = evaluate_points(path, indices, settings, study, tol, progress=cb, cache=cache, case=(n, seed))
         case = {
             "n": int(n), "seed": int(seed), "settings": [setting_label(*s) for s in settings],
             "curves": path["curves"], "points": pts,
@@ -527,16 +651,22 @@ def run_study(study: StudySettings, params, *, get_sample, progress=None) -> dic
                       "tangent_wall_time_s": {lab: [pt["settings"][lab]["wall_time_s"] for pt in pts]
                                               for lab in pts[0]["settings"]}},
         }
-        if study.stress and n == study.sweep_n and seed == study.seeds[0]:
+        if is_stress(n, seed):
             ks = [indices[0], _peak_index(path["curves"], indices)]
             ks = sorted(set(ks), key=ks.index)
-            case["stress_test"] = {str(k): stress_test(path, k, study, tol, progress=cb) for k in ks}
+            case["stress_test"] = {str(k): stress_test(path, k, study, tol, progress=cb, cache=cache, case=(n, seed))
+                                   for k in ks}
         steps = prep_steps + path["dem_steps"] + sum(
             pt["base"]["dem_steps"] + sum(s["dem_steps"] for s in pt["settings"].values()) for pt in pts)
         if "stress_test" in case:
             steps += sum(v["dem_steps"] for vs in case["stress_test"].values() for v in vs)
         case["dem_steps"] = int(steps)
-        case["wall_time_s"] = time.perf_counter() - tc
+        # compute time of this case as measured when each piece was run (pieces read back from the
+        # cache keep their original times); this process's own time on it is wall_time_this_run_s
+        case["wall_time_s"] = float(path["wall_time_s"] + sum(
+            pt["base"]["wall_time_s"] + sum(s["wall_time_s"] for s in pt["settings"].values()) for pt in pts) + sum(
+            v["wall_time_s"] for vs in case.get("stress_test", {}).values() for v in vs))
+        case["wall_time_this_run_s"] = time.perf_counter() - tc + t_path
         dem_steps += steps
         cases.append(case)
         log.info("stability: N=%d seed=%d done in %.1f s, unstable %s", n, seed, case["wall_time_s"],
@@ -549,6 +679,8 @@ def run_study(study: StudySettings, params, *, get_sample, progress=None) -> dic
         "curves": ref["curves"], "reference_case": {"n": ref["n"], "seed": ref["seed"]},
         "cases": cases,
         "dem_steps": int(dem_steps), "wall_time_s": time.perf_counter() - t0,
+        "cache": {"dir": None if cache_dir is None else str(cache_dir), "entries_read": cache.hits,
+                  "entries_written": cache.writes},
     }
     return summarise(result)
 

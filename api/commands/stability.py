@@ -54,6 +54,10 @@ def register(sub) -> None:
     g.add_argument("--stress-tol", type=float, nargs="+", default=[1e-4, 1e-5, 1e-6, 1e-7])
     p.add_argument("--sample-cache", default=None,
                    help="directory of cached prepared samples (prepared once per parameter set)")
+    p.add_argument("--part-cache", default=None, metavar="DIR",
+                   help="directory of finished pieces (base runs, tangents, stress-test variants) so that an "
+                        "interrupted study resumes where it stopped (default OUT/parts)")
+    p.add_argument("--no-part-cache", action="store_true", help="keep finished pieces in memory only")
     p.add_argument("--replot", default=None, metavar="RESULT",
                    help="re-summarise an earlier result.json (classification, counts) and redraw its plots next to it")
     p.add_argument("--estimate-from", default=None,
@@ -128,7 +132,8 @@ def run(args) -> int:
 
         progress = _progress
 
-    result = run_study(study, params, get_sample=get_sample, progress=progress)
+    cache_dir = None if args.no_part_cache else Path(args.part_cache or (out / "parts"))
+    result = run_study(study, params, get_sample=get_sample, progress=progress, cache_dir=cache_dir)
     if bar:
         bar.close()
     result["wall_time_s"] = time.perf_counter() - t0

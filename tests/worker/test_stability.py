@@ -126,6 +126,54 @@ def test_bad_settings_name_the_field(kw, field):
         StudySettings(**kw)
 
 
+def test_interrupted_study_resumes_with_same_bits(tiny, tmp_path, prepared):
+    """A study killed part way keeps its finished pieces; the rerun reads them back, computes only
+    the rest, and ends with the points (D, det Q, base states, step counts) of an uninterrupted run."""
+    study, ref = tiny
+    from worker.params import DemParams
+
+    class Killed(Exception):
+        pass
+
+    calls = {"n": 0}
+
+    def dying(stage, i, total):
+        if stage.endswith("tangents"):
+            calls["n"] += 1
+            if calls["n"] == 5:        # after the first pass and part of the second
+                raise Killed
+
+    parts = tmp_path / "parts"
+    get = lambda p: (prepared(p.n, p.seed), None)   # noqa: E731
+    with pytest.raises(Killed):
+        run_study(study, DemParams(), get_sample=get, progress=dying, cache_dir=parts)
+    n_parts = len(list(parts.glob("*.json")))
+    assert n_parts >= 3 and not list(parts.glob("*.tmp*"))
+    res = run_study(study, DemParams(), get_sample=get, cache_dir=parts)
+    assert res["cache"]["entries_read"] == n_parts
+    assert res["cache"]["entries_written"] == len(list(parts.glob("*.json"))) - n_parts > 0
+    # wall times of the reused pieces are the ones measured when they ran; the rest is recomputed,
+    # so compare everything but the times
+    def no_times(x):
+        if isinstance(x, dict):
+            return {k: no_times(v) for k, v in x.items()
+                    if k not in ("wall_time_s", "wall_time_this_run_s", "costs")}
+        if isinstance(x, list):
+            return [no_times(v) for v in x]
+        return x
+
+    assert no_times(res["cases"]) == no_times(ref["cases"])
+    assert res["summary"] == ref["summary"]
+    # a third run computes nothing
+    again = run_study(study, DemParams(), get_sample=get, cache_dir=parts)
+    assert again["cache"]["entries_written"] == 0
+    # another tangent inertial number is another study: nothing is reused
+    import dataclasses
+    other = dataclasses.replace(study, inertial_tangent=2 * study.inertial_tangent, stress=False, points=1)
+    res2 = run_study(other, DemParams(), get_sample=get, cache_dir=parts)
+    assert res2["cache"]["entries_read"] == 0
+
+
 def test_command_line(tmp_path, sample_cache, prepared):
     from api.cli import main
 
