@@ -55,10 +55,22 @@ def one(args, workers: int | None) -> dict:
             cluster.close()
     prep = sum(v["wall_time_s"] for v in (doc["samples"] or {}).values())
     task = doc["timings"]["dem_task_time_s"]
+    total = doc["timings"]["task_total_time_s"]
+    farm = doc["timings"]["farm_call_time_s"]
     w = workers or 1
     return {"workers": workers or 0, "wall_s": wall, "prep_s": prep, "dem_task_time_s": task,
-            "overhead_share": 1.0 - (task + prep) / (w * wall), "dem_steps": doc["dem_steps"],
-            "tasks": doc["tasks"], "newton": doc["newton"]}
+            "task_total_time_s": total,
+            "overhead_share": 1.0 - (task + prep) / (w * wall),
+            # split of the overhead: inside the tasks (state load / write, option parsing) and
+            # outside them (scheduling, transfers, the macro solver, idle workers)
+            "in_task_share": (total - task) / (w * wall),
+            "outside_share": 1.0 - (total + prep) / (w * wall),
+            # the outside part split: workers idle while the driver waits for the farm (scheduling
+            # latency, a point's base -> tangent chain, the tail of an iteration), and all workers
+            # idle while the driver works (macro solve, history writes, start and end of the run)
+            "idle_in_farm_share": (w * farm - total) / (w * wall),
+            "driver_share": 1.0 - (w * farm + prep) / (w * wall),
+            "dem_steps": doc["dem_steps"], "tasks": doc["tasks"], "newton": doc["newton"]}
 
 
 def main() -> None:
@@ -82,12 +94,15 @@ def main() -> None:
     med = {}
     for w in ([] if args.no_serial else [0]) + list(args.workers):
         rs = [r for r in rows if r["workers"] == w]
-        med[w] = {k: statistics.median(r[k] for r in rs) for k in ("wall_s", "dem_task_time_s", "overhead_share")}
+        med[w] = {k: statistics.median(r[k] for r in rs) for k in (
+            "wall_s", "dem_task_time_s", "overhead_share", "in_task_share", "idle_in_farm_share", "driver_share")}
     t1 = med[args.workers[0]]["wall_s"] if args.workers[0] == 1 else None
-    print(f"\n{'workers':>8} {'wall [s]':>9} {'DEM task [s]':>13} {'overhead':>9} {'efficiency':>10}")
+    print(f"\n{'workers':>8} {'wall [s]':>9} {'DEM task [s]':>13} {'overhead':>9} {'in tasks':>9} "
+          f"{'idle':>9} {'driver':>9} {'efficiency':>10}")
     for w, m in med.items():
         eff = (t1 / (w * m["wall_s"])) if (t1 and w) else float("nan")
-        print(f"{w or 'serial':>8} {m['wall_s']:9.1f} {m['dem_task_time_s']:13.1f} {m['overhead_share']:9.1%} {eff:10.2f}")
+        print(f"{w or 'serial':>8} {m['wall_s']:9.1f} {m['dem_task_time_s']:13.1f} {m['overhead_share']:9.1%} "
+              f"{m['in_task_share']:9.1%} {m['idle_in_farm_share']:9.1%} {m['driver_share']:9.1%} {eff:10.2f}")
     per_step = rows[0]["wall_s"] / max(rows[0]["dem_steps"], 1) / args.n
     print(f"\nserial cost: {per_step * 1e9:.0f} ns per disc-step including overheads")
     if args.json:

@@ -8,6 +8,7 @@ an earlier iteration of the same load step) are not run again: they count as ded
 from __future__ import annotations
 
 import logging
+import time
 from dataclasses import dataclass, field
 from typing import Any, Callable
 
@@ -24,6 +25,7 @@ class Job:
     key: str
     fn: Callable
     args: tuple
+    priority: int = 0   # higher runs first among ready tasks (dask); the serial order is the batch order
 
 
 @dataclass
@@ -104,13 +106,14 @@ class DaskExecutor:
         self.client = client
         self.retries = int(retries)
         self.futures: dict[str, Any] = {}
+        self.batches: list = []   # (submitted, gathered, [(key, (pid, start, end))]) per run call: timelines
         self.last_new: list[str] = []
         self.counts = Counts()
         self.on_progress: Callable[[Counts], None] | None = None
 
     def _submit(self, job: Job, key: str):
         args = tuple(self.futures[a.key] if isinstance(a, Dep) else a for a in job.args)
-        fut = self.client.submit(job.fn, *args, job.key, key=key, pure=False)
+        fut = self.client.submit(job.fn, *args, job.key, key=key, pure=False, priority=job.priority)
         if self.on_progress:
             fut.add_done_callback(lambda f: self._done())
         return fut
@@ -136,6 +139,7 @@ class DaskExecutor:
             self.counts.submitted += 1
             new.append(job)
             self.last_new.append(job.key)
+        t_submit = time.time()
         out = {}
         by_key = {j.key: j for j in jobs}
         for job in jobs:
@@ -153,6 +157,8 @@ class DaskExecutor:
                     log.warning("task %s lost (%s): resubmitting (%d/%d)", job.key, exc, attempt, self.retries)
                     self.counts.retried += 1
                     self._resubmit_chain(job.key, by_key, attempt)
+        self.batches.append((t_submit, time.time(), [(k, out[k]["span"]) for k in self.last_new
+                                                     if isinstance(out.get(k), dict) and "span" in out[k]]))
         # tasks rescheduled by dask after their worker died ("suspicious" on the scheduler)
         try:
             self.counts.retried += int(self.client.run_on_scheduler(_suspicious, keys=[j.key for j in new]))

@@ -285,7 +285,7 @@ def run_scene(spec: SceneSpec | dict, store: RunStore, run_id: str | None = None
     ref_detq = None if ref_detq is None or ref_detq.shape[0] == 0 else ref_detq[0]
     ref_holder = {"ref": ref_detq}
     last_index = {"i": -1}
-    steps_seen = {"n": 0, "t": 0.0}
+    steps_seen = {"n": 0, "t": 0.0, "a": 0.0, "f": 0.0}
 
     def on_record(rec) -> None:
         i = rec.index
@@ -310,6 +310,12 @@ def run_scene(spec: SceneSpec | dict, store: RunStore, run_id: str | None = None
         tt = float(getattr(material, "task_time_s", 0.0))
         store.set_history_row(run_id, "task_time_s", i, np.float64(tt - steps_seen["t"]))
         steps_seen["t"] = tt
+        ta = float(getattr(material, "task_total_s", 0.0))
+        store.set_history_row(run_id, "task_total_s", i, np.float64(ta - steps_seen["a"]))
+        steps_seen["a"] = ta
+        tf = float(getattr(material, "farm_call_s", 0.0))
+        store.set_history_row(run_id, "farm_call_s", i, np.float64(tf - steps_seen["f"]))
+        steps_seen["f"] = tf
         if rec.D is not None:
             store.set_history_row(run_id, "D", i, rec.D)
             rows = detq_rows(rec.F, rec.P, rec.D, ref_holder["ref"])
@@ -437,7 +443,9 @@ def build_result(store: RunStore, run_id: str, spec: SceneSpec, twin: dict | Non
         "tasks": attrs.get("tasks", {}), "twin": None if twin is None else twin["curves"],
         "twin_info": None if twin is None else {k: v for k, v in twin.items() if k != "curves"},
         "timings": {"wall_time_s": float(attrs.get("wall_time_s", 0.0)),
-                    "dem_task_time_s": float(h["task_time_s"].sum()) if "task_time_s" in h else 0.0},
+                    "dem_task_time_s": float(h["task_time_s"].sum()) if "task_time_s" in h else 0.0,
+                    "task_total_time_s": float(h["task_total_s"].sum()) if "task_total_s" in h else 0.0,
+                    "farm_call_time_s": float(h["farm_call_s"].sum()) if "farm_call_s" in h else 0.0},
         "samples": attrs.get("preparation"), "store_bytes": attrs.get("store_bytes"),
         "store_bytes_per_step": h["store_bytes"].tolist() if "store_bytes" in h else None,
     }

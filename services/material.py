@@ -15,6 +15,7 @@ at most the merge tolerance in F, reported in ``info['merge_max_dF']``).
 from __future__ import annotations
 
 import dataclasses
+import time
 
 import numpy as np
 
@@ -67,6 +68,8 @@ class FarmMaterial:
         self._trial_F: np.ndarray | None = None
         self.dem_steps = 0
         self.task_time_s = 0.0  # wall time spent inside DEM drives by the tasks of this material
+        self.task_total_s = 0.0  # whole time of those tasks on the workers (DEM + state load / write)
+        self.farm_call_s = 0.0   # time the driver waited for the farm (submit to last result)
         self.last_info: dict = {}
 
     # ------------------------------------------------------------------ jobs
@@ -74,7 +77,9 @@ class FarmMaterial:
         ck = self.committed_keys[g]
         Fp = self.F_committed[g]  # F_n: the rate tangent follows F_{n+1} - F_n
         bkey = task_key("base", self.model, ck, F_trial=F_use, opts=self.opts_kw)
-        jobs = [Job(bkey, tasks.base_task, (self.store_url, self.model, ck, F_use, self.opts_kw))]
+        # base runs first: every point's chain is started before any tangent run, so an
+        # iteration does not end waiting for a late base run and its five dependants
+        jobs = [Job(bkey, tasks.base_task, (self.store_url, self.model, ck, F_use, self.opts_kw), priority=1)]
         tkeys: list[str] = []
         if need_tangent:
             m = self.opts.method
@@ -138,7 +143,9 @@ class FarmMaterial:
             jobs.extend(pj)
             per_point.append((bkey, tkeys))
         before = dataclasses.replace(self.executor.counts)
+        t_call = time.perf_counter()
         res = self.executor.run(jobs)
+        self.farm_call_s += time.perf_counter() - t_call
         after = self.executor.counts
         new_keys = after.submitted - before.submitted
         P = np.zeros((self.n_points, 2, 2))
@@ -157,6 +164,7 @@ class FarmMaterial:
         steps = sum(int(res[k].get("dem_steps", 0)) for k in self.executor.last_new)
         task_s = sum(float(res[k].get("wall_time_s", 0.0)) for k in self.executor.last_new)
         self.task_time_s += task_s
+        self.task_total_s += sum(float(res[k].get("task_time_s", 0.0)) for k in self.executor.last_new)
         self._trial_keys = [res[b]["state_key"] for b, _ in per_point]
         self._trial_F = F_use
         self.dem_steps += steps

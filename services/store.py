@@ -21,6 +21,7 @@ Nothing stored is ever unpickled: states are numeric arrays, everything else JSO
 """
 from __future__ import annotations
 
+import asyncio
 import hashlib
 import json
 import logging
@@ -32,6 +33,7 @@ from typing import Any
 
 import numpy as np
 import zarr
+from zarr.core.sync import sync as zsync
 
 log = logging.getLogger(__name__)
 
@@ -101,7 +103,9 @@ class RunStore:
         state is a handful of files, not one per field.
         """
         key = hash_arrays(d)
-        if self.has_state(key):
+        path = f"states/{key}"
+        stale = path in self.root        # present but not complete: a killed writer's leftover
+        if stale and self.root[path].attrs.get("complete", False):
             return key
         packs: dict[str, list] = {}
         layout = []
@@ -112,14 +116,20 @@ class RunStore:
             off = sum(x.size for x in lst)
             lst.append(a.reshape(-1))
             layout.append([name, dt, list(a.shape), int(off), int(a.size)])
-        g = self.root.require_group(f"states/{key}")
-        for dt, parts in packs.items():
-            flat = np.concatenate(parts) if parts else np.zeros(0, dtype=dt)
-            z = g.create_array(_pack_name(dt), shape=flat.shape, dtype=flat.dtype, chunks=_chunks(flat.shape),
-                               overwrite=True)
-            if flat.size:
-                z[...] = flat
-        g.attrs.update({"layout": layout, "complete": True})  # one metadata write, last
+        flats = {dt: (np.concatenate(parts) if parts else np.zeros(0, dtype=dt)) for dt, parts in packs.items()}
+
+        async def write():
+            # one round trip to zarr's I/O loop: the packs are written concurrently, then the
+            # "complete" attribute, last; a group left by a killed writer is overwritten
+            g = await self.root._async_group.create_group(path, overwrite=stale)
+            await asyncio.gather(*(g.create_array(
+                _pack_name(dt), data=flat if flat.size else None, shape=None if flat.size else flat.shape,
+                dtype=None if flat.size else flat.dtype, chunks=_chunks(flat.shape),
+                # only floats are worth compressing (about 30 % of a packed state)
+                compressors="auto" if flat.dtype.kind == "f" else None) for dt, flat in flats.items()))
+            await g.update_attributes({"layout": layout, "complete": True})
+
+        zsync(write())
         _STATE_CACHE.put(key, {k: np.array(v, copy=True) for k, v in d.items()})
         return key
 

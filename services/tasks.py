@@ -7,9 +7,11 @@ states never travel through the scheduler. Task keys come from :mod:`services.ke
 """
 from __future__ import annotations
 
+import functools
 import importlib
 import logging
 import os
+import time
 
 import numpy as np
 
@@ -21,6 +23,19 @@ log = logging.getLogger(__name__)
 
 # model -> (module, class) of its state type (all of them have to_dict / from_dict)
 STATE_TYPES = {"dem": ("worker.state", "RVEState"), "standin": ("worker.standin", "StandinState")}
+
+
+def _timed(fn):
+    """Adds ``task_time_s``, the task's whole time on the worker (state load, DEM run, state
+    write), to its result, so the farm can tell DEM work (``wall_time_s``) from store I/O."""
+    @functools.wraps(fn)
+    def wrapper(*args, **kw):
+        t0, w0 = time.perf_counter(), time.time()
+        out = fn(*args, **kw)
+        out["task_time_s"] = time.perf_counter() - t0
+        out["span"] = (os.getpid(), w0, time.time())  # worker process, start, end (epoch s): timelines
+        return out
+    return wrapper
 
 
 def _single_thread() -> None:
@@ -46,6 +61,7 @@ def _diag(r) -> dict:
             "contacts_lost": int(r.contacts_lost), "sliding_fraction": float(r.sliding_fraction)}
 
 
+@_timed
 def base_task(store_url: str, model: str, committed_key: str, F_trial, opts_kw: dict, task_key: str) -> dict:
     """Base step S_n -> F_{n+1}: P, diagnostics and the key of the stored base state B."""
     _single_thread()
@@ -57,6 +73,7 @@ def base_task(store_url: str, model: str, committed_key: str, F_trial, opts_kw: 
     return {"P": np.asarray(r.P), "sigma": np.asarray(r.sigma), "state_key": key, **_diag(r)}
 
 
+@_timed
 def variation_task(store_url: str, model: str, base: dict, F_prev, F_trial, opts_kw: dict, task_key: str) -> dict:
     """Variation run from B to F_V = F_{n+1} + df (F_{n+1} - F_n)."""
     _single_thread()
@@ -68,6 +85,7 @@ def variation_task(store_url: str, model: str, base: dict, F_prev, F_trial, opts
     return {"P": np.asarray(r.P), "nsteps": n, **_diag(r)}
 
 
+@_timed
 def perturbation_task(store_url: str, model: str, base: dict, F_prev, F_trial, kl: str, opts_kw: dict,
                       task_key: str) -> dict:
     """Perturbation run kl from B to F_V + eps Delta^kl, as many steps as the variation run."""
@@ -81,6 +99,7 @@ def perturbation_task(store_url: str, model: str, base: dict, F_prev, F_trial, k
     return {"P": np.asarray(r.P), "nsteps": n, **_diag(r)}
 
 
+@_timed
 def algorithmic_task(store_url: str, model: str, committed_key: str, F_trial, kl: str, opts_kw: dict,
                      task_key: str) -> dict:
     """Algorithmic run kl from S_n to F_{n+1} + eps Delta^kl."""
@@ -90,6 +109,7 @@ def algorithmic_task(store_url: str, model: str, committed_key: str, F_trial, kl
     return {"P": np.asarray(r.P), **_diag(r)}
 
 
+@_timed
 def condensed_task(store_url: str, model: str, base: dict, task_key: str) -> dict:
     """Condensed tangent of B (no DEM run)."""
     _single_thread()
