@@ -44,16 +44,22 @@ def one(args, workers: int | None) -> dict:
         with tempfile.TemporaryDirectory() as d:
             store = RunStore(f"{d}/store")
             ex = DaskExecutor(client) if client else SerialExecutor()
-            # the prepared sample is made once outside the timing (shared by all variants)
+            scene = parse_scene(spec(args))
+            if not args.with_prep:
+                # the sample is prepared in the store before the timing (a one-off cost of a few
+                # seconds that a 100-step run does not notice); the run reuses it
+                pj = fe2.dem_params(scene).to_json()
+                key = fe2.sample_key(pj)
+                store.add_prepared(key, fe2.prepare_task(store.url, pj, key))
             t0 = time.perf_counter()
-            doc = fe2.run_scene(parse_scene(spec(args)), store, "b", executor=ex)
+            doc = fe2.run_scene(scene, store, "b", executor=ex)
             wall = time.perf_counter() - t0
     finally:
         if client:
             client.close()
         if cluster:
             cluster.close()
-    prep = sum(v["wall_time_s"] for v in (doc["samples"] or {}).values())
+    prep = sum(v["wall_time_s"] for v in (doc["samples"] or {}).values() if not v.get("reused"))
     task = doc["timings"]["dem_task_time_s"]
     total = doc["timings"]["task_total_time_s"]
     farm = doc["timings"]["farm_call_time_s"]
@@ -84,6 +90,8 @@ def main() -> None:
     ap.add_argument("--reps", type=int, default=1)
     ap.add_argument("--json", default=None)
     ap.add_argument("--no-serial", action="store_true", help="skip the serial (no dask) variant")
+    ap.add_argument("--with-prep", action="store_true",
+                    help="time the sample preparation too (by default it is done before the timing)")
     args = ap.parse_args()
     rows = []
     for _ in range(args.reps):

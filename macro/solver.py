@@ -18,8 +18,11 @@ vectors, so the prestress sets the scale from step 0 on). A step (lambda_n -> la
    means the material's noise floor is reached; the step is accepted when rho_k <= floor_tol,
    else it fails. After an update with a reused tangent, the same symptom only forces a fresh D;
 3. on success: ``material.commit()``, record the outputs; after ``easy_steps`` steps in a row with
-   at most ``easy_iterations`` corrections the increment grows by ``growth_factor`` up to the
-   nominal 1/steps. On failure: nothing is committed, the increment is multiplied by
+   at most ``easy_iterations`` corrections the increment grows by ``growth_factor`` up to
+   ``max_growth`` times the nominal 1/steps (1 by default: the nominal step); a step that needed
+   more than ``hard_iterations`` corrections (when set) makes the next one smaller by
+   ``cutback_factor``, not below ``min_fraction`` of the nominal step: adaptive load steps, large
+   where the response is smooth, small near a peak. On failure: nothing is committed, the increment is multiplied by
    ``cutback_factor``; more than ``max_cutbacks`` consecutive failures end the run (status
    ``failed``, outputs so far kept).
 
@@ -305,6 +308,7 @@ def solve(problem: Problem, material: Material, options: SolverSpec | None = Non
             callback(rec)
 
     dlam_nom = 1.0 / problem.steps
+    dlam_max = opts.max_growth * dlam_nom   # adaptive load steps: easy stretches may grow past nominal
 
     def save(committed: _State, lam: float, dlam: float, easy: int, cut_run: int, n_cut: int,
              dem_steps: int, step0: float) -> None:
@@ -388,8 +392,11 @@ def solve(problem: Problem, material: Material, options: SolverSpec | None = Non
         lam = lam1
         cut_run = 0
         easy = easy + 1 if att.iterations <= opts.easy_iterations else 0
-        if easy >= opts.easy_steps and dlam < dlam_nom:
-            dlam = min(dlam * opts.growth_factor, dlam_nom)
+        if opts.hard_iterations is not None and att.iterations > opts.hard_iterations:
+            dlam = max(dlam * opts.cutback_factor, min(dlam, opts.min_fraction * dlam_nom))
+            easy = 0
+        elif easy >= opts.easy_steps and dlam < dlam_max:
+            dlam = min(dlam * opts.growth_factor, dlam_max)
             easy = 0
         save(committed, lam, dlam, easy, cut_run, n_cut, dem_steps, step0)
     return FEMResult(scene=problem.name, status=status, message=message, steps=records, step0_residual=step0,

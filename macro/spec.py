@@ -131,12 +131,22 @@ class SolverSpec(_Spec):
                               json_schema_extra=_u("1"))
     cutback_factor: float = Field(0.5, gt=0.0, lt=1.0, description="step multiplier on a cut-back",
                                   json_schema_extra=_u("1"))
-    growth_factor: float = Field(2.0, ge=1.0, description="step multiplier on regrowth (capped at the "
-                                 "nominal step)", json_schema_extra=_u("1"))
+    growth_factor: float = Field(2.0, ge=1.0, description="step multiplier on regrowth (capped at "
+                                 "max_growth times the nominal step)", json_schema_extra=_u("1"))
     easy_iterations: int = Field(4, ge=0, description="a step converged within this many iterations is easy",
                                  json_schema_extra=_u("1"))
     easy_steps: int = Field(2, ge=1, description="easy steps in a row before the step grows again",
                             json_schema_extra=_u("1"))
+    max_growth: float = Field(1.0, ge=1.0, le=1000.0, description="largest increment as a multiple of the "
+                              "nominal step 1/steps: > 1 lets easy stretches grow past it (adaptive load "
+                              "steps)", json_schema_extra=_u("1"))
+    hard_iterations: int | None = Field(None, ge=1, le=1000, description="a step that needed more corrections "
+                                        "than this makes the next one smaller by cutback_factor, down to "
+                                        "min_fraction of the nominal step (adaptive load steps; null: only "
+                                        "failed steps cut back)", json_schema_extra=_u("1"))
+    min_fraction: float = Field(0.25, gt=0.0, le=1.0, description="smallest increment the iteration-count "
+                                "control shrinks to, as a fraction of the nominal step (cut-backs after a "
+                                "failure may go below it)", json_schema_extra=_u("1"))
     tangent_reuse: int = Field(0, ge=0, description="solves a tangent D may serve after the one it was "
                                "computed for (0: full Newton; >0: modified Newton across iterations "
                                "and steps)", json_schema_extra=_u("1"))

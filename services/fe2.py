@@ -101,6 +101,11 @@ def validate(spec_dict: dict, limits: dict | None = None) -> SceneSpec:
 
 
 # ---------------------------------------------------------------------------- tasks (workers)
+def sample_key(params_json: str) -> str:
+    """Key of a prepared sample in a store: the hash of its DEM parameters (with n and seed)."""
+    return "prepare-" + hash_arrays({"p": np.frombuffer(params_json.encode(), dtype=np.uint8)})[:24]
+
+
 def prepare_task(store_url: str, params_json: str, task_key: str) -> dict:
     """Prepare a sample on a worker; store it; return its key and the preparation summary."""
     from worker import rve
@@ -232,7 +237,7 @@ def run_scene(spec: SceneSpec | dict, store: RunStore, run_id: str | None = None
             known = store.prepared()
             for s in uniq:
                 pj = params.replace(seed=s).to_json()
-                key = "prepare-" + hash_arrays({"p": np.frombuffer(pj.encode(), dtype=np.uint8)})[:24]
+                key = sample_key(pj)
                 hit = known.get(key)
                 if hit is not None and store.has_state(hit["state_key"]):
                     by_seed[s] = {**hit, "dem_steps": 0, "reused": True}  # prepared by an earlier run

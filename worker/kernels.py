@@ -67,7 +67,7 @@ RES_FLIPS = 6
 RES_LEN = 7
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _perp_widths(h):
     area = abs(h[0, 0] * h[1, 1] - h[0, 1] * h[1, 0])
     l1 = np.sqrt(h[0, 0] ** 2 + h[1, 0] ** 2)
@@ -76,7 +76,7 @@ def _perp_widths(h):
     return area / l2, area / l1
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _inv2(h, out):
     det = h[0, 0] * h[1, 1] - h[0, 1] * h[1, 0]
     out[0, 0] = h[1, 1] / det
@@ -86,7 +86,7 @@ def _inv2(h, out):
     return det
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _flip(h, h_ref, hmid, hdot, s, pn, a, b, k):
     """Elementary unimodular change of cell basis: column b -= k column a, s_a += k s_b, n_a += k n_b."""
     for r in range(2):
@@ -100,7 +100,7 @@ def _flip(h, h_ref, hmid, hdot, s, pn, a, b, k):
         pn[c, a] += np.int64(k) * pn[c, b]
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _servo_error(mode, sig, target, sigma0):
     """Largest |sym(sigma)_c - target_c| / sigma0 over the servo-controlled components."""
     serr = 0.0
@@ -114,7 +114,7 @@ def _servo_error(mode, sig, target, sigma0):
     return serr
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def reduce_cell(h, h_ref, hmid, hdot, s, pn, thresh):
     """Lagrange-Gauss reduction of the cell columns when a tilt exceeds ``thresh`` (> 0.5).
 
@@ -139,7 +139,7 @@ def reduce_cell(h, h_ref, hmid, hdot, s, pn, thresh):
     return flips
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def wrap(s, pi, pj, pn):
     """Wrap reduced coordinates into [0, 1) and update image vectors so (i, j, n) keys hold."""
     n = s.shape[0]
@@ -161,7 +161,7 @@ def wrap(s, pi, pj, pn):
         pn[c, 1] += w[j, 1] - w[i, 1]
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def build_pairs(s, radius, h, skin):
     """All pairs (i < j, image n) with |h (s_j + n - s_i)| < r_i + r_j + skin, sorted by (i, j, n).
 
@@ -257,7 +257,7 @@ def build_pairs(s, radius, h, skin):
     return pi, pj, pn
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _key_less(ai, aj, an0, an1, bi, bj, bn0, bn1):
     if ai != bi:
         return ai < bi
@@ -268,7 +268,7 @@ def _key_less(ai, aj, an0, an1, bi, bj, bn0, bn1):
     return an1 < bn1
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def carry_history(oi, oj, on, oft, ni, nj, nn):
     """Tangential history of the new list, copied from the old one by key (both sorted)."""
     nft = np.zeros(ni.shape[0])
@@ -281,7 +281,7 @@ def carry_history(oi, oj, on, oft, ni, nj, nn):
     return nft
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def pair_damping(pi, pj, mass, eta_fac):
     """eta_n of every listed pair: eta_fac sqrt(m_i m_j / (m_i + m_j)), eta_fac = 2 zeta sqrt(k_n)."""
     peta = np.empty(pi.shape[0])
@@ -292,7 +292,7 @@ def pair_damping(pi, pj, mass, eta_fac):
     return peta
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def contact_forces(s, v, w, radius, mass, h, hdot, pi, pj, pn, pft, pfn,
                    kn, kt, eta_fac, mu, attractive, dt, update_history, f, t, ncont, stress):
     """Contact forces, torques, counts and Love stress sum: see :func:`contact_forces_p`."""
@@ -300,7 +300,7 @@ def contact_forces(s, v, w, radius, mass, h, hdot, pi, pj, pn, pft, pfn,
                             attractive, dt, update_history, f, t, ncont, stress, np.zeros(0))
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def contact_forces_p(s, v, w, radius, mass, h, hdot, pi, pj, pn, pft, pfn,
                      kn, kt, eta_fac, mu, attractive, dt, update_history, f, t, ncont, stress, peta):
     """Contact forces, torques, force-carrying contact counts and Love stress sum (unnormalised).
@@ -385,7 +385,7 @@ def contact_forces_p(s, v, w, radius, mass, h, hdot, pi, pj, pn, pft, pfn,
     return nslide
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def residuals(f, t, radius, pi, pj, pfn, pft, ncont):
     """Force and torque residuals (DESIGN.md section 1), rattlers (< 2 contacts) excluded.
 
@@ -416,7 +416,7 @@ def residuals(f, t, radius, pi, pj, pfn, pft, ncont):
     return np.sqrt(sf / k) / fm, np.sqrt(st / k) / (fm * rmean)
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _stored_residuals(s, v, w, radius, mass, h, pi, pj, pn, pft, kn, kt, eta_fac, mu, attractive, dt):
     """Residuals of the stored state (forces re-evaluated, history untouched, no cell rate)."""
     n = s.shape[0]
@@ -431,7 +431,7 @@ def _stored_residuals(s, v, w, radius, mass, h, pi, pj, pn, pft, kn, kt, eta_fac
     return residuals(f, tq, radius, pi, pj, pfn2, pft2, nc)
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def advance(s, v, a, b, w, wa, wb, radius, mass, inertia, h, h_ref,
             pi, pj, pn, pft, pfn, s_build, h_build,
             kn, kt, eta_fac, mu, attractive, dt, skin, integrator,

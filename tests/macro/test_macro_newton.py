@@ -183,3 +183,41 @@ def test_prestress_imbalance_is_reported_and_corrected():
     assert res.steps[1].residuals[-1] <= spec.solver.tol
     # after the first step the lateral stress is the boundary pressure again
     assert res.final.sigma[0, 0] == pytest.approx(-S0, rel=1e-9)
+
+
+def test_adaptive_steps_grow_past_nominal_where_easy_same_answer():
+    """max_growth > 1: a smooth (hyperelastic) response is crossed in fewer, larger steps; the
+    response is path independent, so the end state equals the fixed-step run's to the Newton tolerance."""
+    spec, problem, _ = _setup("biaxial", "smooth", n=2, strain=0.05, steps=16, tol=1e-11)
+    fixed = solve(problem, analytic_material(spec, problem.mesh.n_points), spec.solver)
+    opts = spec.solver.model_copy(update={"max_growth": 4.0})
+    adapt = solve(problem, analytic_material(spec, problem.mesh.n_points), opts)
+    assert fixed.finished and adapt.finished
+    incs = [r.increment for r in adapt.steps[1:]]
+    assert len(fixed.steps) - 1 == 16 and len(incs) < 10
+    assert max(incs) == pytest.approx(4.0 / 16) and min(incs) == pytest.approx(1.0 / 16)
+    assert adapt.n_evaluations < fixed.n_evaluations
+    np.testing.assert_allclose(adapt.final.sigma, fixed.final.sigma, rtol=1e-8, atol=1e-3)
+    assert adapt.final.load_factor == 1.0
+
+
+def test_hard_steps_shrink_the_next_increment_down_to_min_fraction():
+    """hard_iterations: a step that needs many corrections (here a tangent 1.5x too stiff: linear
+    convergence, about 20 corrections at tol 1e-10) halves the next one, not below min_fraction."""
+    spec, problem, mat = _setup("biaxial", "rough", n=2, strain=0.05, steps=4, tol=1e-10, max_iter=60,
+                                hard_iterations=10, min_fraction=0.25)
+    res = solve(problem, PerturbedTangent(mat, 1.5), spec.solver)
+    assert res.finished and res.n_cutbacks == 0
+    incs = [r.increment for r in res.steps[1:]]
+    assert all(r.iterations > 10 for r in res.steps[1:])
+    np.testing.assert_allclose(incs[:3], [0.25, 0.125, 0.0625])
+    assert min(incs[:-1]) == pytest.approx(0.0625) and sum(incs) == pytest.approx(1.0)
+    exact = solve(problem, analytic_material(spec, problem.mesh.n_points), spec.solver)
+    np.testing.assert_allclose(res.final.sigma, exact.final.sigma, rtol=1e-7)
+
+
+@pytest.mark.parametrize("field,value,msg", [("max_growth", 0.5, "max_growth"), ("min_fraction", 0.0, "min_fraction"),
+                                             ("hard_iterations", 0, "hard_iterations")])
+def test_adaptive_step_options_checked(field, value, msg):
+    with pytest.raises(Exception, match=msg):
+        parse_scene(scene_dict("oedometer", "smooth", nx=1, ny=1, strain=0.01, steps=2, **{field: value}))
