@@ -109,6 +109,8 @@ class StudySettings:
     collapse_p : a base state whose pressure after relaxation is below collapse_p * sigma0 is
         ``collapsed`` (it unjammed at fixed F); its det Q <= noise is counted apart
         (``unstable_rigid`` excludes it).
+    sweeps : run the df and eps sweeps (False: the size sweep alone, figures 5 and 6; pieces
+        already in a part cache are shared with the full study).
     """
 
     test: str = "biaxial"
@@ -134,6 +136,7 @@ class StudySettings:
     stress_tol: tuple = (1.0e-4, 1.0e-5, 1.0e-6, 1.0e-7)
     rel_noise: float = acoustic.DEFAULT_REL_NOISE
     collapse_p: float = 0.1
+    sweeps: bool = True     # False: the size sweep only (no df / eps sweeps: figures 5 and 6 alone)
 
     def __post_init__(self):
         if self.test not in element.TESTS:
@@ -173,7 +176,10 @@ class StudySettings:
         return (self.df, self.eps)
 
     def sweep_settings(self) -> list[tuple[float, float]]:
-        """(df, eps) of the df sweep then the eps sweep (duplicates removed, order kept)."""
+        """(df, eps) of the df sweep then the eps sweep (duplicates removed, order kept); none
+        without ``sweeps``."""
+        if not self.sweeps:
+            return []
         out = [(d, self.df_list_eps) for d in self.df_list] + [(self.eps_list_df, e) for e in self.eps_list]
         seen = []
         for s in out:
@@ -514,8 +520,10 @@ def summarise(result: dict) -> dict:
         "points": len(indices), "indices": indices, "collapse_p": collapse_p,
         "by_size": [row(c, default, n=c["n"], seed=c["seed"], inv_sqrt_n=1.0 / math.sqrt(c["n"]))
                     for c in cases if c["n"] in st["sizes"]],
-        "by_df": [row(ref, setting_label(d, st["df_list_eps"]), df=d, eps=st["df_list_eps"]) for d in st["df_list"]],
-        "by_eps": [row(ref, setting_label(st["eps_list_df"], e), df=st["eps_list_df"], eps=e) for e in st["eps_list"]],
+        "by_df": [row(ref, setting_label(d, st["df_list_eps"]), df=d, eps=st["df_list_eps"])
+                  for d in st["df_list"]] if st.get("sweeps", True) else [],
+        "by_eps": [row(ref, setting_label(st["eps_list_df"], e), df=st["eps_list_df"], eps=e)
+                   for e in st["eps_list"]] if st.get("sweeps", True) else [],
         "condensed": [{"n": c["n"], "seed": c["seed"], "unstable": c["unstable"].get("condensed"),
                        "unstable_rigid": c["unstable_rigid"].get("condensed")} for c in cases],
         "unstable_per_setting": {f"N={c['n']},seed={c['seed']}": c["unstable"] for c in cases},

@@ -48,6 +48,8 @@ def register(sub) -> None:
                    help="base states with p < collapse_p sigma0 after relaxation count as collapsed (default 0.1)")
     g.add_argument("--no-condensed", action="store_true", help="skip the condensed tangent at the base states")
     g.add_argument("--no-stress-test", action="store_true", help="skip the stress test of the tangent")
+    g.add_argument("--no-sweeps", action="store_true",
+                   help="skip the df / eps sweeps (figures 7, 8): the size sweep alone (figures 5, 6)")
     g.add_argument("--stress-eps", type=float, nargs="+", default=[2e-7, 2e-6, 2e-5, 2e-4])
     g.add_argument("--stress-inertial", type=float, nargs="+", default=[5e-5, 1.2e-4, 1.5e-4, 2.1e-4, 5e-4],
                    help="tangent inertial numbers of the stress test (iteration: 10x)")
@@ -80,7 +82,7 @@ def study_from_args(args):
         inertial_iter=args.inertial_iter, inertial_tangent=args.inertial_tangent, tol=None,
         condensed=not args.no_condensed, stress=not args.no_stress_test, stress_eps=tuple(args.stress_eps),
         stress_inertial=tuple(args.stress_inertial), stress_tol=tuple(args.stress_tol), rel_noise=args.rel_noise,
-        collapse_p=args.collapse_p)
+        collapse_p=args.collapse_p, sweeps=not args.no_sweeps)
 
 
 def run(args) -> int:
@@ -243,6 +245,8 @@ def _sweep_plot(result, path, key, rows_key, title):
     plt = _plt()
     strain, stress, xl, yl = _axis(result)
     rows = result["summary"][rows_key]
+    if not rows:     # study run without the sweeps
+        return
     ref = result["reference_case"]
     case = next(c for c in result["cases"] if c["n"] == ref["n"] and c["seed"] == ref["seed"])
     M = result["summary"]["points"]

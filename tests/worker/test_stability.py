@@ -127,6 +127,8 @@ def test_bad_settings_name_the_field(kw, field):
 
 
 def test_interrupted_study_resumes_with_same_bits(tiny, tmp_path, prepared):
+    import dataclasses
+
     """A study killed part way keeps its finished pieces; the rerun reads them back, computes only
     the rest, and ends with the points (D, det Q, base states, step counts) of an uninterrupted run."""
     study, ref = tiny
@@ -167,8 +169,17 @@ def test_interrupted_study_resumes_with_same_bits(tiny, tmp_path, prepared):
     # a third run computes nothing
     again = run_study(study, DemParams(), get_sample=get, cache_dir=parts)
     assert again["cache"]["entries_written"] == 0
+    # the size sweep alone (no df / eps sweeps, no stress test) is read from the same pieces
+    sizes_only = dataclasses.replace(study, sweeps=False, stress=False)
+    assert sizes_only.sweep_settings() == []
+    sub = run_study(sizes_only, DemParams(), get_sample=get, cache_dir=parts)
+    assert sub["cache"]["entries_written"] == 0
+    assert sub["cases"][0]["settings"] == [setting_label(study.df, study.eps)]
+    assert sub["summary"]["by_df"] == [] and sub["summary"]["by_eps"] == []
+    assert no_times(sub["cases"][0]["points"]) == no_times(
+        [{**pt, "settings": {k: v for k, v in pt["settings"].items() if k == setting_label(study.df, study.eps)}}
+         for pt in ref["cases"][0]["points"]])
     # another tangent inertial number is another study: nothing is reused
-    import dataclasses
     other = dataclasses.replace(study, inertial_tangent=2 * study.inertial_tangent, stress=False, points=1)
     res2 = run_study(other, DemParams(), get_sample=get, cache_dir=parts)
     assert res2["cache"]["entries_read"] == 0
