@@ -25,7 +25,8 @@ q/p = 0), max and mean; relative error of the peak q/p. Wall time: of ``run_test
 Level ``fe2``: ``services.fe2.run_scene`` on the smooth biaxial scene (spec as in
 benchmarks/fe2_farm.py), 1 element, n = 64 discs, shared sample, serial executor, with the
 direct-DEM twin (farm.twin = true). Variants sweep tangent.inertial_iter/inertial_tangent,
-tangent.tol, solver.tol, tangent.method (rate / condensed) and loading.steps. Errors of the macro
+tangent.tol, solver.tol, tangent.method (rate / condensed) and loading.steps; without --quick also
+tangent reuse, adaptive load steps, the Verlet integrator and another RVE size. Errors of the macro
 sigma_yy and q/p against (a) the run's own twin (``doc["twin"]``, interpolated at the FE2 strains)
 and (b) a fine FE2 reference (small inertial numbers, tight tolerances, the most steps). Wall time:
 the whole run_scene minus the preparation and the twin (both reported).
@@ -262,8 +263,11 @@ def fe2_spec(n, steps, strain, overrides: dict) -> dict:
          "solver": {"tol": 1e-3, "floor_tol": 1e-2, "max_iter": 12},
          "farm": {"twin": True}}
     for path, val in overrides.items():
-        sec, key = path.split(".")
-        d[sec][key] = val
+        *secs, key = path.split(".")
+        node = d
+        for sec in secs:
+            node = node.setdefault(sec, {})
+        node[key] = val
     if d["solver"]["floor_tol"] < d["solver"]["tol"]:
         d["solver"]["floor_tol"] = d["solver"]["tol"]
     return d
@@ -309,6 +313,12 @@ def run_fe2(args) -> dict:
         variants.append((f"steps {2 * steps}", 2 * steps, default))
         variants.append(("condensed Ii 5e-3", steps, {"tangent.method": "condensed", "tangent.inertial_iter": 5e-3,
                                                       "tangent.inertial_tangent": 5e-4}))
+        variants.append(("tangent reuse 2", steps, {"solver.tangent_reuse": 2}))
+        variants.append((f"adaptive: nominal {2 * steps} steps, growth x4, hard > 6", 2 * steps,
+                         {"solver.max_growth": 4.0, "solver.hard_iterations": 6}))
+        variants.append(("verlet 0.15", steps, {"material.dem.integrator": "verlet",
+                                                "material.dem.dt_factor": 0.15}))
+        variants.append(("N 100 (another sample)", steps, {"material.dem.n": 100}))
     ref_steps = steps if args.quick else 2 * steps
     ref_label = f"fine reference (Ii 5e-4 It 5e-5, ttol 1e-6, stol 1e-4, steps {ref_steps})"
 

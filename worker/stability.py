@@ -593,13 +593,16 @@ def _peak_index(curves, indices) -> int:
     return min(indices, key=lambda k: (abs(k - kpk), k))
 
 
-def run_study(study: StudySettings, params, *, get_sample, progress=None, cache_dir=None) -> dict:
+def run_study(study: StudySettings, params, *, get_sample, progress=None, cache_dir=None,
+              reverse_points: bool = False) -> dict:
     """The whole study; ``get_sample(params) -> (state, prep_info or None)`` prepares or loads samples.
 
     Work is done in two passes so that the cheap, most wanted results come first: the default
     setting (df, eps) at every size (figures 5 and 6), then the df / eps sweeps and the stress
     test on ``sweep_n`` (figures 7 and 8). With ``cache_dir`` every finished piece is kept there
-    (:class:`PartCache`) and a rerun of the same study resumes, with the same bits.
+    (:class:`PartCache`) and a rerun of the same study resumes, with the same bits. Two processes
+    may share one ``cache_dir``: with ``reverse_points`` the second takes the points from the last
+    one back, skipping any the first has finished, so a case is done in about half the time.
 
     Returns the ``result.json`` dictionary (``kind: "stability"``), without the states.
     """
@@ -637,9 +640,11 @@ def run_study(study: StudySettings, params, *, get_sample, progress=None, cache_
         return study.stress and n == study.sweep_n and seed == study.seeds[0]
 
     # first pass: the default setting everywhere (figures 5, 6); cached, so the second pass reads it back
+    order = indices[::-1] if reverse_points else indices
     for n, seed, settings in cases_spec:
         path, _, cb, _ = case_path(n, seed)
-        evaluate_points(path, indices, settings[:1], study, tol, progress=cb, cache=cache, case=(n, seed))
+        for k in order:     # one point at a time, so that pieces another process finished are skipped
+            evaluate_points(path, [k], settings[:1], study, tol, progress=cb, cache=cache, case=(n, seed))
         log.info("stability: N=%d seed=%d default setting done", n, seed)
     cases = []
     dem_steps = 0

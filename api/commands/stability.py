@@ -60,6 +60,9 @@ def register(sub) -> None:
                    help="directory of finished pieces (base runs, tangents, stress-test variants) so that an "
                         "interrupted study resumes where it stopped (default OUT/parts)")
     p.add_argument("--no-part-cache", action="store_true", help="keep finished pieces in memory only")
+    p.add_argument("--reverse-points", action="store_true",
+                   help="take the points from the last one back: a second process on the same --part-cache "
+                        "then shares a case's work with the first (each skips what the other finished)")
     p.add_argument("--replot", default=None, metavar="RESULT",
                    help="re-summarise an earlier result.json (classification, counts) and redraw its plots next to it")
     p.add_argument("--estimate-from", default=None,
@@ -135,7 +138,8 @@ def run(args) -> int:
         progress = _progress
 
     cache_dir = None if args.no_part_cache else Path(args.part_cache or (out / "parts"))
-    result = run_study(study, params, get_sample=get_sample, progress=progress, cache_dir=cache_dir)
+    result = run_study(study, params, get_sample=get_sample, progress=progress, cache_dir=cache_dir,
+                       reverse_points=args.reverse_points)
     if bar:
         bar.close()
     result["wall_time_s"] = time.perf_counter() - t0

@@ -179,6 +179,10 @@ def test_interrupted_study_resumes_with_same_bits(tiny, tmp_path, prepared):
     assert no_times(sub["cases"][0]["points"]) == no_times(
         [{**pt, "settings": {k: v for k, v in pt["settings"].items() if k == setting_label(study.df, study.eps)}}
          for pt in ref["cases"][0]["points"]])
+    # points taken from the last one back (a second process sharing the cache) give the same points
+    rev = run_study(sizes_only, DemParams(), get_sample=get, cache_dir=tmp_path / "parts-rev", reverse_points=True)
+    assert rev["cache"]["entries_written"] > 0
+    assert no_times(rev["cases"][0]["points"]) == no_times(sub["cases"][0]["points"])
     # another tangent inertial number is another study: nothing is reused
     other = dataclasses.replace(study, inertial_tangent=2 * study.inertial_tangent, stress=False, points=1)
     res2 = run_study(other, DemParams(), get_sample=get, cache_dir=parts)
