@@ -297,7 +297,8 @@ def _rate_tangent(base: "gauss.DriveResult", F_n, F_n1, opts: gauss.GaussOptions
 
 
 def evaluate_points(path: dict, indices, settings, study: StudySettings, tol: float, *,
-                    progress=None, cache: "PartCache | None" = None, case=None) -> list[dict]:
+                    progress=None, cache: "PartCache | None" = None, case=None,
+                    keep_bases: bool = False) -> list[dict]:
     """Base run and the rate tangents of every (df, eps) setting at each sample index k.
 
     Returns one dict per point: ``k``, ``strain`` (E at S_k), ``stress`` (path sigma at S_k),
@@ -307,9 +308,11 @@ def evaluate_points(path: dict, indices, settings, study: StudySettings, tol: fl
     With a ``cache`` (and the ``case`` key (n, seed) it files entries under), finished entries
     are read back instead of recomputed and new ones are written as soon as they are done; the
     base run is repeated only when a setting of its point is missing (it is deterministic, so a
-    resumed study has the same bits as an uninterrupted one).
+    resumed study has the same bits as an uninterrupted one). With ``keep_bases`` the base runs
+    are kept in ``path["bases"]`` for a later call on more settings (which then needs no base run).
     """
     cache = cache if cache is not None else PartCache(None)
+    bases = path.setdefault("bases", {})
     out = []
     total = len(indices) * (1 + len(settings))
     done = 0
@@ -323,8 +326,8 @@ def evaluate_points(path: dict, indices, settings, study: StudySettings, tol: fl
         cond_entry = cache.get(case, k, "condensed") if study.condensed else None
         need = any(e is None for e in entries.values()) or base_entry is None or (
             study.condensed and cond_entry is None)
-        base = None
-        if need:
+        base = bases.get(k)
+        if need and base is None:
             t0 = time.perf_counter()
             opts0 = _opts(study, tol, study.df, study.eps)
             base = gauss.base_step("dem", S, F_n1, opts0)
@@ -334,6 +337,8 @@ def evaluate_points(path: dict, indices, settings, study: StudySettings, tol: fl
                               "converged": bool(base.converged), "dem_steps": int(base.dem_steps),
                               "wall_time_s": t_base, **_micro(base.state)}
                 cache.put(case, k, "base", base_entry)
+            if keep_bases:
+                bases[k] = base
         done += 1
         if progress:
             progress("tangents", done, total)
@@ -385,6 +390,8 @@ class PartCache:
     path and tangent settings (test, strain, dE, inertial numbers, tolerance, noise band) and the
     state layout version. JSON keeps floats exactly (``repr`` round trip), so an entry read back
     has the bits it was computed with. ``root=None`` keeps entries in memory only.
+    The code itself is not in the fingerprint: bump ``VERSION`` when a change alters the numbers
+    a piece holds (or use a new directory).
     """
 
     VERSION = 1
@@ -423,9 +430,14 @@ class PartCache:
             f = self.root / name
             if f.is_file():
                 txt = f.read_text()
+                try:
+                    value = json.loads(txt)
+                except ValueError:      # truncated by a machine crash: computed again
+                    log.warning("part cache: %s is unreadable, recomputing it", f)
+                    return None
                 self._mem[name] = txt
                 self.hits += 1
-                return json.loads(txt)
+                return value
         return None
 
     def put(self, case, k, what, value) -> None:
@@ -435,7 +447,10 @@ class PartCache:
         self.writes += 1
         if self.root is not None:
             tmp = self.root / (name + f".tmp{os.getpid()}")
-            tmp.write_text(txt)
+            with open(tmp, "w") as fh:
+                fh.write(txt)
+                fh.flush()
+                os.fsync(fh.fileno())
             os.replace(tmp, self.root / name)
 
 
@@ -550,7 +565,8 @@ def stress_test(path: dict, k: int, study: StudySettings, tol: float, *, progres
     out = []
     base_default = None
     for idx, (knob, val) in enumerate(variants):
-        what = f"stress-{knob}-{float(val)!r}"
+        # the variants change one knob from the default setting: it is part of the name
+        what = f"stress-{knob}-{float(val)!r}-at-{setting_label(study.df, study.eps)}"
         hit = cache.get(case, k, what)
         if hit is not None:
             out.append(hit)
@@ -601,8 +617,9 @@ def run_study(study: StudySettings, params, *, get_sample, progress=None, cache_
     setting (df, eps) at every size (figures 5 and 6), then the df / eps sweeps and the stress
     test on ``sweep_n`` (figures 7 and 8). With ``cache_dir`` every finished piece is kept there
     (:class:`PartCache`) and a rerun of the same study resumes, with the same bits. Two processes
-    may share one ``cache_dir``: with ``reverse_points`` the second takes the points from the last
-    one back, skipping any the first has finished, so a case is done in about half the time.
+    may share one ``cache_dir``: with ``reverse_points`` the second takes the first pass's points
+    from the last one back, skipping any the first has finished, so the size sweep of a case is
+    done in about half the time (the second pass, sweeps and stress test, is not split).
 
     Returns the ``result.json`` dictionary (``kind: "stability"``), without the states.
     """
@@ -641,10 +658,14 @@ def run_study(study: StudySettings, params, *, get_sample, progress=None, cache_
 
     # first pass: the default setting everywhere (figures 5, 6); cached, so the second pass reads it back
     order = indices[::-1] if reverse_points else indices
+    first_pass_s = {}
     for n, seed, settings in cases_spec:
         path, _, cb, _ = case_path(n, seed)
+        t1 = time.perf_counter()
         for k in order:     # one point at a time, so that pieces another process finished are skipped
-            evaluate_points(path, [k], settings[:1], study, tol, progress=cb, cache=cache, case=(n, seed))
+            evaluate_points(path, [k], settings[:1], study, tol, progress=cb, cache=cache, case=(n, seed),
+                            keep_bases=len(settings) > 1)
+        first_pass_s[(n, seed)] = time.perf_counter() - t1
         log.info("stability: N=%d seed=%d default setting done", n, seed)
     cases = []
     dem_steps = 0
@@ -654,6 +675,7 @@ def run_study(study: StudySettings, params, *, get_sample, progress=None, cache_
         prep_steps = 0 if info is None else int(info.dem_steps)
         prep_time = None if info is None else float(info.wall_time_s)
         pts = evaluate_points(path, indices, settings, study, tol, progress=cb, cache=cache, case=(n, seed))
+        path.pop("bases", None)
         case = {
             "n": int(n), "seed": int(seed), "settings": [setting_label(*s) for s in settings],
             "curves": path["curves"], "points": pts,
@@ -677,9 +699,10 @@ def run_study(study: StudySettings, params, *, get_sample, progress=None, cache_
         # compute time of this case as measured when each piece was run (pieces read back from the
         # cache keep their original times); this process's own time on it is wall_time_this_run_s
         case["wall_time_s"] = float(path["wall_time_s"] + sum(
-            pt["base"]["wall_time_s"] + sum(s["wall_time_s"] for s in pt["settings"].values()) for pt in pts) + sum(
+            pt["base"]["wall_time_s"] + sum(s["wall_time_s"] for s in pt["settings"].values())
+            + pt.get("condensed", {}).get("wall_time_s", 0.0) for pt in pts) + sum(
             v["wall_time_s"] for vs in case.get("stress_test", {}).values() for v in vs))
-        case["wall_time_this_run_s"] = time.perf_counter() - tc + t_path
+        case["wall_time_this_run_s"] = time.perf_counter() - tc + t_path + first_pass_s[(n, seed)]
         dem_steps += steps
         cases.append(case)
         log.info("stability: N=%d seed=%d done in %.1f s, unstable %s", n, seed, case["wall_time_s"],

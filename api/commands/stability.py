@@ -49,7 +49,8 @@ def register(sub) -> None:
     g.add_argument("--no-condensed", action="store_true", help="skip the condensed tangent at the base states")
     g.add_argument("--no-stress-test", action="store_true", help="skip the stress test of the tangent")
     g.add_argument("--no-sweeps", action="store_true",
-                   help="skip the df / eps sweeps (figures 7, 8): the size sweep alone (figures 5, 6)")
+                   help="skip the df / eps sweeps (figures 7, 8); with --no-stress-test the size sweep alone "
+                        "(figures 5, 6)")
     g.add_argument("--stress-eps", type=float, nargs="+", default=[2e-7, 2e-6, 2e-5, 2e-4])
     g.add_argument("--stress-inertial", type=float, nargs="+", default=[5e-5, 1.2e-4, 1.5e-4, 2.1e-4, 5e-4],
                    help="tangent inertial numbers of the stress test (iteration: 10x)")
@@ -61,8 +62,9 @@ def register(sub) -> None:
                         "interrupted study resumes where it stopped (default OUT/parts)")
     p.add_argument("--no-part-cache", action="store_true", help="keep finished pieces in memory only")
     p.add_argument("--reverse-points", action="store_true",
-                   help="take the points from the last one back: a second process on the same --part-cache "
-                        "then shares a case's work with the first (each skips what the other finished)")
+                   help="take the size sweep's points from the last one back: a second process on the same "
+                        "--part-cache (with its own --out) then shares that work with the first (each skips "
+                        "what the other finished; the sweeps and the stress test are not split)")
     p.add_argument("--replot", default=None, metavar="RESULT",
                    help="re-summarise an earlier result.json (classification, counts) and redraw its plots next to it")
     p.add_argument("--estimate-from", default=None,
