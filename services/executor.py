@@ -102,11 +102,14 @@ class DaskExecutor:
     resubmitted under a new key up to ``retries`` times.
     """
 
-    def __init__(self, client, retries: int = 3):
+    def __init__(self, client, retries: int = 3, timeline: bool = False):
         self.client = client
         self.retries = int(retries)
         self.futures: dict[str, Any] = {}
-        self.batches: list = []   # (submitted, gathered, [(key, (pid, start, end))]) per run call: timelines
+        # with ``timeline``: (submitted, gathered, [(key, (pid, start, end))]) per run call, for
+        # benchmarks of idle workers (off by default: it grows with the run)
+        self.timeline = bool(timeline)
+        self.batches: list = []
         self.last_new: list[str] = []
         self.counts = Counts()
         self.on_progress: Callable[[Counts], None] | None = None
@@ -131,6 +134,7 @@ class DaskExecutor:
 
         new = []
         self.last_new = []
+        t_submit = time.time()
         for job in jobs:
             if job.key in self.futures:
                 self.counts.deduplicated += 1
@@ -139,7 +143,6 @@ class DaskExecutor:
             self.counts.submitted += 1
             new.append(job)
             self.last_new.append(job.key)
-        t_submit = time.time()
         out = {}
         by_key = {j.key: j for j in jobs}
         for job in jobs:
@@ -157,8 +160,9 @@ class DaskExecutor:
                     log.warning("task %s lost (%s): resubmitting (%d/%d)", job.key, exc, attempt, self.retries)
                     self.counts.retried += 1
                     self._resubmit_chain(job.key, by_key, attempt)
-        self.batches.append((t_submit, time.time(), [(k, out[k]["span"]) for k in self.last_new
-                                                     if isinstance(out.get(k), dict) and "span" in out[k]]))
+        if self.timeline:
+            self.batches.append((t_submit, time.time(), [(k, out[k]["span"]) for k in self.last_new
+                                                         if isinstance(out.get(k), dict) and "span" in out[k]]))
         # tasks rescheduled by dask after their worker died ("suspicious" on the scheduler)
         try:
             self.counts.retried += int(self.client.run_on_scheduler(_suspicious, keys=[j.key for j in new]))

@@ -449,8 +449,9 @@ def build_result(store: RunStore, run_id: str, spec: SceneSpec, twin: dict | Non
         "twin_info": None if twin is None else {k: v for k, v in twin.items() if k != "curves"},
         "timings": {"wall_time_s": float(attrs.get("wall_time_s", 0.0)),
                     "dem_task_time_s": float(h["task_time_s"].sum()) if "task_time_s" in h else 0.0,
-                    "task_total_time_s": float(h["task_total_s"].sum()) if "task_total_s" in h else 0.0,
-                    "farm_call_time_s": float(h["farm_call_s"].sum()) if "farm_call_s" in h else 0.0},
+                    # nansum: a run begun before these histories existed has NaN rows before its resume
+                    "task_total_time_s": float(np.nansum(h["task_total_s"])) if "task_total_s" in h else 0.0,
+                    "farm_call_time_s": float(np.nansum(h["farm_call_s"])) if "farm_call_s" in h else 0.0},
         "samples": attrs.get("preparation"), "store_bytes": attrs.get("store_bytes"),
         "store_bytes_per_step": h["store_bytes"].tolist() if "store_bytes" in h else None,
     }

@@ -164,7 +164,7 @@ class FarmMaterial:
         steps = sum(int(res[k].get("dem_steps", 0)) for k in self.executor.last_new)
         task_s = sum(float(res[k].get("wall_time_s", 0.0)) for k in self.executor.last_new)
         self.task_time_s += task_s
-        self.task_total_s += sum(float(res[k].get("task_time_s", 0.0)) for k in self.executor.last_new)
+        self.task_total_s += sum(float(res[k].get("task_total_s", 0.0)) for k in self.executor.last_new)
         self._trial_keys = [res[b]["state_key"] for b, _ in per_point]
         self._trial_F = F_use
         self.dem_steps += steps

@@ -34,6 +34,7 @@ from typing import Any
 import numpy as np
 import zarr
 from zarr.core.sync import sync as zsync
+from zarr.errors import ContainsArrayError, ContainsGroupError
 
 log = logging.getLogger(__name__)
 
@@ -118,18 +119,27 @@ class RunStore:
             layout.append([name, dt, list(a.shape), int(off), int(a.size)])
         flats = {dt: (np.concatenate(parts) if parts else np.zeros(0, dtype=dt)) for dt, parts in packs.items()}
 
-        async def write():
+        async def write(stale: bool):
             # one round trip to zarr's I/O loop: the packs are written concurrently, then the
-            # "complete" attribute, last; a group left by a killed writer is overwritten
-            g = await self.root._async_group.create_group(path, overwrite=stale)
+            # "complete" attribute, last. A group that exists without it (a killed writer's
+            # leftover, or another writer of the same content still at work) is never deleted:
+            # its packs are rewritten in place with the same bytes
+            root = self.root._async_group
+            g = await (root.require_group(path) if stale else root.create_group(path))
             await asyncio.gather(*(g.create_array(
                 _pack_name(dt), data=flat if flat.size else None, shape=None if flat.size else flat.shape,
                 dtype=None if flat.size else flat.dtype, chunks=_chunks(flat.shape),
                 # only floats are worth compressing (about 30 % of a packed state)
-                compressors="auto" if flat.dtype.kind == "f" else None) for dt, flat in flats.items()))
+                compressors="auto" if flat.dtype.kind == "f" else None, overwrite=stale)
+                for dt, flat in flats.items()))
             await g.update_attributes({"layout": layout, "complete": True})
 
-        zsync(write())
+        try:
+            zsync(write(stale))
+        except (ContainsGroupError, ContainsArrayError):   # another writer created it meanwhile
+            if self.has_state(key):
+                return key
+            zsync(write(True))
         _STATE_CACHE.put(key, {k: np.array(v, copy=True) for k, v in d.items()})
         return key
 

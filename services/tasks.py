@@ -26,13 +26,13 @@ STATE_TYPES = {"dem": ("worker.state", "RVEState"), "standin": ("worker.standin"
 
 
 def _timed(fn):
-    """Adds ``task_time_s``, the task's whole time on the worker (state load, DEM run, state
+    """Adds ``task_total_s``, the task's whole time on the worker (state load, DEM run, state
     write), to its result, so the farm can tell DEM work (``wall_time_s``) from store I/O."""
     @functools.wraps(fn)
     def wrapper(*args, **kw):
         t0, w0 = time.perf_counter(), time.time()
         out = fn(*args, **kw)
-        out["task_time_s"] = time.perf_counter() - t0
+        out["task_total_s"] = time.perf_counter() - t0
         out["span"] = (os.getpid(), w0, time.time())  # worker process, start, end (epoch s): timelines
         return out
     return wrapper

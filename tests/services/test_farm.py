@@ -146,6 +146,28 @@ def test_store_round_trip_lossless_and_never_unpickles(tmp_path, prepared):
         store.get_state(key)
 
 
+def test_half_written_state_is_never_read_and_is_rewritten(tmp_path, prepared):
+    """A writer killed mid-write leaves a group without "complete": it is not a state (reads
+    refuse it), and the next put of the same content rewrites it in place, whole."""
+    from services.store import _STATE_CACHE
+
+    store = RunStore(tmp_path / "store")
+    d = prepared(40).to_dict()
+    key = hash_arrays(d)
+    g = store.root.create_group(f"states/{key}")        # the leftover: one pack, garbage, no "complete"
+    g.create_array("pack_float64", data=np.zeros(3))
+    assert not store.has_state(key)
+    _STATE_CACHE.data.clear()
+    with pytest.raises(KeyError, match="no complete state"):
+        store.get_state(key)
+    assert store.put_state(d) == key and store.has_state(key)
+    _STATE_CACHE.data.clear()
+    back = store.get_state(key)                          # hash checked against the key
+    for k in d:
+        np.testing.assert_array_equal(back[k], d[k])
+    assert store.put_state(d) == key                     # a complete state is not written again
+
+
 def biaxial_tiny(**over):
     return scene(name="biax-tiny", scene="biaxial", platen="smooth", loading={"strain": 0.002, "steps": 3},
                  solver={"tol": 1e-3, "floor_tol": 1e-2}, farm={"twin": False}, **over)
