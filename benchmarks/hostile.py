@@ -12,9 +12,9 @@ variant, one knob at a time:
 - a tiny RVE of 16 discs;
 - one large load step (the whole 0.3 % in one step; and 3 % in one step).
 
-Every run is a separate process with a wall-time limit, so a hang is reported, not suffered.
+Every run is a separate process with a wall-time limit, so a hang would be reported, not suffered.
 Per run: status (finished / failed with the solver's or the material's message / error with
-the exception / hung), Newton iterations per step, cut-backs, unstable Gauss points (det Q <=
+the exception / time limit: not finished within --timeout, terminated by the harness), Newton iterations per step, cut-backs, unstable Gauss points (det Q <=
 noise) at the last step with a tangent, non-finite values anywhere in the curves (must be 0:
 a NaN is never silent), DEM steps and wall time. Writes a JSON file and a Markdown table.
 """
@@ -109,7 +109,7 @@ def run_one(spec: dict, timeout: float) -> dict:
         if p.is_alive():
             p.terminate()
             p.join(10)
-            return {"status": "hung", "message": f"no result within {timeout:.0f} s (terminated)",
+            return {"status": "time limit", "message": f"no result within {timeout:.0f} s (terminated by the harness)",
                     "wall_time_s": time.perf_counter() - t0}
         if not os.path.exists(out):
             return {"status": "crashed", "message": f"process exit code {p.exitcode}",
