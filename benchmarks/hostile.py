@@ -72,7 +72,7 @@ def _child(spec: dict, out: str) -> None:
             store = RunStore(f"{d}/store")
             doc = fe2.run_scene(parse_scene(spec), store, "h", executor=SerialExecutor())
             cut = store.history("h", "cutbacks")
-            rec = {"status": doc["status"], "message": doc.get("message"),
+            rec = {"status": doc["status"], "message": doc.get("message"), "tasks": doc["tasks"],
                    "newton": doc["newton"], "cutbacks": int(cut.sum()) if cut is not None else 0,
                    "dem_steps": doc["dem_steps"], "load_reached": doc["curves"]["load"][-1],
                    "nonfinite": _nonfinite(doc["curves"]) + _nonfinite((doc["detq"] or {}).get("min")),
