@@ -26,6 +26,12 @@ class Job:
     fn: Callable
     args: tuple
     priority: int = 0   # higher runs first among ready tasks (dask); the serial order is the batch order
+    # ``gather=False``: the result stays where it was computed (a worker's memory), for the
+    # dependants of the same batch or of a later batch of the same load step; it is never sent to
+    # the caller (a base state). ``counted=False``: bookkeeping jobs (a base result's summary, the
+    # write of a committed state) that are not Gauss-point work: not in the task counts.
+    gather: bool = True
+    counted: bool = True
 
 
 @dataclass
@@ -52,16 +58,17 @@ class SerialExecutor:
         self.last_new = []
         for job in jobs:
             if job.key in self.memo:
-                self.counts.deduplicated += 1
+                self.counts.deduplicated += job.counted
                 continue
             args = tuple(self.memo[a.key] if isinstance(a, Dep) else a for a in job.args)
-            self.counts.submitted += 1
-            self.last_new.append(job.key)
             self.memo[job.key] = job.fn(*args, job.key)
-            self.counts.done += 1
-            if self.on_progress:
-                self.on_progress(self.counts)
-        return {j.key: self.memo[j.key] for j in jobs}
+            if job.counted:
+                self.counts.submitted += 1
+                self.last_new.append(job.key)
+                self.counts.done += 1
+                if self.on_progress:
+                    self.on_progress(self.counts)
+        return {j.key: self.memo[j.key] for j in jobs if j.gather}
 
     def background(self, key: str, fn: Callable, *args):
         """A job whose result is wanted later (the direct-DEM twin): run lazily, here, on ``result()``."""
@@ -117,7 +124,7 @@ class DaskExecutor:
     def _submit(self, job: Job, key: str):
         args = tuple(self.futures[a.key] if isinstance(a, Dep) else a for a in job.args)
         fut = self.client.submit(job.fn, *args, job.key, key=key, pure=False, priority=job.priority)
-        if self.on_progress:
+        if self.on_progress and job.counted:
             fut.add_done_callback(lambda f: self._done())
         return fut
 
@@ -137,16 +144,17 @@ class DaskExecutor:
         t_submit = time.time()
         for job in jobs:
             if job.key in self.futures:
-                self.counts.deduplicated += 1
+                self.counts.deduplicated += job.counted
                 continue
             self.futures[job.key] = self._submit(job, job.key)
-            self.counts.submitted += 1
             new.append(job)
-            self.last_new.append(job.key)
+            if job.counted:
+                self.counts.submitted += 1
+                self.last_new.append(job.key)
         out = {}
         by_key = {j.key: j for j in jobs}
         for job in jobs:
-            if job.key in out:
+            if job.key in out or not job.gather:
                 continue
             attempt = 0
             while True:
@@ -161,11 +169,11 @@ class DaskExecutor:
                     self.counts.retried += 1
                     self._resubmit_chain(job.key, by_key, attempt)
         if self.timeline:
-            self.batches.append((t_submit, time.time(), [(k, out[k]["span"]) for k in self.last_new
-                                                         if isinstance(out.get(k), dict) and "span" in out[k]]))
+            self.batches.append((t_submit, time.time(), [(k, out[k]["span"]) for k in out
+                                                         if isinstance(out[k], dict) and "span" in out[k]]))
         # tasks rescheduled by dask after their worker died ("suspicious" on the scheduler)
         try:
-            self.counts.retried += int(self.client.run_on_scheduler(_suspicious, keys=[j.key for j in new]))
+            self.counts.retried += int(self.client.run_on_scheduler(_suspicious, keys=[j.key for j in new if j.counted]))
         except Exception:  # counting must never break a run
             log.debug("could not read task retries from the scheduler", exc_info=True)
         return out

@@ -3,9 +3,11 @@
 Per Newton iteration: for every distinct Gauss-point job one base task and, when the FEM asks for
 D, its tangent tasks (rate: one variation + four perturbations, all depending on the base task
 only; algorithmic: four runs from the committed state; condensed: one linearisation of B), all
-handed to the executor together; results are assembled by Gauss-point index. Trial states are
-kept by key; :meth:`commit` makes the base states of the last evaluation the committed ones.
-Variation and perturbation states are never stored.
+handed to the executor together; results are assembled by Gauss-point index. A base run's state
+B stays in the memory of the worker that computed it (the tangent runs take it from there);
+:meth:`commit` writes the base states of the last evaluation, the converged one, to the store and
+makes them the committed ones. Base states of iterations that did not converge, and variation
+and perturbation states, are never stored.
 
 Jobs: two Gauss points share a job when their committed states have the same key and their
 gridded trial F (and, for the tangent, their previous F) are equal, or, with ``merge_tol > 0``,
@@ -27,6 +29,10 @@ from .executor import Dep, Job
 from .keys import grid_F, task_key
 
 KL = gauss.KL_ORDER
+
+
+def _summary_key(bkey: str) -> str:
+    return f"{bkey}-summary"
 
 
 class FarmMaterial:
@@ -66,6 +72,7 @@ class FarmMaterial:
         self.F_prev = eye.copy() if F_prev is None else np.array(F_prev, dtype=np.float64)
         self._trial_keys: list[str] | None = None
         self._trial_F: np.ndarray | None = None
+        self._trial_bkeys: list[str] = []
         self.dem_steps = 0
         self.task_time_s = 0.0  # wall time spent inside DEM drives by the tasks of this material
         self.task_total_s = 0.0  # whole time of those tasks on the workers (DEM + state load / write)
@@ -79,7 +86,9 @@ class FarmMaterial:
         bkey = task_key("base", self.model, ck, F_trial=F_use, opts=self.opts_kw)
         # base runs first: every point's chain is started before any tangent run, so an
         # iteration does not end waiting for a late base run and its five dependants
-        jobs = [Job(bkey, tasks.base_task, (self.store_url, self.model, ck, F_use, self.opts_kw), priority=1)]
+        jobs = [Job(bkey, tasks.base_run_task, (self.store_url, self.model, ck, F_use, self.opts_kw), priority=1,
+                    gather=False),
+                Job(_summary_key(bkey), tasks.summary_task, (Dep(bkey),), priority=1, counted=False)]
         tkeys: list[str] = []
         if need_tangent:
             m = self.opts.method
@@ -146,6 +155,8 @@ class FarmMaterial:
         t_call = time.perf_counter()
         res = self.executor.run(jobs)
         self.farm_call_s += time.perf_counter() - t_call
+        for bkey, _ in per_point:
+            res[bkey] = res[_summary_key(bkey)]
         after = self.executor.counts
         new_keys = after.submitted - before.submitted
         P = np.zeros((self.n_points, 2, 2))
@@ -166,6 +177,7 @@ class FarmMaterial:
         self.task_time_s += task_s
         self.task_total_s += sum(float(res[k].get("task_total_s", 0.0)) for k in self.executor.last_new)
         self._trial_keys = [res[b]["state_key"] for b, _ in per_point]
+        self._trial_bkeys = [b for b, _ in per_point]
         self._trial_F = F_use
         self.dem_steps += steps
         self.last_info = {
@@ -179,6 +191,21 @@ class FarmMaterial:
     def commit(self) -> None:
         if self._trial_keys is None:
             raise RuntimeError("commit() without a preceding evaluate()")
+        # the converged iteration's base states, written by the workers that hold them
+        writes, seen = [], set()
+        for b, k in zip(self._trial_bkeys, self._trial_keys):
+            if b not in seen:
+                seen.add(b)
+                writes.append((b, k))
+        t_call = time.perf_counter()
+        res = self.executor.run([Job(f"{b}-write", tasks.write_state_task, (self.store_url, Dep(b)), priority=2,
+                                     counted=False) for b, _ in writes])
+        self.farm_call_s += time.perf_counter() - t_call
+        for b, k in writes:
+            r = res[f"{b}-write"]
+            if r["state_key"] != k:
+                raise RuntimeError(f"commit: state written as {r['state_key']}, expected {k}")
+            self.task_total_s += float(r.get("task_total_s", 0.0))
         self.F_prev = self.F_committed
         self.F_committed = self._trial_F.copy()
         self.committed_keys = list(self._trial_keys)

@@ -4,7 +4,7 @@ Layout (declared once, here)::
 
     <root>/
       states/                 attribute "prepared": preparation key -> prepared sample (reused)
-      states/<sha256>/        one committed (or base) RVE state: the state's dict of typed
+      states/<sha256>/        one committed RVE state (or prepared sample): the dict of typed
                               numeric arrays; attribute "complete" written last, so a state a
                               killed worker half wrote is never read (it is rewritten)
       runs/<run id>/          attributes: spec (JSON), status, progress, timings, lock

@@ -1,9 +1,14 @@
 """Task functions run on the workers: one per DEM run of a Gauss-point evaluation.
 
 Each task opens the store by URL, reads the state it starts from by its content key, runs the
-very same :mod:`worker.gauss` function the serial path runs, writes the state it produces (only
-base states: variation and perturbation states are thrown away) and returns a small dict. Whole
-states never travel through the scheduler. Task keys come from :mod:`services.keys`; every task receives its own key last (for logs).
+very same :mod:`worker.gauss` function the serial path runs and returns a small dict. A base run
+(:func:`base_run_task`) keeps its state B in its result, which stays in the worker's memory: the
+tangent runs of the same point take B from there (dask moves it worker to worker when they run
+elsewhere), :func:`summary_task` hands the caller the small part, and only when the load step is
+committed does :func:`write_state_task` write the converged iteration's B to the store. The
+base states of Newton iterations that did not converge are never written. Variation and
+perturbation states are thrown away. Whole states never travel through the scheduler or to the
+client. Task keys come from :mod:`services.keys`; every task receives its own key last (for logs).
 """
 from __future__ import annotations
 
@@ -17,7 +22,7 @@ import numpy as np
 
 from worker import gauss
 
-from .store import open_store
+from .store import hash_arrays, open_store
 
 log = logging.getLogger(__name__)
 
@@ -55,6 +60,14 @@ def load(store_url: str, model: str, key: str):
     return state_class(model).from_dict(open_store(store_url).get_state(key))
 
 
+def _base_state(store_url: str, model: str, base: dict):
+    """B from a base result: its in-memory copy (a fresh copy: the dask worker hands the same
+    object to every dependant it runs), else the store."""
+    if "state" in base:
+        return state_class(model).from_dict({k: np.array(v, copy=True) for k, v in base["state"].items()})
+    return load(store_url, model, base["state_key"])
+
+
 def _diag(r) -> dict:
     return {"dem_steps": int(r.dem_steps), "residual": float(r.residual), "converged": bool(r.converged),
             "wall_time_s": float(r.wall_time_s), "contacts_gained": int(r.contacts_gained),
@@ -74,10 +87,36 @@ def base_task(store_url: str, model: str, committed_key: str, F_trial, opts_kw: 
 
 
 @_timed
+def base_run_task(store_url: str, model: str, committed_key: str, F_trial, opts_kw: dict, task_key: str) -> dict:
+    """Base step S_n -> F_{n+1} like :func:`base_task`, but B is kept in the result (``state``,
+    its dict of arrays, under its content key ``state_key``) instead of being written."""
+    _single_thread()
+    log.debug("task %s", task_key)
+    st = load(store_url, model, committed_key)
+    r = gauss.base_step(model, st, np.asarray(F_trial, dtype=np.float64), gauss.GaussOptions(**opts_kw))
+    d = r.state.to_dict()
+    return {"P": np.asarray(r.P), "sigma": np.asarray(r.sigma), "state_key": hash_arrays(d), "state": d, **_diag(r)}
+
+
+def summary_task(base: dict, task_key: str) -> dict:
+    """The small part of a base result (all but the state), for the caller."""
+    return {k: v for k, v in base.items() if k != "state"}
+
+
+@_timed
+def write_state_task(store_url: str, base: dict, task_key: str) -> dict:
+    """Writes a base result's state B to the store (when its load step is committed)."""
+    key = open_store(store_url).put_state(base["state"])
+    if key != base["state_key"]:
+        raise RuntimeError(f"state {base['state_key']} changed in memory: its content hash is now {key}")
+    return {"state_key": key}
+
+
+@_timed
 def variation_task(store_url: str, model: str, base: dict, F_prev, F_trial, opts_kw: dict, task_key: str) -> dict:
     """Variation run from B to F_V = F_{n+1} + df (F_{n+1} - F_n)."""
     _single_thread()
-    B = load(store_url, model, base["state_key"])
+    B = _base_state(store_url, model, base)
     opts = gauss.GaussOptions(**opts_kw)
     Fp, Ft = np.asarray(F_prev, dtype=np.float64), np.asarray(F_trial, dtype=np.float64)
     n = gauss.tangent_nsteps(model, B, Fp, Ft, opts)
@@ -90,7 +129,7 @@ def perturbation_task(store_url: str, model: str, base: dict, F_prev, F_trial, k
                       task_key: str) -> dict:
     """Perturbation run kl from B to F_V + eps Delta^kl, as many steps as the variation run."""
     _single_thread()
-    B = load(store_url, model, base["state_key"])
+    B = _base_state(store_url, model, base)
     opts = gauss.GaussOptions(**opts_kw)
     Fp, Ft = np.asarray(F_prev, dtype=np.float64), np.asarray(F_trial, dtype=np.float64)
     F_V, _ = gauss.variation_target(Fp, Ft, opts)
@@ -113,6 +152,6 @@ def algorithmic_task(store_url: str, model: str, committed_key: str, F_trial, kl
 def condensed_task(store_url: str, model: str, base: dict, task_key: str) -> dict:
     """Condensed tangent of B (no DEM run)."""
     _single_thread()
-    B = load(store_url, model, base["state_key"])
+    B = _base_state(store_url, model, base)
     return {"D": np.asarray(gauss.condensed_tangent(model, B)), "dem_steps": 0, "converged": True,
             "residual": 0.0, "wall_time_s": 0.0, "contacts_gained": 0, "contacts_lost": 0, "sliding_fraction": 0.0}

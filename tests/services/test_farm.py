@@ -196,6 +196,39 @@ def test_resume_after_interruption_gives_the_same_history(tmp_path):
     assert doc["dem_steps"] == ref["dem_steps"]
 
 
+def test_only_committed_base_states_are_written(tmp_path, monkeypatch):
+    """Base states of Newton iterations that did not converge stay in memory and are never
+    written; the store holds the sample and one state per committed step and distinct point."""
+    from services import tasks
+
+    runs, written = [], []
+    base_run, write = tasks.base_run_task, tasks.write_state_task
+
+    def counting_base(*a):
+        r = base_run(*a)
+        runs.append(r["state_key"])
+        return r
+
+    def recording_write(*a):
+        r = write(*a)
+        written.append(r["state_key"])
+        return r
+
+    monkeypatch.setattr(tasks, "base_run_task", counting_base)
+    monkeypatch.setattr(tasks, "write_state_task", recording_write)
+    store = RunStore(tmp_path / "store")
+    doc = fe2.run_scene(parse_scene(biaxial_tiny()), store, "w", executor=SerialExecutor())
+    assert doc["status"] == "finished" and sum(doc["newton"]) > 0
+    sample = {v["state_key"] for v in store.prepared().values()}
+    stored = set(store.root["states"].group_keys())
+    assert stored == sample | set(written)
+    # every committed step wrote its converged states once; most base runs were never written
+    assert len(written) == len(set(written)) and len(runs) > len(written) >= len(doc["newton"])
+    assert set(runs) - set(written), "the non-converged iterations' base states"
+    _, _, attrs = store.read_checkpoint("w")
+    assert set(attrs["committed_keys"]) <= stored
+
+
 @pytest.mark.distributed
 def test_killing_a_worker_loses_nothing(tmp_path, serial_oedo):
     from services.cluster import start_local_cluster
