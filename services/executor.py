@@ -74,9 +74,10 @@ class SerialExecutor:
         """A job whose result is wanted later (the direct-DEM twin): run lazily, here, on ``result()``."""
         return _Lazy(fn, args, key)
 
-    def release(self) -> None:
-        """Forget results (called when a load step is committed)."""
-        self.memo.clear()
+    def release(self, keep=()) -> None:
+        """Forget results (called when a load step is committed), but those of ``keep``."""
+        keep = set(keep)
+        self.memo = {k: v for k, v in self.memo.items() if k in keep}
 
     def cancel(self) -> None:
         pass
@@ -113,6 +114,7 @@ class DaskExecutor:
         self.client = client
         self.retries = int(retries)
         self.futures: dict[str, Any] = {}
+        self.jobs: dict[str, Job] = {}   # job of every held future (a lost chain is resubmitted from it)
         # with ``timeline``: (submitted, gathered, [(key, (pid, start, end))]) per run call, for
         # benchmarks of idle workers (off by default: it grows with the run)
         self.timeline = bool(timeline)
@@ -147,12 +149,12 @@ class DaskExecutor:
                 self.counts.deduplicated += job.counted
                 continue
             self.futures[job.key] = self._submit(job, job.key)
+            self.jobs[job.key] = job
             new.append(job)
             if job.counted:
                 self.counts.submitted += 1
                 self.last_new.append(job.key)
         out = {}
-        by_key = {j.key: j for j in jobs}
         for job in jobs:
             if job.key in out or not job.gather:
                 continue
@@ -167,7 +169,7 @@ class DaskExecutor:
                         raise
                     log.warning("task %s lost (%s): resubmitting (%d/%d)", job.key, exc, attempt, self.retries)
                     self.counts.retried += 1
-                    self._resubmit_chain(job.key, by_key, attempt)
+                    self._resubmit_chain(job.key, attempt)
         if self.timeline:
             self.batches.append((t_submit, time.time(), [(k, out[k]["span"]) for k in out
                                                          if isinstance(out[k], dict) and "span" in out[k]]))
@@ -178,20 +180,26 @@ class DaskExecutor:
             log.debug("could not read task retries from the scheduler", exc_info=True)
         return out
 
-    def _resubmit_chain(self, key: str, by_key: dict, attempt: int) -> None:
-        job = by_key[key]
+    def _resubmit_chain(self, key: str, attempt: int) -> None:
+        job = self.jobs[key]
         for a in job.args:
             if isinstance(a, Dep) and self.futures[a.key].status == "error":
-                self._resubmit_chain(a.key, by_key, attempt)
+                self._resubmit_chain(a.key, attempt)
         self.futures[key] = self._submit(job, f"{key}-retry{attempt}")
 
     def background(self, key: str, fn: Callable, *args):
         return self.client.submit(fn, *args, key, key=key, pure=False)
 
-    def release(self) -> None:
-        for f in self.futures.values():
-            f.release()
-        self.futures.clear()
+    def release(self, keep=()) -> None:
+        """Release the futures (called when a load step is committed), but those of ``keep``:
+        their results stay in the workers' memory for the next step (dask recomputes them from
+        their lineage if a worker holding one dies)."""
+        keep = set(keep)
+        for k, f in self.futures.items():
+            if k not in keep:
+                f.release()
+        self.futures = {k: f for k, f in self.futures.items() if k in keep}
+        self.jobs = {k: j for k, j in self.jobs.items() if k in keep}
 
     def cancel(self) -> None:
         if self.futures:

@@ -347,6 +347,7 @@ def run_scene(spec: SceneSpec | dict, store: RunStore, run_id: str | None = None
         cattrs = {"scalars": {k: v for k, v in cpd.items() if k not in ("a", "P", "D", "D_keep")},
                   "present": present}
         if dem:
+            material.flush()   # the committed states, in the workers' memory until now
             arrays["mat_F_committed"] = material.F_committed
             arrays["mat_F_prev"] = material.F_prev
             cattrs["committed_keys"] = material.committed_keys

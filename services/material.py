@@ -4,10 +4,12 @@ Per Newton iteration: for every distinct Gauss-point job one base task and, when
 D, its tangent tasks (rate: one variation + four perturbations, all depending on the base task
 only; algorithmic: four runs from the committed state; condensed: one linearisation of B), all
 handed to the executor together; results are assembled by Gauss-point index. A base run's state
-B stays in the memory of the worker that computed it (the tangent runs take it from there);
-:meth:`commit` writes the base states of the last evaluation, the converged one, to the store and
-makes them the committed ones. Base states of iterations that did not converge, and variation
-and perturbation states, are never stored.
+B stays in the memory of the worker that computed it: the tangent runs take it from there, and
+:meth:`commit` makes the base results of the last evaluation, the converged one, the committed
+states, still in memory, from which the next step's base runs start. :meth:`flush` writes the
+committed states to the store; the run calls it at each checkpoint, so states are stored only
+where a restart needs them. Base states of iterations that did not converge, committed states
+between checkpoints, and variation and perturbation states are never stored.
 
 Jobs: two Gauss points share a job when their committed states have the same key and their
 gridded trial F (and, for the tangent, their previous F) are equal, or, with ``merge_tol > 0``,
@@ -73,6 +75,10 @@ class FarmMaterial:
         self._trial_keys: list[str] | None = None
         self._trial_F: np.ndarray | None = None
         self._trial_bkeys: list[str] = []
+        # per point: key of the base job whose result holds the committed state in memory (None:
+        # the committed state is only in the store), and the state keys known to be stored
+        self.committed_bkeys: list[str | None] = [None] * self.n_points
+        self.stored: set[str] = set(self.committed_keys)
         self.dem_steps = 0
         self.task_time_s = 0.0  # wall time spent inside DEM drives by the tasks of this material
         self.task_total_s = 0.0  # whole time of those tasks on the workers (DEM + state load / write)
@@ -82,11 +88,13 @@ class FarmMaterial:
     # ------------------------------------------------------------------ jobs
     def _point_jobs(self, g: int, F_use: np.ndarray, need_tangent: bool) -> tuple[str, list[Job], list[str]]:
         ck = self.committed_keys[g]
+        # the committed state: in a worker's memory since the last commit, else in the store
+        src = Dep(self.committed_bkeys[g]) if self.committed_bkeys[g] is not None else ck
         Fp = self.F_committed[g]  # F_n: the rate tangent follows F_{n+1} - F_n
         bkey = task_key("base", self.model, ck, F_trial=F_use, opts=self.opts_kw)
         # base runs first: every point's chain is started before any tangent run, so an
         # iteration does not end waiting for a late base run and its five dependants
-        jobs = [Job(bkey, tasks.base_run_task, (self.store_url, self.model, ck, F_use, self.opts_kw), priority=1,
+        jobs = [Job(bkey, tasks.base_run_task, (self.store_url, self.model, src, F_use, self.opts_kw), priority=1,
                     gather=False),
                 Job(_summary_key(bkey), tasks.summary_task, (Dep(bkey),), priority=1, counted=False)]
         tkeys: list[str] = []
@@ -107,7 +115,7 @@ class FarmMaterial:
                 for kl in KL:
                     akey = task_key("algorithmic", self.model, ck, F_trial=F_use, kl=kl, opts=self.opts_kw)
                     jobs.append(Job(akey, tasks.algorithmic_task,
-                                    (self.store_url, self.model, ck, F_use, kl, self.opts_kw)))
+                                    (self.store_url, self.model, src, F_use, kl, self.opts_kw)))
                     tkeys.append(akey)
             else:
                 ckey = task_key("condensed", self.model, bkey, opts=self.opts_kw)
@@ -191,12 +199,23 @@ class FarmMaterial:
     def commit(self) -> None:
         if self._trial_keys is None:
             raise RuntimeError("commit() without a preceding evaluate()")
-        # the converged iteration's base states, written by the workers that hold them
+        self.F_prev = self.F_committed
+        self.F_committed = self._trial_F.copy()
+        self.committed_keys = list(self._trial_keys)
+        self.committed_bkeys = list(self._trial_bkeys)
+        # everything but the committed states is dropped; those stay in the workers' memory
+        self.executor.release(keep=set(self._trial_bkeys))
+
+    def flush(self) -> None:
+        """Writes the committed states that are not in the store yet (by the workers holding
+        them), so that :attr:`committed_keys` can be read by a restart."""
         writes, seen = [], set()
-        for b, k in zip(self._trial_bkeys, self._trial_keys):
-            if b not in seen:
+        for b, k in zip(self.committed_bkeys, self.committed_keys):
+            if b is not None and k not in self.stored and b not in seen:
                 seen.add(b)
                 writes.append((b, k))
+        if not writes:
+            return
         t_call = time.perf_counter()
         res = self.executor.run([Job(f"{b}-write", tasks.write_state_task, (self.store_url, Dep(b)), priority=2,
                                      counted=False) for b, _ in writes])
@@ -204,9 +223,6 @@ class FarmMaterial:
         for b, k in writes:
             r = res[f"{b}-write"]
             if r["state_key"] != k:
-                raise RuntimeError(f"commit: state written as {r['state_key']}, expected {k}")
+                raise RuntimeError(f"flush: state written as {r['state_key']}, expected {k}")
             self.task_total_s += float(r.get("task_total_s", 0.0))
-        self.F_prev = self.F_committed
-        self.F_committed = self._trial_F.copy()
-        self.committed_keys = list(self._trial_keys)
-        self.executor.release()
+            self.stored.add(k)

@@ -5,8 +5,9 @@ very same :mod:`worker.gauss` function the serial path runs and returns a small 
 (:func:`base_run_task`) keeps its state B in its result, which stays in the worker's memory: the
 tangent runs of the same point take B from there (dask moves it worker to worker when they run
 elsewhere), :func:`summary_task` hands the caller the small part, and only when the load step is
-committed does :func:`write_state_task` write the converged iteration's B to the store. The
-base states of Newton iterations that did not converge are never written. Variation and
+committed does B become the next step's starting state, still in memory; at a checkpoint
+:func:`write_state_task` writes the committed states to the store. The base states of Newton
+iterations that did not converge, and committed states between checkpoints, are never written. Variation and
 perturbation states are thrown away. Whole states never travel through the scheduler or to the
 client. Task keys come from :mod:`services.keys`; every task receives its own key last (for logs).
 """
@@ -60,6 +61,11 @@ def load(store_url: str, model: str, key: str):
     return state_class(model).from_dict(open_store(store_url).get_state(key))
 
 
+def _committed_state(store_url: str, model: str, committed):
+    """A committed state given by its store key, or as the base result holding it in memory."""
+    return _base_state(store_url, model, committed) if isinstance(committed, dict) else load(store_url, model, committed)
+
+
 def _base_state(store_url: str, model: str, base: dict):
     """B from a base result: its in-memory copy (a fresh copy: the dask worker hands the same
     object to every dependant it runs), else the store."""
@@ -75,24 +81,13 @@ def _diag(r) -> dict:
 
 
 @_timed
-def base_task(store_url: str, model: str, committed_key: str, F_trial, opts_kw: dict, task_key: str) -> dict:
-    """Base step S_n -> F_{n+1}: P, diagnostics and the key of the stored base state B."""
-    _single_thread()
-    store = open_store(store_url)
-    log.debug("task %s", task_key)
-    st = load(store_url, model, committed_key)
-    r = gauss.base_step(model, st, np.asarray(F_trial, dtype=np.float64), gauss.GaussOptions(**opts_kw))
-    key = store.put_state(r.state.to_dict())
-    return {"P": np.asarray(r.P), "sigma": np.asarray(r.sigma), "state_key": key, **_diag(r)}
-
-
-@_timed
-def base_run_task(store_url: str, model: str, committed_key: str, F_trial, opts_kw: dict, task_key: str) -> dict:
-    """Base step S_n -> F_{n+1} like :func:`base_task`, but B is kept in the result (``state``,
-    its dict of arrays, under its content key ``state_key``) instead of being written."""
+def base_run_task(store_url: str, model: str, committed, F_trial, opts_kw: dict, task_key: str) -> dict:
+    """Base step S_n -> F_{n+1}: P, diagnostics and B, kept in the result (``state``, its dict of
+    arrays, under its content key ``state_key``), not written. S_n is a store key, or the
+    committed base result of the previous step (still in memory)."""
     _single_thread()
     log.debug("task %s", task_key)
-    st = load(store_url, model, committed_key)
+    st = _committed_state(store_url, model, committed)
     r = gauss.base_step(model, st, np.asarray(F_trial, dtype=np.float64), gauss.GaussOptions(**opts_kw))
     d = r.state.to_dict()
     return {"P": np.asarray(r.P), "sigma": np.asarray(r.sigma), "state_key": hash_arrays(d), "state": d, **_diag(r)}
@@ -139,11 +134,11 @@ def perturbation_task(store_url: str, model: str, base: dict, F_prev, F_trial, k
 
 
 @_timed
-def algorithmic_task(store_url: str, model: str, committed_key: str, F_trial, kl: str, opts_kw: dict,
+def algorithmic_task(store_url: str, model: str, committed, F_trial, kl: str, opts_kw: dict,
                      task_key: str) -> dict:
-    """Algorithmic run kl from S_n to F_{n+1} + eps Delta^kl."""
+    """Algorithmic run kl from S_n (a store key or an in-memory base result) to F_{n+1} + eps Delta^kl."""
     _single_thread()
-    st = load(store_url, model, committed_key)
+    st = _committed_state(store_url, model, committed)
     r = gauss.algorithmic_run(model, st, np.asarray(F_trial, dtype=np.float64), kl, gauss.GaussOptions(**opts_kw))
     return {"P": np.asarray(r.P), **_diag(r)}
 

@@ -169,8 +169,9 @@ def test_half_written_state_is_never_read_and_is_rewritten(tmp_path, prepared):
 
 
 def biaxial_tiny(**over):
+    over["farm"] = {"twin": False, **over.get("farm", {})}
     return scene(name="biax-tiny", scene="biaxial", platen="smooth", loading={"strain": 0.002, "steps": 3},
-                 solver={"tol": 1e-3, "floor_tol": 1e-2}, farm={"twin": False}, **over)
+                 solver={"tol": 1e-3, "floor_tol": 1e-2}, **over)
 
 
 def test_resume_after_interruption_gives_the_same_history(tmp_path):
@@ -196,9 +197,7 @@ def test_resume_after_interruption_gives_the_same_history(tmp_path):
     assert doc["dem_steps"] == ref["dem_steps"]
 
 
-def test_only_committed_base_states_are_written(tmp_path, monkeypatch):
-    """Base states of Newton iterations that did not converge stay in memory and are never
-    written; the store holds the sample and one state per committed step and distinct point."""
+def _recording(monkeypatch):
     from services import tasks
 
     runs, written = [], []
@@ -216,17 +215,36 @@ def test_only_committed_base_states_are_written(tmp_path, monkeypatch):
 
     monkeypatch.setattr(tasks, "base_run_task", counting_base)
     monkeypatch.setattr(tasks, "write_state_task", recording_write)
+    return runs, written
+
+
+@pytest.mark.parametrize("every", [1, 2])
+def test_only_checkpointed_committed_states_are_written(tmp_path, monkeypatch, every):
+    """Base states of Newton iterations that did not converge stay in memory and are never
+    written; committed states are written at checkpoints only (every step by default), and the
+    run's results do not depend on where they were kept."""
+    runs, written = _recording(monkeypatch)
     store = RunStore(tmp_path / "store")
-    doc = fe2.run_scene(parse_scene(biaxial_tiny()), store, "w", executor=SerialExecutor())
+    doc = fe2.run_scene(parse_scene(biaxial_tiny(farm={"checkpoint_every": every})), store, "w",
+                        executor=SerialExecutor())
     assert doc["status"] == "finished" and sum(doc["newton"]) > 0
     sample = {v["state_key"] for v in store.prepared().values()}
     stored = set(store.root["states"].group_keys())
     assert stored == sample | set(written)
-    # every committed step wrote its converged states once; most base runs were never written
-    assert len(written) == len(set(written)) and len(runs) > len(written) >= len(doc["newton"])
-    assert set(runs) - set(written), "the non-converged iterations' base states"
+    assert len(written) == len(set(written)) and set(runs) - set(written), "non-converged bases are not written"
     _, _, attrs = store.read_checkpoint("w")
     assert set(attrs["committed_keys"]) <= stored
+    # records 0, 1, 2, 3 (step 0 and three steps): checkpoints at every k-th and the last
+    if every == 1:
+        assert len(written) >= len(doc["newton"])
+    else:
+        ref_store = RunStore(tmp_path / "ref")
+        ref = fe2.run_scene(parse_scene(biaxial_tiny()), ref_store, "w", executor=SerialExecutor())
+        a, b = histories(ref_store, "w"), histories(store, "w")
+        for k in HIST:
+            np.testing.assert_array_equal(a[k], b[k], err_msg=k)
+        n_ref = len(set(ref_store.root["states"].group_keys()))
+        assert len(stored) < n_ref, (len(stored), n_ref)   # record 1 was never written
 
 
 @pytest.mark.distributed
@@ -259,6 +277,42 @@ def test_killing_a_worker_loses_nothing(tmp_path, serial_oedo):
         th.join(timeout=300)
         assert not th.is_alive()
         assert "exc" not in out, out.get("exc")
+        a, b = histories(s_store, "oedo"), histories(store, "oedo")
+        for k in HIST:
+            np.testing.assert_array_equal(a[k], b[k], err_msg=k)
+    finally:
+        client.close()
+        cluster.close()
+
+
+@pytest.mark.distributed
+def test_killing_the_worker_holding_an_unstored_committed_state(tmp_path, serial_oedo):
+    """With checkpoints every 3 steps, the state committed at step 1 lives only in a worker's
+    memory; that worker is killed right after the commit: dask recomputes it from its lineage
+    (the stored step-0 state) and the run ends with the serial run's bits."""
+    from services.cluster import start_local_cluster
+
+    s_store, _ = serial_oedo
+    cluster, client = start_local_cluster(2, dashboard=False)
+    try:
+        store = RunStore(tmp_path / "store")
+        ex = DaskExecutor(client)
+        pids = client.run(os.getpid)
+        killed = []
+
+        def progress(p):
+            if p.step == 1 and not killed:
+                held = [f for f in ex.futures.values() if f.status == "finished"]
+                holders = sorted(set().union(*client.who_has(held).values()))
+                assert holders, "the committed state is held by a worker"
+                killed.append(pids[holders[0]])
+                os.kill(pids[holders[0]], signal.SIGKILL)
+
+        spec = parse_scene(scene(farm={"twin": False, "checkpoint_every": 3}))
+        doc = fe2.run_scene(spec, store, "oedo", executor=ex, progress=progress)
+        assert killed and doc["status"] == "finished"
+        # records 0 and 2 (the checkpoints) were stored, record 1 never was
+        assert len(list(store.root["states"].group_keys())) == len(list(s_store.root["states"].group_keys())) - 1
         a, b = histories(s_store, "oedo"), histories(store, "oedo")
         for k in HIST:
             np.testing.assert_array_equal(a[k], b[k], err_msg=k)
