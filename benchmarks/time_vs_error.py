@@ -24,11 +24,14 @@ q/p = 0), max and mean; relative error of the peak q/p. Wall time: of ``run_test
 
 Level ``fe2``: ``services.fe2.run_scene`` on the smooth biaxial scene (spec as in
 benchmarks/fe2_farm.py), 1 element, n = 64 discs, shared sample, serial executor, with the
-direct-DEM twin (farm.twin = true). Variants sweep tangent.inertial_iter/inertial_tangent,
+direct-DEM twin (farm.twin = true). Every row starts from the paper's Gauss-point settings spelled
+out (Ii 1.5e-3, It 1.5e-4, ttol 1e-5, undamped relaxation), whatever the scene defaults are.
+Variants sweep tangent.relax_damping with tangent.inertial_iter/inertial_tangent,
 tangent.tol, solver.tol, tangent.method (rate / condensed) and loading.steps; without --quick also
 tangent reuse, adaptive load steps, the Verlet integrator and another RVE size. Errors of the macro
 sigma_yy and q/p against (a) the run's own twin (``doc["twin"]``, interpolated at the FE2 strains)
-and (b) a fine FE2 reference (small inertial numbers, tight tolerances, the most steps). Wall time:
+and (b) a fine FE2 reference (inertial numbers 10x below the paper's, damped relaxation, tight
+tolerances, the most steps). Wall time:
 the whole run_scene minus the preparation and the twin (both reported).
 """
 from __future__ import annotations
@@ -259,7 +262,8 @@ def fe2_spec(n, steps, strain, overrides: dict) -> dict:
          "mesh": {"width": 0.05, "height": 0.1, "nx": 1, "ny": 1},
          "loading": {"strain": strain, "steps": steps},
          "material": {"kind": "dem", "dem": {"n": n, "seed": 1}},
-         "tangent": {},
+         # the paper's settings, spelled out: rows do not depend on the scene defaults
+         "tangent": {"inertial_iter": 1.5e-3, "inertial_tangent": 1.5e-4, "tol": 1e-5, "relax_damping": 0.0},
          "solver": {"tol": 1e-3, "floor_tol": 1e-2, "max_iter": 12},
          "farm": {"twin": True}}
     for path, val in overrides.items():
@@ -297,10 +301,19 @@ def run_fe2(args) -> dict:
     strain = args.fe2_strain
     steps = args.fe2_steps
     default = {}
-    fine = {"tangent.inertial_iter": 5e-4, "tangent.inertial_tangent": 5e-5, "tangent.tol": 1e-6,
-            "solver.tol": 1e-4, "solver.floor_tol": 1e-3}
+    # quasi-static reference: low inertial numbers (the relaxation damped: at these numbers it
+    # moves P by 1e-4 and saves half the steps; benchmarks/relax_damping.py), tight tolerances
+    fine = {"tangent.inertial_iter": 1.5e-4, "tangent.inertial_tangent": 1.5e-5, "tangent.relax_damping": 0.7,
+            "tangent.tol": 1e-6, "solver.tol": 1e-4, "solver.floor_tol": 1e-3}
+    damped = {"tangent.relax_damping": 0.7}
     variants = [
-        ("default (rate, Ii 1.5e-3, It 1.5e-4, ttol 1e-5, stol 1e-3)", steps, default),
+        ("paper settings (rate, Ii 1.5e-3, It 1.5e-4, ttol 1e-5, stol 1e-3, undamped)", steps, default),
+        ("damped 0.7", steps, damped),
+        ("damped 0.7, Ii 5e-4 It 5e-5", steps, {**damped, "tangent.inertial_iter": 5e-4,
+                                                 "tangent.inertial_tangent": 5e-5}),
+        ("damped 0.7, Ii 1.5e-4 It 1.5e-5", steps, {**damped, "tangent.inertial_iter": 1.5e-4,
+                                                     "tangent.inertial_tangent": 1.5e-5}),
+        ("Ii 5e-4 It 5e-5 (undamped)", steps, {"tangent.inertial_iter": 5e-4, "tangent.inertial_tangent": 5e-5}),
         ("Ii 5e-3 It 5e-4", steps, {"tangent.inertial_iter": 5e-3, "tangent.inertial_tangent": 5e-4}),
         ("Ii 1.5e-2 It 1.5e-3", steps, {"tangent.inertial_iter": 1.5e-2, "tangent.inertial_tangent": 1.5e-3}),
         ("ttol 1e-4", steps, {"tangent.tol": 1e-4}),
@@ -319,8 +332,14 @@ def run_fe2(args) -> dict:
         variants.append(("verlet 0.15", steps, {"material.dem.integrator": "verlet",
                                                 "material.dem.dt_factor": 0.15}))
         variants.append(("N 100 (another sample)", steps, {"material.dem.n": 100}))
+        variants.append(("damped 0.7, Ii 5e-4 It 5e-5, tangent reuse 2", steps,
+                         {**damped, "tangent.inertial_iter": 5e-4, "tangent.inertial_tangent": 5e-5,
+                          "solver.tangent_reuse": 2}))
+        variants.append(("damped 0.7, Ii 5e-4 It 5e-5, condensed", steps,
+                         {**damped, "tangent.inertial_iter": 5e-4, "tangent.inertial_tangent": 5e-5,
+                          "tangent.method": "condensed"}))
     ref_steps = steps if args.quick else 2 * steps
-    ref_label = f"fine reference (Ii 5e-4 It 5e-5, ttol 1e-6, stol 1e-4, steps {ref_steps})"
+    ref_label = f"fine reference (Ii 1.5e-4 It 1.5e-5 damped 0.7, ttol 1e-6, stol 1e-4, steps {ref_steps})"
 
     def one(label, st, ov):
         spec = fe2_spec(n, st, strain, ov)
@@ -330,7 +349,8 @@ def run_fe2(args) -> dict:
             wall = time.perf_counter() - t0
         prep = sum(v["wall_time_s"] for v in (doc["samples"] or {}).values())
         twin_s = (doc.get("twin_info") or {}).get("wall_time_s", 0.0) or 0.0
-        r = {"label": label, "steps": st, "overrides": ov, "status": doc["status"], "message": doc.get("message"),
+        r = {"label": label, "steps": st, "overrides": ov, "tangent": spec["tangent"],
+             "status": doc["status"], "message": doc.get("message"),
              "wall_total_s": wall, "prep_s": prep, "twin_s": twin_s, "wall_s": wall - prep - twin_s,
              "dem_task_time_s": doc["timings"]["dem_task_time_s"], "dem_steps": doc["dem_steps"],
              "newton": doc["newton"], "tasks": doc["tasks"]}
@@ -345,6 +365,8 @@ def run_fe2(args) -> dict:
               f"twin {twin_s:.1f}) newton {doc['newton']} err_twin {r.get('error_twin')}", flush=True)
         return r
 
+    if args.only:
+        variants = [v for v in variants if any(o in v[0] for o in args.only)]
     ref = one(ref_label, ref_steps, fine)
     rows = [one(*v) for v in variants]
     er, sr, qr = (np.array(ref["curves"][k]) for k in ("e", "sigma_yy", "q_over_p"))
@@ -408,6 +430,8 @@ def main() -> None:
     ap.add_argument("--fe2-steps", type=int, default=4)
     ap.add_argument("--fe2-strain", type=float, default=0.004)
     ap.add_argument("--out", default=str(OUT))
+    ap.add_argument("--only", nargs="+", default=None, help="fe2: only the variants whose label contains one of these")
+    ap.add_argument("--tag", default=None, help="suffix of the output files' names")
     ap.add_argument("--replot", action="store_true", help="redo table and plot from the stored JSON (no runs)")
     args = ap.parse_args()
     if args.reps is None:
@@ -416,7 +440,7 @@ def main() -> None:
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
-    stem = args.level + ("-quick" if args.quick else "")
+    stem = args.level + ("-quick" if args.quick else "") + (f"-{args.tag}" if args.tag else "")
     old = json.loads((out / f"{stem}.json").read_text()) if args.replot else None
     if args.level == "dem":
         doc = old or run_dem(args)

@@ -85,14 +85,21 @@ class TangentSpec(_Spec):
     method: Literal["rate", "algorithmic", "condensed"] = Field("rate", json_schema_extra=_u("-"))
     df: float = Field(0.01, gt=0.0, description="variation step", json_schema_extra=_u("1"))
     eps: float = Field(2.0e-5, gt=0.0, description="perturbation of F (absolute)", json_schema_extra=_u("1"))
-    inertial_iter: float = Field(1.5e-3, gt=0.0, le=0.5, description="inertial number of base (iteration) "
-                                 "runs", json_schema_extra=_u("1"))
-    inertial_tangent: float = Field(1.5e-4, gt=0.0, le=0.5, description="inertial number of variation and "
-                                    "perturbation runs", json_schema_extra=_u("1"))
+    # defaults measured on the run time / error front (docs/time_vs_error.md): with the damped
+    # relaxation, inertial numbers 3x below the paper's (1.5e-3, 1.5e-4) are cheaper and closer
+    # to the quasi-static limit
+    inertial_iter: float = Field(5.0e-4, gt=0.0, le=0.5, description="inertial number of base (iteration) "
+                                 "runs (the paper: 1.5e-3)", json_schema_extra=_u("1"))
+    inertial_tangent: float = Field(5.0e-5, gt=0.0, le=0.5, description="inertial number of variation and "
+                                    "perturbation runs (the paper: 1.5e-4)", json_schema_extra=_u("1"))
     tol: float = Field(1.0e-5, gt=0.0, lt=1.0, description="equilibrium residual R of every relaxation",
                        json_schema_extra=_u("1"))
     max_relax_steps: int | None = Field(None, ge=1, description="relaxation step cap (default: the DEM's)",
                                         json_schema_extra=_u("1"))
+    relax_damping: float = Field(0.7, ge=0.0, lt=1.0, description="local (Cundall) damping alpha of the "
+                                 "relaxation ending every Gauss-point run; drives are never damped (0: none, "
+                                 "as the paper)",
+                                 json_schema_extra=_u("1"))
     fallback_floor: float = Field(1.0e-4, gt=0.0, description="increment floor below which the scene's "
                                   "loading direction replaces F_(n+1) - F_n", json_schema_extra=_u("1"))
 

@@ -111,6 +111,9 @@ class GaussOptions:
         Equilibrium residual tolerance passed to every drive [-], > 0.
     max_relax_steps : int or None
         Relaxation step cap passed to every drive (>= 0); None: the model's default.
+    relax_damping : float
+        Local (Cundall) damping alpha in [0, 1) of the relaxation that ends every run (base and
+        tangent runs alike; drives are never damped); 0: none.
     fallback_direction : (2, 2) tuple of floats
         Loading direction used when the increment is about zero: the scene's loading direction,
         provided by the caller. Default: compression along yy, ((0, 0), (0, -1)). Stored
@@ -127,6 +130,7 @@ class GaussOptions:
     inertial_tangent: float = 1.5e-4
     tol: float = 1.0e-5
     max_relax_steps: int | None = None
+    relax_damping: float = 0.0
     fallback_direction: tuple = ((0.0, 0.0), (0.0, -1.0))
     fallback_floor: float = 1.0e-4
 
@@ -135,6 +139,13 @@ class GaussOptions:
             raise ValueError(f"method: must be one of {METHODS}, got {self.method!r}")
         for name in ("df", "eps", "inertial_iter", "inertial_tangent", "tol", "fallback_floor"):
             object.__setattr__(self, name, _positive(name, getattr(self, name)))
+        try:
+            ld = float(self.relax_damping)
+        except (TypeError, ValueError):
+            raise ValueError(f"relax_damping: must be a number in [0, 1), got {self.relax_damping!r}") from None
+        if not 0.0 <= ld < 1.0:
+            raise ValueError(f"relax_damping: must be in [0, 1), got {ld}")
+        object.__setattr__(self, "relax_damping", ld)
         m = self.max_relax_steps
         if m is not None:
             if isinstance(m, bool) or not isinstance(m, (int, np.integer)) or m < 0:
@@ -299,7 +310,7 @@ def _check_nsteps(nsteps) -> int | None:
 def _drive(model: str, state, F_target, nsteps, inertial_number, opts: GaussOptions) -> DriveResult:
     drive = models.get_drive(model)
     return drive(state, F_target, nsteps=nsteps, inertial_number=inertial_number, tol=opts.tol,
-                 max_relax_steps=opts.max_relax_steps)
+                 max_relax_steps=opts.max_relax_steps, relax_damping=opts.relax_damping)
 
 
 def _steps_for(model: str, state, F_target, inertial_number) -> int | None:

@@ -436,13 +436,17 @@ def advance(s, v, a, b, w, wa, wb, radius, mass, inertia, h, h_ref,
             pi, pj, pn, pft, pfn, s_build, h_build,
             kn, kt, eta_fac, mu, attractive, dt, skin, integrator,
             mode, F_start, F_end, target, sigma0, t_inertial, gain, max_rate, sint, t_integral, hdot_out,
-            nsteps, relax, tol, servo_tol, check_every, flip_thresh):
+            nsteps, relax, tol, servo_tol, check_every, flip_thresh, relax_damping):
     """Integrate the cell for up to ``nsteps`` steps, entirely in compiled code.
 
     Drive (``relax`` false): prescribed components of F go linearly from F_start to F_end over
     exactly ``nsteps`` steps; servo components follow their targets. Relaxation (``relax``
     true): prescribed components are held at F_end and the run stops at the first check (every
-    ``check_every`` steps) where R_f < tol, R_t < tol and the servo error < servo_tol.
+    ``check_every`` steps) where R_f < tol, R_t < tol and the servo error < servo_tol. During a
+    relaxation only, ``relax_damping`` = alpha > 0 adds Cundall's local non-viscous damping: each
+    component of a disc's force and torque is reduced by alpha |f| in the direction of its
+    (fluctuating) velocity, f - alpha |f| sign(v). It changes the path to equilibrium, not the
+    equilibrium test: the residuals are those of the undamped contact forces.
 
     Arrays s, v, a, b (N,2), w, wa, wb (N,), h, h_ref (2,2), pft, pfn (M,), s_build (N,2),
     h_build (2,2) are updated in place. The pair list may be rebuilt, so the (possibly new)
@@ -595,6 +599,17 @@ def advance(s, v, a, b, w, wa, wb, radius, mass, inertia, h, h_ref,
         for r in range(2):
             for q in range(2):
                 sig[r, q] = stress[r, q] / area
+        if relax and relax_damping > 0.0:
+            for i in range(n):
+                for d in range(2):
+                    if v[i, d] > 0.0:
+                        f[i, d] -= relax_damping * abs(f[i, d])
+                    elif v[i, d] < 0.0:
+                        f[i, d] += relax_damping * abs(f[i, d])
+                if w[i] > 0.0:
+                    tq[i] -= relax_damping * abs(tq[i])
+                elif w[i] < 0.0:
+                    tq[i] += relax_damping * abs(tq[i])
 
         # ---- correct / second half kick
         if integrator == GEAR:

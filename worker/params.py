@@ -55,6 +55,9 @@ class DemParams:
     max_prep_steps : step cap of the whole preparation.
     check_every : steps between residual checks during a relaxation.
     flip_tilt : tilt |a1.a2|/|a|^2 beyond which the cell is reduced (Lees-Edwards flip), > 0.5.
+    relax_damping : Cundall's local non-viscous damping alpha in [0, 1) during relaxations only
+        (0: none; drives are never damped). Absent from ``to_json`` when 0, so states and keys
+        made before it existed keep their hashes.
     """
 
     n: int = 400
@@ -83,6 +86,7 @@ class DemParams:
     max_prep_steps: int = 20_000_000
     check_every: int = 100
     flip_tilt: float = 0.6
+    relax_damping: float = 0.0
 
     def __post_init__(self) -> None:
         for f in dataclasses.fields(self):
@@ -113,6 +117,8 @@ class DemParams:
                     f"(measured stability limit with near-critical damping), got {self.dt_factor}")
         if self.inertial_number > 0.5:
             raise ValueError(f"DEM parameter inertial_number must be <= 0.5 (quasi-static), got {self.inertial_number}")
+        if not 0.0 <= self.relax_damping < 1.0:
+            raise ValueError(f"DEM parameter relax_damping must be in [0, 1), got {self.relax_damping}")
         if not self.flip_tilt > 0.5:
             raise ValueError(f"DEM parameter flip_tilt must be > 0.5, got {self.flip_tilt}")
         for name in ("max_relax_steps", "max_prep_steps", "check_every"):
@@ -137,11 +143,18 @@ class DemParams:
         return dataclasses.replace(self, **changes)
 
     def to_json(self) -> str:
-        return json.dumps(dataclasses.asdict(self), sort_keys=True)
+        d = dataclasses.asdict(self)
+        for k, absent in _ABSENT_AS.items():
+            if d[k] == absent:
+                del d[k]
+        return json.dumps(d, sort_keys=True)
 
     @classmethod
     def from_json(cls, text: str) -> "DemParams":
-        return cls(**json.loads(text))
+        d = json.loads(text)
+        for k, absent in _ABSENT_AS.items():
+            d.setdefault(k, absent)
+        return cls(**d)
 
     @classmethod
     def from_options(cls, options: dict) -> "DemParams":
@@ -171,6 +184,10 @@ class DemParams:
                 v = self.dt_frac
             out[k] = {"value": v, "unit": units[k]} if k in units else v
         return out
+
+
+# fields added after states were first stored: the value an older JSON without them meant
+_ABSENT_AS = {"relax_damping": 0.0}
 
 
 def _positive(p: DemParams, *names: str) -> None:

@@ -106,6 +106,7 @@ class StudySettings:
     stress_eps, stress_inertial, stress_tol : its variants (inertial: tangent inertial numbers,
         the iteration one is 10 times larger, as in the paper's ranges).
     rel_noise : noise band of det Q relative to max|D|^2 (``worker.acoustic``).
+    relax_damping : local damping alpha of the relaxations ending base and tangent runs (0: none).
     collapse_p : a base state whose pressure after relaxation is below collapse_p * sigma0 is
         ``collapsed`` (it unjammed at fixed F); its det Q <= noise is counted apart
         (``unstable_rigid`` excludes it).
@@ -129,6 +130,7 @@ class StudySettings:
     inertial_iter: float = 1.5e-3
     inertial_tangent: float = 1.5e-4
     tol: float | None = None
+    relax_damping: float = 0.0   # local damping of the relaxations ending the Gauss-point runs
     condensed: bool = True
     stress: bool = True
     stress_eps: tuple = (2.0e-7, 2.0e-6, 2.0e-5, 2.0e-4)
@@ -149,6 +151,10 @@ class StudySettings:
             object.__setattr__(self, name, float(v))
         if not self.strain < 0.9:
             raise ValueError(f"strain: must be < 0.9, got {self.strain}")
+        if isinstance(self.relax_damping, bool) or not isinstance(self.relax_damping, (int, float)) \
+                or not 0.0 <= self.relax_damping < 1.0:
+            raise ValueError(f"relax_damping: must be a number in [0, 1), got {self.relax_damping!r}")
+        object.__setattr__(self, "relax_damping", float(self.relax_damping))
         K = self.strain / self.dE
         if abs(K - round(K)) > 1e-6 * K or round(K) < 2:
             raise ValueError(f"dE: strain / dE must be an integer >= 2, got {self.strain} / {self.dE} = {K:.6g}")
@@ -266,7 +272,7 @@ def element_path(state: RVEState, test: str, strain: float, dE: float, keep, *,
 # --------------------------------------------------------------------------- tangents at points
 def _opts(study: StudySettings, tol: float, df: float, eps: float, **kw) -> gauss.GaussOptions:
     base = dict(method="rate", df=df, eps=eps, inertial_iter=study.inertial_iter,
-                inertial_tangent=study.inertial_tangent, tol=tol,
+                inertial_tangent=study.inertial_tangent, tol=tol, relax_damping=study.relax_damping,
                 fallback_direction=LOAD_DIRECTION[study.test], fallback_floor=0.01 * study.dE)
     base.update(kw)
     return gauss.GaussOptions(**base)
@@ -409,9 +415,15 @@ class PartCache:
     def fingerprint(params, study: "StudySettings", tol: float) -> str:
         from .state import STATE_VERSION
 
-        d = {"version": PartCache.VERSION, "state_version": STATE_VERSION, "params": params.describe(),
+        from .params import _ABSENT_AS
+
+        # settings added later enter only when set, so that earlier pieces keep their names
+        desc = {k: v for k, v in params.describe().items() if not (k in _ABSENT_AS and v == _ABSENT_AS[k])}
+        d = {"version": PartCache.VERSION, "state_version": STATE_VERSION, "params": desc,
              "tol": tol, **{k: getattr(study, k) for k in (
                  "test", "strain", "dE", "inertial_iter", "inertial_tangent", "rel_noise")}}
+        if study.relax_damping:
+            d["relax_damping"] = study.relax_damping
         return hashlib.sha256(json.dumps(d, sort_keys=True, default=str).encode()).hexdigest()[:16]
 
     def bind(self, case, fingerprint: str) -> None:

@@ -296,6 +296,7 @@ def drive(
     inertial_number: float | None = None,
     tol: float = 1e-5,
     max_relax_steps: int | None = None,
+    relax_damping: float | None = None,
 ) -> DriveResult:
     """Drive the stand-in from state.F to F_target along a straight line.
 
@@ -313,6 +314,8 @@ def drive(
         Accepted (> 0) and ignored: the stand-in is always in equilibrium.
     max_relax_steps : int, optional
         Accepted (>= 0) and ignored.
+    relax_damping : float, optional
+        Accepted and ignored (no relaxation).
 
     Returns
     -------
