@@ -30,7 +30,7 @@ Variants sweep tangent.relax_damping with tangent.inertial_iter/inertial_tangent
 tangent.tol, solver.tol, tangent.method (rate / condensed) and loading.steps; without --quick also
 tangent reuse, adaptive load steps, the Verlet integrator and another RVE size. Errors of the macro
 sigma_yy and q/p against (a) the run's own twin (``doc["twin"]``, interpolated at the FE2 strains)
-and (b) a fine FE2 reference (inertial numbers 10x below the paper's, damped relaxation, tight
+and (b) a fine FE2 reference (inertial numbers 30x below the paper's, damped relaxation, tight
 tolerances, the most steps). Wall time:
 the whole run_scene minus the preparation and the twin (both reported).
 """
@@ -301,9 +301,9 @@ def run_fe2(args) -> dict:
     strain = args.fe2_strain
     steps = args.fe2_steps
     default = {}
-    # quasi-static reference: low inertial numbers (the relaxation damped: at these numbers it
-    # moves P by 1e-4 and saves half the steps; benchmarks/relax_damping.py), tight tolerances
-    fine = {"tangent.inertial_iter": 1.5e-4, "tangent.inertial_tangent": 1.5e-5, "tangent.relax_damping": 0.7,
+    # quasi-static reference: inertial numbers 30x below the paper's (the relaxation damped: at
+    # these numbers it moves P by 3-6e-5; benchmarks/relax_damping.py), tight tolerances
+    fine = {"tangent.inertial_iter": 5e-5, "tangent.inertial_tangent": 5e-6, "tangent.relax_damping": 0.7,
             "tangent.tol": 1e-6, "solver.tol": 1e-4, "solver.floor_tol": 1e-3}
     damped = {"tangent.relax_damping": 0.7}
     variants = [
@@ -311,8 +311,9 @@ def run_fe2(args) -> dict:
         ("damped 0.7", steps, damped),
         ("damped 0.7, Ii 5e-4 It 5e-5", steps, {**damped, "tangent.inertial_iter": 5e-4,
                                                  "tangent.inertial_tangent": 5e-5}),
-        ("damped 0.7, Ii 1.5e-4 It 1.5e-5", steps, {**damped, "tangent.inertial_iter": 1.5e-4,
-                                                     "tangent.inertial_tangent": 1.5e-5}),
+        ("damped 0.7, Ii 1.5e-4 It 1.5e-5 (scene default)", steps, {**damped, "tangent.inertial_iter": 1.5e-4,
+                                                                     "tangent.inertial_tangent": 1.5e-5}),
+        ("Ii 1.5e-4 It 1.5e-5 (undamped)", steps, {"tangent.inertial_iter": 1.5e-4, "tangent.inertial_tangent": 1.5e-5}),
         ("Ii 5e-4 It 5e-5 (undamped)", steps, {"tangent.inertial_iter": 5e-4, "tangent.inertial_tangent": 5e-5}),
         ("Ii 5e-3 It 5e-4", steps, {"tangent.inertial_iter": 5e-3, "tangent.inertial_tangent": 5e-4}),
         ("Ii 1.5e-2 It 1.5e-3", steps, {"tangent.inertial_iter": 1.5e-2, "tangent.inertial_tangent": 1.5e-3}),
@@ -332,6 +333,9 @@ def run_fe2(args) -> dict:
         variants.append(("verlet 0.15", steps, {"material.dem.integrator": "verlet",
                                                 "material.dem.dt_factor": 0.15}))
         variants.append(("N 100 (another sample)", steps, {"material.dem.n": 100}))
+        variants.append(("damped 0.7, Ii 1.5e-4 It 1.5e-5, tangent reuse 2", steps,
+                         {**damped, "tangent.inertial_iter": 1.5e-4, "tangent.inertial_tangent": 1.5e-5,
+                          "solver.tangent_reuse": 2}))
         variants.append(("damped 0.7, Ii 5e-4 It 5e-5, tangent reuse 2", steps,
                          {**damped, "tangent.inertial_iter": 5e-4, "tangent.inertial_tangent": 5e-5,
                           "solver.tangent_reuse": 2}))
@@ -339,7 +343,7 @@ def run_fe2(args) -> dict:
                          {**damped, "tangent.inertial_iter": 5e-4, "tangent.inertial_tangent": 5e-5,
                           "tangent.method": "condensed"}))
     ref_steps = steps if args.quick else 2 * steps
-    ref_label = f"fine reference (Ii 1.5e-4 It 1.5e-5 damped 0.7, ttol 1e-6, stol 1e-4, steps {ref_steps})"
+    ref_label = f"fine reference (Ii 5e-5 It 5e-6 damped 0.7, ttol 1e-6, stol 1e-4, steps {ref_steps})"
 
     def one(label, st, ov):
         spec = fe2_spec(n, st, strain, ov)

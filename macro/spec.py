@@ -86,11 +86,11 @@ class TangentSpec(_Spec):
     df: float = Field(0.01, gt=0.0, description="variation step", json_schema_extra=_u("1"))
     eps: float = Field(2.0e-5, gt=0.0, description="perturbation of F (absolute)", json_schema_extra=_u("1"))
     # defaults measured on the run time / error front (docs/time_vs_error.md): with the damped
-    # relaxation, inertial numbers 3x below the paper's (1.5e-3, 1.5e-4) are cheaper and closer
-    # to the quasi-static limit
-    inertial_iter: float = Field(5.0e-4, gt=0.0, le=0.5, description="inertial number of base (iteration) "
+    # relaxation, inertial numbers 10x below the paper's (1.5e-3, 1.5e-4) are cheaper and far
+    # closer to the quasi-static limit
+    inertial_iter: float = Field(1.5e-4, gt=0.0, le=0.5, description="inertial number of base (iteration) "
                                  "runs (the paper: 1.5e-3)", json_schema_extra=_u("1"))
-    inertial_tangent: float = Field(5.0e-5, gt=0.0, le=0.5, description="inertial number of variation and "
+    inertial_tangent: float = Field(1.5e-5, gt=0.0, le=0.5, description="inertial number of variation and "
                                     "perturbation runs (the paper: 1.5e-4)", json_schema_extra=_u("1"))
     tol: float = Field(1.0e-5, gt=0.0, lt=1.0, description="equilibrium residual R of every relaxation",
                        json_schema_extra=_u("1"))
