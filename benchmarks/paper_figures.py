@@ -1,0 +1,208 @@
+"""FE2 against the direct DEM, the paper's section 5 (figures 9 to 12) redrawn from our runs.
+
+    NUMBA_CACHE_DIR=.numba_cache python3 benchmarks/paper_figures.py [--scenes oedometer isochoric shear biaxial-smooth biaxial-rough]
+        [--workers 2] [--store out/paper/store] [--samples out/samples] [--twin-n 4900] [--out docs/paper_figures]
+
+For each scene file in ``scenes/`` (the paper's size: 4 elements, 400-disc RVEs, df = 0.01,
+eps = 2e-5, 100 load steps; Gauss-point settings at the scene defaults) it runs FE2 on a local
+dask cluster (``services.fe2.run_scene``; an interrupted run is resumed from the store), takes
+the run's direct-DEM twin on the same 400-disc sample (``farm.twin``) and runs the twin test
+again on a ``--twin-n`` disc sample (``worker.element.run_test``, prepared once in
+``--samples``). It writes per scene ``OUT/<scene>.json`` (curves of FE2 and both twins, wall
+times, Newton iterations, task counts, det Q minimum per step) and ``OUT/<scene>.png``, and
+``OUT/summary.json`` plus ``OUT/table.md`` with, against each twin:
+
+- sigma_yy (shear: sigma_xy): max and mean of |FE2 - twin| / |twin| over the FE2 points;
+- q/p': max and mean of |FE2 - twin| / max|twin q/p'| (q/p' is 0 at the start: a pointwise
+  relative error is meaningless there);
+- E_v: max and mean of |FE2 - twin| / max|twin E_v| (E_v also passes through 0);
+- oedometer: K0 = sigma_xx / sigma_yy at the last point; biaxial: peak and residual (last) q/p'.
+
+Definitions (2D): p' = -(sigma_1 + sigma_2) / 2, q = (sigma_1 - sigma_2) / 2, tension
+positive; plots show compression positive (-sigma_yy, -E_yy), E_v = det F - 1 (dilation > 0).
+The twin is interpolated (linearly) at the FE2 loading parameter: the axial strain -E_yy, or
+the shear strain gamma = 2 E_xy of the homogeneous field (F_xy).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import time
+import tomllib
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+SCENES = ("oedometer", "isochoric", "shear", "biaxial-smooth", "biaxial-rough")
+
+
+def loading_parameter(test: str, E) -> np.ndarray:
+    E = np.asarray(E, dtype=np.float64)
+    if test == "shear":
+        return E[:, 0, 1] + E[:, 1, 0]   # F_xy of a simple shear (E = F - I)
+    return -E[:, 1, 1]
+
+
+def stress_measure(test: str, sigma) -> np.ndarray:
+    s = np.asarray(sigma, dtype=np.float64)
+    return -s[:, 0, 1] if test == "shear" else -s[:, 1, 1]
+
+
+def curves_of(test: str, c: dict) -> dict:
+    E, sigma = c["E"], c["sigma"]
+    p, q = np.asarray(c["p"], dtype=np.float64), np.asarray(c["q"], dtype=np.float64)
+    s = np.asarray(sigma, dtype=np.float64)
+    return {"x": loading_parameter(test, E), "s": stress_measure(test, sigma), "qp": q / p,
+            "Ev": np.asarray(c["E_v"], dtype=np.float64), "sxx": -s[:, 0, 0], "syy": -s[:, 1, 1]}
+
+
+def errors(test: str, fe: dict, tw: dict) -> dict:
+    x = fe["x"]
+    m = (x > 0) & (x <= tw["x"].max() * (1 + 1e-9))
+    out = {"n_points": int(m.sum())}
+    ts = np.interp(x[m], tw["x"], tw["s"])
+    rs = np.abs(fe["s"][m] - ts) / np.abs(ts)
+    out.update(s_max=float(rs.max()), s_mean=float(rs.mean()))
+    tq = np.interp(x[m], tw["x"], tw["qp"])
+    rq = np.abs(fe["qp"][m] - tq) / np.max(np.abs(tw["qp"]))
+    out.update(qp_max=float(rq.max()), qp_mean=float(rq.mean()))
+    tv = np.interp(x[m], tw["x"], tw["Ev"])
+    scale = np.max(np.abs(tw["Ev"]))
+    if scale > 0:
+        rv = np.abs(fe["Ev"][m] - tv) / scale
+        out.update(Ev_max=float(rv.max()), Ev_mean=float(rv.mean()))
+    return out
+
+
+def indicators(test: str, c: dict) -> dict:
+    out = {"qp_peak": float(np.nanmax(c["qp"])), "qp_residual": float(c["qp"][-1]),
+           "x_peak": float(c["x"][int(np.nanargmax(c["qp"]))])}
+    if test == "oedometer":
+        out["K0"] = float(c["sxx"][-1] / c["syy"][-1])
+    return out
+
+
+def plot(name: str, test: str, fe: dict, twins: dict, path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    xl = "shear strain gamma = F_xy [-]" if test == "shear" else "axial strain -E_yy [-]"
+    sl = "-sigma_xy [N/m] (shear stress)" if test == "shear" else "-sigma_yy [N/m] (compression > 0)"
+    fig, ax = plt.subplots(1, 3, figsize=(13, 3.8))
+    for a, key, lab in ((ax[0], "s", sl), (ax[1], "qp", "q / p'  (q = (s1 - s2)/2, p' = -(s1 + s2)/2)"),
+                        (ax[2], "Ev", "E_v = det F - 1 (dilation > 0)")):
+        a.plot(fe["x"], fe[key], "k-", lw=2, label="FE2 (4 elements, 400-disc RVEs)")
+        for (lbl, tw), st in zip(twins.items(), ("C0--", "C3:")):
+            a.plot(tw["x"], tw[key], st, lw=1.5, label=lbl)
+        a.set_xlabel(xl)
+        a.set_ylabel(lab)
+        a.grid(alpha=0.3)
+    ax[0].legend(fontsize=7)
+    fig.suptitle(f"{name}: FE2 against the direct DEM")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--scenes", nargs="+", default=list(SCENES))
+    ap.add_argument("--workers", type=int, default=2)
+    ap.add_argument("--store", default="out/paper/store")
+    ap.add_argument("--samples", default="out/samples")
+    ap.add_argument("--twin-n", type=int, default=4900)
+    ap.add_argument("--out", default=str(ROOT / "docs" / "paper_figures"))
+    args = ap.parse_args()
+
+    from macro.spec import parse_scene
+    from services import fe2
+    from services.cluster import start_local_cluster
+    from services.executor import DaskExecutor
+    from services.store import RunStore
+    from worker import element
+    from worker.io import cached_prepare
+
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    store = RunStore(args.store)
+    cluster, client = start_local_cluster(args.workers, dashboard=False)
+    summary = {}
+    try:
+        docs, walls = {}, {}
+        for name in args.scenes:          # every FE2 run first (the twins' samples meanwhile)
+            spec = parse_scene(tomllib.loads((ROOT / "scenes" / f"{name}.toml").read_text()))
+            t0 = time.perf_counter()
+            resume = name in store.run_ids() and store.run_attrs(name).get("status") != "finished"
+            doc = None
+            if name in store.run_ids() and not resume and store.run_attrs(name).get("result"):
+                doc = json.loads(store.run_attrs(name)["result"])   # finished earlier: its result
+            if doc is None:
+                doc = fe2.run_scene(None if resume else spec, store, name, executor=DaskExecutor(client),
+                                    resume=resume)
+            docs[name], walls[name] = doc, time.perf_counter() - t0
+            print(f"{name}: {doc['status']} in {walls[name]:.0f} s, Newton {sum(doc['newton'])}", flush=True)
+        for name in args.scenes:
+            spec = parse_scene(tomllib.loads((ROOT / "scenes" / f"{name}.toml").read_text()))
+            test = fe2.TWIN_TEST[spec.scene]
+            doc, wall_fe2 = docs[name], walls[name]
+            fe = curves_of(test, doc["curves"])
+            twins = {}
+            tw400 = curves_of(test, doc["twin"])
+            twins[f"DEM twin, {spec.material.dem.get('n', 400)} discs (same sample)"] = tw400
+            big = fe2.dem_params(spec).replace(n=args.twin_n)
+            t1 = time.perf_counter()
+            st, _ = cached_prepare(big, args.samples)
+            t_prep = time.perf_counter() - t1
+            t2 = time.perf_counter()
+            res = element.run_test(st, test, spec.loading.strain, points=spec.farm.twin_points)
+            wall_big = time.perf_counter() - t2
+            twbig = curves_of(test, element.columns(res["curves"]))
+            twins[f"DEM, {args.twin_n} discs"] = twbig
+            row = {"scene": name, "test": test, "n": int(spec.material.dem.get("n", 400)), "status": doc["status"], "message": doc.get("message"),
+                   "fe2_wall_s": doc["wall_time_s"], "fe2_wall_this_call_s": wall_fe2,
+                   "newton": doc["newton"], "tasks": doc["tasks"], "dem_steps": doc["dem_steps"],
+                   "twin400_wall_s": (doc.get("twin_info") or {}).get("wall_time_s"),
+                   "twin_big_wall_s": wall_big, "twin_big_prep_s": t_prep,
+                   "vs_twin400": errors(test, fe, tw400), "vs_twin_big": errors(test, fe, twbig),
+                   "fe2": indicators(test, fe), "twin400": indicators(test, tw400),
+                   "twin_big": indicators(test, twbig),
+                   "unstable_points_max": (max(sum(u) for u in doc["detq"]["unstable"])
+                                           if doc.get("detq") and doc["detq"].get("unstable") else None)}
+            summary[name] = row
+            keep = {"fe2": {k: v.tolist() for k, v in fe.items()},
+                    "twin400": {k: v.tolist() for k, v in tw400.items()},
+                    "twin_big": {k: v.tolist() for k, v in twbig.items()}, "row": row,
+                    "detq_min": (doc.get("detq") or {}).get("min")}
+            (out / f"{name}.json").write_text(json.dumps(keep))
+            plot(name, test, fe, twins, out / f"{name}.png")
+            print(json.dumps(row), flush=True)
+            (out / "summary.json").write_text(json.dumps(summary, indent=1))
+    finally:
+        client.close()
+        cluster.close()
+    (out / "table.md").write_text(table(summary, args.twin_n))
+    print(table(summary, args.twin_n))
+
+
+def table(summary: dict, nbig: int) -> str:
+    lines = [f"| scene | FE2 wall [s] | Newton its | twin | sigma max / mean | q/p' max / mean (of peak) "
+             f"| E_v max / mean (of max) | FE2 peak q/p' | twin peak | FE2 residual | twin residual | K0 FE2 / twin |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|"]
+    for name, r in summary.items():
+        for tw, key in ((f"{r.get('n', 400)} (same sample)", "twin400"), (f"{nbig}", "twin_big")):
+            e = r["vs_" + ("twin400" if key == "twin400" else "twin_big")]
+            k0 = f"{r['fe2']['K0']:.3f} / {r[key]['K0']:.3f}" if "K0" in r["fe2"] else ""
+            ev = f"{100 * e['Ev_max']:.1f} / {100 * e['Ev_mean']:.1f} %" if "Ev_max" in e else "-"
+            lines.append(
+                f"| {name} | {r['fe2_wall_s']:.0f} | {sum(r['newton'])} | {tw} "
+                f"| {100 * e['s_max']:.1f} / {100 * e['s_mean']:.1f} % | {100 * e['qp_max']:.1f} / {100 * e['qp_mean']:.1f} % "
+                f"| {ev} | {r['fe2']['qp_peak']:.3f} | {r[key]['qp_peak']:.3f} | {r['fe2']['qp_residual']:.3f} "
+                f"| {r[key]['qp_residual']:.3f} | {k0} |")
+    return "\n".join(lines) + "\n"
+
+
+if __name__ == "__main__":
+    main()
