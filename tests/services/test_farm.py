@@ -36,6 +36,13 @@ def histories(store, run_id):
     return {k: store.history(run_id, k) for k in HIST}
 
 
+def assert_same_histories(store_a, store_b, run_id):
+    """Every history of ``run_id`` equal, bit for bit, in both stores."""
+    a, b = histories(store_a, run_id), histories(store_b, run_id)
+    for k in HIST:
+        np.testing.assert_array_equal(a[k], b[k], err_msg=k)
+
+
 @pytest.fixture(scope="module")
 def serial_oedo(tmp_path_factory):
     store = RunStore(tmp_path_factory.mktemp("serial") / "store")
@@ -60,9 +67,7 @@ def test_farmed_equals_serial_bit_for_bit_and_matches_twin(serial_oedo, inproc_c
     s_store, s_doc = serial_oedo
     store = RunStore(tmp_path / "store")
     doc = fe2.run_scene(parse_scene(scene()), store, "oedo", executor=DaskExecutor(inproc_client))
-    a, b = histories(s_store, "oedo"), histories(store, "oedo")
-    for k in HIST:
-        np.testing.assert_array_equal(a[k], b[k], err_msg=k)
+    assert_same_histories(s_store, store, "oedo")
     assert doc["curves"] == s_doc["curves"] and doc["detq"] == s_doc["detq"]
     assert doc["tasks"]["submitted"] == s_doc["tasks"]["submitted"]
     # the rough oedometer prescribes the whole field: every Gauss point follows the twin's path;
@@ -190,9 +195,7 @@ def test_resume_after_interruption_gives_the_same_history(tmp_path):
         fe2.run_scene(spec, store, "r", executor=SerialExecutor(), should_stop=stop)
     assert store.run_attrs("r")["status"] == "cancelled"
     doc = fe2.run_scene(None, store, "r", executor=SerialExecutor(), resume=True)
-    a, b = histories(ref_store, "r"), histories(store, "r")
-    for k in HIST:
-        np.testing.assert_array_equal(a[k], b[k], err_msg=k)
+    assert_same_histories(ref_store, store, "r")
     assert doc["curves"] == ref["curves"] and doc["newton"] == ref["newton"]
     assert doc["dem_steps"] == ref["dem_steps"]
 
@@ -240,9 +243,7 @@ def test_only_checkpointed_committed_states_are_written(tmp_path, monkeypatch, e
     else:
         ref_store = RunStore(tmp_path / "ref")
         ref = fe2.run_scene(parse_scene(biaxial_tiny()), ref_store, "w", executor=SerialExecutor())
-        a, b = histories(ref_store, "w"), histories(store, "w")
-        for k in HIST:
-            np.testing.assert_array_equal(a[k], b[k], err_msg=k)
+        assert_same_histories(ref_store, store, "w")
         n_ref = len(set(ref_store.root["states"].group_keys()))
         assert len(stored) < n_ref, (len(stored), n_ref)   # record 1 was never written
 
@@ -277,9 +278,7 @@ def test_killing_a_worker_loses_nothing(tmp_path, serial_oedo):
         th.join(timeout=300)
         assert not th.is_alive()
         assert "exc" not in out, out.get("exc")
-        a, b = histories(s_store, "oedo"), histories(store, "oedo")
-        for k in HIST:
-            np.testing.assert_array_equal(a[k], b[k], err_msg=k)
+        assert_same_histories(s_store, store, "oedo")
     finally:
         client.close()
         cluster.close()
@@ -313,9 +312,7 @@ def test_killing_the_worker_holding_an_unstored_committed_state(tmp_path, serial
         assert killed and doc["status"] == "finished"
         # records 0 and 2 (the checkpoints) were stored, record 1 never was
         assert len(list(store.root["states"].group_keys())) == len(list(s_store.root["states"].group_keys())) - 1
-        a, b = histories(s_store, "oedo"), histories(store, "oedo")
-        for k in HIST:
-            np.testing.assert_array_equal(a[k], b[k], err_msg=k)
+        assert_same_histories(s_store, store, "oedo")
     finally:
         client.close()
         cluster.close()
