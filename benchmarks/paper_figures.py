@@ -54,7 +54,8 @@ def curves_of(test: str, c: dict) -> dict:
     p, q = np.asarray(c["p"], dtype=np.float64), np.asarray(c["q"], dtype=np.float64)
     s = np.asarray(sigma, dtype=np.float64)
     return {"x": loading_parameter(test, E), "s": stress_measure(test, sigma), "qp": q / p,
-            "Ev": np.asarray(c["E_v"], dtype=np.float64), "sxx": -s[:, 0, 0], "syy": -s[:, 1, 1]}
+            "Ev": np.asarray(c["E_v"], dtype=np.float64), "sxx": -s[:, 0, 0], "syy": -s[:, 1, 1],
+            "p": p, "q": q}
 
 
 def errors(test: str, fe: dict, tw: dict) -> dict:
@@ -83,7 +84,7 @@ def indicators(test: str, c: dict) -> dict:
     return out
 
 
-def plot(name: str, test: str, fe: dict, twins: dict, path: Path) -> None:
+def plot(name: str, test: str, fe: dict, twins: dict, path: Path, fe_label: str = "FE2") -> None:
     import matplotlib
 
     matplotlib.use("Agg")
@@ -91,15 +92,31 @@ def plot(name: str, test: str, fe: dict, twins: dict, path: Path) -> None:
 
     xl = "shear strain gamma = F_xy [-]" if test == "shear" else "axial strain -E_yy [-]"
     sl = "-sigma_xy [N/m] (shear stress)" if test == "shear" else "-sigma_yy [N/m] (compression > 0)"
-    fig, ax = plt.subplots(1, 3, figsize=(13, 3.8))
+    fig, ax = plt.subplots(1, 4, figsize=(17, 3.9))
+    styles = ("C0--", "C3:")
     for a, key, lab in ((ax[0], "s", sl), (ax[1], "qp", "q / p'  (q = (s1 - s2)/2, p' = -(s1 + s2)/2)"),
                         (ax[2], "Ev", "E_v = det F - 1 (dilation > 0)")):
-        a.plot(fe["x"], fe[key], "k-", lw=2, label="FE2 (4 elements, 400-disc RVEs)")
-        for (lbl, tw), st in zip(twins.items(), ("C0--", "C3:")):
+        a.plot(fe["x"], fe[key], "k-", lw=2, label=fe_label)
+        for (lbl, tw), st in zip(twins.items(), styles):
             a.plot(tw["x"], tw[key], st, lw=1.5, label=lbl)
         a.set_xlabel(xl)
         a.set_ylabel(lab)
         a.grid(alpha=0.3)
+    if test == "oedometer":   # the paper's figure 9: both stresses; K0 = sigma_xx / sigma_yy
+        a = ax[3]
+        a.plot(fe["x"], fe["sxx"], "k-", lw=2, label="FE2 -sigma_xx")
+        for (lbl, tw), st in zip(twins.items(), styles):
+            a.plot(tw["x"], tw["sxx"], st, lw=1.5, label=f"{lbl.split(',')[0]} {lbl.split(',')[1].strip()}: -sigma_xx")
+        a.set_xlabel(xl)
+        a.set_ylabel("-sigma_xx [N/m] (lateral)")
+    else:                     # the stress path (the paper's figure 11)
+        a = ax[3]
+        a.plot(fe["p"], fe["q"], "k-", lw=2)
+        for (lbl, tw), st in zip(twins.items(), styles):
+            a.plot(tw["p"], tw["q"], st, lw=1.5)
+        a.set_xlabel("p' [N/m]")
+        a.set_ylabel("q [N/m]")
+    a.grid(alpha=0.3)
     ax[0].legend(fontsize=7)
     fig.suptitle(f"{name}: FE2 against the direct DEM")
     fig.tight_layout()
@@ -177,7 +194,8 @@ def main() -> None:
                     "twin_big": {k: v.tolist() for k, v in twbig.items()}, "row": row,
                     "detq_min": (doc.get("detq") or {}).get("min")}
             (out / f"{name}.json").write_text(json.dumps(keep))
-            plot(name, test, fe, twins, out / f"{name}.png")
+            plot(name, test, fe, twins, out / f"{name}.png",
+                 f"FE2 ({spec.mesh.nx * spec.mesh.ny} elements, {row['n']}-disc RVEs)")
             print(json.dumps(row), flush=True)
             (out / "summary.json").write_text(json.dumps(summary, indent=1))
     finally:
