@@ -70,7 +70,7 @@ def errors(test: str, fe: dict, tw: dict) -> dict:
     out.update(qp_max=float(rq.max()), qp_mean=float(rq.mean()))
     tv = np.interp(x[m], tw["x"], tw["Ev"])
     scale = np.max(np.abs(tw["Ev"]))
-    if scale > 0:
+    if test in ("biaxial", "shear") and scale > 0:   # oedometer, isochoric: E_v prescribed
         rv = np.abs(fe["Ev"][m] - tv) / scale
         out.update(Ev_max=float(rv.max()), Ev_mean=float(rv.mean()))
     return out
@@ -94,8 +94,16 @@ def plot(name: str, test: str, fe: dict, twins: dict, path: Path, fe_label: str 
     sl = "-sigma_xy [N/m] (shear stress)" if test == "shear" else "-sigma_yy [N/m] (compression > 0)"
     fig, ax = plt.subplots(1, 4, figsize=(17, 3.9))
     styles = ("C0--", "C3:")
+    if test == "oedometer":
+        for c in (fe, *twins.values()):
+            c["K0"] = c["sxx"] / c["syy"]
+        third = ("K0", "K0 = sigma_xx / sigma_yy")
+    elif test == "isochoric":
+        third = ("sxx", "-sigma_xx [N/m] (lateral)")
+    else:
+        third = ("Ev", "E_v = det F - 1 (dilation > 0)")
     for a, key, lab in ((ax[0], "s", sl), (ax[1], "qp", "q / p'  (q = (s1 - s2)/2, p' = -(s1 + s2)/2)"),
-                        (ax[2], "Ev", "E_v = det F - 1 (dilation > 0)")):
+                        (ax[2], *third)):
         a.plot(fe["x"], fe[key], "k-", lw=2, label=fe_label)
         for (lbl, tw), st in zip(twins.items(), styles):
             a.plot(tw["x"], tw[key], st, lw=1.5, label=lbl)
@@ -192,6 +200,8 @@ def main() -> None:
             keep = {"fe2": {k: v.tolist() for k, v in fe.items()},
                     "twin400": {k: v.tolist() for k, v in tw400.items()},
                     "twin_big": {k: v.tolist() for k, v in twbig.items()}, "row": row,
+                    "definitions": "x: -E_yy (shear: gamma = F_xy); s: -sigma_yy (shear: -sigma_xy); qp: q/p'; "
+                                   "Ev: det F - 1; sxx, syy: -sigma_xx, -sigma_yy; p' = -(s1+s2)/2, q = (s1-s2)/2 [N/m]",
                     "detq_min": (doc.get("detq") or {}).get("min")}
             (out / f"{name}.json").write_text(json.dumps(keep))
             plot(name, test, fe, twins, out / f"{name}.png",
@@ -213,7 +223,7 @@ def table(summary: dict, nbig: int) -> str:
         for tw, key in ((f"{r.get('n', 400)} (same sample)", "twin400"), (f"{nbig}", "twin_big")):
             e = r["vs_" + ("twin400" if key == "twin400" else "twin_big")]
             k0 = f"{r['fe2']['K0']:.3f} / {r[key]['K0']:.3f}" if "K0" in r["fe2"] else ""
-            ev = f"{100 * e['Ev_max']:.1f} / {100 * e['Ev_mean']:.1f} %" if "Ev_max" in e else "-"
+            ev = f"{100 * e['Ev_max']:.1f} / {100 * e['Ev_mean']:.1f} %" if "Ev_max" in e else "prescribed"
             lines.append(
                 f"| {name} | {r['fe2_wall_s']:.0f} | {sum(r['newton'])} | {tw} "
                 f"| {100 * e['s_max']:.1f} / {100 * e['s_mean']:.1f} % | {100 * e['qp_max']:.1f} / {100 * e['qp_mean']:.1f} % "
