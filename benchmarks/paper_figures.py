@@ -140,6 +140,8 @@ def main() -> None:
     ap.add_argument("--samples", default="out/samples")
     ap.add_argument("--twin-n", type=int, default=4900)
     ap.add_argument("--out", default=str(ROOT / "docs" / "paper_figures"))
+    ap.add_argument("--partial", action="store_true",
+                    help="report an interrupted run as far as it got instead of resuming it")
     args = ap.parse_args()
 
     from macro.spec import parse_scene
@@ -160,10 +162,24 @@ def main() -> None:
         for name in args.scenes:          # every FE2 run first (the twins' samples meanwhile)
             spec = parse_scene(tomllib.loads((ROOT / "scenes" / f"{name}.toml").read_text()))
             t0 = time.perf_counter()
-            resume = name in store.run_ids() and store.run_attrs(name).get("status") != "finished"
+            known = name in store.run_ids()
+            status = store.run_attrs(name).get("status") if known else None
+            resume = status in ("running", "cancelled")
             doc = None
-            if name in store.run_ids() and not resume and store.run_attrs(name).get("result"):
-                doc = json.loads(store.run_attrs(name)["result"])   # finished earlier: its result
+            if known and status in ("finished", "failed") and store.run_attrs(name).get("result"):
+                doc = json.loads(store.run_attrs(name)["result"])   # ended earlier: its result
+            elif resume and args.partial:
+                # an interrupted run reported as far as it got: its committed steps, and its twin
+                # (computed in the background by the run, lost with it) run again here
+                from worker.state import RVEState
+
+                sk = store.run_attrs(name)["samples"][0]
+                tw = element.run_test(RVEState.from_dict(store.get_state(sk)), fe2.TWIN_TEST[spec.scene],
+                                      spec.loading.strain, points=spec.farm.twin_points)
+                doc = fe2.build_result(store, name, spec, {"curves": element.columns(tw["curves"]),
+                                                           "dem_steps": tw["dem_steps"],
+                                                           "wall_time_s": tw["wall_time_s"]})
+                doc["status"] = f"partial: {len(doc['newton']) - 1} of {spec.loading.steps} steps"
             if doc is None:
                 doc = fe2.run_scene(None if resume else spec, store, name, executor=DaskExecutor(client),
                                     resume=resume)
