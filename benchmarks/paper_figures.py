@@ -12,7 +12,7 @@ again on a ``--twin-n`` disc sample (``worker.element.run_test``, prepared once 
 times, Newton iterations, task counts, det Q minimum per step) and ``OUT/<scene>.png``, and
 ``OUT/summary.json`` plus ``OUT/table.md`` with, against each twin:
 
-- sigma_yy (shear: sigma_xy): max and mean of |FE2 - twin| / |twin| over the FE2 points;
+- sigma_yy (shear: sigma_xy, > 0 along +gamma): max and mean of |FE2 - twin| / |twin| over the FE2 points;
 - q/p': max and mean of |FE2 - twin| / max|twin q/p'| (q/p' is 0 at the start: a pointwise
   relative error is meaningless there);
 - E_v: max and mean of |FE2 - twin| / max|twin E_v| (E_v also passes through 0);
@@ -20,6 +20,8 @@ times, Newton iterations, task counts, det Q minimum per step) and ``OUT/<scene>
 
 Definitions (2D): p' = -(sigma_1 + sigma_2) / 2, q = (sigma_1 - sigma_2) / 2, tension
 positive; plots show compression positive (-sigma_yy, -E_yy), E_v = det F - 1 (dilation > 0).
+An FE2 run that stops before the end (a failed step: the solver's reason is in the JSON) is
+compared over the path it reached.
 The twin is interpolated (linearly) at the FE2 loading parameter: the axial strain -E_yy, or
 the shear strain gamma = 2 E_xy of the homogeneous field (F_xy).
 """
@@ -46,7 +48,7 @@ def loading_parameter(test: str, E) -> np.ndarray:
 
 def stress_measure(test: str, sigma) -> np.ndarray:
     s = np.asarray(sigma, dtype=np.float64)
-    return -s[:, 0, 1] if test == "shear" else -s[:, 1, 1]
+    return s[:, 0, 1] if test == "shear" else -s[:, 1, 1]   # shear: sigma_xy > 0 along +gamma
 
 
 def curves_of(test: str, c: dict) -> dict:
@@ -91,7 +93,7 @@ def plot(name: str, test: str, fe: dict, twins: dict, path: Path, fe_label: str 
     import matplotlib.pyplot as plt
 
     xl = "shear strain gamma = F_xy [-]" if test == "shear" else "axial strain -E_yy [-]"
-    sl = "-sigma_xy [N/m] (shear stress)" if test == "shear" else "-sigma_yy [N/m] (compression > 0)"
+    sl = "sigma_xy [N/m] (shear stress)" if test == "shear" else "-sigma_yy [N/m] (compression > 0)"
     fig, ax = plt.subplots(1, 4, figsize=(17, 3.9))
     styles = ("C0--", "C3:")
     if test == "oedometer":
