@@ -209,10 +209,12 @@ class FarmMaterial:
     def flush(self) -> None:
         """Writes the committed states that are not in the store yet (by the workers holding
         them), so that :attr:`committed_keys` can be read by a restart."""
+        # one write per state: two jobs may end in the same content (two writers of one state
+        # at once race in the store; seen in a shear run, where the retry recovered it)
         writes, seen = [], set()
         for b, k in zip(self.committed_bkeys, self.committed_keys):
-            if b is not None and k not in self.stored and b not in seen:
-                seen.add(b)
+            if b is not None and k not in self.stored and k not in seen:
+                seen.add(k)
                 writes.append((b, k))
         if not writes:
             return
