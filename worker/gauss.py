@@ -47,6 +47,7 @@ import numpy as np
 
 from worker import models
 from worker.types import DriveResult
+from worker.params import check_relax_damping
 
 __all__ = [
     "KL_ORDER",
@@ -139,13 +140,7 @@ class GaussOptions:
             raise ValueError(f"method: must be one of {METHODS}, got {self.method!r}")
         for name in ("df", "eps", "inertial_iter", "inertial_tangent", "tol", "fallback_floor"):
             object.__setattr__(self, name, _positive(name, getattr(self, name)))
-        try:
-            ld = float(self.relax_damping)
-        except (TypeError, ValueError):
-            raise ValueError(f"relax_damping: must be a number in [0, 1), got {self.relax_damping!r}") from None
-        if not 0.0 <= ld < 1.0:
-            raise ValueError(f"relax_damping: must be in [0, 1), got {ld}")
-        object.__setattr__(self, "relax_damping", ld)
+        object.__setattr__(self, "relax_damping", check_relax_damping(self.relax_damping))
         m = self.max_relax_steps
         if m is not None:
             if isinstance(m, bool) or not isinstance(m, (int, np.integer)) or m < 0:

@@ -117,8 +117,7 @@ class DemParams:
                     f"(measured stability limit with near-critical damping), got {self.dt_factor}")
         if self.inertial_number > 0.5:
             raise ValueError(f"DEM parameter inertial_number must be <= 0.5 (quasi-static), got {self.inertial_number}")
-        if not 0.0 <= self.relax_damping < 1.0:
-            raise ValueError(f"DEM parameter relax_damping must be in [0, 1), got {self.relax_damping}")
+        check_relax_damping(self.relax_damping, "DEM parameter relax_damping")
         if not self.flip_tilt > 0.5:
             raise ValueError(f"DEM parameter flip_tilt must be > 0.5, got {self.flip_tilt}")
         for name in ("max_relax_steps", "max_prep_steps", "check_every"):
@@ -188,6 +187,19 @@ class DemParams:
 
 # fields added after states were first stored: the value an older JSON without them meant
 _ABSENT_AS = {"relax_damping": 0.0}
+
+
+def check_relax_damping(value, name: str = "relax_damping") -> float:
+    """The local damping alpha as a float in [0, 1); a ValueError naming ``name`` otherwise."""
+    if isinstance(value, bool):
+        raise ValueError(f"{name}: must be a number in [0, 1), got {value!r}")
+    try:
+        v = float(value)
+    except (TypeError, ValueError):
+        raise ValueError(f"{name}: must be a number in [0, 1), got {value!r}") from None
+    if not 0.0 <= v < 1.0:
+        raise ValueError(f"{name}: must be in [0, 1), got {v}")
+    return v
 
 
 def _positive(p: DemParams, *names: str) -> None:

@@ -20,7 +20,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from . import kernels as K
-from .params import DemParams
+from .params import DemParams, check_relax_damping
 from .state import RVEState
 from .types import DriveResult
 
@@ -172,9 +172,7 @@ def advance(state: RVEState, control: dict, nsteps: int, *, relax: bool = False,
     this run, not of the state: the returned state keeps its parameters."""
     if nsteps < 1:
         raise ValueError(f"nsteps must be >= 1, got {nsteps}")
-    ld = state.params.relax_damping if relax_damping is None else float(relax_damping)
-    if not 0.0 <= ld < 1.0:
-        raise ValueError(f"relax_damping must be in [0, 1), got {ld}")
+    ld = state.params.relax_damping if relax_damping is None else check_relax_damping(relax_damping)
     p = state.params
     st = state.copy()
     mode, F0, F_end, target = _control_arrays(st, control)

@@ -52,6 +52,7 @@ import numpy as np
 
 from . import acoustic, element, gauss, rve
 from .state import RVEState
+from .params import check_relax_damping
 
 __all__ = ["StudySettings", "LOAD_DIRECTION", "fabric", "point_indices", "element_path", "evaluate_points",
            "stress_test", "run_study", "setting_label", "classify_points", "count_unstable", "summarise",
@@ -151,10 +152,9 @@ class StudySettings:
             object.__setattr__(self, name, float(v))
         if not self.strain < 0.9:
             raise ValueError(f"strain: must be < 0.9, got {self.strain}")
-        if isinstance(self.relax_damping, bool) or not isinstance(self.relax_damping, (int, float)) \
-                or not 0.0 <= self.relax_damping < 1.0:
+        if not isinstance(self.relax_damping, (int, float)):   # numbers only, as every field here
             raise ValueError(f"relax_damping: must be a number in [0, 1), got {self.relax_damping!r}")
-        object.__setattr__(self, "relax_damping", float(self.relax_damping))
+        object.__setattr__(self, "relax_damping", check_relax_damping(self.relax_damping))
         K = self.strain / self.dE
         if abs(K - round(K)) > 1e-6 * K or round(K) < 2:
             raise ValueError(f"dE: strain / dE must be an integer >= 2, got {self.strain} / {self.dE} = {K:.6g}")
