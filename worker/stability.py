@@ -562,28 +562,33 @@ def summarise(result: dict) -> dict:
 
 # --------------------------------------------------------------------------- stress test
 def stress_test(path: dict, k: int, study: StudySettings, tol: float, *, progress=None,
-                cache: "PartCache | None" = None, case=None) -> list[dict]:
+                cache: "PartCache | None" = None, case=None, reverse: bool = False) -> list[dict]:
     """Scatter of D and min det Q at sample k with eps, the inertial numbers and the tolerance.
 
     Each variant changes one knob from the default setting (df, eps, inertial numbers, tol);
     returns one dict per variant: ``knob``, ``value``, ``D``, ``detq``, ``eps_ratio``,
     ``converged``, ``dem_steps``, ``wall_time_s``.
+
+    With ``reverse`` the variants are computed from the last one back (a second process on the
+    same ``cache``); the list returned is in the same order either way.
     """
     S = path["states"][k]
     F_n, F_n1 = path["F"][k], path["F"][k + 1]
     variants = [("eps", e) for e in study.stress_eps] + [("inertial_tangent", i) for i in study.stress_inertial] \
         + [("tol", t) for t in study.stress_tol]
     cache = cache if cache is not None else PartCache(None)
-    out = []
+    found = {}
     base_default = None
-    for idx, (knob, val) in enumerate(variants):
+    run_order = range(len(variants) - 1, -1, -1) if reverse else range(len(variants))
+    for done, idx in enumerate(run_order, start=1):
+        knob, val = variants[idx]
         # the variants change one knob from the default setting: it is part of the name
         what = f"stress-{knob}-{float(val)!r}-at-{setting_label(study.df, study.eps)}"
         hit = cache.get(case, k, what)
         if hit is not None:
-            out.append(hit)
+            found[idx] = hit
             if progress:
-                progress(f"stress test k={k}", idx + 1, len(variants))
+                progress(f"stress test k={k}", done, len(variants))
             continue
         t0 = time.perf_counter()
         if knob == "eps":
@@ -602,16 +607,16 @@ def stress_test(path: dict, k: int, study: StudySettings, tol: float, *, progres
             steps0 = base.dem_steps
         r = _rate_tangent(base, F_n, F_n1, opts)
         D = r.pop("D")
-        out.append({"knob": knob, "value": float(val), "D": D.tolist(),
-                    "detq": _detq_entry(D, base.F, base.sigma, study.rel_noise),
-                    "base_residual": float(base.residual), "base_converged": bool(base.converged),
-                    "eps_ratio": r["eps_ratio"], "converged": r["converged"] and base.converged,
-                    "contacts_changed": r["contacts_changed"],
-                    "dem_steps": int(r["dem_steps"] + steps0), "wall_time_s": time.perf_counter() - t0})
-        cache.put(case, k, what, out[-1])
+        found[idx] = {"knob": knob, "value": float(val), "D": D.tolist(),
+                      "detq": _detq_entry(D, base.F, base.sigma, study.rel_noise),
+                      "base_residual": float(base.residual), "base_converged": bool(base.converged),
+                      "eps_ratio": r["eps_ratio"], "converged": r["converged"] and base.converged,
+                      "contacts_changed": r["contacts_changed"],
+                      "dem_steps": int(r["dem_steps"] + steps0), "wall_time_s": time.perf_counter() - t0}
+        cache.put(case, k, what, found[idx])
         if progress:
-            progress(f"stress test k={k}", idx + 1, len(variants))
-    return out
+            progress(f"stress test k={k}", done, len(variants))
+    return [found[i] for i in range(len(variants))]
 
 
 # --------------------------------------------------------------------------- the study
@@ -679,6 +684,24 @@ def run_study(study: StudySettings, params, *, get_sample, progress=None, cache_
                             keep_bases=len(settings) > 1)
         first_pass_s[(n, seed)] = time.perf_counter() - t1
         log.info("stability: N=%d seed=%d default setting done", n, seed)
+    # second pass, sweeps and stress test: also one point (one variant) at a time in this
+    # process's order, so that two processes on one cache split them; the assembly below then
+    # reads every piece back
+    sweep_pass_s = {}
+    for n, seed, settings in cases_spec:
+        t1 = time.perf_counter()
+        if len(settings) > 1 and cache_dir is not None:
+            path, _, cb, _ = case_path(n, seed)
+            for k in order:
+                evaluate_points(path, [k], settings, study, tol, progress=cb, cache=cache, case=(n, seed),
+                                keep_bases=True)
+            if is_stress(n, seed):
+                ks = [indices[0], _peak_index(path["curves"], indices)]
+                ks = sorted(set(ks), key=ks.index)
+                for k in (ks[::-1] if reverse_points else ks):
+                    stress_test(path, k, study, tol, progress=cb, cache=cache, case=(n, seed),
+                                reverse=reverse_points)
+        sweep_pass_s[(n, seed)] = time.perf_counter() - t1
     cases = []
     dem_steps = 0
     for n, seed, settings in cases_spec:
@@ -714,7 +737,8 @@ def run_study(study: StudySettings, params, *, get_sample, progress=None, cache_
             pt["base"]["wall_time_s"] + sum(s["wall_time_s"] for s in pt["settings"].values())
             + pt.get("condensed", {}).get("wall_time_s", 0.0) for pt in pts) + sum(
             v["wall_time_s"] for vs in case.get("stress_test", {}).values() for v in vs))
-        case["wall_time_this_run_s"] = time.perf_counter() - tc + t_path + first_pass_s[(n, seed)]
+        case["wall_time_this_run_s"] = (time.perf_counter() - tc + t_path + first_pass_s[(n, seed)]
+                                       + sweep_pass_s[(n, seed)])
         dem_steps += steps
         cases.append(case)
         log.info("stability: N=%d seed=%d done in %.1f s, unstable %s", n, seed, case["wall_time_s"],

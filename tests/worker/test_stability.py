@@ -183,6 +183,11 @@ def test_interrupted_study_resumes_with_same_bits(tiny, tmp_path, prepared):
     rev = run_study(sizes_only, DemParams(), get_sample=get, cache_dir=tmp_path / "parts-rev", reverse_points=True)
     assert rev["cache"]["entries_written"] > 0
     assert no_times(rev["cases"][0]["points"]) == no_times(sub["cases"][0]["points"])
+    # the same for the sweeps and the stress test, which a reversed process takes from the end
+    rev_full = run_study(study, DemParams(), get_sample=get, cache_dir=tmp_path / "parts-rev-full",
+                         reverse_points=True)
+    assert rev_full["cache"]["entries_written"] == len(list(parts.glob("*.json")))
+    assert no_times(rev_full["cases"]) == no_times(ref["cases"])
     # another tangent inertial number is another study: nothing is reused
     other = dataclasses.replace(study, inertial_tangent=2 * study.inertial_tangent, stress=False, points=1)
     res2 = run_study(other, DemParams(), get_sample=get, cache_dir=parts)
