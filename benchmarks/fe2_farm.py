@@ -6,8 +6,10 @@ Runs the smooth biaxial scene (16 Gauss points on the paper's 2 x 2 mesh by defa
 on local clusters with W worker processes (one thread each), side by side, and prints per run:
 wall time, the time spent inside DEM drives by all tasks (``dem_task_time_s``), the overhead
 share 1 - dem_task_time / (W wall) (dask scheduling, store I/O, the macro solver and idle
-workers together), and the parallel efficiency T_1 / (W T_W). It also extrapolates the
-paper-size run (400 discs, 100 steps) from the measured cost per DEM step.
+workers together), and the parallel efficiency T_1 / (W T_W); and the CPU seconds of the driver
+process (macro solver, client and, on a local cluster, the dask scheduler) and of the workers,
+with the share of the cores' time spent on anything but DEM drives (``non_dem_cpu_share``: on a
+machine with no spare core that CPU is taken from the DEM work).
 """
 from __future__ import annotations
 
@@ -27,6 +29,20 @@ def spec(args) -> dict:
             "material": {"kind": "dem", "dem": {"n": args.n, "seed": 1}},
             "solver": {"tol": args.tol, "floor_tol": 1e-2, "max_iter": 12},
             "farm": {"twin": False}}
+
+
+def _cpu_seconds() -> float:
+    import psutil
+
+    t = psutil.Process().cpu_times()
+    return t.user + t.system
+
+
+def _worker_cpu(client) -> float:
+    """CPU seconds used so far by all worker processes (0 without a cluster)."""
+    if client is None:
+        return 0.0
+    return float(sum(client.run(_cpu_seconds).values()))
 
 
 def one(args, workers: int | None) -> dict:
@@ -51,9 +67,14 @@ def one(args, workers: int | None) -> dict:
                 pj = fe2.dem_params(scene).to_json()
                 key = fe2.sample_key(pj)
                 store.add_prepared(key, fe2.prepare_task(store.url, pj, key))
-            t0 = time.perf_counter()
+            wcpu0 = _worker_cpu(client)
+            t0, c0 = time.perf_counter(), time.process_time()
             doc = fe2.run_scene(scene, store, "b", executor=ex)
             wall = time.perf_counter() - t0
+            # CPU of this process (the macro driver and, on a local cluster, the dask scheduler
+            # and the client's threads) and of the worker processes during the run
+            driver_cpu = time.process_time() - c0
+            worker_cpu = _worker_cpu(client) - wcpu0
     finally:
         if client:
             client.close()
@@ -76,6 +97,10 @@ def one(args, workers: int | None) -> dict:
             # idle while the driver works (macro solve, history writes, start and end of the run)
             "idle_in_farm_share": (w * farm - total) / (w * wall),
             "driver_share": 1.0 - (w * farm + prep) / (w * wall),
+            "driver_cpu_s": driver_cpu, "worker_cpu_s": worker_cpu,
+            # CPU spent on anything but DEM drives, as a share of the cores' time (W workers on
+            # W cores): on a machine with no spare core it is taken from the DEM work
+            "non_dem_cpu_share": (driver_cpu + worker_cpu - task) / (w * wall),
             "dem_steps": doc["dem_steps"], "tasks": doc["tasks"], "newton": doc["newton"]}
 
 
@@ -103,14 +128,16 @@ def main() -> None:
     for w in ([] if args.no_serial else [0]) + list(args.workers):
         rs = [r for r in rows if r["workers"] == w]
         med[w] = {k: statistics.median(r[k] for r in rs) for k in (
-            "wall_s", "dem_task_time_s", "overhead_share", "in_task_share", "idle_in_farm_share", "driver_share")}
+            "wall_s", "dem_task_time_s", "overhead_share", "in_task_share", "idle_in_farm_share", "driver_share",
+            "driver_cpu_s", "worker_cpu_s", "non_dem_cpu_share")}
     t1 = med[args.workers[0]]["wall_s"] if args.workers[0] == 1 else None
     print(f"\n{'workers':>8} {'wall [s]':>9} {'DEM task [s]':>13} {'overhead':>9} {'in tasks':>9} "
-          f"{'idle':>9} {'driver':>9} {'efficiency':>10}")
+          f"{'idle':>9} {'driver':>9} {'efficiency':>10} {'driver CPU':>11} {'non-DEM CPU':>12}")
     for w, m in med.items():
         eff = (t1 / (w * m["wall_s"])) if (t1 and w) else float("nan")
         print(f"{w or 'serial':>8} {m['wall_s']:9.1f} {m['dem_task_time_s']:13.1f} {m['overhead_share']:9.1%} "
-              f"{m['in_task_share']:9.1%} {m['idle_in_farm_share']:9.1%} {m['driver_share']:9.1%} {eff:10.2f}")
+              f"{m['in_task_share']:9.1%} {m['idle_in_farm_share']:9.1%} {m['driver_share']:9.1%} {eff:10.2f} "
+              f"{m['driver_cpu_s']:10.1f}s {m['non_dem_cpu_share']:12.1%}")
     per_step = rows[0]["wall_s"] / max(rows[0]["dem_steps"], 1) / args.n
     print(f"\nserial cost: {per_step * 1e9:.0f} ns per disc-step including overheads")
     if args.json:

@@ -139,7 +139,7 @@ class DaskExecutor:
                 log.debug("progress callback failed", exc_info=True)
 
     def run(self, jobs: list[Job]) -> dict[str, Any]:
-        from distributed import KilledWorker
+        from distributed import KilledWorker, wait
 
         new = []
         self.last_new = []
@@ -154,22 +154,33 @@ class DaskExecutor:
             if job.counted:
                 self.counts.submitted += 1
                 self.last_new.append(job.key)
+        # the results wanted, fetched in one gather per round (one transfer per worker, not one
+        # round trip per task); a task lost with its worker is resubmitted, with the chain of
+        # lost results it depends on, and the next round fetches what is still missing
+        want = list(dict.fromkeys(j.key for j in jobs if j.gather))
         out = {}
-        for job in jobs:
-            if job.key in out or not job.gather:
-                continue
-            attempt = 0
-            while True:
+        attempts: dict[str, int] = {}
+        while want:
+            futs = [self.futures[k] for k in want]
+            wait(futs)
+            ok = [k for k, f in zip(want, futs) if f.status == "finished"]
+            if ok:
                 try:
-                    out[job.key] = self.futures[job.key].result()
-                    break
+                    out.update(zip(ok, self.client.gather([self.futures[k] for k in ok])))
+                except (KilledWorker, OSError):   # a holder died after its task finished
+                    log.warning("results lost during the gather: fetching them one by one")
+            lost = [k for k in want if k not in out]
+            for k in lost:
+                try:
+                    self.futures[k].result()   # raises the task's own error
                 except (KilledWorker, OSError) as exc:
-                    attempt += 1
-                    if attempt > self.retries:
+                    attempts[k] = attempts.get(k, 0) + 1
+                    if attempts[k] > self.retries:
                         raise
-                    log.warning("task %s lost (%s): resubmitting (%d/%d)", job.key, exc, attempt, self.retries)
+                    log.warning("task %s lost (%s): resubmitting (%d/%d)", k, exc, attempts[k], self.retries)
                     self.counts.retried += 1
-                    self._resubmit_chain(job.key, attempt)
+                    self._resubmit_chain(k, attempts[k])
+            want = lost
         if self.timeline:
             self.batches.append((t_submit, time.time(), [(k, out[k]["span"]) for k in out
                                                          if isinstance(out[k], dict) and "span" in out[k]]))

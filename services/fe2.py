@@ -296,42 +296,37 @@ def run_scene(spec: SceneSpec | dict, store: RunStore, run_id: str | None = None
     def on_record(rec) -> None:
         i = rec.index
         last_index["i"] = i
-        store.set_history_row(run_id, "load", i, np.float64(rec.load_factor * spec.loading.strain))
-        store.set_history_row(run_id, "load_factor", i, np.float64(rec.load_factor))
-        store.set_history_row(run_id, "F", i, rec.F)
-        store.set_history_row(run_id, "P", i, rec.P)
-        store.set_history_row(run_id, "E", i, rec.E)
-        store.set_history_row(run_id, "sigma", i, rec.sigma)
+        # one row of every history, written together (one round trip to the store)
+        row = {"load": np.float64(rec.load_factor * spec.loading.strain), "load_factor": np.float64(rec.load_factor),
+               "F": rec.F, "P": rec.P, "E": rec.E, "sigma": rec.sigma}
         for name in ("p", "q", "E_v", "reaction", "displacement", "platen_stress"):
-            store.set_history_row(run_id, name, i, np.float64(getattr(rec, name)))
-        store.set_history_row(run_id, "newton_iter", i, np.int64(rec.iterations))
-        store.set_history_row(run_id, "cutbacks", i, np.int64(rec.cutbacks))
+            row[name] = np.float64(getattr(rec, name))
+        row["newton_iter"] = np.int64(rec.iterations)
+        row["cutbacks"] = np.int64(rec.cutbacks)
         res = np.full(MAX_RESIDUALS, np.nan)
         rr = np.asarray(rec.residuals, dtype=np.float64)[:MAX_RESIDUALS]
         res[: rr.size] = rr
-        store.set_history_row(run_id, "residual", i, res)
+        row["residual"] = res
         total = int(getattr(material, "dem_steps", 0))
-        store.set_history_row(run_id, "dem_steps", i, np.int64(total - steps_seen["n"]))
+        row["dem_steps"] = np.int64(total - steps_seen["n"])
         steps_seen["n"] = total
         tt = float(getattr(material, "task_time_s", 0.0))
-        store.set_history_row(run_id, "task_time_s", i, np.float64(tt - steps_seen["t"]))
+        row["task_time_s"] = np.float64(tt - steps_seen["t"])
         steps_seen["t"] = tt
         ta = float(getattr(material, "task_total_s", 0.0))
-        store.set_history_row(run_id, "task_total_s", i, np.float64(ta - steps_seen["a"]))
+        row["task_total_s"] = np.float64(ta - steps_seen["a"])
         steps_seen["a"] = ta
         tf = float(getattr(material, "farm_call_s", 0.0))
-        store.set_history_row(run_id, "farm_call_s", i, np.float64(tf - steps_seen["f"]))
+        row["farm_call_s"] = np.float64(tf - steps_seen["f"])
         steps_seen["f"] = tf
         if rec.D is not None:
-            store.set_history_row(run_id, "D", i, rec.D)
+            row["D"] = rec.D
             rows = detq_rows(rec.F, rec.P, rec.D, ref_holder["ref"])
             if ref_holder["ref"] is None:
                 ref_holder["ref"] = rows["detq_min"]
-            for k, v in rows.items():
-                store.set_history_row(run_id, k, i, v)
-            store.set_history_row(run_id, "has_D", i, np.bool_(True))
-        else:
-            store.set_history_row(run_id, "has_D", i, np.bool_(False))
+            row.update(rows)
+        row["has_D"] = np.bool_(rec.D is not None)
+        store.set_history_rows(run_id, i, row)
         store.update_run(run_id, step=i, load_factor=rec.load_factor, tasks=totals(),
                          wall_time_s=wall_before + time.perf_counter() - t_start)
         report(step=i, load_factor=rec.load_factor, newton_iteration=0)

@@ -95,8 +95,12 @@ class FarmMaterial:
         # base runs first: every point's chain is started before any tangent run, so an
         # iteration does not end waiting for a late base run and its five dependants
         jobs = [Job(bkey, tasks.base_run_task, (self.store_url, self.model, src, F_use, self.opts_kw), priority=1,
-                    gather=False),
-                Job(_summary_key(bkey), tasks.summary_task, (Dep(bkey),), priority=1, counted=False)]
+                    gather=False)]
+        # the caller gets the base result's small part from the variation (condensed) task, which
+        # carries it; without one, from a summary task (one task per point less: each costs a few
+        # ms of scheduling, against 50-250 ms of DEM work per task at 400 discs)
+        if not (need_tangent and self.opts.method in ("rate", "condensed")):
+            jobs.append(Job(_summary_key(bkey), tasks.summary_task, (Dep(bkey),), priority=1, counted=False))
         tkeys: list[str] = []
         if need_tangent:
             m = self.opts.method
@@ -163,8 +167,8 @@ class FarmMaterial:
         t_call = time.perf_counter()
         res = self.executor.run(jobs)
         self.farm_call_s += time.perf_counter() - t_call
-        for bkey, _ in per_point:
-            res[bkey] = res[_summary_key(bkey)]
+        for bkey, tkeys in per_point:
+            res[bkey] = res[tkeys[0]]["base"] if tkeys and "base" in res[tkeys[0]] else res[_summary_key(bkey)]
         after = self.executor.counts
         new_keys = after.submitted - before.submitted
         P = np.zeros((self.n_points, 2, 2))

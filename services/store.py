@@ -77,6 +77,7 @@ class RunStore:
     def __init__(self, url: str | os.PathLike):
         self.url = str(url)
         self._rows: dict[tuple, int] = {}  # rows written per history array (cache of its "rows" attribute)
+        self._hist: dict[tuple, Any] = {}  # (run, name) -> open AsyncArray of the run's writer
         is_url = "://" in self.url
         if not is_url:
             path = Path(self.url)
@@ -219,25 +220,51 @@ class RunStore:
     # ------------------------------------------------------------------ histories
     def set_history_row(self, run_id: str, name: str, step: int, value: np.ndarray) -> None:
         """Write row ``step`` of history ``name`` (grown as needed); single writer per run."""
-        h = self.run_group(run_id)["history"]
-        v = np.asarray(value)
-        if name not in h:
-            z = h.create_array(name, shape=(0, *v.shape), dtype=v.dtype, chunks=(16, *_chunks(v.shape)),
-                               fill_value=np.nan if v.dtype.kind == "f" else 0)
-        else:
-            z = h[name]
-            if tuple(z.shape[1:]) != v.shape:
-                raise ValueError(f"history {name}: row shape {v.shape} != {tuple(z.shape[1:])}")
-        if z.shape[0] <= step:  # grow geometrically: few metadata rewrites
-            z.resize((max(step + 1, 2 * z.shape[0], 16), *z.shape[1:]))
-        z[step] = v
-        rows = self._rows.get((run_id, name), None)
-        if rows is None or step + 1 > rows:
-            self._rows[(run_id, name)] = step + 1
-            z.attrs["rows"] = step + 1
+        self.set_history_rows(run_id, step, {name: value})
+
+    def set_history_rows(self, run_id: str, step: int, rows: dict[str, Any]) -> None:
+        """Row ``step`` of several histories at once (a committed step writes about 25): the
+        arrays stay open between calls and are written concurrently in one round trip to zarr's
+        I/O loop. Same layout as :meth:`set_history_row`; single writer per run."""
+        vals = {name: np.asarray(v) for name, v in rows.items()}
+        missing = [n for n in vals if (run_id, n) not in self._hist]
+        if missing:
+            h = self.run_group(run_id)["history"]
+            have = set(h.array_keys())
+            for name in missing:
+                v = vals[name]
+                if name not in have:
+                    z = h.create_array(name, shape=(0, *v.shape), dtype=v.dtype, chunks=(16, *_chunks(v.shape)),
+                                       fill_value=np.nan if v.dtype.kind == "f" else 0)
+                else:
+                    z = h[name]
+                self._hist[(run_id, name)] = z.async_array
+        for name, v in vals.items():
+            shape = tuple(self._hist[(run_id, name)].shape[1:])
+            if shape != v.shape:
+                raise ValueError(f"history {name}: row shape {v.shape} != {shape}")
+
+        async def one(name, v):
+            z = self._hist[(run_id, name)]
+            if z.shape[0] <= step:  # grow geometrically: few metadata rewrites
+                await z.resize((max(step + 1, 2 * z.shape[0], 16), *z.shape[1:]))
+            await z.setitem(step, v)
+            known = self._rows.get((run_id, name))
+            if known is None or step + 1 > known:
+                await z.update_attributes({"rows": step + 1})
+
+        async def all_rows():
+            await asyncio.gather(*(one(n, v) for n, v in vals.items()))
+
+        zsync(all_rows())
+        for name in vals:
+            known = self._rows.get((run_id, name))
+            if known is None or step + 1 > known:
+                self._rows[(run_id, name)] = step + 1
 
     def truncate_history(self, run_id: str, n_rows: int) -> None:
         """Drop rows written after the last checkpoint (a resumed run rewrites them)."""
+        self._hist = {k: v for k, v in self._hist.items() if k[0] != run_id}
         h = self.run_group(run_id)["history"]
         for name in list(h.array_keys()):
             z = h[name]

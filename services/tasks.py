@@ -4,7 +4,8 @@ Each task opens the store by URL, reads the state it starts from by its content 
 very same :mod:`worker.gauss` function the serial path runs and returns a small dict. A base run
 (:func:`base_run_task`) keeps its state B in its result, which stays in the worker's memory: the
 tangent runs of the same point take B from there (dask moves it worker to worker when they run
-elsewhere), :func:`summary_task` hands the caller the small part, and only when the load step is
+elsewhere), the variation (or condensed) task hands the caller the base result's small part
+with its own, or :func:`summary_task` does when no tangent is asked for, and only when the load step is
 committed does B become the next step's starting state, still in memory; at a checkpoint
 :func:`write_state_task` writes the committed states to the store. The base states of Newton
 iterations that did not converge, and committed states between checkpoints, are never written. Variation and
@@ -116,7 +117,8 @@ def variation_task(store_url: str, model: str, base: dict, F_prev, F_trial, opts
     Fp, Ft = np.asarray(F_prev, dtype=np.float64), np.asarray(F_trial, dtype=np.float64)
     n = gauss.tangent_nsteps(model, B, Fp, Ft, opts)
     r = gauss.variation_run(model, B, Fp, Ft, opts, nsteps=n)
-    return {"P": np.asarray(r.P), "nsteps": n, **_diag(r)}
+    # the base result's small part rides along: the caller needs no summary task for this point
+    return {"P": np.asarray(r.P), "nsteps": n, **_diag(r), "base": summary_task(base, task_key)}
 
 
 @_timed
@@ -149,4 +151,5 @@ def condensed_task(store_url: str, model: str, base: dict, task_key: str) -> dic
     _single_thread()
     B = _base_state(store_url, model, base)
     return {"D": np.asarray(gauss.condensed_tangent(model, B)), "dem_steps": 0, "converged": True,
-            "residual": 0.0, "wall_time_s": 0.0, "contacts_gained": 0, "contacts_lost": 0, "sliding_fraction": 0.0}
+            "residual": 0.0, "wall_time_s": 0.0, "contacts_gained": 0, "contacts_lost": 0, "sliding_fraction": 0.0,
+            "base": summary_task(base, task_key)}
