@@ -287,12 +287,21 @@ class RunStore:
     # ------------------------------------------------------------------ checkpoints
     def write_checkpoint(self, run_id: str, step: int, arrays: dict[str, np.ndarray], attrs: dict[str, Any]) -> None:
         g = self.run_group(run_id)["checkpoints"].require_group(str(step))
-        for name, arr in arrays.items():
-            a = _c(arr)
-            z = g.create_array(name, shape=a.shape, dtype=a.dtype, chunks=_chunks(a.shape), overwrite=True)
-            if a.size:
-                z[...] = a
-        g.attrs.update({"arrays": sorted(arrays), "attrs": json.dumps(attrs), "complete": True})
+        packed = {name: _c(arr) for name, arr in arrays.items()}
+
+        async def write():
+            # the arrays concurrently, in one round trip to zarr's I/O loop; "complete" last
+            ag = g._async_group
+
+            async def one(name, a):
+                z = await ag.create_array(name, shape=a.shape, dtype=a.dtype, chunks=_chunks(a.shape), overwrite=True)
+                if a.size:
+                    await z.setitem(Ellipsis, a)
+
+            await asyncio.gather(*(one(n, a) for n, a in packed.items()))
+            await ag.update_attributes({"arrays": sorted(arrays), "attrs": json.dumps(attrs), "complete": True})
+
+        zsync(write())
         self.update_run(run_id, checkpoint=int(step))
 
     def read_checkpoint(self, run_id: str) -> tuple[int, dict[str, np.ndarray], dict] | None:
