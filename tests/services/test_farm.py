@@ -123,6 +123,33 @@ def test_merge_tolerance_merges_only_within_its_bound(tmp_path):
     assert not np.array_equal(r.P[2], r.P[0])
 
 
+@pytest.mark.parametrize("method, with_d, fns", [
+    ("rate", True, ["base_run_task", "variation_task"] + ["perturbation_task"] * 4),
+    ("rate", False, ["base_run_task", "summary_task"]),
+    ("condensed", True, ["base_run_task", "condensed_task"]),
+    ("algorithmic", True, ["base_run_task", "summary_task"] + ["algorithmic_task"] * 4)])
+def test_summary_task_only_where_no_tangent_task_carries_the_base_result(method, with_d, fns, tmp_path):
+    """A point's jobs: the caller gets the base result's small part from the variation (condensed)
+    task that depends on the base run, else from a summary task; the evaluation reads the same
+    P and state key either way (the standin model, serial)."""
+    from services.material import FarmMaterial
+    from worker import gauss
+
+    from worker import standin
+
+    store = RunStore(tmp_path / "store")
+    key = store.put_state(standin.initial_state().to_dict())
+    opts = gauss.GaussOptions(method=method)
+    mat = FarmMaterial(SerialExecutor(), store.url, "standin", [key], opts)
+    _, jobs, _ = mat._point_jobs(0, np.array([[1.0, 0.0], [0.0, 0.999]]), with_d)
+    assert [j.fn.__name__ for j in jobs] == fns
+    r = mat.evaluate(np.array([[[1.0, 0.0], [0.0, 0.999]]]), need_tangent=with_d)
+    mat0 = FarmMaterial(SerialExecutor(), store.url, "standin", [key], opts)
+    r0 = mat0.evaluate(np.array([[[1.0, 0.0], [0.0, 0.999]]]), need_tangent=False)
+    np.testing.assert_array_equal(r.P, r0.P)
+    assert mat._trial_keys == mat0._trial_keys and mat._trial_keys[0] != key
+
+
 def test_store_round_trip_lossless_and_never_unpickles(tmp_path, prepared):
     store = RunStore(tmp_path / "store")
     st = prepared(40)
@@ -171,6 +198,33 @@ def test_half_written_state_is_never_read_and_is_rewritten(tmp_path, prepared):
     for k in d:
         np.testing.assert_array_equal(back[k], d[k])
     assert store.put_state(d) == key                     # a complete state is not written again
+
+
+def test_history_rows_written_together_read_back_row_by_row(tmp_path):
+    """A step's rows written in one call (open handles, concurrent writes) read back exactly, by a
+    fresh store too, alongside rows written one at a time; truncation and rewrites keep the row
+    count; a row of the wrong shape is refused by name."""
+    store = RunStore(tmp_path / "store")
+    store.create_run("r", {"x": 1})
+    rng = np.random.default_rng(3)
+    want = {"a": [], "F": [], "n": []}
+    for step in range(40):        # past the first chunk (16 rows) and two resizes
+        row = {"a": np.float64(rng.normal()), "F": rng.normal(size=(4, 2, 2)), "n": np.int64(step * 7)}
+        store.set_history_rows("r", step, row)
+        store.set_history_row("r", "single", step, np.float64(-step))
+        for k in want:
+            want[k].append(row[k])
+    for st in (store, RunStore(tmp_path / "store")):
+        for k, rows in want.items():
+            np.testing.assert_array_equal(st.history("r", k), np.array(rows))
+        np.testing.assert_array_equal(st.history("r", "single"), -np.arange(40.0))
+    store.truncate_history("r", 10)
+    store.set_history_rows("r", 10, {"a": np.float64(5.0), "F": np.zeros((4, 2, 2)), "n": np.int64(1)})
+    back = RunStore(tmp_path / "store")
+    assert back.history("r", "a").shape == (11,) and back.history("r", "a")[10] == 5.0
+    np.testing.assert_array_equal(back.history("r", "a")[:10], np.array(want["a"][:10]))
+    with pytest.raises(ValueError, match="history F"):
+        store.set_history_rows("r", 11, {"F": np.zeros((3, 2, 2))})
 
 
 def biaxial_tiny(**over):
