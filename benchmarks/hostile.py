@@ -1,7 +1,7 @@
 """FE2 under hostile settings: does every run converge, or stop with a clear reason?
 
     python3 benchmarks/hostile.py [--scenes oedometer biaxial isochoric shear] [--timeout 600]
-                                  [--only NAME ...] [--json FILE] [--table FILE]
+                                  [--only NAME ...] [--jobs 1] [--json FILE] [--table FILE]
 
 Each of the four scenes (one element, four Gauss points, a shared 64-disc sample, three steps to
 0.3 % strain, serial executor, no twin) is run once at its baseline settings and once per hostile
@@ -140,16 +140,26 @@ def main() -> None:
     ap.add_argument("--timeout", type=float, default=600.0, help="wall-time limit per run [s]")
     ap.add_argument("--json", default=None)
     ap.add_argument("--table", default=None)
+    ap.add_argument("--jobs", type=int, default=1,
+                    help="runs at once, each in its own process (default 1; at most one per free core, or the "
+                         "wall-time limit measures the contention)")
     args = ap.parse_args()
-    rows = []
-    for sc in args.scenes:
-        for name, var in VARIANTS.items():
-            if args.only and name not in args.only:
-                continue
-            r = run_one(scene(sc, var), args.timeout)
-            r.update(scene=sc, variant=name)
-            rows.append(r)
-            print(json.dumps({k: v for k, v in r.items() if k != "trace"}), flush=True)
+    if args.jobs < 1:
+        raise SystemExit(f"--jobs must be >= 1, got {args.jobs}")
+    todo = [(sc, name, var) for sc in args.scenes for name, var in VARIANTS.items()
+            if not args.only or name in args.only]
+
+    def go(item):
+        sc, name, var = item
+        r = run_one(scene(sc, var), args.timeout)
+        r.update(scene=sc, variant=name)
+        print(json.dumps({k: v for k, v in r.items() if k != "trace"}), flush=True)
+        return r
+
+    from concurrent.futures import ThreadPoolExecutor
+
+    with ThreadPoolExecutor(args.jobs) as pool:   # threads only wait: every run is its own process
+        rows = list(pool.map(go, todo))            # in the order of the table
     md = table(rows)
     print("\n" + md)
     if args.json:
