@@ -182,8 +182,14 @@ class DaskExecutor:
                     self._resubmit_chain(k, attempts[k])
             want = lost
         if self.timeline:
-            self.batches.append((t_submit, time.time(), [(k, out[k]["span"]) for k in out
-                                                         if isinstance(out[k], dict) and "span" in out[k]]))
+            spans = []
+            for k, r in out.items():
+                if isinstance(r, dict):
+                    spans += [(k, r["span"])] if "span" in r else []
+                    # a base result's small part rides in its variation / condensed result
+                    base = r.get("base")
+                    spans += [(f"{k}:base", base["span"])] if isinstance(base, dict) and "span" in base else []
+            self.batches.append((t_submit, time.time(), spans))
         # tasks rescheduled by dask after their worker died ("suspicious" on the scheduler)
         try:
             self.counts.retried += int(self.client.run_on_scheduler(_suspicious, keys=[j.key for j in new if j.counted]))
