@@ -626,6 +626,12 @@ def _peak_index(curves, indices) -> int:
     return min(indices, key=lambda k: (abs(k - kpk), k))
 
 
+def _stress_points(curves, indices) -> list[int]:
+    """Where the stress test runs: the first point and the point nearest the peak of q/p."""
+    ks = [indices[0], _peak_index(curves, indices)]
+    return sorted(set(ks), key=ks.index)
+
+
 def run_study(study: StudySettings, params, *, get_sample, progress=None, cache_dir=None,
               reverse_points: bool = False) -> dict:
     """The whole study; ``get_sample(params) -> (state, prep_info or None)`` prepares or loads samples.
@@ -696,8 +702,7 @@ def run_study(study: StudySettings, params, *, get_sample, progress=None, cache_
                 evaluate_points(path, [k], settings, study, tol, progress=cb, cache=cache, case=(n, seed),
                                 keep_bases=True)
             if is_stress(n, seed):
-                ks = [indices[0], _peak_index(path["curves"], indices)]
-                ks = sorted(set(ks), key=ks.index)
+                ks = _stress_points(path["curves"], indices)
                 for k in (ks[::-1] if reverse_points else ks):
                     stress_test(path, k, study, tol, progress=cb, cache=cache, case=(n, seed),
                                 reverse=reverse_points)
@@ -722,8 +727,7 @@ def run_study(study: StudySettings, params, *, get_sample, progress=None, cache_
                                               for lab in pts[0]["settings"]}},
         }
         if is_stress(n, seed):
-            ks = [indices[0], _peak_index(path["curves"], indices)]
-            ks = sorted(set(ks), key=ks.index)
+            ks = _stress_points(path["curves"], indices)
             case["stress_test"] = {str(k): stress_test(path, k, study, tol, progress=cb, cache=cache, case=(n, seed))
                                    for k in ks}
         steps = prep_steps + path["dem_steps"] + sum(
