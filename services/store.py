@@ -244,23 +244,23 @@ class RunStore:
             if shape != v.shape:
                 raise ValueError(f"history {name}: row shape {v.shape} != {shape}")
 
+        # histories whose "rows" attribute grows with this row
+        longer = [n for n in vals if self._rows.get((run_id, n), -1) < step + 1]
+
         async def one(name, v):
             z = self._hist[(run_id, name)]
             if z.shape[0] <= step:  # grow geometrically: few metadata rewrites
                 await z.resize((max(step + 1, 2 * z.shape[0], 16), *z.shape[1:]))
             await z.setitem(step, v)
-            known = self._rows.get((run_id, name))
-            if known is None or step + 1 > known:
+            if name in longer:
                 await z.update_attributes({"rows": step + 1})
 
         async def all_rows():
             await asyncio.gather(*(one(n, v) for n, v in vals.items()))
 
         zsync(all_rows())
-        for name in vals:
-            known = self._rows.get((run_id, name))
-            if known is None or step + 1 > known:
-                self._rows[(run_id, name)] = step + 1
+        for name in longer:
+            self._rows[(run_id, name)] = step + 1
 
     def truncate_history(self, run_id: str, n_rows: int) -> None:
         """Drop rows written after the last checkpoint (a resumed run rewrites them)."""
