@@ -10,7 +10,7 @@ the run's direct-DEM twin on the same 400-disc sample (``farm.twin``) and runs t
 again on a ``--twin-n`` disc sample (``worker.element.run_test``, prepared once in
 ``--samples``). It writes per scene ``OUT/<scene>.json`` (curves of FE2 and both twins, wall
 times, Newton iterations, task counts, det Q minimum per step) and ``OUT/<scene>.png``, and
-``OUT/summary.json`` plus ``OUT/table.md`` with, against each twin:
+``OUT/summary.json`` (rows of scenes not run in this call are kept) plus ``OUT/table.md`` with, against each twin:
 
 - sigma_yy (shear: sigma_xy, > 0 along +gamma): max and mean of |FE2 - twin| / |twin| over the FE2 points;
 - q/p': max and mean of |FE2 - twin| / max|twin q/p'| (q/p' is 0 at the start: a pointwise
@@ -158,7 +158,8 @@ def main() -> None:
     out.mkdir(parents=True, exist_ok=True)
     store = RunStore(args.store)
     cluster, client = start_local_cluster(args.workers, dashboard=False)
-    summary = {}
+    old = out / "summary.json"      # rows of scenes not run this call are kept
+    summary = json.loads(old.read_text()) if old.exists() else {}
     try:
         docs, walls = {}, {}
         for name in args.scenes:          # every FE2 run first (the twins' samples meanwhile)

@@ -78,6 +78,7 @@ class RunStore:
         self.url = str(url)
         self._rows: dict[tuple, int] = {}  # rows written per history array (cache of its "rows" attribute)
         self._hist: dict[tuple, Any] = {}  # (run, name) -> open AsyncArray of the run's writer
+        self._state_bytes: dict[str, int] = {}  # complete state key -> bytes on disk (final)
         is_url = "://" in self.url
         if not is_url:
             path = Path(self.url)
@@ -321,10 +322,59 @@ class RunStore:
         return int(step), arrays, json.loads(g.attrs["attrs"])
 
     def size_bytes(self) -> int:
-        """Bytes on disk (local stores only; 0 otherwise)."""
+        """Bytes on disk (local stores only; 0 otherwise).
+
+        A complete state never changes (its address is its content), so its size is walked once
+        and remembered; each call walks only the states that are new or still being written,
+        and the rest of the tree (run groups, top-level metadata). On a store of 2 200 states
+        (20 000 files) that is 80 ms a checkpoint instead of 0.65 s.
+        """
         if "://" in self.url:
             return 0
-        return sum(f.stat().st_size for f in Path(self.url).rglob("*") if f.is_file())
+        root = self.url
+        total = 0
+        for e in os.scandir(root):
+            if e.name == "states" and e.is_dir(follow_symlinks=False):
+                total += self._states_bytes(e.path)
+            else:
+                total += _tree_bytes(e)
+        return total
+
+    def _states_bytes(self, path: str) -> int:
+        total = 0
+        for e in os.scandir(path):
+            if not e.is_dir(follow_symlinks=False):
+                total += _tree_bytes(e)
+                continue
+            n = self._state_bytes.get(e.name)
+            if n is None:
+                done = _complete_on_disk(e.path)   # read before the walk: a complete state is final
+                n = _tree_bytes(e)
+                if done:
+                    self._state_bytes[e.name] = n
+            total += n
+        return total
+
+
+def _tree_bytes(entry: os.DirEntry) -> int:
+    """Bytes of the regular files at or below a directory entry (symlinks not followed)."""
+    if entry.is_file(follow_symlinks=False):
+        return entry.stat(follow_symlinks=False).st_size
+    if not entry.is_dir(follow_symlinks=False):
+        return 0
+    try:
+        return sum(_tree_bytes(e) for e in os.scandir(entry.path))
+    except FileNotFoundError:       # removed meanwhile
+        return 0
+
+
+def _complete_on_disk(path: str) -> bool:
+    """Whether a local state group's metadata carries ``complete`` (written last)."""
+    try:
+        with open(os.path.join(path, "zarr.json"), "rb") as f:
+            return bool(json.load(f).get("attributes", {}).get("complete", False))
+    except (OSError, ValueError):
+        return False
 
 
 def _pack_name(dt: str) -> str:

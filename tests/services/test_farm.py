@@ -200,6 +200,36 @@ def test_half_written_state_is_never_read_and_is_rewritten(tmp_path, prepared):
     assert store.put_state(d) == key                     # a complete state is not written again
 
 
+def test_store_size_matches_a_full_walk_as_the_store_grows(tmp_path, prepared):
+    """size_bytes remembers complete states' sizes; it must still equal a plain walk of every
+    file after new states, a half-written state later completed, history rows and a second
+    store object writing beside it."""
+    from pathlib import Path
+
+    def walk(root):
+        return sum(f.stat().st_size for f in Path(root).rglob("*") if f.is_file())
+
+    root = tmp_path / "store"
+    store = RunStore(root)
+    assert store.size_bytes() == walk(root) > 0
+    base = prepared(40).to_dict()
+    store.create_run("r", {"x": 1})
+    for i in range(3):
+        d = dict(base, dem_steps=np.array(i + 1, dtype=np.int64))   # another content
+        store.put_state(d)
+        store.set_history_row("r", "a", i, np.float64(i))
+        assert store.size_bytes() == walk(root)
+    d = dict(base, dem_steps=np.array(99, dtype=np.int64))
+    key = hash_arrays(d)
+    g = store.root.create_group(f"states/{key}")         # a killed writer's leftover
+    g.create_array("pack_float64", data=np.zeros(3))
+    assert store.size_bytes() == walk(root)
+    other = RunStore(root)                               # another writer completes it
+    other.put_state(d)
+    assert store.size_bytes() == walk(root) == other.size_bytes()
+    assert store.size_bytes() > store.state_nbytes(key) // 4   # states are compressed, not absent
+
+
 def test_history_rows_written_together_read_back_row_by_row(tmp_path):
     """A step's rows written in one call (open handles, concurrent writes) read back exactly, by a
     fresh store too, alongside rows written one at a time; truncation and rewrites keep the row
