@@ -142,11 +142,7 @@ class DemParams:
         return dataclasses.replace(self, **changes)
 
     def to_json(self) -> str:
-        d = dataclasses.asdict(self)
-        for k, absent in _ABSENT_AS.items():
-            if d[k] == absent:
-                del d[k]
-        return json.dumps(d, sort_keys=True)
+        return json.dumps(omit_absent(dataclasses.asdict(self)), sort_keys=True)
 
     @classmethod
     def from_json(cls, text: str) -> "DemParams":
@@ -187,6 +183,17 @@ class DemParams:
 
 # fields added after states were first stored: the value an older JSON without them meant
 _ABSENT_AS = {"relax_damping": 0.0}
+
+
+def omit_absent(d: dict) -> dict:
+    """``d`` (keyed by field name) without the fields added later that hold the value an older
+    record without them meant: what names a stored state or a finished study piece stays the
+    same as before those fields existed. Values may be plain or ``describe()``'s
+    ``{"value": ...}``."""
+    def plain(v):
+        return v["value"] if isinstance(v, dict) and "value" in v else v
+
+    return {k: v for k, v in d.items() if not (k in _ABSENT_AS and plain(v) == _ABSENT_AS[k])}
 
 
 def check_relax_damping(value, name: str = "relax_damping") -> float:

@@ -415,10 +415,10 @@ class PartCache:
     def fingerprint(params, study: "StudySettings", tol: float) -> str:
         from .state import STATE_VERSION
 
-        from .params import _ABSENT_AS
+        from .params import omit_absent
 
         # settings added later enter only when set, so that earlier pieces keep their names
-        desc = {k: v for k, v in params.describe().items() if not (k in _ABSENT_AS and v == _ABSENT_AS[k])}
+        desc = omit_absent(params.describe())
         d = {"version": PartCache.VERSION, "state_version": STATE_VERSION, "params": desc,
              "tol": tol, **{k: getattr(study, k) for k in (
                  "test", "strain", "dE", "inertial_iter", "inertial_tangent", "rel_noise")}}

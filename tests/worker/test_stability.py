@@ -213,3 +213,27 @@ def test_command_line(tmp_path, sample_cache, prepared):
     assert main(["stability", "--replot", str(out / "result.json")]) == 0
     assert (out / "size.png").exists()
     assert main(["stability", "--sizes", "100", "--points", "0", "--out", str(out)]) == 2
+
+
+def test_committed_full_size_pieces_keep_their_names():
+    """The pieces of the full-size study committed in docs/ (docs/stability.md section 4.2) are
+    found by a rerun of its command only while the fingerprint of those settings is unchanged:
+    a setting added later (relax_damping) must not enter it at its old meaning, 0."""
+    import tarfile
+    from pathlib import Path
+
+    from api.cli import build_parser
+    from api.commands.stability import params_from_args, study_from_args
+    from worker.stability import PartCache
+
+    archive = Path(__file__).resolve().parents[2] / "docs/stability/full/biaxial-3025-parts.tar.gz"
+    with tarfile.open(archive) as tf:
+        names = [Path(m).name for m in tf.getnames() if m.endswith(".json")]
+    args = build_parser().parse_args(["stability", "biaxial", "--sizes", "3025", "--points", "11"])
+    params, study = params_from_args(args), study_from_args(args)
+    tol = params.tol if study.tol is None else study.tol
+    fp = PartCache.fingerprint(params.replace(n=3025, seed=1), study, tol)
+    assert len(names) > 200 and all(n.startswith(f"{fp}-N3025-s1-k") for n in names)
+    damped = study_from_args(build_parser().parse_args(["stability", "biaxial", "--sizes", "3025",
+                                                        "--relax-damping", "0.7"]))
+    assert PartCache.fingerprint(params.replace(n=3025, seed=1, relax_damping=0.7), damped, tol) != fp
