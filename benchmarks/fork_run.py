@@ -1,0 +1,156 @@
+"""A solver or Gauss-point option measured from the middle of an FE2 run, beside the run itself.
+
+    NUMBA_CACHE_DIR=.numba_cache python3 benchmarks/fork_run.py --store out/paper/store --run biaxial-smooth \
+        --from-step 32 --steps 10 --set solver.tangent_reuse=3 [--scratch out/fork] [--json docs/fork/....json]
+
+Copies the run's checkpoint at ``--from-step`` (its run group, and the committed states and
+samples it names) into a scratch store, changes the scene options given by ``--set`` (dotted
+scene-file keys, values in TOML syntax), resumes the copy in this process (serial executor, one
+core) for ``--steps`` committed steps and compares them with the original run's own records
+over the same load range:
+
+- cost per unit of load: Newton iterations, tangent evaluations, DEM steps and DEM task time per
+  0.1 % of the loading parameter (DEM steps do not depend on how busy the machine is);
+- the answer: q/p' and sigma_yy of the fork against the original's, interpolated linearly at the
+  fork's load levels, relative to the original's max |q/p'| and |sigma_yy| over the range; beside
+  it the original's own step-to-step scatter over that range (the size of a difference that is
+  noise).
+
+The original run is only read. The fork's direct-DEM twin is switched off.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import shutil
+import sys
+import time
+import tomllib
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+
+def set_option(spec: dict, dotted: str) -> None:
+    key, _, text = dotted.partition("=")
+    if not text:
+        raise SystemExit(f"--set {dotted!r}: expected KEY=VALUE")
+    value = tomllib.loads(f"v = {text}")["v"]
+    *path, last = key.split(".")
+    node = spec
+    for p in path:
+        if p not in node or not isinstance(node[p], dict):
+            raise SystemExit(f"--set {key}: no section {p!r} in the scene")
+        node = node[p]
+    if last not in node:
+        raise SystemExit(f"--set {key}: no option {last!r} in section {'.'.join(path)}")
+    node[last] = value
+
+
+def fork(src, run: str, step: int, scratch: Path, sets: list[str]):
+    """The scratch store with a copy of ``run`` at checkpoint ``step``, options changed."""
+    from services.store import RunStore
+
+    rg = src.run_group(run)
+    if str(step) not in rg["checkpoints"]:
+        raise SystemExit(f"run {run} has no checkpoint {step}; kept: {sorted(map(int, rg['checkpoints'].group_keys()))}")
+    cp = json.loads(rg["checkpoints"][str(step)].attrs["attrs"])
+    if scratch.exists():
+        shutil.rmtree(scratch)
+    dst = RunStore(scratch)
+    attrs = src.run_attrs(run)
+    keys = set(cp["committed_keys"]) | set(attrs["samples"])
+    for k in keys:
+        shutil.copytree(Path(src.url) / "states" / k, scratch / "states" / k)
+    name = "fork"
+    shutil.copytree(Path(src.url) / "runs" / run, scratch / "runs" / name)
+    spec = json.loads(attrs["spec"])
+    spec["farm"]["twin"] = False
+    for s in sets:
+        set_option(spec, s)
+    dst = RunStore(scratch)
+    keep = {k: v for k, v in attrs.items() if k not in ("twin", "result")}
+    keep.update(spec=json.dumps(spec), checkpoint=step, status="cancelled", name=name)
+    g = dst.run_group(name)
+    g.attrs.put(keep)
+    return dst, name, spec
+
+
+def records(store, run: str) -> dict:
+    h = {k: store.history(run, k) for k in ("load", "newton_iter", "dem_steps", "task_time_s", "q", "p", "sigma",
+                                            "cutbacks")}
+    q, p = h["q"], h["p"]
+    h["qp"] = q / p if q.ndim == 1 else np.mean(q / p, axis=1)
+    s = h["sigma"]
+    h["syy"] = -s[:, 1, 1] if s.ndim == 3 else -np.mean(s[:, :, 1, 1], axis=1)
+    return h
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--store", required=True)
+    ap.add_argument("--run", required=True)
+    ap.add_argument("--from-step", type=int, required=True)
+    ap.add_argument("--steps", type=int, default=10)
+    ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
+    ap.add_argument("--scratch", default="out/fork")
+    ap.add_argument("--json", default=None)
+    args = ap.parse_args()
+
+    from services import fe2
+    from services.executor import SerialExecutor
+    from services.store import RunStore
+
+    src = RunStore(args.store)
+    dst, name, spec = fork(src, args.run, args.from_step, Path(args.scratch), args.set)
+    start_rows = args.from_step + 1
+    stop_at = args.from_step + args.steps
+
+    def should_stop():
+        h = dst.history(name, "load")
+        return h is not None and h.shape[0] > stop_at
+
+    t0 = time.perf_counter()
+    try:
+        fe2.run_scene(None, dst, name, executor=SerialExecutor(), resume=True, should_stop=should_stop)
+    except fe2.Cancelled:
+        pass
+    wall = time.perf_counter() - t0
+    a, b = records(src, args.run), records(dst, name)
+    nb = min(b["load"].shape[0], stop_at + 1)
+    fb = slice(start_rows, nb)
+    lo, hi = float(b["load"][start_rows - 1]), float(b["load"][nb - 1])
+    if a["load"][-1] < hi:
+        raise SystemExit(f"the original run has not reached load {hi:.5g} yet (at {a['load'][-1]:.5g})")
+    ia = np.nonzero((a["load"] > lo) & (a["load"] <= hi + 1e-15))[0]
+    dl = 1000.0 * (hi - lo)        # per 0.1 % of the loading parameter
+
+    def cost(h, idx):
+        return {"records": int(idx.size), "newton_per_0.1%": float(h["newton_iter"][idx].sum() / dl),
+                "dem_steps_per_0.1%": float(h["dem_steps"][idx].sum() / dl),
+                "task_time_s_per_0.1%": float(h["task_time_s"][idx].sum() / dl),
+                "cutbacks": int(h["cutbacks"][idx].sum())}
+
+    ib = np.arange(fb.start, fb.stop)
+    x = a["load"][: ia[-1] + 1]
+    out = {"command": " ".join(sys.argv), "set": args.set, "from_step": args.from_step, "load_range": [lo, hi],
+           "original": cost(a, ia), "fork": cost(b, ib), "fork_wall_s": wall}
+    for k in ("qp", "syy"):
+        ref = np.interp(b["load"][ib], x, a[k][: ia[-1] + 1])
+        scale = float(np.max(np.abs(a[k][ia])))
+        out[f"{k}_max_diff"] = float(np.max(np.abs(b[k][ib] - ref)) / scale)
+        out[f"{k}_mean_diff"] = float(np.mean(np.abs(b[k][ib] - ref)) / scale)
+        out[f"{k}_original_scatter"] = float(np.mean(np.abs(np.diff(a[k][np.r_[ia[0] - 1, ia]]))) / scale)
+    out["ratio_dem_steps"] = out["fork"]["dem_steps_per_0.1%"] / out["original"]["dem_steps_per_0.1%"]
+    out["ratio_task_time"] = out["fork"]["task_time_s_per_0.1%"] / out["original"]["task_time_s_per_0.1%"]
+    print(json.dumps(out, indent=1))
+    if args.json:
+        Path(args.json).parent.mkdir(parents=True, exist_ok=True)
+        Path(args.json).write_text(json.dumps(out, indent=1))
+
+
+if __name__ == "__main__":
+    main()
