@@ -5,13 +5,14 @@
 
 Copies the run's checkpoint at ``--from-step`` (its run group, and the committed states and
 samples it names) into a scratch store, changes the scene options given by ``--set`` (dotted
-scene-file keys, values in TOML syntax), resumes the copy in this process (serial executor, one
-core) for ``--steps`` committed steps and compares them with the original run's own records
+scene-file keys, values in TOML syntax), resumes the copy (in this process, serial, or on a local
+cluster of ``--workers`` dask workers) for ``--steps`` committed steps and compares them with the original run's own records
 over the same load range:
 
 - cost per unit of load: Newton iterations, tangent evaluations, DEM steps and DEM task time per
   0.1 % of the loading parameter (DEM steps do not depend on how busy the machine is);
-- the answer: q/p' and sigma_yy of the fork against the original's, interpolated linearly at the
+- the answer (where both runs have records: an original that failed earlier is compared up to its
+  end): q/p' and sigma_yy of the fork against the original's, interpolated linearly at the
   fork's load levels, relative to the original's max |q/p'| and |sigma_yy| over the range; beside
   it the original's own step-to-step scatter over that range (the size of a difference that is
   noise).
@@ -98,6 +99,7 @@ def main() -> None:
     ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
     ap.add_argument("--scratch", default="out/fork")
     ap.add_argument("--json", default=None)
+    ap.add_argument("--workers", type=int, default=0, help="dask workers (0: serial, in this process)")
     args = ap.parse_args()
 
     from services import fe2
@@ -113,39 +115,60 @@ def main() -> None:
         h = dst.history(name, "load")
         return h is not None and h.shape[0] > stop_at
 
+    cluster = client = None
+    executor = SerialExecutor()
+    if args.workers:
+        from services.cluster import start_local_cluster
+        from services.executor import DaskExecutor
+
+        cluster, client = start_local_cluster(args.workers, dashboard=False)
+        executor = DaskExecutor(client)
     t0 = time.perf_counter()
+    message = None
     try:
-        fe2.run_scene(None, dst, name, executor=SerialExecutor(), resume=True, should_stop=should_stop)
+        doc = fe2.run_scene(None, dst, name, executor=executor, resume=True, should_stop=should_stop)
+        message = doc.get("message")
     except fe2.Cancelled:
         pass
+    finally:
+        if client is not None:
+            client.close()
+            cluster.close()
     wall = time.perf_counter() - t0
     a, b = records(src, args.run), records(dst, name)
     nb = min(b["load"].shape[0], stop_at + 1)
-    fb = slice(start_rows, nb)
     lo, hi = float(b["load"][start_rows - 1]), float(b["load"][nb - 1])
-    if a["load"][-1] < hi:
+    ib = np.arange(start_rows, nb)
+    if a["load"][-1] < hi and src.run_attrs(args.run).get("status") == "running":
         raise SystemExit(f"the original run has not reached load {hi:.5g} yet (at {a['load'][-1]:.5g})")
-    ia = np.nonzero((a["load"] > lo) & (a["load"] <= hi + 1e-15))[0]
-    dl = 1000.0 * (hi - lo)        # per 0.1 % of the loading parameter
+    top = min(hi, float(a["load"][-1]))     # an original that ended earlier: compared where both are
+    ia = np.nonzero((a["load"] > lo) & (a["load"] <= top + 1e-15))[0]
 
-    def cost(h, idx):
-        return {"records": int(idx.size), "newton_per_0.1%": float(h["newton_iter"][idx].sum() / dl),
+    def cost(h, idx, upto):
+        dl = 1000.0 * (upto - lo)           # per 0.1 % of the loading parameter
+        return {"records": int(idx.size), "reached": upto, "newton_per_0.1%": float(h["newton_iter"][idx].sum() / dl),
                 "dem_steps_per_0.1%": float(h["dem_steps"][idx].sum() / dl),
                 "task_time_s_per_0.1%": float(h["task_time_s"][idx].sum() / dl),
                 "cutbacks": int(h["cutbacks"][idx].sum())}
 
-    ib = np.arange(fb.start, fb.stop)
-    x = a["load"][: ia[-1] + 1]
     out = {"command": " ".join(sys.argv), "set": args.set, "from_step": args.from_step, "load_range": [lo, hi],
-           "original": cost(a, ia), "fork": cost(b, ib), "fork_wall_s": wall}
-    for k in ("qp", "syy"):
-        ref = np.interp(b["load"][ib], x, a[k][: ia[-1] + 1])
-        scale = float(np.max(np.abs(a[k][ia])))
-        out[f"{k}_max_diff"] = float(np.max(np.abs(b[k][ib] - ref)) / scale)
-        out[f"{k}_mean_diff"] = float(np.mean(np.abs(b[k][ib] - ref)) / scale)
-        out[f"{k}_original_scatter"] = float(np.mean(np.abs(np.diff(a[k][np.r_[ia[0] - 1, ia]]))) / scale)
-    out["ratio_dem_steps"] = out["fork"]["dem_steps_per_0.1%"] / out["original"]["dem_steps_per_0.1%"]
-    out["ratio_task_time"] = out["fork"]["task_time_s_per_0.1%"] / out["original"]["task_time_s_per_0.1%"]
+           "fork": cost(b, ib, hi), "fork_wall_s": wall, "fork_workers": args.workers,
+           "fork_status": dst.run_attrs(name).get("status"), "fork_message": message,
+           "original_status": src.run_attrs(args.run).get("status"),
+           "fork_curve": {"load": b["load"][ib].tolist(), "qp": b["qp"][ib].tolist(), "syy": b["syy"][ib].tolist(),
+                          "newton": b["newton_iter"][ib].tolist(), "cutbacks": b["cutbacks"][ib].tolist()}}
+    if ia.size and top > lo:
+        out["original"] = cost(a, ia, top)
+        x = a["load"][: ia[-1] + 1]
+        jb = ib[b["load"][ib] <= top + 1e-15]
+        for k in ("qp", "syy"):
+            ref = np.interp(b["load"][jb], x, a[k][: ia[-1] + 1])
+            scale = float(np.max(np.abs(a[k][ia])))
+            out[f"{k}_max_diff"] = float(np.max(np.abs(b[k][jb] - ref)) / scale) if jb.size else None
+            out[f"{k}_mean_diff"] = float(np.mean(np.abs(b[k][jb] - ref)) / scale) if jb.size else None
+            out[f"{k}_original_scatter"] = float(np.mean(np.abs(np.diff(a[k][np.r_[ia[0] - 1, ia]]))) / scale)
+        out["ratio_dem_steps"] = out["fork"]["dem_steps_per_0.1%"] / out["original"]["dem_steps_per_0.1%"]
+        out["ratio_task_time"] = out["fork"]["task_time_s_per_0.1%"] / out["original"]["task_time_s_per_0.1%"]
     print(json.dumps(out, indent=1))
     if args.json:
         Path(args.json).parent.mkdir(parents=True, exist_ok=True)

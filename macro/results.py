@@ -181,6 +181,9 @@ class FEMResult:
     wall_time_s : float
     n_evaluations, n_tangents, n_cutbacks : int
         Material calls, calls that asked for D, failed step attempts.
+    n_forced : int
+        Steps accepted above ``floor_tol`` by ``solver.accept_tol`` (their records say
+        ``accepted_by = "forced"``; 0 when the option is off).
     dem_steps : int
         Sum of ``info["dem_steps"]`` reported by the material (0 for analytic materials).
     options : dict
@@ -198,6 +201,7 @@ class FEMResult:
     n_cutbacks: int
     dem_steps: int = 0
     options: dict = field(default_factory=dict)
+    n_forced: int = 0
 
     @property
     def finished(self) -> bool:
@@ -234,6 +238,7 @@ class FEMResult:
             "n_evaluations": self.n_evaluations, "n_tangents": self.n_tangents, "n_cutbacks": self.n_cutbacks,
             "dem_steps": self.dem_steps, "options": _jsonable(self.options),
             "curves": self.curves(), "newton": self.newton(),
+            "forced_steps": [i for i, r in enumerate(self.steps) if r.accepted_by == "forced"],
             "residuals": [[float(x) for x in r.residuals] for r in self.steps],
             "steps": [r.to_dict(include_fields) for r in self.steps],
         }

@@ -85,6 +85,8 @@ class _Attempt:
     accepted_by: str = ""
     reason: str = ""
     dem_steps: int = 0
+    best_rho: float = float("inf")   # lowest residual among the attempt's evaluated iterates
+    best_a: np.ndarray | None = None  # and its free dofs (for solver.accept_tol)
 
 
 class _Newton:
@@ -182,6 +184,7 @@ class _Newton:
         it = evals = tangents = dem = 0
         fresh_update = True
         force_D = False
+        best = [float("inf"), None]
         while True:
             need_D = self.need_tangent(force_D)
             st, why, ds = self.evaluate(a, lam1, need_D)
@@ -189,14 +192,18 @@ class _Newton:
             tangents += int(need_D)
             dem += ds
             if st is None:
-                return _Attempt(False, None, hist, it, evals, tangents, reason=why, dem_steps=dem)
+                return _Attempt(False, None, hist, it, evals, tangents, reason=why, dem_steps=dem,
+                                best_rho=best[0], best_a=best[1])
             if st.resp.D is not None:
                 self.D_keep, self.D_age, force_D = st.resp.D, 0, False
             rho = st.rho
             hist.append(rho)
+            if rho < best[0]:
+                best = [rho, a.copy()]
             log.debug("  lambda=%.6g it=%d rho=%.3e tangent=%s", lam1, it, rho, need_D)
             done = lambda by: _Attempt(True, st, hist, it, evals, tangents, accepted_by=by, dem_steps=dem)  # noqa: E731
-            fail = lambda why: _Attempt(False, None, hist, it, evals, tangents, reason=why, dem_steps=dem)  # noqa: E731
+            fail = lambda why: _Attempt(False, None, hist, it, evals, tangents, reason=why, dem_steps=dem,  # noqa: E731
+                                        best_rho=best[0], best_a=best[1])
             if rho <= o.tol:
                 return done("tol")
             if not np.isfinite(rho):
@@ -221,6 +228,24 @@ class _Newton:
             self.D_age += 1
             a = a + da
             it += 1
+
+
+def _forced(nw: _Newton, tried: list, accept_tol: float | None):
+    """``solver.accept_tol``: after a step's last cut-back, the failed attempt that got furthest
+    (largest load factor) with an iterate at residual <= accept_tol is taken at that iterate,
+    evaluated once more with D (the same trial F, so the same response) and returned as
+    ``(lam1, attempt)``; None when the option is off or no attempt qualifies."""
+    if accept_tol is None:
+        return None
+    ok = [t for t in tried if t[1] <= accept_tol]
+    if not ok:
+        return None
+    lam1, _, a = max(ok, key=lambda t: t[0])
+    st, _, ds = nw.evaluate(a, lam1, True)
+    if st is None or st.rho > accept_tol:
+        return None
+    nw.D_keep, nw.D_age = st.resp.D, 0
+    return lam1, _Attempt(True, st, [st.rho], 0, 1, 1, accepted_by="forced", dem_steps=ds)
 
 
 def _record(nw: _Newton, st: _State, index: int, lam: float, dlam: float, att: _Attempt | None, cutbacks: int,
@@ -317,7 +342,7 @@ def solve(problem: Problem, material: Material, options: SolverSpec | None = Non
         D = committed.resp.D
         checkpoint({
             "lam": float(lam), "dlam": float(dlam), "easy": int(easy), "cut_run": int(cut_run),
-            "n_cut": int(n_cut), "dem_steps": int(dem_steps), "step0": float(step0),
+            "n_cut": int(n_cut), "dem_steps": int(dem_steps), "step0": float(step0), "n_forced": int(n_forced),
             "n_records": int(n_records[0]), "n_evaluations": int(nw.n_evaluations),
             "n_tangents": int(nw.n_tangents), "D_age": int(nw.D_age),
             "a": np.array(committed.a, dtype=np.float64), "P": np.array(committed.resp.P, dtype=np.float64),
@@ -345,7 +370,7 @@ def solve(problem: Problem, material: Material, options: SolverSpec | None = Non
         committed = st
         lam = 0.0
         dlam = dlam_nom
-        easy = cut_run = n_cut = 0
+        easy = cut_run = n_cut = n_forced = 0
         save(committed, lam, dlam, easy, cut_run, n_cut, dem_steps, step0)
     else:
         missing = [k for k in CHECKPOINT_KEYS if k not in resume]
@@ -353,6 +378,7 @@ def solve(problem: Problem, material: Material, options: SolverSpec | None = Non
             raise ValueError(f"resume: checkpoint lacks {missing}")
         lam, dlam = float(resume["lam"]), float(resume["dlam"])
         easy, cut_run, n_cut = int(resume["easy"]), int(resume["cut_run"]), int(resume["n_cut"])
+        n_forced = int(resume.get("n_forced", 0))     # checkpoints older than solver.accept_tol lack it
         dem_steps, step0 = int(resume["dem_steps"]), float(resume["step0"])
         n_records[0] = int(resume["n_records"])
         nw.n_evaluations, nw.n_tangents = int(resume["n_evaluations"]), int(resume["n_tangents"])
@@ -364,6 +390,7 @@ def solve(problem: Problem, material: Material, options: SolverSpec | None = Non
         log.info("%s: resumed at load factor %.6g (record %d)", problem.name, lam, n_records[0])
 
     status, message = "finished", "reached load factor 1"
+    tried: list[tuple[float, float, np.ndarray]] = []   # (lam1, best residual, its dofs) of this step's failures
     while lam < 1.0:
         dlam = min(dlam, 1.0 - lam)
         lam1 = 1.0 if 1.0 - (lam + dlam) < 1e-9 * dlam_nom else lam + dlam
@@ -375,15 +402,31 @@ def solve(problem: Problem, material: Material, options: SolverSpec | None = Non
             n_cut += 1
             nw.D_keep, nw.D_age = D_start, age_start
             log.info("%s: step lambda %.6g -> %.6g failed (%s); cut-back %d", problem.name, lam, lam1, att.reason, cut_run)
+            if att.best_a is not None:
+                tried.append((lam1, att.best_rho, att.best_a))
             if cut_run > opts.max_cutbacks:
-                status = "failed"
-                message = (f"step from load factor {lam:.6g} failed after {opts.max_cutbacks} cut-backs: "
-                           f"{att.reason}")
-                log.warning("%s: %s", problem.name, message)
-                break
-            dlam *= opts.cutback_factor
-            easy = 0
-            continue
+                forced = _forced(nw, tried, opts.accept_tol)
+                if forced is not None:
+                    lam1, att = forced
+                    dem_steps += att.dem_steps
+                    n_forced += 1
+                    log.warning("%s: step to load factor %.6g accepted at residual %.3e <= accept_tol %g "
+                                "after %d cut-backs (not in equilibrium to floor_tol)", problem.name, lam1,
+                                att.state.rho, opts.accept_tol, opts.max_cutbacks)
+                else:
+                    status = "failed"
+                    message = (f"step from load factor {lam:.6g} failed after {opts.max_cutbacks} cut-backs: "
+                               f"{att.reason}")
+                    if opts.accept_tol is not None:
+                        best = min((t[1] for t in tried), default=float("inf"))
+                        message += f" (best residual {best:.3e} > accept_tol {opts.accept_tol:g})"
+                    log.warning("%s: %s", problem.name, message)
+                    break
+            else:
+                dlam *= opts.cutback_factor
+                easy = 0
+                continue
+        tried = []
         material.commit()
         committed = att.state
         emit(_record(nw, committed, n_records[0], lam1, lam1 - lam, att, cut_run, store_fields, detq_fn))
@@ -392,7 +435,9 @@ def solve(problem: Problem, material: Material, options: SolverSpec | None = Non
         lam = lam1
         cut_run = 0
         easy = easy + 1 if att.iterations <= opts.easy_iterations else 0
-        if opts.hard_iterations is not None and att.iterations > opts.hard_iterations:
+        if att.accepted_by == "forced":
+            dlam, easy = dlam_nom, 0      # a forced step: start again from the nominal increment
+        elif opts.hard_iterations is not None and att.iterations > opts.hard_iterations:
             dlam = max(dlam * opts.cutback_factor, min(dlam, opts.min_fraction * dlam_nom))
             easy = 0
         elif easy >= opts.easy_steps and dlam < dlam_max:
@@ -401,5 +446,5 @@ def solve(problem: Problem, material: Material, options: SolverSpec | None = Non
         save(committed, lam, dlam, easy, cut_run, n_cut, dem_steps, step0)
     return FEMResult(scene=problem.name, status=status, message=message, steps=records, step0_residual=step0,
                      wall_time_s=time.perf_counter() - t0, n_evaluations=nw.n_evaluations,
-                     n_tangents=nw.n_tangents, n_cutbacks=n_cut, dem_steps=dem_steps,
+                     n_tangents=nw.n_tangents, n_cutbacks=n_cut, dem_steps=dem_steps, n_forced=n_forced,
                      options=opts.model_dump(mode="json"))

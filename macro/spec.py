@@ -12,7 +12,7 @@ Rules beyond the field bounds:
 - ``platen`` is accepted only for ``oedometer`` and ``biaxial`` (default ``smooth``); giving it
   for ``isochoric`` or ``shear`` is an error, not silently ignored;
 - compression scenes need ``loading.strain < 1`` (the platen must stay above the base);
-- ``solver.floor_tol >= solver.tol``.
+- ``solver.floor_tol >= solver.tol``; ``solver.accept_tol``, when set, ``>= solver.floor_tol``.
 """
 from __future__ import annotations
 
@@ -161,11 +161,18 @@ class SolverSpec(_Spec):
         "tangent", description="tangent: first trial of a step from the last tangent's linear response "
         "to the prescribed increment; none: prescribed dofs moved alone", json_schema_extra=_u("-"))
     fbar: bool = Field(False, description="F-bar element against volumetric locking", json_schema_extra=_u("-"))
+    accept_tol: float | None = Field(
+        None, gt=0.0, lt=1.0, description="largest residual a step that cannot converge may be accepted with: "
+        "after max_cutbacks failures the attempt that got furthest with an iterate at or below it is "
+        "committed there (recorded as forced) and the next step starts from the nominal increment; "
+        "null: the run stops at such a step", json_schema_extra=_u("1"))
 
     @model_validator(mode="after")
     def _floor_above_tol(self):
         if self.floor_tol < self.tol:
             raise ValueError(f"solver.floor_tol ({self.floor_tol}) must be >= solver.tol ({self.tol})")
+        if self.accept_tol is not None and self.accept_tol < self.floor_tol:
+            raise ValueError(f"solver.accept_tol ({self.accept_tol}) must be >= solver.floor_tol ({self.floor_tol})")
         return self
 
 

@@ -303,6 +303,7 @@ def run_scene(spec: SceneSpec | dict, store: RunStore, run_id: str | None = None
             row[name] = np.float64(getattr(rec, name))
         row["newton_iter"] = np.int64(rec.iterations)
         row["cutbacks"] = np.int64(rec.cutbacks)
+        row["forced"] = np.bool_(rec.accepted_by == "forced")   # solver.accept_tol: not in equilibrium to floor_tol
         res = np.full(MAX_RESIDUALS, np.nan)
         rr = np.asarray(rec.residuals, dtype=np.float64)[:MAX_RESIDUALS]
         res[: rr.size] = rr
@@ -441,6 +442,7 @@ def build_result(store: RunStore, run_id: str, spec: SceneSpec, twin: dict | Non
         "params": params, "curves": curves,
         "dem_steps": dem_steps, "wall_time_s": float(attrs.get("wall_time_s", 0.0)),
         "detq": detq, "newton": h["newton_iter"].tolist(),
+        "forced_steps": np.nonzero(h["forced"])[0].tolist() if "forced" in h else [],
         "residuals": [[x for x in row if not math.isnan(x)] for row in h["residual"].tolist()],
         "tasks": attrs.get("tasks", {}), "twin": None if twin is None else twin["curves"],
         "twin_info": None if twin is None else {k: v for k, v in twin.items() if k != "curves"},

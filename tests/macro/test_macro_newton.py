@@ -221,3 +221,90 @@ def test_hard_steps_shrink_the_next_increment_down_to_min_fraction():
 def test_adaptive_step_options_checked(field, value, msg):
     with pytest.raises(Exception, match=msg):
         parse_scene(scene_dict("oedometer", "smooth", nx=1, ny=1, strain=0.01, steps=2, **{field: value}))
+
+
+class Jumpy:
+    """A material whose stress jumps with the trial F: P + amplitude |P| xi(F), xi drawn from a
+    generator seeded by the bits of F. Deterministic (the same F gives the same P, as a DEM cell
+    does), but discontinuous, so no step size brings the residual below about ``amplitude``."""
+
+    def __init__(self, material, amplitude):
+        self.inner, self.amplitude, self.n_points = material, float(amplitude), material.n_points
+
+    def evaluate(self, F, need_tangent):
+        import hashlib
+
+        from macro.material import MaterialResponse
+
+        r = self.inner.evaluate(F, need_tangent)
+        seed = int.from_bytes(hashlib.sha256(np.ascontiguousarray(F).tobytes()).digest()[:8], "little")
+        xi = np.random.default_rng(seed).standard_normal(r.P.shape)
+        P = r.P + self.amplitude * np.linalg.norm(r.P, axis=(1, 2))[:, None, None] * xi
+        return MaterialResponse(P=P, D=r.D, converged=r.converged, info=r.info)
+
+    def commit(self):
+        self.inner.commit()
+
+
+def test_accept_tol_carries_a_jumpy_material_past_its_floor():
+    """Below the jump, every step stagnates above floor_tol: without accept_tol the run stops at
+    the first step; with it, each such step is committed at its best iterate (residual within
+    accept_tol, recorded as forced), the path reaches the end, and the answer is off the exact
+    homogeneous solution by about the jump, not more."""
+    strain, steps = 0.02, 4
+    spec, problem, mat = _setup("oedometer", "smooth", n=2, strain=strain, steps=steps, tol=1e-12,
+                                floor_tol=1e-6, max_cutbacks=2)
+    stop = solve(problem, Jumpy(mat, 1e-4), spec.solver)
+    assert stop.status == "failed" and "stagnated" in stop.message and stop.n_forced == 0
+    assert len(stop.steps) == 1
+
+    opts = spec.solver.model_copy(update={"accept_tol": 1e-2})
+    spec2, problem2, mat2 = _setup("oedometer", "smooth", n=2, strain=strain, steps=steps, tol=1e-12,
+                                   floor_tol=1e-6, max_cutbacks=2)
+    res = solve(problem2, Jumpy(mat2, 1e-4), opts)
+    assert res.finished and res.final.load_factor == 1.0
+    forced = [r for r in res.steps if r.accepted_by == "forced"]
+    assert len(forced) == res.n_forced >= 1
+    assert res.to_dict(False)["forced_steps"] == [i for i, r in enumerate(res.steps) if r.accepted_by == "forced"]
+    for r in forced:
+        assert 1e-6 < r.residuals[-1] <= 1e-2
+        assert r.increment == pytest.approx(1.0 / steps)    # the furthest attempt, the nominal step
+    _, s_ref = point_solution("oedometer", strain)
+    err = np.max(np.abs(res.final.sigma - s_ref)) / np.max(np.abs(s_ref))
+    assert 1e-6 < err < 2e-3
+
+
+def test_accept_tol_below_the_jump_still_stops_with_the_best_residual():
+    spec, problem, mat = _setup("oedometer", "smooth", n=2, strain=0.02, steps=2, tol=1e-12,
+                                floor_tol=1e-7, max_cutbacks=1, accept_tol=1e-6)
+    res = solve(problem, Jumpy(mat, 1e-3), spec.solver)
+    assert res.status == "failed" and res.n_forced == 0
+    assert "best residual" in res.message and "accept_tol 1e-06" in res.message
+
+
+def test_accept_tol_below_floor_tol_refused_by_name():
+    with pytest.raises(Exception, match=r"solver.accept_tol \(0.0001\) must be >= solver.floor_tol"):
+        parse_scene(scene_dict("oedometer", "smooth", nx=1, ny=1, strain=0.01, steps=2, floor_tol=1e-3,
+                               accept_tol=1e-4))
+
+
+def test_forced_steps_resume_from_a_checkpoint_with_the_same_bits():
+    """A checkpoint written after a forced step resumes to the same path and count; a checkpoint
+    from before the option existed (no n_forced key) resumes too."""
+    kw = dict(strain=0.02, steps=4, tol=1e-12, floor_tol=1e-6, max_cutbacks=2, accept_tol=1e-2)
+    spec, problem, mat = _setup("oedometer", "smooth", n=2, **kw)
+    cps = []
+    full = solve(problem, Jumpy(mat, 1e-4), spec.solver, checkpoint=lambda d: cps.append(d))
+    assert full.finished and full.n_forced >= 2
+    k = next(i for i, d in enumerate(cps) if d["n_forced"] >= 1 and d["lam"] < 1.0)
+    old = {key: v for key, v in cps[k].items() if key != "n_forced"}
+    for cp, counted_before in ((cps[k], cps[k]["n_forced"]), (old, 0)):
+        _, problem_r, mat_r = _setup("oedometer", "smooth", n=2, **kw)   # neo-Hookean: no history
+        rest = solve(problem_r, Jumpy(mat_r, 1e-4), spec.solver, resume=dict(cp))
+        assert rest.finished
+        tail = full.steps[cp["n_records"]:]
+        assert len(rest.steps) == len(tail) >= 1
+        assert [r.accepted_by for r in rest.steps] == [r.accepted_by for r in tail]
+        for a, b in zip(tail, rest.steps):
+            np.testing.assert_array_equal(a.sigma, b.sigma)
+        assert rest.n_forced == full.n_forced - cps[k]["n_forced"] + counted_before
