@@ -82,12 +82,47 @@ def fork(src, run: str, step: int, scratch: Path, sets: list[str]):
 
 def records(store, run: str) -> dict:
     h = {k: store.history(run, k) for k in ("load", "newton_iter", "dem_steps", "task_time_s", "q", "p", "sigma",
-                                            "cutbacks")}
+                                            "cutbacks", "E_v")}
     q, p = h["q"], h["p"]
     h["qp"] = q / p if q.ndim == 1 else np.mean(q / p, axis=1)
     s = h["sigma"]
     h["syy"] = -s[:, 1, 1] if s.ndim == 3 else -np.mean(s[:, :, 1, 1], axis=1)
     return h
+
+
+def plot(path: str, src, run: str, a: dict, b: dict, start: int, sets: list[str]) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    twin = src.run_attrs(run).get("twin")
+    tw = json.loads(twin)["curves"] if twin else None
+    fig, ax = plt.subplots(1, 3, figsize=(15, 4.2))
+    series = [("original run", a, slice(0, None), "k-"), (f"fork: {' '.join(sets)}", b, slice(start - 1, None), "C3-")]
+    for label, h, sl, style in series:
+        x = 100.0 * h["load"][sl]
+        ax[0].plot(x, h["syy"][sl], style, label=label)
+        ax[1].plot(x, h["qp"][sl], style)
+        ax[2].plot(x, h["E_v"][sl], style)
+    if tw is not None:
+        E = np.asarray(tw["E"], dtype=np.float64)
+        s = np.asarray(tw["sigma"], dtype=np.float64)
+        x = -100.0 * E[:, 1, 1]
+        ax[0].plot(x, -s[:, 1, 1], "C0--", label="direct-DEM twin (same sample)")
+        ax[1].plot(x, np.asarray(tw["q"]) / np.asarray(tw["p"]), "C0--")
+        ax[2].plot(x, tw["E_v"], "C0--")
+    for a_, yl in zip(ax, ("-sigma_yy [N/m] (compression > 0)", "q / p'  (q = (s1 - s2)/2, p' = -(s1 + s2)/2)",
+                           "E_v = det F - 1 (dilation > 0)")):
+        a_.set_xlabel("loading parameter [%] (axial strain -E_yy)")
+        a_.set_ylabel(yl)
+        a_.grid(alpha=0.3)
+    ax[0].legend(fontsize=8)
+    fig.suptitle(f"{run}: forked at record {start - 1}")
+    fig.tight_layout()
+    Path(path).parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
 
 
 def main() -> None:
@@ -100,6 +135,9 @@ def main() -> None:
     ap.add_argument("--scratch", default="out/fork")
     ap.add_argument("--json", default=None)
     ap.add_argument("--workers", type=int, default=0, help="dask workers (0: serial, in this process)")
+    ap.add_argument("--plot", default=None, metavar="PNG",
+                    help="-sigma_yy, q/p' and E_v against the loading parameter: the original run, the fork and "
+                         "the original's direct-DEM twin (biaxial and oedometer scenes)")
     args = ap.parse_args()
 
     from services import fe2
@@ -169,6 +207,8 @@ def main() -> None:
             out[f"{k}_original_scatter"] = float(np.mean(np.abs(np.diff(a[k][np.r_[ia[0] - 1, ia]]))) / scale)
         out["ratio_dem_steps"] = out["fork"]["dem_steps_per_0.1%"] / out["original"]["dem_steps_per_0.1%"]
         out["ratio_task_time"] = out["fork"]["task_time_s_per_0.1%"] / out["original"]["task_time_s_per_0.1%"]
+    if args.plot:
+        plot(args.plot, src, args.run, a, b, start_rows, args.set)
     print(json.dumps(out, indent=1))
     if args.json:
         Path(args.json).parent.mkdir(parents=True, exist_ok=True)
