@@ -78,6 +78,9 @@ def test_farmed_equals_serial_bit_for_bit_and_matches_twin(serial_oedo, inproc_c
     tw = -np.array(doc["twin"]["sigma"])[:, 1, 1]
     assert 0.0 <= (tw[-1] - syy[-1]) / (tw[-1] - tw[0]) < 0.05
     assert doc["kind"] == "fe2" and doc["dem_steps"] > 0 and doc["newton"][0] == 0
+    # solver.accept_tol is off: no step was forced, and the history says so per step
+    assert doc["forced_steps"] == [] and not store.history("oedo", "forced").any()
+    assert store.history("oedo", "forced").shape == (len(doc["newton"]),)
 
 
 def test_rough_oedometer_one_job_per_distinct_state(serial_oedo):
