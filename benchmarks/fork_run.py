@@ -46,9 +46,7 @@ def set_option(spec: dict, dotted: str) -> None:
         if p not in node or not isinstance(node[p], dict):
             raise SystemExit(f"--set {key}: no section {p!r} in the scene")
         node = node[p]
-    if last not in node:
-        raise SystemExit(f"--set {key}: no option {last!r} in section {'.'.join(path)}")
-    node[last] = value
+    node[last] = value     # an option the stored spec predates is added; parse_scene checks the name
 
 
 def fork(src, run: str, step: int, scratch: Path, sets: list[str]):
@@ -72,6 +70,12 @@ def fork(src, run: str, step: int, scratch: Path, sets: list[str]):
     spec["farm"]["twin"] = False
     for s in sets:
         set_option(spec, s)
+    from macro.spec import parse_scene
+
+    try:
+        parse_scene(spec)
+    except ValueError as exc:
+        raise SystemExit(f"--set: {exc}") from None
     dst = RunStore(scratch)
     keep = {k: v for k, v in attrs.items() if k not in ("twin", "result")}
     keep.update(spec=json.dumps(spec), checkpoint=step, status="cancelled", name=name)
@@ -135,6 +139,8 @@ def main() -> None:
     ap.add_argument("--scratch", default="out/fork")
     ap.add_argument("--json", default=None)
     ap.add_argument("--workers", type=int, default=0, help="dask workers (0: serial, in this process)")
+    ap.add_argument("--max-wall", type=float, default=None, metavar="S",
+                    help="stop the fork after S seconds (between evaluations) and report what it reached")
     ap.add_argument("--plot", default=None, metavar="PNG",
                     help="-sigma_yy, q/p' and E_v against the loading parameter: the original run, the fork and "
                          "the original's direct-DEM twin (biaxial and oedometer scenes)")
@@ -149,7 +155,11 @@ def main() -> None:
     start_rows = args.from_step + 1
     stop_at = args.from_step + args.steps
 
+    t_start = time.perf_counter()
+
     def should_stop():
+        if args.max_wall is not None and time.perf_counter() - t_start > args.max_wall:
+            return True
         h = dst.history(name, "load")
         return h is not None and h.shape[0] > stop_at
 
