@@ -139,6 +139,8 @@ def main() -> None:
     ap.add_argument("--scratch", default="out/fork")
     ap.add_argument("--json", default=None)
     ap.add_argument("--workers", type=int, default=0, help="dask workers (0: serial, in this process)")
+    ap.add_argument("--report-only", action="store_true",
+                    help="no new fork: report (and plot) the fork already in --scratch, e.g. one stopped by hand")
     ap.add_argument("--max-wall", type=float, default=None, metavar="S",
                     help="stop the fork after S seconds (between evaluations) and report what it reached")
     ap.add_argument("--plot", default=None, metavar="PNG",
@@ -151,9 +153,13 @@ def main() -> None:
     from services.store import RunStore
 
     src = RunStore(args.store)
-    dst, name, spec = fork(src, args.run, args.from_step, Path(args.scratch), args.set)
     start_rows = args.from_step + 1
     stop_at = args.from_step + args.steps
+    if args.report_only:                 # an earlier fork in --scratch, stopped by hand: report it
+        dst, name = RunStore(args.scratch), "fork"
+        report(args, src, dst, name, start_rows, stop_at, None, dst.run_attrs(name).get("error"))
+        return
+    dst, name, spec = fork(src, args.run, args.from_step, Path(args.scratch), args.set)
 
     t_start = time.perf_counter()
 
@@ -183,6 +189,10 @@ def main() -> None:
             client.close()
             cluster.close()
     wall = time.perf_counter() - t0
+    report(args, src, dst, name, start_rows, stop_at, wall, message)
+
+
+def report(args, src, dst, name: str, start_rows: int, stop_at: int, wall, message) -> None:
     a, b = records(src, args.run), records(dst, name)
     nb = min(b["load"].shape[0], stop_at + 1)
     lo, hi = float(b["load"][start_rows - 1]), float(b["load"][nb - 1])
@@ -201,7 +211,9 @@ def main() -> None:
 
     out = {"command": " ".join(sys.argv), "set": args.set, "from_step": args.from_step, "load_range": [lo, hi],
            "fork": cost(b, ib, hi), "fork_wall_s": wall, "fork_workers": args.workers,
+           "forced_steps": int(np.count_nonzero(dst.history(name, "forced")[ib])) if dst.history(name, "forced") is not None else 0,
            "fork_status": dst.run_attrs(name).get("status"), "fork_message": message,
+           "fork_solver": json.loads(dst.run_attrs(name)["spec"])["solver"],
            "original_status": src.run_attrs(args.run).get("status"),
            "fork_curve": {"load": b["load"][ib].tolist(), "qp": b["qp"][ib].tolist(), "syy": b["syy"][ib].tolist(),
                           "newton": b["newton_iter"][ib].tolist(), "cutbacks": b["cutbacks"][ib].tolist()}}
