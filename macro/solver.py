@@ -24,7 +24,10 @@ vectors, so the prestress sets the scale from step 0 on). A step (lambda_n -> la
    ``cutback_factor``, not below ``min_fraction`` of the nominal step: adaptive load steps, large
    where the response is smooth, small near a peak. On failure: nothing is committed, the increment is multiplied by
    ``cutback_factor``; more than ``max_cutbacks`` consecutive failures end the run (status
-   ``failed``, outputs so far kept).
+   ``failed``, outputs so far kept), unless ``accept_tol`` is set and one of the step's attempts
+   had an iterate at residual <= accept_tol: the one that got furthest is then committed at that
+   iterate (``accepted_by = "forced"``, counted in ``n_forced``) and the next step starts from
+   the nominal increment.
 
 Tangent reuse (modified Newton, ``tangent_reuse = m > 0``): a D serves up to m + 1 solves,
 across iterations and steps (the predictor counts as a solve) before the material is asked for a
