@@ -259,7 +259,7 @@ def test_accept_tol_carries_a_jumpy_material_past_its_floor():
     assert len(stop.steps) == 1
 
     opts = spec.solver.model_copy(update={"accept_tol": 1e-2})
-    spec2, problem2, mat2 = _setup("oedometer", "smooth", n=2, strain=strain, steps=steps, tol=1e-12,
+    _, problem2, mat2 = _setup("oedometer", "smooth", n=2, strain=strain, steps=steps, tol=1e-12,
                                    floor_tol=1e-6, max_cutbacks=2)
     res = solve(problem2, Jumpy(mat2, 1e-4), opts)
     assert res.finished and res.final.load_factor == 1.0
