@@ -76,21 +76,20 @@ def fork(src, run: str, step: int, scratch: Path, sets: list[str]):
         parse_scene(spec)
     except ValueError as exc:
         raise SystemExit(f"--set: {exc}") from None
-    dst = RunStore(scratch)
     keep = {k: v for k, v in attrs.items() if k not in ("twin", "result")}
     keep.update(spec=json.dumps(spec), checkpoint=step, status="cancelled", name=name)
-    g = dst.run_group(name)
-    g.attrs.put(keep)
-    return dst, name, spec
+    dst.run_group(name).attrs.put(keep)
+    return dst, name
 
 
 def records(store, run: str) -> dict:
-    h = {k: store.history(run, k) for k in ("load", "newton_iter", "dem_steps", "task_time_s", "q", "p", "sigma",
-                                            "cutbacks", "E_v")}
-    q, p = h["q"], h["p"]
-    h["qp"] = q / p if q.ndim == 1 else np.mean(q / p, axis=1)
-    s = h["sigma"]
-    h["syy"] = -s[:, 1, 1] if s.ndim == 3 else -np.mean(s[:, :, 1, 1], axis=1)
+    """A run's per-step costs and its mean-field curves (q/p', -sigma_yy, E_v as paper_figures.py
+    defines them)."""
+    from paper_figures import curves_of
+
+    h = {k: store.history(run, k) for k in ("load", "newton_iter", "dem_steps", "task_time_s", "cutbacks")}
+    c = curves_of("biaxial", {k: store.history(run, k) for k in ("E", "sigma", "p", "q", "E_v")})
+    h.update(qp=c["qp"], syy=c["syy"], E_v=c["Ev"])
     return h
 
 
@@ -100,8 +99,10 @@ def plot(path: str, src, run: str, a: dict, b: dict, start: int, sets: list[str]
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
+    from paper_figures import curves_of
+
     twin = src.run_attrs(run).get("twin")
-    tw = json.loads(twin)["curves"] if twin else None
+    tw = curves_of("biaxial", json.loads(twin)["curves"]) if twin else None
     fig, ax = plt.subplots(1, 3, figsize=(15, 4.2))
     series = [("original run", a, slice(0, None), "k-"), (f"fork: {' '.join(sets)}", b, slice(start - 1, None), "C3-")]
     for label, h, sl, style in series:
@@ -110,12 +111,10 @@ def plot(path: str, src, run: str, a: dict, b: dict, start: int, sets: list[str]
         ax[1].plot(x, h["qp"][sl], style)
         ax[2].plot(x, h["E_v"][sl], style)
     if tw is not None:
-        E = np.asarray(tw["E"], dtype=np.float64)
-        s = np.asarray(tw["sigma"], dtype=np.float64)
-        x = -100.0 * E[:, 1, 1]
-        ax[0].plot(x, -s[:, 1, 1], "C0--", label="direct-DEM twin (same sample)")
-        ax[1].plot(x, np.asarray(tw["q"]) / np.asarray(tw["p"]), "C0--")
-        ax[2].plot(x, tw["E_v"], "C0--")
+        x = 100.0 * tw["x"]
+        ax[0].plot(x, tw["syy"], "C0--", label="direct-DEM twin (same sample)")
+        ax[1].plot(x, tw["qp"], "C0--")
+        ax[2].plot(x, tw["Ev"], "C0--")
     for a_, yl in zip(ax, ("-sigma_yy [N/m] (compression > 0)", "q / p'  (q = (s1 - s2)/2, p' = -(s1 + s2)/2)",
                            "E_v = det F - 1 (dilation > 0)")):
         a_.set_xlabel("loading parameter [%] (axial strain -E_yy)")
@@ -159,7 +158,7 @@ def main() -> None:
         dst, name = RunStore(args.scratch), "fork"
         report(args, src, dst, name, start_rows, stop_at, None, dst.run_attrs(name).get("error"))
         return
-    dst, name, spec = fork(src, args.run, args.from_step, Path(args.scratch), args.set)
+    dst, name = fork(src, args.run, args.from_step, Path(args.scratch), args.set)
 
     t_start = time.perf_counter()
 
@@ -209,9 +208,10 @@ def report(args, src, dst, name: str, start_rows: int, stop_at: int, wall, messa
                 "task_time_s_per_0.1%": float(h["task_time_s"][idx].sum() / dl),
                 "cutbacks": int(h["cutbacks"][idx].sum())}
 
+    forced = dst.history(name, "forced")
     out = {"command": " ".join(sys.argv), "set": args.set, "from_step": args.from_step, "load_range": [lo, hi],
            "fork": cost(b, ib, hi), "fork_wall_s": wall, "fork_workers": args.workers,
-           "forced_steps": int(np.count_nonzero(dst.history(name, "forced")[ib])) if dst.history(name, "forced") is not None else 0,
+           "forced_steps": 0 if forced is None else int(np.count_nonzero(forced[ib])),
            "fork_status": dst.run_attrs(name).get("status"), "fork_message": message,
            "fork_solver": json.loads(dst.run_attrs(name)["spec"])["solver"],
            "original_status": src.run_attrs(args.run).get("status"),
