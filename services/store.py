@@ -369,7 +369,10 @@ def _tree_bytes(entry: os.DirEntry) -> int:
 
 
 def _complete_on_disk(path: str) -> bool:
-    """Whether a local state group's metadata carries ``complete`` (written last)."""
+    """Whether a local state group's metadata carries ``complete`` (written last): what
+    :meth:`RunStore.has_state` answers, read from the file itself because ``size_bytes`` asks it
+    of every state it has not seen (0.03 ms here against 1.6 ms through zarr: 3.5 s on the first
+    checkpoint of a resumed run on a 2 200-state store)."""
     try:
         with open(os.path.join(path, "zarr.json"), "rb") as f:
             return bool(json.load(f).get("attributes", {}).get("complete", False))
