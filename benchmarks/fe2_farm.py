@@ -1,6 +1,7 @@
 """FE2 farm benchmark: wall time with 1 and 2 dask worker processes, and the overhead share.
 
     python3 benchmarks/fe2_farm.py [--n 64] [--steps 3] [--nx 2 --ny 2] [--workers 1 2] [--reps 1]
+        [--variants shipped] [--sample-store DIR]
 
 Runs the smooth biaxial scene (16 Gauss points on the paper's 2 x 2 mesh by default) serially and
 on local clusters with W worker processes (one thread each), side by side, and prints per run:
@@ -10,6 +11,13 @@ workers together), and the parallel efficiency T_1 / (W T_W); and the CPU second
 process (macro solver, client and, on a local cluster, the dask scheduler) and of the workers,
 with the share of the cores' time spent on anything but DEM drives (``non_dem_cpu_share``: on a
 machine with no spare core that CPU is taken from the DEM work).
+
+``--variants`` compares ways of driving dask on the same runs, interleaved (each repetition runs
+every variant): ``shipped`` (the defaults: a batch's jobs submitted as one graph per priority,
+dask's periodic chores made rarer by ``services.cluster.QUIET_DASK``), ``per-job`` (one
+``client.submit`` per job), ``dask-defaults`` (dask's own intervals), ``before`` (both: the farm
+as it was before those two changes). ``--sample-store DIR`` prepares the sample once in DIR and
+copies it into each run's fresh store (a 400-disc preparation is minutes on a slow machine).
 """
 from __future__ import annotations
 
@@ -45,29 +53,89 @@ def _worker_cpu(client) -> float:
     return float(sum(client.run(_cpu_seconds).values()))
 
 
-def one(args, workers: int | None) -> dict:
+VARIANTS = {"shipped": (True, True), "per-job": (False, True), "dask-defaults": (True, False),
+            "before": (False, False)}  # name -> (batched submission, quiet cluster)
+
+
+def _task_cpu(client) -> float:
+    """CPU seconds of the task threads of all workers so far (0 without a cluster)."""
+    if client is None:
+        return 0.0
+    try:
+        from services.tasks import task_cpu_seconds
+    except ImportError:  # older code (PYTHONPATH at an older tree, for a before / after comparison)
+        return float("nan")
+    return float(sum(client.run(task_cpu_seconds).values()))
+
+
+def _accepts(fn, name: str) -> bool:
+    import inspect
+
+    return name in inspect.signature(fn).parameters
+
+
+def idle_breakdown(batches: list, workers: int, wall: float) -> dict:
+    """Where the workers waited inside farm calls, from the executor's timeline (per call: submit
+    time, gather time, each task's worker and span): before their first task (``lead``: submit
+    and scheduling latency, or a base run that dependants wait for), between tasks (``gaps``:
+    latency from one task to the next), after their last task (``tail``: the others still finish
+    the call's last runs), and calls in which a worker got no task at all (``unused``); each as a
+    share of the cores' time W wall."""
+    pids = sorted({sp[0] for _, _, spans, *_ in batches for _, sp in spans})
+    out = {"lead": 0.0, "gaps": 0.0, "tail": 0.0, "unused": 0.0}
+    for t0, t1, spans, *_ in batches:
+        by_pid: dict = {}
+        for _, (pid, a, b) in spans:
+            by_pid.setdefault(pid, []).append((a, b))
+        for pid in pids:
+            iv = sorted(by_pid.get(pid, []))
+            if not iv:
+                out["unused"] += t1 - t0
+                continue
+            out["lead"] += max(0.0, iv[0][0] - t0)
+            end = iv[0][1]
+            for a, b in iv[1:]:
+                out["gaps"] += max(0.0, a - end)
+                end = max(end, b)
+            out["tail"] += max(0.0, t1 - end)
+    return {f"{k}_share": v / (workers * wall) for k, v in out.items()}
+
+
+def one(args, workers: int | None, variant: str = "shipped") -> dict:
     from services import fe2
     from services.executor import DaskExecutor, SerialExecutor
     from services.store import RunStore
 
+    batched, quiet = VARIANTS[variant]
     cluster = client = None
     if workers:
         from services.cluster import start_local_cluster
 
-        cluster, client = start_local_cluster(workers, dashboard=False)
+        kw = {"quiet": quiet} if _accepts(start_local_cluster, "quiet") else {}
+        cluster, client = start_local_cluster(workers, dashboard=False, **kw)
         client.run(lambda: __import__("worker.rve"))  # import (and load numba's cache) before timing
     try:
         with tempfile.TemporaryDirectory() as d:
-            store = RunStore(f"{d}/store")
-            ex = DaskExecutor(client) if client else SerialExecutor()
             scene = parse_scene(spec(args))
-            if not args.with_prep:
+            if args.sample_store and not args.with_prep:
+                import shutil
+
+                seed_store = RunStore(args.sample_store)
+                pj = fe2.dem_params(scene).to_json()
+                key = fe2.sample_key(pj)
+                if key not in seed_store.prepared():
+                    seed_store.add_prepared(key, fe2.prepare_task(seed_store.url, pj, key))
+                shutil.copytree(args.sample_store, f"{d}/store")
+            store = RunStore(f"{d}/store")
+            kw = {"batched": batched} if _accepts(DaskExecutor, "batched") else {}
+            ex = DaskExecutor(client, timeline=True, **kw) if client else SerialExecutor()
+            if not args.with_prep and not args.sample_store:
                 # the sample is prepared in the store before the timing (a one-off cost of a few
                 # seconds that a 100-step run does not notice); the run reuses it
                 pj = fe2.dem_params(scene).to_json()
                 key = fe2.sample_key(pj)
                 store.add_prepared(key, fe2.prepare_task(store.url, pj, key))
-            wcpu0 = _worker_cpu(client)
+            wcpu0, tcpu0 = _worker_cpu(client), _task_cpu(client)
             t0, c0 = time.perf_counter(), time.process_time()
             doc = fe2.run_scene(scene, store, "b", executor=ex)
             wall = time.perf_counter() - t0
@@ -75,6 +143,7 @@ def one(args, workers: int | None) -> dict:
             # and the client's threads) and of the worker processes during the run
             driver_cpu = time.process_time() - c0
             worker_cpu = _worker_cpu(client) - wcpu0
+            task_cpu = _task_cpu(client) - tcpu0
     finally:
         if client:
             client.close()
@@ -85,7 +154,7 @@ def one(args, workers: int | None) -> dict:
     total = doc["timings"]["task_total_time_s"]
     farm = doc["timings"]["farm_call_time_s"]
     w = workers or 1
-    return {"workers": workers or 0, "wall_s": wall, "prep_s": prep, "dem_task_time_s": task,
+    return {"workers": workers or 0, "variant": variant if workers else "serial", "wall_s": wall, "prep_s": prep, "dem_task_time_s": task,
             "task_total_time_s": total,
             "overhead_share": 1.0 - (task + prep) / (w * wall),
             # split of the overhead: inside the tasks (state load / write, option parsing) and
@@ -97,10 +166,15 @@ def one(args, workers: int | None) -> dict:
             # idle while the driver works (macro solve, history writes, start and end of the run)
             "idle_in_farm_share": (w * farm - total) / (w * wall),
             "driver_share": 1.0 - (w * farm + prep) / (w * wall),
-            "driver_cpu_s": driver_cpu, "worker_cpu_s": worker_cpu,
+            "driver_cpu_s": driver_cpu, "worker_cpu_s": worker_cpu, "task_cpu_s": task_cpu,
+            # the cores' time not spent computing in the task threads: the tasks' own wall time
+            # (in dem_task_time_s) also counts the time their thread waited for a core taken by
+            # dask's event loops or the driver, which the overhead_share above does not see
+            "cpu_overhead_share": (1.0 - task_cpu / (w * wall)) if workers else float("nan"),
             # CPU spent on anything but DEM drives, as a share of the cores' time (W workers on
             # W cores): on a machine with no spare core it is taken from the DEM work
             "non_dem_cpu_share": (driver_cpu + worker_cpu - task) / (w * wall),
+            **(idle_breakdown(ex.batches, w, wall) if workers else {}),
             "dem_steps": doc["dem_steps"], "tasks": doc["tasks"], "newton": doc["newton"]}
 
 
@@ -115,29 +189,33 @@ def main() -> None:
     ap.add_argument("--reps", type=int, default=1)
     ap.add_argument("--json", default=None)
     ap.add_argument("--no-serial", action="store_true", help="skip the serial (no dask) variant")
+    ap.add_argument("--variants", nargs="+", default=["shipped"], choices=sorted(VARIANTS))
+    ap.add_argument("--sample-store", default=None, help="prepare the sample once in this store and copy it")
     ap.add_argument("--with-prep", action="store_true",
                     help="time the sample preparation too (by default it is done before the timing)")
     args = ap.parse_args()
     rows = []
+    runs = ([] if args.no_serial else [(None, "serial")]) + [(w, v) for v in args.variants for w in args.workers]
     for _ in range(args.reps):
-        for w in ([] if args.no_serial else [None]) + list(args.workers):  # interleaved: serial, 1, 2, serial, ...
-            r = one(args, w)
+        for w, v in runs:  # interleaved: serial, each variant's 1 and 2 workers, serial, ...
+            r = one(args, w, "shipped" if w is None else v)
             rows.append(r)
             print(json.dumps(r), flush=True)
     med = {}
-    for w in ([] if args.no_serial else [0]) + list(args.workers):
-        rs = [r for r in rows if r["workers"] == w]
-        med[w] = {k: statistics.median(r[k] for r in rs) for k in (
-            "wall_s", "dem_task_time_s", "overhead_share", "in_task_share", "idle_in_farm_share", "driver_share",
-            "driver_cpu_s", "worker_cpu_s", "non_dem_cpu_share")}
-    t1 = med[args.workers[0]]["wall_s"] if args.workers[0] == 1 else None
-    print(f"\n{'workers':>8} {'wall [s]':>9} {'DEM task [s]':>13} {'overhead':>9} {'in tasks':>9} "
-          f"{'idle':>9} {'driver':>9} {'efficiency':>10} {'driver CPU':>11} {'non-DEM CPU':>12}")
-    for w, m in med.items():
+    for w, v in runs:
+        rs = [r for r in rows if r["workers"] == (w or 0) and r["variant"] == v]
+        med[f"{v}/{w or 0}"] = {k: statistics.median(r[k] for r in rs) for k in (
+            "wall_s", "dem_task_time_s", "overhead_share", "cpu_overhead_share", "in_task_share",
+            "idle_in_farm_share", "driver_share", "driver_cpu_s", "worker_cpu_s", "task_cpu_s", "non_dem_cpu_share")}
+    print(f"\n{'variant':>14} {'workers':>8} {'wall [s]':>9} {'DEM task [s]':>13} {'overhead':>9} {'CPU ovh':>8} "
+          f"{'in tasks':>9} {'idle':>9} {'driver':>9} {'efficiency':>10} {'driver CPU':>11} {'non-DEM CPU':>12}")
+    for w, v in runs:
+        m = med[f"{v}/{w or 0}"]
+        t1 = med.get(f"{v}/1", {}).get("wall_s")
         eff = (t1 / (w * m["wall_s"])) if (t1 and w) else float("nan")
-        print(f"{w or 'serial':>8} {m['wall_s']:9.1f} {m['dem_task_time_s']:13.1f} {m['overhead_share']:9.1%} "
-              f"{m['in_task_share']:9.1%} {m['idle_in_farm_share']:9.1%} {m['driver_share']:9.1%} {eff:10.2f} "
-              f"{m['driver_cpu_s']:10.1f}s {m['non_dem_cpu_share']:12.1%}")
+        print(f"{v:>14} {w or 'serial':>8} {m['wall_s']:9.1f} {m['dem_task_time_s']:13.1f} {m['overhead_share']:9.1%} "
+              f"{m['cpu_overhead_share']:8.1%} {m['in_task_share']:9.1%} {m['idle_in_farm_share']:9.1%} "
+              f"{m['driver_share']:9.1%} {eff:10.2f} {m['driver_cpu_s']:10.1f}s {m['non_dem_cpu_share']:12.1%}")
     per_step = rows[0]["wall_s"] / max(rows[0]["dem_steps"], 1) / args.n
     print(f"\nserial cost: {per_step * 1e9:.0f} ns per disc-step including overheads")
     if args.json:

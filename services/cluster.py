@@ -15,8 +15,26 @@ def worker_env() -> dict:
     return env
 
 
-def start_local_cluster(n_workers: int = 2, processes: bool = True, dashboard: bool = True):
-    """A LocalCluster on 127.0.0.1 with one single-threaded worker per process; returns (cluster, client)."""
+# dask's periodic chores, made rarer on the local cluster: on a machine with no spare core their
+# CPU is taken from the DEM work. By default a worker samples its own stack every 10 ms (the
+# dashboard's profile), reads its memory every 100 ms and the system's counters every 500 ms; a
+# py-spy profile of a 2-worker FE2 run showed those chores and the event loop's bookkeeping
+# around them at 11-17 % of a core per worker, against DEM tasks that keep it busy (numbers in
+# docs/benchmarks.md, section "farm overhead"). Tasks, results and the memory limits are unchanged.
+QUIET_DASK = {
+    "distributed.worker.profile.enabled": False,
+    "distributed.worker.memory.monitor-interval": "1s",
+    "distributed.admin.system-monitor.interval": "2s",
+    "distributed.admin.system-monitor.disk": False,   # psutil's disk counters walk every block device
+    "distributed.admin.tick.interval": "200ms",
+}
+
+
+def start_local_cluster(n_workers: int = 2, processes: bool = True, dashboard: bool = True,
+                        quiet: bool = True):
+    """A LocalCluster on 127.0.0.1 with one single-threaded worker per process; returns (cluster, client).
+
+    ``quiet``: with :data:`QUIET_DASK` (False: dask's own intervals, for the farm benchmark)."""
     import dask
     from distributed import Client, LocalCluster
 
@@ -27,8 +45,9 @@ def start_local_cluster(n_workers: int = 2, processes: bool = True, dashboard: b
     kw = {"host": "127.0.0.1", "env": worker_env()} if processes else {}  # in-process: inproc://, no network
     # work stealing every 10 ms instead of 100 ms: an iteration's last tangent runs move to an idle
     # worker sooner (measured: idle worker time per Newton iteration 0.37 -> 0.27 s, 16 points)
-    with dask.config.set({"distributed.worker.daemon": False,
-                          "distributed.scheduler.work-stealing-interval": "10ms"}):
+    cfg = {"distributed.worker.daemon": False, "distributed.scheduler.work-stealing-interval": "10ms",
+           **(QUIET_DASK if quiet else {})}
+    with dask.config.set(cfg):
         cluster = LocalCluster(n_workers=n_workers, threads_per_worker=1, processes=processes,
                                dashboard_address="127.0.0.1:0" if dashboard else ":0", **kw)
     return cluster, Client(cluster)

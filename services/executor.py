@@ -9,10 +9,17 @@ from __future__ import annotations
 
 import logging
 import time
+import uuid
 from dataclasses import dataclass, field
 from typing import Any, Callable
 
 log = logging.getLogger(__name__)
+
+try:  # dask's task spec (dask >= 2024.12): a batch goes to the scheduler as one graph
+    from dask._expr import LLGExpr as _LLGExpr
+    from dask._task_spec import Task as _Task, TaskRef as _TaskRef, parse_input as _parse_input
+except ImportError:  # pragma: no cover - older dask: one submit per job
+    _Task = _TaskRef = _LLGExpr = _parse_input = None
 
 
 @dataclass(frozen=True)
@@ -110,8 +117,17 @@ class DaskExecutor:
     resubmitted under a new key up to ``retries`` times.
     """
 
-    def __init__(self, client, retries: int = 3, timeline: bool = False):
+    def __init__(self, client, retries: int = 3, timeline: bool = False, batched: bool = True,
+                 direct: bool | None = None):
         self.client = client
+        # ``batched``: a batch's jobs go to the scheduler as one graph per priority; False: one
+        # ``submit`` per job (the same tasks and results; kept for the farm benchmark's comparison)
+        self.batched = bool(batched) and _Task is not None
+        # results fetched from the workers directly, not relayed by the scheduler (a third of the
+        # driver's CPU per result): on a cluster this process started, whose workers it can
+        # reach; on a scheduler given by address, dask's default (its workers may sit on a
+        # network only the scheduler sees)
+        self.direct = (getattr(client, "cluster", None) is not None) if direct is None else bool(direct)
         self.retries = int(retries)
         self.futures: dict[str, Any] = {}
         self.jobs: dict[str, Job] = {}   # job of every held future (a lost chain is resubmitted from it)
@@ -130,6 +146,51 @@ class DaskExecutor:
             fut.add_done_callback(lambda f: self._done())
         return fut
 
+    def _submit_batch(self, jobs: list[Job]) -> None:
+        """Submits a batch's new jobs, one graph per priority, dependencies (on jobs of this batch
+        or on held futures of earlier ones) as references; the futures in ``self.futures``.
+
+        One graph message per priority instead of one per task: the client's and the scheduler's
+        CPU per task goes down by a third (measured in docs/benchmarks.md), and on a machine with
+        no spare core that CPU is taken from the DEM work. Without dask's task spec (older dask),
+        one ``submit`` per job."""
+        if not jobs:
+            return
+        if not self.batched:
+            for job in jobs:
+                self.futures[job.key] = self._submit(job, job.key)
+            return
+        by_priority: dict[int, list[Job]] = {}
+        for job in jobs:
+            by_priority.setdefault(job.priority, []).append(job)
+        # a job depends only on jobs before it in the batch (or on earlier batches), and the
+        # lower priorities never feed the higher ones' graphs: base runs (1) come first in the
+        # graph order too, then the tangent runs (0) that take them
+        for prio in sorted(by_priority, reverse=True):
+            group = by_priority[prio]
+            dsk = {}
+            for job in group:
+                args = [self._ref(a, dsk) if isinstance(a, Dep) else _parse_input(a) for a in job.args]
+                dsk[job.key] = _Task(job.key, job.fn, *args, job.key)
+            keys = [j.key for j in group]
+            # a token of our own: the graph's content need not be hashed (keys are unique already)
+            expr = _LLGExpr(dsk, _determ_token=uuid.uuid4().hex)
+            futs = self.client.get(expr, keys, sync=False, priority=prio, fifo_timeout=0)
+            for job, fut in zip(group, futs):
+                self.futures[job.key] = fut
+                if self.on_progress and job.counted:
+                    fut.add_done_callback(lambda f: self._done())
+
+    def _ref(self, dep: Dep, dsk: dict):
+        """A dependency: on a job of the graph being built, or on a held future."""
+        if dep.key in dsk:
+            return _TaskRef(dep.key)
+        try:
+            return self.futures[dep.key]
+        except KeyError:
+            raise RuntimeError(f"job depends on {dep.key}, which is neither held nor submitted before it "
+                               "(a dependency of lower priority in the same batch?)") from None
+
     def _done(self):
         self.counts.done += 1
         if self.on_progress:
@@ -139,36 +200,44 @@ class DaskExecutor:
                 log.debug("progress callback failed", exc_info=True)
 
     def run(self, jobs: list[Job]) -> dict[str, Any]:
-        from distributed import KilledWorker, wait
+        from distributed import KilledWorker, as_completed
 
         new = []
         self.last_new = []
         t_submit = time.time()
+        batch_keys: set[str] = set()
         for job in jobs:
-            if job.key in self.futures:
+            if job.key in self.futures or job.key in batch_keys:
                 self.counts.deduplicated += job.counted
                 continue
-            self.futures[job.key] = self._submit(job, job.key)
+            batch_keys.add(job.key)
             self.jobs[job.key] = job
             new.append(job)
             if job.counted:
                 self.counts.submitted += 1
                 self.last_new.append(job.key)
-        # the results wanted, fetched in one gather per round (one transfer per worker, not one
-        # round trip per task); a task lost with its worker is resubmitted, with the chain of
-        # lost results it depends on, and the next round fetches what is still missing
+        self._submit_batch(new)
+        marks = {"submitted": time.time()}
+        # the results wanted, fetched while the others still run: each gather takes the results
+        # finished since the last one (one transfer per worker, not one round trip per task), so
+        # the call ends soon after its last task instead of after one gather of all of them
+        # (80 results: 0.1-0.3 s on a slow host). A task lost with its worker is resubmitted,
+        # with the chain of lost results it depends on, and the next round fetches what is
+        # still missing.
         want = list(dict.fromkeys(j.key for j in jobs if j.gather))
         out = {}
         attempts: dict[str, int] = {}
         while want:
-            futs = [self.futures[k] for k in want]
-            wait(futs)
-            ok = [k for k, f in zip(want, futs) if f.status == "finished"]
-            if ok:
+            key_of = {self.futures[k].key: k for k in want}
+            for chunk in as_completed([self.futures[k] for k in want]).batches():
+                ok = [f for f in chunk if f.status == "finished"]
+                if not ok:
+                    continue
                 try:
-                    out.update(zip(ok, self.client.gather([self.futures[k] for k in ok])))
+                    out.update(zip((key_of[f.key] for f in ok), self.client.gather(ok, direct=self.direct or None)))
                 except (KilledWorker, OSError):   # a holder died after its task finished
-                    log.warning("results lost during the gather: fetching them one by one")
+                    log.warning("results lost during the gather: fetching them again")
+            marks.setdefault("gathered", time.time())
             lost = [k for k in want if k not in out]
             for k in lost:
                 try:
@@ -189,7 +258,7 @@ class DaskExecutor:
                     # a base result's small part rides in its variation / condensed result
                     base = r.get("base")
                     spans += [(f"{k}:base", base["span"])] if isinstance(base, dict) and "span" in base else []
-            self.batches.append((t_submit, time.time(), spans))
+            self.batches.append((t_submit, time.time(), spans, marks))
         # tasks rescheduled by dask after their worker died ("suspicious" on the scheduler)
         try:
             self.counts.retried += int(self.client.run_on_scheduler(_suspicious, keys=[j.key for j in new if j.counted]))

@@ -32,17 +32,35 @@ log = logging.getLogger(__name__)
 STATE_TYPES = {"dem": ("worker.state", "RVEState"), "standin": ("worker.standin", "StandinState")}
 
 
+# CPU seconds of the task threads of this process, all tasks so far (read by the farm benchmark:
+# the tasks' wall times also count the time their thread waited for a core)
+_TASK_CPU = {"s": 0.0}
+
+
+def task_cpu_seconds() -> float:
+    return _TASK_CPU["s"]
+
+
 def _timed(fn):
     """Adds ``task_total_s``, the task's whole time on the worker (state load, DEM run, state
     write), to its result, so the farm can tell DEM work (``wall_time_s``) from store I/O."""
     @functools.wraps(fn)
     def wrapper(*args, **kw):
-        t0, w0 = time.perf_counter(), time.time()
+        t0, w0, c0 = time.perf_counter(), time.time(), time.thread_time()
         out = fn(*args, **kw)
+        _TASK_CPU["s"] += time.thread_time() - c0
         out["task_total_s"] = time.perf_counter() - t0
         out["span"] = (os.getpid(), w0, time.time())  # worker process, start, end (epoch s): timelines
         return out
     return wrapper
+
+
+def _wire(a) -> list:
+    """A small float64 array as nested Python floats for the trip to the caller: dask sends a
+    dict of plain values in one pickle, where each numpy array costs a frame of its own (a
+    gather of 80 tangent results: 120 ms instead of 300 ms on the driver's side, measured in
+    docs/benchmarks.md). Exact: a Python float is the same double; ``np.asarray`` gives it back."""
+    return np.asarray(a, dtype=np.float64).tolist()
 
 
 def _single_thread() -> None:
@@ -91,7 +109,7 @@ def base_run_task(store_url: str, model: str, committed, F_trial, opts_kw: dict,
     st = _committed_state(store_url, model, committed)
     r = gauss.base_step(model, st, np.asarray(F_trial, dtype=np.float64), gauss.GaussOptions(**opts_kw))
     d = r.state.to_dict()
-    return {"P": np.asarray(r.P), "sigma": np.asarray(r.sigma), "state_key": hash_arrays(d), "state": d, **_diag(r)}
+    return {"P": _wire(r.P), "sigma": _wire(r.sigma), "state_key": hash_arrays(d), "state": d, **_diag(r)}
 
 
 def summary_task(base: dict, task_key: str) -> dict:
@@ -118,7 +136,7 @@ def variation_task(store_url: str, model: str, base: dict, F_prev, F_trial, opts
     n = gauss.tangent_nsteps(model, B, Fp, Ft, opts)
     r = gauss.variation_run(model, B, Fp, Ft, opts, nsteps=n)
     # the base result's small part rides along: the caller needs no summary task for this point
-    return {"P": np.asarray(r.P), "nsteps": n, **_diag(r), "base": summary_task(base, task_key)}
+    return {"P": _wire(r.P), "nsteps": n, **_diag(r), "base": summary_task(base, task_key)}
 
 
 @_timed
@@ -132,7 +150,7 @@ def perturbation_task(store_url: str, model: str, base: dict, F_prev, F_trial, k
     F_V, _ = gauss.variation_target(Fp, Ft, opts)
     n = gauss.tangent_nsteps(model, B, Fp, Ft, opts)
     r = gauss.perturbation_run(model, B, F_V, kl, n, opts)
-    return {"P": np.asarray(r.P), "nsteps": n, **_diag(r)}
+    return {"P": _wire(r.P), "nsteps": n, **_diag(r)}
 
 
 @_timed
@@ -142,7 +160,7 @@ def algorithmic_task(store_url: str, model: str, committed, F_trial, kl: str, op
     _single_thread()
     st = _committed_state(store_url, model, committed)
     r = gauss.algorithmic_run(model, st, np.asarray(F_trial, dtype=np.float64), kl, gauss.GaussOptions(**opts_kw))
-    return {"P": np.asarray(r.P), **_diag(r)}
+    return {"P": _wire(r.P), **_diag(r)}
 
 
 @_timed
@@ -150,6 +168,6 @@ def condensed_task(store_url: str, model: str, base: dict, task_key: str) -> dic
     """Condensed tangent of B (no DEM run)."""
     _single_thread()
     B = _base_state(store_url, model, base)
-    return {"D": np.asarray(gauss.condensed_tangent(model, B)), "dem_steps": 0, "converged": True,
+    return {"D": _wire(gauss.condensed_tangent(model, B)), "dem_steps": 0, "converged": True,
             "residual": 0.0, "wall_time_s": 0.0, "contacts_gained": 0, "contacts_lost": 0, "sliding_fraction": 0.0,
             "base": summary_task(base, task_key)}

@@ -1,0 +1,87 @@
+"""The executors on hand-made jobs: batched submission (one graph per priority) against one submit
+per job and the serial executor, dependencies inside a batch and on earlier batches, dedup,
+priorities, and the error for a dependency the batch cannot satisfy."""
+import time
+
+import pytest
+
+from services.executor import DaskExecutor, Dep, Job, SerialExecutor
+
+
+def leaf(x, key):
+    return {"v": x, "t0": time.perf_counter(), "key": key}
+
+
+def add(a, b, k, key):
+    # a and b are results of other jobs (dicts), k a literal; the task's own key comes last
+    time.sleep(0.002)
+    return {"v": a["v"] + b["v"] + k, "t0": time.perf_counter(), "key": key}
+
+
+def batches(p=""):
+    """Two batches as the FE2 material sends them: base-like jobs (priority 1) first, jobs that
+    take them (priority 0), a job given twice in a batch, and a second batch that depends on
+    a held result of the first and repeats one of its keys."""
+    a, b, c, d, e = (p + x for x in "abcde")
+    first = [Job(a, leaf, (1.0,), priority=1, gather=False), Job(b, leaf, (2.0,), priority=1),
+             Job(c, add, (Dep(a), Dep(b), 10.0)), Job(d, add, (Dep(a), Dep(a), 0.5)),
+             Job(c, add, (Dep(a), Dep(b), 10.0))]
+    second = [Job(e, add, (Dep(c), Dep(a), 100.0)), Job(b, leaf, (2.0,), priority=1)]
+    return first, second
+
+
+def run_both(ex, prefix=""):
+    """Results by key without the prefix (each executor gets keys of its own: a key cancelled on
+    the scheduler is not reused at once), and the counts."""
+    first, second = batches(prefix)
+    r1 = ex.run(first)
+    r2 = ex.run(second)
+    n = len(prefix)
+    return ({k[n:]: v["v"] for k, v in r1.items()}, {k[n:]: v["v"] for k, v in r2.items()}, ex.counts.as_dict())
+
+
+@pytest.fixture(scope="module")
+def one_worker_client():
+    from distributed import Client, LocalCluster
+
+    cluster = LocalCluster(n_workers=1, threads_per_worker=1, processes=False, dashboard_address=None)
+    client = Client(cluster)
+    yield client
+    client.close()
+    cluster.close()
+
+
+@pytest.mark.distributed
+def test_batched_submission_gives_the_serial_results_and_counts(one_worker_client):
+    expect = run_both(SerialExecutor())
+    # hand-computed: c = 1 + 2 + 10, d = 1 + 1 + 0.5, e = 13 + 1 + 100; "a" is never gathered
+    assert expect[0] == {"b": 2.0, "c": 13.0, "d": 2.5}
+    assert expect[1] == {"e": 114.0, "b": 2.0}
+    # 4 distinct jobs in the first batch (c given twice), 1 new in the second (b held already)
+    assert expect[2] == {"submitted": 5, "deduplicated": 2, "retried": 0}
+    for batched in (True, False):
+        ex = DaskExecutor(one_worker_client, batched=batched)
+        assert ex.batched is batched
+        assert run_both(ex, f"batched{batched}-") == expect
+        ex.cancel()
+
+
+@pytest.mark.distributed
+def test_batched_submission_keeps_priorities(one_worker_client):
+    """One worker thread: every priority-1 job starts before any priority-0 job, although the
+    batch lists the priority-0 jobs first."""
+    ex = DaskExecutor(one_worker_client)
+    jobs = [Job(f"lo{i}", leaf, (float(i),), priority=0) for i in range(6)]
+    jobs += [Job(f"hi{i}", leaf, (float(i),), priority=1) for i in range(6)]
+    res = ex.run(jobs)
+    assert max(res[f"hi{i}"]["t0"] for i in range(6)) < min(res[f"lo{i}"]["t0"] for i in range(6))
+    ex.cancel()
+
+
+@pytest.mark.distributed
+def test_dependency_on_a_later_priority_is_refused_by_name(one_worker_client):
+    ex = DaskExecutor(one_worker_client)
+    jobs = [Job("late", leaf, (1.0,), priority=0), Job("early", add, (Dep("late"), Dep("late"), 0.0), priority=1)]
+    with pytest.raises(RuntimeError, match="depends on late"):
+        ex.run(jobs)
+    ex.cancel()
