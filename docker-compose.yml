@@ -10,6 +10,16 @@
 # The commands are the project's own: a test runs the same three as local processes
 # (tests/api/test_api_deployment.py).
 
+# dask's periodic chores made rarer, as on rvefarm's local cluster (services.cluster.QUIET_DASK;
+# a test keeps the two equal): with one single-threaded worker per core, their CPU is taken from
+# the DEM work (docs/farm_overhead.md)
+x-dask-quiet: &dask-quiet
+  DASK_DISTRIBUTED__WORKER__PROFILE__ENABLED: "False"
+  DASK_DISTRIBUTED__WORKER__MEMORY__MONITOR_INTERVAL: "1s"
+  DASK_DISTRIBUTED__ADMIN__SYSTEM_MONITOR__INTERVAL: "2s"
+  DASK_DISTRIBUTED__ADMIN__SYSTEM_MONITOR__DISK: "False"
+  DASK_DISTRIBUTED__ADMIN__TICK__INTERVAL: "200ms"
+
 x-rvefarm: &rvefarm
   build: .
   image: rvefarm:latest
@@ -22,6 +32,7 @@ services:
   scheduler:
     <<: *rvefarm
     command: ["dask", "scheduler"]
+    environment: *dask-quiet
     expose: ["8786", "8787"]
     healthcheck:
       test: ["CMD", "python", "-c", "import urllib.request; urllib.request.urlopen('http://localhost:8787/health', timeout=5)"]
@@ -33,6 +44,7 @@ services:
   worker:
     <<: *rvefarm
     command: ["dask", "worker", "tcp://scheduler:8786", "--nthreads", "1", "--dashboard-address", ":8789"]
+    environment: *dask-quiet
     expose: ["8789"]
     deploy:
       replicas: 2

@@ -399,14 +399,17 @@ def run_scene(spec: SceneSpec | dict, store: RunStore, run_id: str | None = None
     return doc
 
 
-def detq_history(store: RunStore, run_id: str) -> dict | None:
+def detq_history(store: RunStore, run_id: str, h: dict | None = None) -> dict | None:
     """det Q per output point that has a tangent: load, step index, per Gauss point min det Q,
-    its angle, the unstable flag and the noise band; None before the first tangent."""
-    load, dm = store.history(run_id, "load"), store.history(run_id, "detq_min")
+    its angle, the unstable flag and the noise band; None before the first tangent. ``h``: the
+    run's histories when the caller has read them already."""
+    if h is None:
+        h = store.histories(run_id, ("load", "detq_min", "has_D", "detq_angle", "unstable", "noise_band"))
+    load, dm = h.get("load"), h.get("detq_min")
     if load is None or dm is None:
         return None
-    has = store.history(run_id, "has_D")
-    angle, unstable, band = (store.history(run_id, k) for k in ("detq_angle", "unstable", "noise_band"))
+    has = h.get("has_D")
+    angle, unstable, band = (h.get(k) for k in ("detq_angle", "unstable", "noise_band"))
     idx = [i for i in range(min(dm.shape[0], load.shape[0])) if has is None or bool(has[i])]
     return {"load": [float(load[i]) for i in idx], "steps": idx,
             "min": [dm[i].tolist() for i in idx], "angle": [angle[i].tolist() for i in idx],
@@ -417,7 +420,7 @@ def detq_history(store: RunStore, run_id: str) -> dict | None:
 def build_result(store: RunStore, run_id: str, spec: SceneSpec, twin: dict | None) -> dict:
     """``result.json`` of an FE2 run, from the store (DESIGN.md section 5)."""
     attrs = store.run_attrs(run_id)
-    h = {name: store.history(run_id, name) for name in store.history_names(run_id)}
+    h = store.histories(run_id)
     nrec = h["load"].shape[0]
     curves = {
         "load": h["load"].tolist(),
@@ -425,7 +428,7 @@ def build_result(store: RunStore, run_id: str, spec: SceneSpec, twin: dict | Non
         "E_v": h["E_v"].tolist(), "reaction": h["reaction"].tolist(), "displacement": h["displacement"].tolist(),
         "platen_stress": h["platen_stress"].tolist(),
     }
-    detq = detq_history(store, run_id)
+    detq = detq_history(store, run_id, h)
     if detq is not None:
         dm = h["detq_min"]
         ref = np.where(dm[0] != 0, dm[0], np.nan)

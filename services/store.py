@@ -282,6 +282,23 @@ class RunStore:
         z = h[name]
         return np.asarray(z[: int(z.attrs.get("rows", z.shape[0]))])
 
+    def histories(self, run_id: str, names=None) -> dict[str, np.ndarray]:
+        """Several histories (default: all) as :meth:`history` gives them, read together: the
+        history group opened and listed once and the arrays read concurrently in one round trip
+        to zarr's I/O loop (the end of a run reads about 30: 1.5 s one by one on a slow host)."""
+        h = self.run_group(run_id)["history"]
+        arrays = dict(h.arrays())
+        if names is not None:
+            arrays = {n: arrays[n] for n in names if n in arrays}
+
+        async def read():
+            async def one(z):
+                return await z.async_array.getitem(slice(0, int(z.attrs.get("rows", z.shape[0]))))
+
+            return await asyncio.gather(*(one(z) for z in arrays.values()))
+
+        return {n: np.asarray(v) for n, v in zip(arrays, zsync(read()))}
+
     def history_names(self, run_id: str) -> list[str]:
         return sorted(self.run_group(run_id)["history"].array_keys())
 

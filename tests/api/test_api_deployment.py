@@ -48,6 +48,25 @@ def test_compose_file_runs_the_projects_commands():
     assert svc["api"]["ports"] == ["8000:8000"]
 
 
+def test_compose_dask_settings_are_the_local_clusters():
+    """The scheduler and workers of the compose file get, through dask's environment variables,
+    the same quiet settings as the local cluster rvefarm starts."""
+    import copy
+
+    import dask
+
+    from services.cluster import QUIET_DASK
+
+    svc = yaml.safe_load((ROOT / "docker-compose.yml").read_text())["services"]
+    for name in ("scheduler", "worker"):
+        env = svc[name]["environment"]
+        assert all(k.startswith("DASK_") for k in env), env
+        cfg = dask.config.update(copy.deepcopy(dask.config.config), dask.config.collect_env(env))
+        got = {k: dask.config.get(k, config=cfg) for k in QUIET_DASK}
+        assert got == QUIET_DASK, (name, got)
+        assert len(env) == len(QUIET_DASK)
+
+
 def test_serve_refuses_a_public_address_without_a_token(processes):
     proc = processes.start("serve-public", rvefarm_argv("serve", "--host", "0.0.0.0", "--port", "0"),
                            env={"RVEFARM_TOKEN": ""})  # empty: no token

@@ -251,11 +251,21 @@ def test_history_rows_written_together_read_back_row_by_row(tmp_path):
         for k, rows in want.items():
             np.testing.assert_array_equal(st.history("r", k), np.array(rows))
         np.testing.assert_array_equal(st.history("r", "single"), -np.arange(40.0))
+        # all of them read together: the same arrays, dtypes included
+        together = st.histories("r")
+        assert sorted(together) == ["F", "a", "n", "single"]
+        for k in together:
+            one = st.history("r", k)
+            assert together[k].dtype == one.dtype
+            np.testing.assert_array_equal(together[k], one)
+        assert sorted(st.histories("r", ("a", "absent"))) == ["a"]
     store.truncate_history("r", 10)
     store.set_history_rows("r", 10, {"a": np.float64(5.0), "F": np.zeros((4, 2, 2)), "n": np.int64(1)})
     back = RunStore(tmp_path / "store")
     assert back.history("r", "a").shape == (11,) and back.history("r", "a")[10] == 5.0
     np.testing.assert_array_equal(back.history("r", "a")[:10], np.array(want["a"][:10]))
+    # the row count of a truncated and rewritten history holds when read together too
+    assert {k: v.shape[0] for k, v in back.histories("r", ("a", "F", "n")).items()} == {"a": 11, "F": 11, "n": 11}
     with pytest.raises(ValueError, match="history F"):
         store.set_history_rows("r", 11, {"F": np.zeros((3, 2, 2))})
 
