@@ -101,6 +101,46 @@ def idle_breakdown(batches: list, workers: int, wall: float) -> dict:
     return {f"{k}_share": v / (workers * wall) for k, v in out.items()}
 
 
+def print_calls(batches: list, min_tasks: int = 20) -> None:
+    """Per farm call with at least ``min_tasks`` results: its length, the tail from the last
+    task's end to the results in hand, and each worker's median gap between tasks [ms]."""
+    import statistics as st
+
+    for i, (t0, t1, spans, *_) in enumerate(batches):
+        if len(spans) < min_tasks:
+            continue
+        by_pid: dict = {}
+        for _, (pid, a, b) in spans:
+            by_pid.setdefault(pid, []).append((a, b))
+        gaps = []
+        for iv in by_pid.values():
+            iv.sort()
+            gaps += [max(0.0, iv[j + 1][0] - iv[j][1]) for j in range(len(iv) - 1)]
+        last = max(b for _, (_, _, b) in spans)
+        print(f"  call {i}: {len(spans)} results, {1e3 * (t1 - t0):.0f} ms, tail {1e3 * (t1 - last):.1f} ms, "
+              f"median gap {1e3 * st.median(gaps) if gaps else float('nan'):.1f} ms", flush=True)
+
+
+def task_times(batches: list) -> dict:
+    """Median task duration [s] per kind (base, variation, perturbation, ...) from the timeline,
+    and what they cap the parallel efficiency of a single Gauss-point job at on 2 workers: its
+    base run, then its five tangent runs over two workers, (B + 5 T) / (2 (B + 3 T))."""
+    import statistics as st
+
+    kinds: dict = {}
+    for _, _, spans, *_ in batches:
+        for k, (_, a, b) in spans:
+            kind = ("write" if k.endswith("-write") else
+                    "base" if k.endswith(":base") or k.endswith("-summary") else k.split("-")[0])
+            kinds.setdefault(kind, []).append(b - a)
+    med = {k: st.median(v) for k, v in kinds.items()}
+    out = {"median_task_s": med}
+    if "base" in med and "perturbation" in med:
+        B, T = med["base"], med["perturbation"]
+        out["single_job_efficiency_cap_2w"] = (B + 5 * T) / (2 * (B + 3 * T))
+    return out
+
+
 def one(args, workers: int | None, variant: str = "shipped") -> dict:
     from services import fe2
     from services.executor import DaskExecutor, SerialExecutor
@@ -143,6 +183,8 @@ def one(args, workers: int | None, variant: str = "shipped") -> dict:
             # and the client's threads) and of the worker processes during the run
             driver_cpu = time.process_time() - c0
             worker_cpu = _worker_cpu(client) - wcpu0
+            if args.calls and client:
+                print_calls(ex.batches)
             task_cpu = _task_cpu(client) - tcpu0
     finally:
         if client:
@@ -175,6 +217,7 @@ def one(args, workers: int | None, variant: str = "shipped") -> dict:
             # W cores): on a machine with no spare core it is taken from the DEM work
             "non_dem_cpu_share": (driver_cpu + worker_cpu - task) / (w * wall),
             **(idle_breakdown(ex.batches, w, wall) if workers else {}),
+            **(task_times(ex.batches) if workers else {}),
             "dem_steps": doc["dem_steps"], "tasks": doc["tasks"], "newton": doc["newton"]}
 
 
@@ -189,6 +232,8 @@ def main() -> None:
     ap.add_argument("--reps", type=int, default=1)
     ap.add_argument("--json", default=None)
     ap.add_argument("--no-serial", action="store_true", help="skip the serial (no dask) variant")
+    ap.add_argument("--calls", action="store_true",
+                    help="print each large farm call's length, tail and median gap between tasks")
     ap.add_argument("--variants", nargs="+", default=["shipped"], choices=sorted(VARIANTS))
     ap.add_argument("--sample-store", default=None, help="prepare the sample once in this store and copy it")
     ap.add_argument("--with-prep", action="store_true",

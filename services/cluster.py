@@ -20,7 +20,7 @@ def worker_env() -> dict:
 # dashboard's profile), reads its memory every 100 ms and the system's counters every 500 ms; a
 # py-spy profile of a 2-worker FE2 run showed those chores and the event loop's bookkeeping
 # around them at 11-17 % of a core per worker, against DEM tasks that keep it busy (numbers in
-# docs/benchmarks.md, section "farm overhead"). Tasks, results and the memory limits are unchanged.
+# docs/farm_overhead.md). Tasks, results and the memory limits are unchanged.
 QUIET_DASK = {
     "distributed.worker.profile.enabled": False,
     "distributed.worker.memory.monitor-interval": "1s",

@@ -151,7 +151,7 @@ class DaskExecutor:
         or on held futures of earlier ones) as references; the futures in ``self.futures``.
 
         One graph message per priority instead of one per task: the client's and the scheduler's
-        CPU per task goes down by a third (measured in docs/benchmarks.md), and on a machine with
+        CPU per task goes down by a quarter to a third (docs/farm_overhead.md), and on a machine with
         no spare core that CPU is taken from the DEM work. Without dask's task spec (older dask),
         one ``submit`` per job."""
         if not jobs:

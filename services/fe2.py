@@ -37,7 +37,7 @@ from worker import acoustic, gauss
 
 from .executor import SerialExecutor
 from .material import FarmMaterial
-from .store import RunStore, hash_arrays
+from .store import OrderedWriter, RunStore, hash_arrays
 
 log = logging.getLogger(__name__)
 
@@ -327,9 +327,10 @@ def run_scene(spec: SceneSpec | dict, store: RunStore, run_id: str | None = None
                 ref_holder["ref"] = rows["detq_min"]
             row.update(rows)
         row["has_D"] = np.bool_(rec.D is not None)
-        store.set_history_rows(run_id, i, row)
-        store.update_run(run_id, step=i, load_factor=rec.load_factor, tasks=totals(),
-                         wall_time_s=wall_before + time.perf_counter() - t_start)
+        row = {k: np.array(v, copy=True) for k, v in row.items()}   # the writer's own copies
+        writer.submit(_write_record, store, run_id, i, row,
+                      dict(step=i, load_factor=rec.load_factor, tasks=totals(),
+                           wall_time_s=wall_before + time.perf_counter() - t_start))
         report(step=i, load_factor=rec.load_factor, newton_iteration=0)
         if should_stop and should_stop():
             raise Cancelled(run_id)
@@ -344,14 +345,13 @@ def run_scene(spec: SceneSpec | dict, store: RunStore, run_id: str | None = None
         cattrs = {"scalars": {k: v for k, v in cpd.items() if k not in ("a", "P", "D", "D_keep")},
                   "present": present}
         if dem:
-            material.flush()   # the committed states, in the workers' memory until now
+            material.flush()   # the committed states, in the workers' memory until now (before the checkpoint)
             arrays["mat_F_committed"] = material.F_committed
             arrays["mat_F_prev"] = material.F_prev
-            cattrs["committed_keys"] = material.committed_keys
-        store.write_checkpoint(run_id, i, arrays, cattrs)
-        nbytes = store.size_bytes()
-        store.set_history_row(run_id, "store_bytes", i, np.int64(nbytes))
-        store.update_run(run_id, tasks=totals(), store_bytes=nbytes)
+            cattrs["committed_keys"] = list(material.committed_keys)
+        arrays = {k: np.array(v, copy=True) for k, v in arrays.items()}
+        # after this step's history rows (submitted earlier, written first)
+        writer.submit(_write_checkpoint, store, run_id, i, arrays, cattrs, totals())
 
     class _Watch:
         """Material proxy: polls cancellation and reports Newton progress between evaluations."""
@@ -372,15 +372,19 @@ def run_scene(spec: SceneSpec | dict, store: RunStore, run_id: str | None = None
         def commit(self):
             self.inner.commit()
 
+    writer = OrderedWriter()
     try:
         result = solve(problem, _Watch(material), spec.solver, store_fields=True, callback=on_record,
                        checkpoint=on_checkpoint, resume=resume_dict)
+        writer.close()   # every committed step's rows and checkpoint in the store
     except Cancelled:
         executor.cancel()
+        _close_quietly(writer)
         store.update_run(run_id, status="cancelled", wall_time_s=wall_before + time.perf_counter() - t_start)
         raise
     except Exception as exc:
         executor.cancel()
+        _close_quietly(writer)
         store.update_run(run_id, status="failed", error=f"{type(exc).__name__}: {exc}",
                          wall_time_s=wall_before + time.perf_counter() - t_start)
         raise
@@ -397,6 +401,29 @@ def run_scene(spec: SceneSpec | dict, store: RunStore, run_id: str | None = None
     doc = build_result(store, run_id, spec, twin)
     store.update_run(run_id, result=json.dumps(doc))
     return doc
+
+
+def _write_record(store: RunStore, run_id: str, i: int, row: dict, attrs: dict) -> None:
+    """A committed step's history rows and progress attributes (on the run's store writer)."""
+    store.set_history_rows(run_id, i, row)
+    store.update_run(run_id, **attrs)
+
+
+def _write_checkpoint(store: RunStore, run_id: str, i: int, arrays: dict, cattrs: dict, tasks: dict) -> None:
+    """A checkpoint (marked complete last), then the store's size (on the run's store writer)."""
+    store.write_checkpoint(run_id, i, arrays, cattrs)
+    nbytes = store.size_bytes()
+    store.set_history_row(run_id, "store_bytes", i, np.int64(nbytes))
+    store.update_run(run_id, tasks=tasks, store_bytes=nbytes)
+
+
+def _close_quietly(writer) -> None:
+    """Waits for the pending writes of a run that is stopping with an error of its own; a write
+    error then is logged, not raised over the first one."""
+    try:
+        writer.close()
+    except Exception:
+        log.exception("a store write failed while the run was stopping")
 
 
 def detq_history(store: RunStore, run_id: str, h: dict | None = None) -> dict | None:

@@ -61,6 +61,59 @@ def _c(arr) -> np.ndarray:
     return a if a.flags.c_contiguous else a.copy(order="C")
 
 
+class OrderedWriter:
+    """Store writes run in order on one thread of their own, so that the caller goes on while
+    zarr writes (an FE2 run's driver submits the next step's tasks while the last step's history
+    rows and checkpoint are written: about 0.3-0.6 s per step on a slow host, during which the
+    workers would otherwise wait).
+
+    A write's error is raised by every later :meth:`submit` and :meth:`drain`, and the writes
+    queued after a failed one do not run; :meth:`drain` waits for all pending writes. What is
+    still pending when the process dies is lost like any unwritten step: a checkpoint is marked
+    complete only after its arrays, and its history rows are submitted before it, so a resume
+    finds the last complete one."""
+
+    def __init__(self, name: str = "rvefarm-store"):
+        from concurrent.futures import ThreadPoolExecutor
+
+        self._pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix=name)
+        self._pending: list = []
+        self._error: BaseException | None = None
+
+    def submit(self, fn, *args, **kw) -> None:
+        self._check()
+        self._pending.append(self._pool.submit(self._run, fn, args, kw))
+
+    def _run(self, fn, args, kw):
+        # after a failed write none of the later ones run: a later step's rows or checkpoint
+        # must not land in the store without the failed one
+        if self._error is not None:
+            return None
+        try:
+            return fn(*args, **kw)
+        except BaseException as exc:
+            self._error = exc
+            raise
+
+    def _check(self) -> None:
+        self._pending = [f for f in self._pending if not f.done()]
+        if self._error is not None:
+            raise self._error
+
+    def drain(self) -> None:
+        pending, self._pending = self._pending, []
+        for f in pending:
+            f.exception()   # waits
+        if self._error is not None:
+            raise self._error
+
+    def close(self) -> None:
+        try:
+            self.drain()
+        finally:
+            self._pool.shutdown(wait=True)
+
+
 def _chunks(shape):
     return tuple(max(1, s) for s in shape) if shape else ()
 

@@ -59,7 +59,7 @@ def _wire(a) -> list:
     """A small float64 array as nested Python floats for the trip to the caller: dask sends a
     dict of plain values in one pickle, where each numpy array costs a frame of its own (a
     gather of 80 tangent results: 120 ms instead of 300 ms on the driver's side, measured in
-    docs/benchmarks.md). Exact: a Python float is the same double; ``np.asarray`` gives it back."""
+    docs/farm_overhead.md). Exact: a Python float is the same double; ``np.asarray`` gives it back."""
     return np.asarray(a, dtype=np.float64).tolist()
 
 

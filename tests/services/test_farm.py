@@ -297,6 +297,51 @@ def test_resume_after_interruption_gives_the_same_history(tmp_path):
     assert doc["dem_steps"] == ref["dem_steps"]
 
 
+def test_a_failed_store_write_fails_the_run_with_its_error(tmp_path, monkeypatch):
+    """The history rows and checkpoints are written on a thread of their own while the run goes
+    on; a write that fails there still stops the run, with the write's error as its message,
+    and the steps written before it stay readable."""
+    store = RunStore(tmp_path / "store")
+    real = RunStore.set_history_rows
+
+    def failing(self, run_id, step, rows):
+        if step == 2:
+            raise OSError("disk full (test)")
+        return real(self, run_id, step, rows)
+
+    monkeypatch.setattr(RunStore, "set_history_rows", failing)
+    with pytest.raises(OSError, match="disk full"):
+        fe2.run_scene(parse_scene(biaxial_tiny()), store, "r", executor=SerialExecutor())
+    attrs = store.run_attrs("r")
+    assert attrs["status"] == "failed" and "disk full (test)" in attrs["error"]
+    assert store.history("r", "load").shape[0] == 2   # steps 0 and 1, written before the failure
+
+
+def test_ordered_writer_runs_in_order_and_stops_at_a_failure():
+    from services.store import OrderedWriter
+
+    done = []
+
+    def slow_fail():
+        time.sleep(0.2)
+        raise OSError("write failed (test)")
+
+    w = OrderedWriter()
+    for k in range(5):
+        w.submit(done.append, k)
+    w.drain()
+    assert done == [0, 1, 2, 3, 4]
+    w.submit(slow_fail)
+    w.submit(done.append, 99)   # queued before the failure shows: must not run after it
+    with pytest.raises(OSError, match="write failed"):
+        w.drain()
+    with pytest.raises(OSError, match="write failed"):  # nor anything submitted later
+        w.submit(done.append, 100)
+        w.drain()
+    w._pool.shutdown()
+    assert done == [0, 1, 2, 3, 4]
+
+
 def _recording(monkeypatch):
     from services import tasks
 
