@@ -1,3 +1,4 @@
+import contextlib
 import os
 
 # Numba's cache must be writable and numerics single-threaded (DESIGN.md section 6).
@@ -29,3 +30,23 @@ def prepared(sample_cache):
         return memo[key].copy()
 
     return get
+
+
+@contextlib.contextmanager
+def _inproc_dask(n_workers: int):
+    from distributed import Client, LocalCluster
+
+    cluster = LocalCluster(n_workers=n_workers, threads_per_worker=1, processes=False, dashboard_address=None)
+    client = Client(cluster)
+    try:
+        yield client
+    finally:
+        client.close()
+        cluster.close()
+
+
+@pytest.fixture(scope="session")
+def inproc_dask():
+    """inproc_dask(n) -> context manager of a client on an in-process LocalCluster of n
+    single-threaded workers: the scheduler and the workers talk through inproc://, no network."""
+    return _inproc_dask

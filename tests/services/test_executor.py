@@ -41,14 +41,9 @@ def run_both(ex, prefix=""):
 
 
 @pytest.fixture(scope="module")
-def one_worker_client():
-    from distributed import Client, LocalCluster
-
-    cluster = LocalCluster(n_workers=1, threads_per_worker=1, processes=False, dashboard_address=None)
-    client = Client(cluster)
-    yield client
-    client.close()
-    cluster.close()
+def one_worker_client(inproc_dask):
+    with inproc_dask(1) as client:
+        yield client
 
 
 @pytest.mark.distributed

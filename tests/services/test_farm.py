@@ -51,15 +51,9 @@ def serial_oedo(tmp_path_factory):
 
 
 @pytest.fixture(scope="module")
-def inproc_client():
-    from distributed import Client, LocalCluster
-
-    # in-process: the scheduler and workers talk through inproc://, no network at all
-    cluster = LocalCluster(n_workers=2, threads_per_worker=1, processes=False, dashboard_address=None)
-    client = Client(cluster)
-    yield client
-    client.close()
-    cluster.close()
+def inproc_client(inproc_dask):
+    with inproc_dask(2) as client:
+        yield client
 
 
 @pytest.mark.distributed
