@@ -74,6 +74,23 @@ def _accepts(fn, name: str) -> bool:
     return name in inspect.signature(fn).parameters
 
 
+def _worker_intervals(spans) -> dict:
+    """A farm call's task spans, (start, end) sorted by start, per worker process."""
+    by_pid: dict = {}
+    for _, (pid, a, b) in spans:
+        by_pid.setdefault(pid, []).append((a, b))
+    return {pid: sorted(iv) for pid, iv in by_pid.items()}
+
+
+def _gaps(iv: list) -> tuple[list, float]:
+    """The idle gaps between a worker's sorted task intervals, and the end of its last task."""
+    gaps, end = [], iv[0][1]
+    for a, b in iv[1:]:
+        gaps.append(max(0.0, a - end))
+        end = max(end, b)
+    return gaps, end
+
+
 def idle_breakdown(batches: list, workers: int, wall: float) -> dict:
     """Where the workers waited inside farm calls, from the executor's timeline (per call: submit
     time, gather time, each task's worker and span): before their first task (``lead``: submit
@@ -81,41 +98,31 @@ def idle_breakdown(batches: list, workers: int, wall: float) -> dict:
     latency from one task to the next), after their last task (``tail``: the others still finish
     the call's last runs), and calls in which a worker got no task at all (``unused``); each as a
     share of the cores' time W wall."""
-    pids = sorted({sp[0] for _, _, spans, *_ in batches for _, sp in spans})
+    pids = sorted({sp[0] for _, _, spans in batches for _, sp in spans})
     out = {"lead": 0.0, "gaps": 0.0, "tail": 0.0, "unused": 0.0}
-    for t0, t1, spans, *_ in batches:
-        by_pid: dict = {}
-        for _, (pid, a, b) in spans:
-            by_pid.setdefault(pid, []).append((a, b))
+    for t0, t1, spans in batches:
+        by_pid = _worker_intervals(spans)
         for pid in pids:
-            iv = sorted(by_pid.get(pid, []))
+            iv = by_pid.get(pid)
             if not iv:
                 out["unused"] += t1 - t0
                 continue
+            gaps, end = _gaps(iv)
             out["lead"] += max(0.0, iv[0][0] - t0)
-            end = iv[0][1]
-            for a, b in iv[1:]:
-                out["gaps"] += max(0.0, a - end)
-                end = max(end, b)
+            out["gaps"] += sum(gaps)
             out["tail"] += max(0.0, t1 - end)
     return {f"{k}_share": v / (workers * wall) for k, v in out.items()}
 
 
 def print_calls(batches: list, min_tasks: int = 20) -> None:
     """Per farm call with at least ``min_tasks`` results: its length, the tail from the last
-    task's end to the results in hand, and each worker's median gap between tasks [ms]."""
+    task's end to the results in hand, and the median gap between tasks on a worker [ms]."""
     import statistics as st
 
-    for i, (t0, t1, spans, *_) in enumerate(batches):
+    for i, (t0, t1, spans) in enumerate(batches):
         if len(spans) < min_tasks:
             continue
-        by_pid: dict = {}
-        for _, (pid, a, b) in spans:
-            by_pid.setdefault(pid, []).append((a, b))
-        gaps = []
-        for iv in by_pid.values():
-            iv.sort()
-            gaps += [max(0.0, iv[j + 1][0] - iv[j][1]) for j in range(len(iv) - 1)]
+        gaps = [g for iv in _worker_intervals(spans).values() for g in _gaps(iv)[0]]
         last = max(b for _, (_, _, b) in spans)
         print(f"  call {i}: {len(spans)} results, {1e3 * (t1 - t0):.0f} ms, tail {1e3 * (t1 - last):.1f} ms, "
               f"median gap {1e3 * st.median(gaps) if gaps else float('nan'):.1f} ms", flush=True)
@@ -128,7 +135,7 @@ def task_times(batches: list) -> dict:
     import statistics as st
 
     kinds: dict = {}
-    for _, _, spans, *_ in batches:
+    for _, _, spans in batches:
         for k, (_, a, b) in spans:
             kind = ("write" if k.endswith("-write") else
                     "base" if k.endswith(":base") or k.endswith("-summary") else k.split("-")[0])
@@ -157,24 +164,22 @@ def one(args, workers: int | None, variant: str = "shipped") -> dict:
     try:
         with tempfile.TemporaryDirectory() as d:
             scene = parse_scene(spec(args))
-            if args.sample_store and not args.with_prep:
-                import shutil
-
-                seed_store = RunStore(args.sample_store)
+            if not args.with_prep:
+                # the sample is prepared before the timing (a one-off cost that a 100-step run does
+                # not notice) in the run's store, or once in --sample-store and copied; the run
+                # reuses it
                 pj = fe2.dem_params(scene).to_json()
                 key = fe2.sample_key(pj)
+                seed_store = RunStore(args.sample_store or f"{d}/store")
                 if key not in seed_store.prepared():
                     seed_store.add_prepared(key, fe2.prepare_task(seed_store.url, pj, key))
-                shutil.copytree(args.sample_store, f"{d}/store")
+                if args.sample_store:
+                    import shutil
+
+                    shutil.copytree(args.sample_store, f"{d}/store")
             store = RunStore(f"{d}/store")
             kw = {"batched": batched} if _accepts(DaskExecutor, "batched") else {}
             ex = DaskExecutor(client, timeline=True, **kw) if client else SerialExecutor()
-            if not args.with_prep and not args.sample_store:
-                # the sample is prepared in the store before the timing (a one-off cost of a few
-                # seconds that a 100-step run does not notice); the run reuses it
-                pj = fe2.dem_params(scene).to_json()
-                key = fe2.sample_key(pj)
-                store.add_prepared(key, fe2.prepare_task(store.url, pj, key))
             wcpu0, tcpu0 = _worker_cpu(client), _task_cpu(client)
             t0, c0 = time.perf_counter(), time.process_time()
             doc = fe2.run_scene(scene, store, "b", executor=ex)

@@ -217,7 +217,6 @@ class DaskExecutor:
                 self.counts.submitted += 1
                 self.last_new.append(job.key)
         self._submit_batch(new)
-        marks = {"submitted": time.time()}
         # the results wanted, fetched while the others still run: each gather takes the results
         # finished since the last one (one transfer per worker, not one round trip per task), so
         # the call ends soon after its last task instead of after one gather of all of them
@@ -237,7 +236,6 @@ class DaskExecutor:
                     out.update(zip((key_of[f.key] for f in ok), self.client.gather(ok, direct=self.direct or None)))
                 except (KilledWorker, OSError):   # a holder died after its task finished
                     log.warning("results lost during the gather: fetching them again")
-            marks.setdefault("gathered", time.time())
             lost = [k for k in want if k not in out]
             for k in lost:
                 try:
@@ -258,7 +256,7 @@ class DaskExecutor:
                     # a base result's small part rides in its variation / condensed result
                     base = r.get("base")
                     spans += [(f"{k}:base", base["span"])] if isinstance(base, dict) and "span" in base else []
-            self.batches.append((t_submit, time.time(), spans, marks))
+            self.batches.append((t_submit, time.time(), spans))
         # tasks rescheduled by dask after their worker died ("suspicious" on the scheduler)
         try:
             self.counts.retried += int(self.client.run_on_scheduler(_suspicious, keys=[j.key for j in new if j.counted]))
