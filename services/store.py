@@ -114,6 +114,11 @@ class OrderedWriter:
             self._pool.shutdown(wait=True)
 
 
+def _rows(z) -> int:
+    """Rows of a history array in use (the array may be longer: it grows by whole chunks)."""
+    return int(z.attrs.get("rows", z.shape[0]))
+
+
 def _chunks(shape):
     return tuple(max(1, s) for s in shape) if shape else ()
 
@@ -322,7 +327,7 @@ class RunStore:
         h = self.run_group(run_id)["history"]
         for name in list(h.array_keys()):
             z = h[name]
-            if int(z.attrs.get("rows", z.shape[0])) > n_rows:
+            if _rows(z) > n_rows:
                 z.attrs["rows"] = n_rows
                 self._rows[(run_id, name)] = n_rows
                 if z.shape[0] > n_rows:
@@ -333,7 +338,7 @@ class RunStore:
         if name not in h:
             return None
         z = h[name]
-        return np.asarray(z[: int(z.attrs.get("rows", z.shape[0]))])
+        return np.asarray(z[: _rows(z)])
 
     def histories(self, run_id: str, names=None) -> dict[str, np.ndarray]:
         """Several histories (default: all) as :meth:`history` gives them, read together: the
@@ -346,7 +351,7 @@ class RunStore:
 
         async def read():
             async def one(z):
-                return await z.async_array.getitem(slice(0, int(z.attrs.get("rows", z.shape[0]))))
+                return await z.async_array.getitem(slice(0, _rows(z)))
 
             return await asyncio.gather(*(one(z) for z in arrays.values()))
 
