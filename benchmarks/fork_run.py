@@ -26,27 +26,12 @@ import json
 import shutil
 import sys
 import time
-import tomllib
 from pathlib import Path
 
 import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
-
-
-def set_option(spec: dict, dotted: str) -> None:
-    key, _, text = dotted.partition("=")
-    if not text:
-        raise SystemExit(f"--set {dotted!r}: expected KEY=VALUE")
-    value = tomllib.loads(f"v = {text}")["v"]
-    *path, last = key.split(".")
-    node = spec
-    for p in path:
-        if p not in node or not isinstance(node[p], dict):
-            raise SystemExit(f"--set {key}: no section {p!r} in the scene")
-        node = node[p]
-    node[last] = value     # an option the stored spec predates is added; parse_scene checks the name
 
 
 def fork(src, run: str, step: int, scratch: Path, sets: list[str]):
@@ -66,6 +51,8 @@ def fork(src, run: str, step: int, scratch: Path, sets: list[str]):
         shutil.copytree(Path(src.url) / "states" / k, scratch / "states" / k)
     name = "fork"
     shutil.copytree(Path(src.url) / "runs" / run, scratch / "runs" / name)
+    from paper_figures import set_option
+
     spec = json.loads(attrs["spec"])
     spec["farm"]["twin"] = False
     for s in sets:

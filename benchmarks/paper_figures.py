@@ -39,6 +39,34 @@ ROOT = Path(__file__).resolve().parents[1]
 SCENES = ("oedometer", "isochoric", "shear", "biaxial-smooth", "biaxial-rough")
 
 
+def set_option(spec: dict, dotted: str) -> None:
+    """``--set KEY=VALUE``: a dotted scene-file key set to a value in TOML syntax, in place."""
+    key, _, text = dotted.partition("=")
+    if not text:
+        raise SystemExit(f"--set {dotted!r}: expected KEY=VALUE")
+    value = tomllib.loads(f"v = {text}")["v"]
+    *path, last = key.split(".")
+    node = spec
+    for p in path:
+        if p not in node or not isinstance(node[p], dict):
+            raise SystemExit(f"--set {key}: no section {p!r} in the scene")
+        node = node[p]
+    node[last] = value     # an option the stored spec predates is added; parse_scene checks the name
+
+
+def scene_spec(name: str, sets: list[str]):
+    """The scene file ``scenes/<name>.toml`` with the ``--set`` options applied, parsed."""
+    from macro.spec import parse_scene
+
+    d = tomllib.loads((ROOT / "scenes" / f"{name}.toml").read_text())
+    for s in sets:
+        set_option(d, s)
+    try:
+        return parse_scene(d)
+    except ValueError as exc:
+        raise SystemExit(f"scene {name} with --set {' '.join(sets)}: {exc}") from None
+
+
 def loading_parameter(test: str, E) -> np.ndarray:
     E = np.asarray(E, dtype=np.float64)
     if test == "shear":
@@ -144,9 +172,18 @@ def main() -> None:
     ap.add_argument("--out", default=str(ROOT / "docs" / "paper_figures"))
     ap.add_argument("--partial", action="store_true",
                     help="report an interrupted run as far as it got instead of resuming it")
+    ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                    help="change a scene option (dotted scene-file key, TOML value), e.g. solver.accept_tol=0.03; "
+                         "needs --tag")
+    ap.add_argument("--tag", default=None,
+                    help="run, output files and table rows named <scene>-<tag> (a variant beside the scene's own run)")
+    ap.add_argument("--twin-big-from", default=None, metavar="DIR",
+                    help="take the --twin-n disc curves from DIR/<scene>.json of an earlier call (same scene "
+                         "loading, same n) instead of running that test again")
     args = ap.parse_args()
+    if args.set and not args.tag:
+        raise SystemExit("--set changes the scene: name the variant with --tag")
 
-    from macro.spec import parse_scene
     from services import fe2
     from services.cluster import start_local_cluster
     from services.executor import DaskExecutor
@@ -154,6 +191,8 @@ def main() -> None:
     from worker import element
     from worker.io import cached_prepare
 
+    for scene in args.scenes:           # a bad --set is refused before anything starts
+        scene_spec(scene, args.set)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     store = RunStore(args.store)
@@ -162,8 +201,9 @@ def main() -> None:
     summary = json.loads(old.read_text()) if old.exists() else {}
     try:
         docs, walls = {}, {}
-        for name in args.scenes:          # every FE2 run first (the twins' samples meanwhile)
-            spec = parse_scene(tomllib.loads((ROOT / "scenes" / f"{name}.toml").read_text()))
+        for scene in args.scenes:          # every FE2 run first (the twins' samples meanwhile)
+            spec = scene_spec(scene, args.set)
+            name = f"{scene}-{args.tag}" if args.tag else scene
             t0 = time.perf_counter()
             known = name in store.run_ids()
             status = store.run_attrs(name).get("status") if known else None
@@ -188,24 +228,29 @@ def main() -> None:
                                     resume=resume)
             docs[name], walls[name] = doc, time.perf_counter() - t0
             print(f"{name}: {doc['status']} in {walls[name]:.0f} s, Newton {sum(doc['newton'])}", flush=True)
-        for name in args.scenes:
-            spec = parse_scene(tomllib.loads((ROOT / "scenes" / f"{name}.toml").read_text()))
+        for scene in args.scenes:
+            spec = scene_spec(scene, args.set)
+            name = f"{scene}-{args.tag}" if args.tag else scene
             test = fe2.TWIN_TEST[spec.scene]
             doc, wall_fe2 = docs[name], walls[name]
             fe = curves_of(test, doc["curves"])
             twins = {}
             tw400 = curves_of(test, doc["twin"])
             twins[f"DEM twin, {spec.material.dem.get('n', 400)} discs (same sample)"] = tw400
-            big = fe2.dem_params(spec).replace(n=args.twin_n)
-            t1 = time.perf_counter()
-            st, _ = cached_prepare(big, args.samples)
-            t_prep = time.perf_counter() - t1
-            t2 = time.perf_counter()
-            res = element.run_test(st, test, spec.loading.strain, points=spec.farm.twin_points)
-            wall_big = time.perf_counter() - t2
-            twbig = curves_of(test, element.columns(res["curves"]))
+            if args.twin_big_from:
+                twbig, t_prep, wall_big, big_from = earlier_twin_big(Path(args.twin_big_from) / f"{scene}.json",
+                                                                     test, spec, args.twin_n)
+            else:
+                big = fe2.dem_params(spec).replace(n=args.twin_n)
+                t1 = time.perf_counter()
+                st, _ = cached_prepare(big, args.samples)
+                t_prep = time.perf_counter() - t1
+                t2 = time.perf_counter()
+                res = element.run_test(st, test, spec.loading.strain, points=spec.farm.twin_points)
+                wall_big = time.perf_counter() - t2
+                twbig, big_from = curves_of(test, element.columns(res["curves"])), None
             twins[f"DEM, {args.twin_n} discs"] = twbig
-            row = {"scene": name, "test": test, "n": int(spec.material.dem.get("n", 400)), "status": doc["status"], "message": doc.get("message"),
+            row = {"scene": name, "set": args.set, "twin_big_from": big_from, "test": test, "n": int(spec.material.dem.get("n", 400)), "status": doc["status"], "message": doc.get("message"),
                    "fe2_wall_s": doc["wall_time_s"], "fe2_wall_this_call_s": wall_fe2,
                    "newton": doc["newton"], "tasks": doc["tasks"], "dem_steps": doc["dem_steps"],
                    "twin400_wall_s": (doc.get("twin_info") or {}).get("wall_time_s"),
@@ -232,6 +277,24 @@ def main() -> None:
         cluster.close()
     (out / "table.md").write_text(table(summary, args.twin_n))
     print(table(summary, args.twin_n))
+
+
+def earlier_twin_big(path: Path, test: str, spec, n: int):
+    """The ``n``-disc DEM curves an earlier call wrote in ``path``, checked to be the same test
+    over the same loading on the same number of discs; with that call's wall times."""
+    if not path.exists():
+        raise SystemExit(f"--twin-big-from: no {path}")
+    old = json.loads(path.read_text())
+    row = old["row"]
+    if row.get("test") != test or row.get("n") != int(spec.material.dem.get("n", 400)):
+        raise SystemExit(f"--twin-big-from {path}: test {row.get('test')!r} / n {row.get('n')}, "
+                         f"not {test!r} / {spec.material.dem.get('n', 400)}")
+    x = np.asarray(old["twin_big"]["x"], dtype=np.float64)
+    if abs(float(np.max(np.abs(x))) - spec.loading.strain) > 1e-9 * spec.loading.strain:
+        raise SystemExit(f"--twin-big-from {path}: the {n}-disc curve ends at {np.max(np.abs(x)):.6g}, "
+                         f"the scene's loading at {spec.loading.strain:.6g}")
+    tw = {k: np.asarray(v, dtype=np.float64) for k, v in old["twin_big"].items()}
+    return tw, row.get("twin_big_prep_s"), row.get("twin_big_wall_s"), str(path)
 
 
 def table(summary: dict, nbig: int) -> str:
