@@ -10,7 +10,8 @@ and the change against alpha = 0 of P, of D (max-abs, relative to max|D|) and of
 scale, the same changes for eps 1e-5 instead of 2e-5 and for the inertial numbers x0.8. Every
 row is also compared with a quasi-static reference: inertial numbers 30x below the paper's
 (5e-5, 5e-6), damped 0.7 (at these numbers damping moves P by 3-6e-5). Rows at 1/3 and 1/10 of
-the paper's inertial numbers show the front. Writes docs/relax_damping.json and prints a
+the paper's inertial numbers show the front; the FIRE rows (``relax_fire``, alone and with
+alpha 0.7; ``--no-fire`` leaves them out) are measured the same way. Writes docs/relax_damping.json and prints a
 markdown table.
 """
 from __future__ import annotations
@@ -35,6 +36,7 @@ def main() -> None:
     ap.add_argument("--alphas", type=float, nargs="+", default=[0.0, 0.3, 0.5, 0.7, 0.8])
     ap.add_argument("--cache", default="/tmp/rvefarm_relax_damping_samples")
     ap.add_argument("--json", default=str(ROOT / "docs" / "relax_damping.json"))
+    ap.add_argument("--no-fire", action="store_true", help="leave out the FIRE rows (tangent.relax_fire)")
     args = ap.parse_args()
 
     rows = []
@@ -55,6 +57,16 @@ def main() -> None:
                          ("I / 10, alpha 0.7", gauss.GaussOptions(inertial_iter=1.5e-4, inertial_tangent=1.5e-5,
                                                                   relax_damping=0.7)),
                          ("I / 30, alpha 0", gauss.GaussOptions(inertial_iter=5e-5, inertial_tangent=5e-6))]
+            if not args.no_fire:     # FIRE velocity control (tangent.relax_fire), alone and with damping
+                variants += [("I / 3, FIRE", gauss.GaussOptions(inertial_iter=5e-4, inertial_tangent=5e-5,
+                                                                relax_fire=True)),
+                             ("I / 10, FIRE", gauss.GaussOptions(inertial_iter=1.5e-4, inertial_tangent=1.5e-5,
+                                                                 relax_fire=True)),
+                             ("I / 10, FIRE + alpha 0.7", gauss.GaussOptions(inertial_iter=1.5e-4,
+                                                                             inertial_tangent=1.5e-5,
+                                                                             relax_damping=0.7, relax_fire=True)),
+                             ("I / 30, FIRE", gauss.GaussOptions(inertial_iter=5e-5, inertial_tangent=5e-6,
+                                                                 relax_fire=True))]
             qs = gauss.evaluate_point("dem", st, F0, F, gauss.GaussOptions(inertial_iter=5e-5, inertial_tangent=5e-6,
                                                                            relax_damping=0.7))
             dq_qs = acoustic.min_detq(qs.D, F, qs.base.sigma).min

@@ -26,7 +26,7 @@ Level ``fe2``: ``services.fe2.run_scene`` on the smooth biaxial scene (spec as i
 benchmarks/fe2_farm.py), 1 element, n = 64 discs, shared sample, serial executor, with the
 direct-DEM twin (farm.twin = true). Every row starts from the paper's Gauss-point settings spelled
 out (Ii 1.5e-3, It 1.5e-4, ttol 1e-5, undamped relaxation), whatever the scene defaults are.
-Variants sweep tangent.relax_damping with tangent.inertial_iter/inertial_tangent,
+Variants sweep tangent.relax_damping and tangent.relax_fire with tangent.inertial_iter/inertial_tangent,
 tangent.tol, solver.tol, tangent.method (rate / condensed) and loading.steps; without --quick also
 tangent reuse, adaptive load steps, the Verlet integrator and another RVE size. Errors of the macro
 sigma_yy and q/p against (a) the run's own twin (``doc["twin"]``, interpolated at the FE2 strains)
@@ -313,6 +313,13 @@ def run_fe2(args) -> dict:
                                                  "tangent.inertial_tangent": 5e-5}),
         ("damped 0.7, Ii 1.5e-4 It 1.5e-5 (scene default)", steps, {**damped, "tangent.inertial_iter": 1.5e-4,
                                                                      "tangent.inertial_tangent": 1.5e-5}),
+        ("FIRE, Ii 1.5e-4 It 1.5e-5", steps, {"tangent.relax_fire": True, "tangent.inertial_iter": 1.5e-4,
+                                               "tangent.inertial_tangent": 1.5e-5}),
+        ("FIRE + damped 0.7, Ii 1.5e-4 It 1.5e-5", steps, {**damped, "tangent.relax_fire": True,
+                                                            "tangent.inertial_iter": 1.5e-4,
+                                                            "tangent.inertial_tangent": 1.5e-5}),
+        ("FIRE, Ii 5e-4 It 5e-5", steps, {"tangent.relax_fire": True, "tangent.inertial_iter": 5e-4,
+                                           "tangent.inertial_tangent": 5e-5}),
         ("Ii 1.5e-4 It 1.5e-5 (undamped)", steps, {"tangent.inertial_iter": 1.5e-4, "tangent.inertial_tangent": 1.5e-5}),
         ("Ii 5e-4 It 5e-5 (undamped)", steps, {"tangent.inertial_iter": 5e-4, "tangent.inertial_tangent": 5e-5}),
         ("Ii 5e-3 It 5e-4", steps, {"tangent.inertial_iter": 5e-3, "tangent.inertial_tangent": 5e-4}),

@@ -100,6 +100,8 @@ class TangentSpec(_Spec):
                                  "relaxation ending every Gauss-point run; drives are never damped (0: none, "
                                  "as the paper)",
                                  json_schema_extra=_u("1"))
+    relax_fire: StrictBool = Field(False, description="FIRE velocity control (Bitzek et al. 2006, at the DEM time "
+                             "step) in the same relaxations, alone or with relax_damping", json_schema_extra=_u("-"))
     fallback_floor: float = Field(1.0e-4, gt=0.0, description="increment floor below which the scene's "
                                   "loading direction replaces F_(n+1) - F_n", json_schema_extra=_u("1"))
 

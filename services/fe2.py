@@ -79,7 +79,7 @@ def gauss_options(spec: SceneSpec) -> gauss.GaussOptions:
     t = spec.tangent
     return gauss.GaussOptions(method=t.method, df=t.df, eps=t.eps, inertial_iter=t.inertial_iter,
                               inertial_tangent=t.inertial_tangent, tol=t.tol, max_relax_steps=t.max_relax_steps,
-                              relax_damping=t.relax_damping,
+                              relax_damping=t.relax_damping, relax_fire=t.relax_fire,
                               fallback_direction=LOADING_DIRECTION[spec.scene], fallback_floor=t.fallback_floor)
 
 

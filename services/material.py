@@ -66,7 +66,9 @@ class FarmMaterial:
         self.n_points = len(committed_keys)
         self.committed_keys = list(committed_keys)
         self.opts = opts
-        self.opts_kw = {f.name: getattr(opts, f.name) for f in dataclasses.fields(opts)}
+        # options added later are left out at their old meaning: task keys stay those of earlier runs
+        self.opts_kw = {f.name: getattr(opts, f.name) for f in dataclasses.fields(opts)
+                        if not (f.name in gauss.ABSENT_AS and getattr(opts, f.name) == gauss.ABSENT_AS[f.name])}
         self.f_grid = float(f_grid)
         self.merge_tol = float(merge_tol)
         eye = np.tile(np.eye(2), (self.n_points, 1, 1))

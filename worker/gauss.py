@@ -92,6 +92,10 @@ def _positive(name: str, value) -> float:
     return v
 
 
+# options added after runs were first stored, at the value that older runs meant
+ABSENT_AS = {"relax_fire": False}
+
+
 @dataclass(frozen=True)
 class GaussOptions:
     """Options of the Gauss-point evaluation (frozen, hashable; validated on construction).
@@ -115,6 +119,9 @@ class GaussOptions:
     relax_damping : float
         Local (Cundall) damping alpha in [0, 1) of the relaxation that ends every run (base and
         tangent runs alike; drives are never damped); 0: none.
+    relax_fire : bool
+        FIRE velocity control (Bitzek et al. 2006, at the state's time step) in the same
+        relaxations; False: none.
     fallback_direction : (2, 2) tuple of floats
         Loading direction used when the increment is about zero: the scene's loading direction,
         provided by the caller. Default: compression along yy, ((0, 0), (0, -1)). Stored
@@ -132,6 +139,7 @@ class GaussOptions:
     tol: float = 1.0e-5
     max_relax_steps: int | None = None
     relax_damping: float = 0.0
+    relax_fire: bool = False
     fallback_direction: tuple = ((0.0, 0.0), (0.0, -1.0))
     fallback_floor: float = 1.0e-4
 
@@ -141,6 +149,9 @@ class GaussOptions:
         for name in ("df", "eps", "inertial_iter", "inertial_tangent", "tol", "fallback_floor"):
             object.__setattr__(self, name, _positive(name, getattr(self, name)))
         object.__setattr__(self, "relax_damping", check_relax_damping(self.relax_damping))
+        if not isinstance(self.relax_fire, (bool, np.bool_)):
+            raise ValueError(f"relax_fire: must be true or false, got {self.relax_fire!r}")
+        object.__setattr__(self, "relax_fire", bool(self.relax_fire))
         m = self.max_relax_steps
         if m is not None:
             if isinstance(m, bool) or not isinstance(m, (int, np.integer)) or m < 0:
@@ -305,7 +316,8 @@ def _check_nsteps(nsteps) -> int | None:
 def _drive(model: str, state, F_target, nsteps, inertial_number, opts: GaussOptions) -> DriveResult:
     drive = models.get_drive(model)
     return drive(state, F_target, nsteps=nsteps, inertial_number=inertial_number, tol=opts.tol,
-                 max_relax_steps=opts.max_relax_steps, relax_damping=opts.relax_damping)
+                 max_relax_steps=opts.max_relax_steps, relax_damping=opts.relax_damping,
+                 relax_fire=opts.relax_fire)
 
 
 def _steps_for(model: str, state, F_target, inertial_number) -> int | None:

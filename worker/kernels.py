@@ -431,12 +431,18 @@ def _stored_residuals(s, v, w, radius, mass, h, pi, pj, pn, pft, kn, kt, eta_fac
     return residuals(f, tq, radius, pi, pj, pfn2, pft2, nc)
 
 
+# FIRE (relaxation option relax_fire): Bitzek et al., PRL 97, 170201 (2006), their parameters
+FIRE_ALPHA0 = 0.1
+FIRE_FALPHA = 0.99
+FIRE_DELAY = 5
+
+
 @njit(cache=True, nogil=True)
 def advance(s, v, a, b, w, wa, wb, radius, mass, inertia, h, h_ref,
             pi, pj, pn, pft, pfn, s_build, h_build,
             kn, kt, eta_fac, mu, attractive, dt, skin, integrator,
             mode, F_start, F_end, target, sigma0, t_inertial, gain, max_rate, sint, t_integral, hdot_out,
-            nsteps, relax, tol, servo_tol, check_every, flip_thresh, relax_damping):
+            nsteps, relax, tol, servo_tol, check_every, flip_thresh, relax_damping, relax_fire):
     """Integrate the cell for up to ``nsteps`` steps, entirely in compiled code.
 
     Drive (``relax`` false): prescribed components of F go linearly from F_start to F_end over
@@ -447,6 +453,12 @@ def advance(s, v, a, b, w, wa, wb, radius, mass, inertia, h, h_ref,
     component of a disc's force and torque is reduced by alpha |f| in the direction of its
     (fluctuating) velocity, f - alpha |f| sign(v). It changes the path to equilibrium, not the
     equilibrium test: the residuals are those of the undamped contact forces.
+    ``relax_fire`` (relaxation only) adds FIRE velocity control (Bitzek et al. 2006, without its
+    time-step growth: the time step is the state's). After each step, with the power
+    P = sum f . v + t w of the undamped forces, P > 0 mixes the velocities towards the forces,
+    v <- (1 - a) v + a |v| f / |f| (and so w with the torques), a = a0 0.99^k after 5 downhill
+    steps in a row; P <= 0 stops every disc (v = w = 0, and the Gear derivatives) and resets a to
+    a0 = 0.1. Local damping, if also set, acts on the forces as above.
 
     Arrays s, v, a, b (N,2), w, wa, wb (N,), h, h_ref (2,2), pft, pfn (M,), s_build (N,2),
     h_build (2,2) are updated in place. The pair list may be rebuilt, so the (possibly new)
@@ -499,6 +511,10 @@ def advance(s, v, a, b, w, wa, wb, radius, mass, inertia, h, h_ref,
     serr = 0.0
     rebuilds = 0
     flips = 0
+    fire_a = FIRE_ALPHA0
+    fire_up = 0
+    fire_on = relax and relax_fire
+    pw = 0.0
     while step < nsteps:
         # ---- cell at t + dt
         for c in range(4):
@@ -599,6 +615,10 @@ def advance(s, v, a, b, w, wa, wb, radius, mass, inertia, h, h_ref,
         for r in range(2):
             for q in range(2):
                 sig[r, q] = stress[r, q] / area
+        if fire_on:              # the power of the undamped forces, before any damping
+            pw = 0.0
+            for i in range(n):
+                pw += f[i, 0] * v[i, 0] + f[i, 1] * v[i, 1] + tq[i] * w[i]
         if relax and relax_damping > 0.0:
             for i in range(n):
                 for d in range(2):
@@ -636,6 +656,36 @@ def advance(s, v, a, b, w, wa, wb, radius, mass, inertia, h, h_ref,
                     v[i, d] += 0.5 * dt * a[i, d]
                 wa[i] = tq[i] / inertia[i]
                 w[i] += 0.5 * dt * wa[i]
+
+        if fire_on:
+            if pw > 0.0:
+                vv = 0.0
+                ff = 0.0
+                ww = 0.0
+                tt = 0.0
+                for i in range(n):
+                    vv += v[i, 0] * v[i, 0] + v[i, 1] * v[i, 1]
+                    ff += f[i, 0] * f[i, 0] + f[i, 1] * f[i, 1]
+                    ww += w[i] * w[i]
+                    tt += tq[i] * tq[i]
+                cv = fire_a * np.sqrt(vv / ff) if ff > 0.0 else 0.0
+                cw = fire_a * np.sqrt(ww / tt) if tt > 0.0 else 0.0
+                for i in range(n):
+                    for d in range(2):
+                        v[i, d] = (1.0 - fire_a) * v[i, d] + cv * f[i, d]
+                    w[i] = (1.0 - fire_a) * w[i] + cw * tq[i]
+                fire_up += 1
+                if fire_up > FIRE_DELAY:
+                    fire_a *= FIRE_FALPHA
+            else:
+                for i in range(n):
+                    for d in range(2):
+                        v[i, d] = 0.0
+                        b[i, d] = 0.0
+                    w[i] = 0.0
+                    wb[i] = 0.0
+                fire_a = FIRE_ALPHA0
+                fire_up = 0
 
         step += 1
         nan = False

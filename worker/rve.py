@@ -165,14 +165,17 @@ def _control_arrays(state: RVEState, control: dict):
 
 def advance(state: RVEState, control: dict, nsteps: int, *, relax: bool = False,
             tol: float | None = None, mu: float | None = None,
-            relax_damping: float | None = None) -> tuple[RVEState, AdvanceInfo]:
+            relax_damping: float | None = None, relax_fire: bool = False) -> tuple[RVEState, AdvanceInfo]:
     """Run the compiled time loop on a copy of ``state``; return the new state and diagnostics.
 
-    ``relax_damping`` (relaxations only; default ``state.params.relax_damping``) is an option of
-    this run, not of the state: the returned state keeps its parameters."""
+    ``relax_damping`` (relaxations only; default ``state.params.relax_damping``) and
+    ``relax_fire`` (relaxations only: FIRE velocity control, see :func:`worker.kernels.advance`)
+    are options of this run, not of the state: the returned state keeps its parameters."""
     if nsteps < 1:
         raise ValueError(f"nsteps must be >= 1, got {nsteps}")
     ld = state.params.relax_damping if relax_damping is None else check_relax_damping(relax_damping)
+    if not isinstance(relax_fire, (bool, np.bool_)):
+        raise ValueError(f"relax_fire: must be true or false, got {relax_fire!r}")
     p = state.params
     st = state.copy()
     mode, F0, F_end, target = _control_arrays(st, control)
@@ -195,7 +198,7 @@ def advance(state: RVEState, control: dict, nsteps: int, *, relax: bool = False,
             p.kn, p.kt, eta_fac, mu_, bool(p.attractive), st.dt, p.skin, integ,
             mode, F0, F_end, target, p.sigma0, tI, p.servo_gain, max_rate, st.servo_int, float(p.servo_ti),
             st.hdot, int(nsteps), bool(relax), float(tol_), float(p.servo_tol), int(p.check_every),
-            float(p.flip_tilt), ld)
+            float(p.flip_tilt), ld, bool(relax_fire))
     except ZeroDivisionError:
         raise FloatingPointError("DEM integration blew up (division by zero): time step too large for the "
                                  "contact law?") from None
@@ -373,19 +376,19 @@ def steps_for(state: RVEState, F_target: np.ndarray, inertial_number: float) -> 
 
 
 def relax(state: RVEState, control: dict | None = None, *, tol: float | None = None, relax_damping: float | None = None,
-          max_steps: int | None = None) -> tuple[RVEState, AdvanceInfo]:
+          max_steps: int | None = None, relax_fire: bool = False) -> tuple[RVEState, AdvanceInfo]:
     """Relax at fixed prescribed F components (servo components active) until R < tol or the cap."""
     p = state.params
     if control is None:
         F = state.F
         control = {c: F.reshape(4)[k] for c, k in _COMP_INDEX.items()}
     return advance(state, control, int(max_steps or p.max_relax_steps), relax=True, tol=tol,
-                   relax_damping=relax_damping)
+                   relax_damping=relax_damping, relax_fire=relax_fire)
 
 
 def drive(state: RVEState, F_target, *, nsteps: int | None = None, inertial_number: float | None = None,
           tol: float | None = None, max_relax_steps: int | None = None,
-          relax_damping: float | None = None) -> DriveResult:
+          relax_damping: float | None = None, relax_fire: bool = False) -> DriveResult:
     """Drive the cell under full strain control from ``state.F`` to ``F_target``, then relax.
 
     Parameters
@@ -398,6 +401,7 @@ def drive(state: RVEState, F_target, *, nsteps: int | None = None, inertial_numb
     max_relax_steps : relaxation step cap; default ``state.params.max_relax_steps``.
     relax_damping : local damping alpha of the relaxation (the drive is never damped); default
         ``state.params.relax_damping``.
+    relax_fire : FIRE velocity control during the relaxation (:func:`worker.kernels.advance`).
 
     Returns
     -------
@@ -422,7 +426,7 @@ def drive(state: RVEState, F_target, *, nsteps: int | None = None, inertial_numb
     control = {c: Ft.reshape(4)[k] for c, k in _COMP_INDEX.items()}
     st, info = advance(state, control, n)
     st, rinfo = advance(st, control, int(max_relax_steps or p.max_relax_steps), relax=True, tol=tol,
-                        relax_damping=relax_damping)
+                        relax_damping=relax_damping, relax_fire=relax_fire)
     forces = contact_state(st)  # one force evaluation serves the contact changes and the measures
     after = contact_keys(st, forces)
     ms = measure(st, forces=forces)

@@ -297,6 +297,7 @@ def drive(
     tol: float = 1e-5,
     max_relax_steps: int | None = None,
     relax_damping: float | None = None,
+    relax_fire: bool = False,
 ) -> DriveResult:
     """Drive the stand-in from state.F to F_target along a straight line.
 
@@ -315,6 +316,8 @@ def drive(
     max_relax_steps : int, optional
         Accepted (>= 0) and ignored.
     relax_damping : float, optional
+        Accepted and ignored (no relaxation).
+    relax_fire : bool
         Accepted and ignored (no relaxation).
 
     Returns

@@ -1,0 +1,113 @@
+"""FIRE velocity control of relaxations: same equilibrium, fewer steps, a run option only."""
+import numpy as np
+import pytest
+
+from worker import gauss, rve
+
+
+def _compressed(prepared, mu, integrator=None):
+    st = prepared(100)
+    st.params = st.params.replace(mu=mu, **({"integrator": integrator} if integrator else {}))
+    F = np.eye(2)
+    F[1, 1] = 1.0 - 1e-3
+    return st, F
+
+
+@pytest.mark.parametrize("integrator", ["gear", "verlet"])
+def test_frictionless_relaxation_reaches_the_same_equilibrium_in_fewer_steps(prepared, integrator):
+    """Without friction the equilibrium near a stable packing is a minimum of the elastic energy,
+    unique nearby: FIRE and the plain dynamics must end at the same stress to within what the
+    residual tolerance leaves, FIRE by a shorter path."""
+    st, F = _compressed(prepared, mu=0.0, integrator=integrator)
+    tol = 1e-7
+    r0 = rve.drive(st, F, inertial_number=1e-3, tol=tol)
+    rf = rve.drive(st, F, inertial_number=1e-3, tol=tol, relax_fire=True)
+    assert r0.converged and rf.converged
+    assert rf.residual < tol
+    np.testing.assert_allclose(rf.P, r0.P, rtol=0, atol=1e-4 * np.max(np.abs(r0.P)))
+    assert rf.extra["relax_steps"] < r0.extra["relax_steps"]
+    assert rf.extra["nsteps"] == r0.extra["nsteps"]   # the drive itself is untouched
+
+
+def test_fire_stops_the_discs_when_they_run_uphill(prepared):
+    """FIRE's rule P = f . v <= 0 -> v = 0: a relaxation that ends at its first check (one
+    check_every window) from a state released with velocities pointing against the forces loses
+    them at once, where the plain dynamics keeps its kinetic energy for many steps."""
+    st, _ = _compressed(prepared, mu=0.0)
+    f, t, *_ = rve.contact_state(st, static=True)
+    kick = st.copy()
+    scale = 1e-5 * np.mean(st.radius) / st.dt            # 1e-5 of a radius per step
+    kick.v[:] = -scale * f / np.max(np.abs(f))         # uphill everywhere: P < 0 at the first step
+    kick.a[:] = 0.0
+    kick.b[:] = 0.0
+    one = {"max_steps": 1}
+    plain, _ = rve.relax(kick, **one)
+    fire, _ = rve.relax(kick, relax_fire=True, **one)
+    assert np.all(fire.v == 0.0) and np.all(fire.w == 0.0)
+    assert np.sum(plain.v ** 2) > 0.5 * np.sum(kick.v ** 2)
+
+
+def test_with_friction_the_end_state_is_close_and_false_is_the_plain_run(prepared):
+    st, F = _compressed(prepared, mu=0.5)
+    r0 = rve.drive(st, F, inertial_number=1.5e-3)
+    rf = rve.drive(st, F, inertial_number=1.5e-3, relax_fire=True)
+    assert r0.converged and rf.converged
+    # friction makes the equilibrium path dependent: as local damping, within 1 % of |P|
+    assert np.max(np.abs(rf.P - r0.P)) < 1e-2 * np.max(np.abs(r0.P))
+    off = rve.drive(st, F, inertial_number=1.5e-3, relax_fire=False)
+    np.testing.assert_array_equal(off.P, r0.P)
+    np.testing.assert_array_equal(off.state.s, r0.state.s)
+    again = rve.drive(st, F, inertial_number=1.5e-3, relax_fire=True)   # deterministic
+    np.testing.assert_array_equal(again.state.s, rf.state.s)
+    assert rf.state.params == st.params                                 # not part of the state
+
+
+def test_gauss_options_pass_it_to_every_run(prepared):
+    st, F = _compressed(prepared, mu=0.5)
+    kw = dict(inertial_iter=1.5e-4, inertial_tangent=1.5e-5)
+    damped = gauss.evaluate_point("dem", st, np.eye(2), F, gauss.GaussOptions(relax_damping=0.7, **kw))
+    fire = gauss.evaluate_point("dem", st, np.eye(2), F, gauss.GaussOptions(relax_fire=True, **kw))
+    relax = lambda r: [d.dem_steps - d.nsteps for d in r.runs]   # noqa: E731
+    assert [d.nsteps for d in fire.runs] == [d.nsteps for d in damped.runs]
+    assert sum(relax(fire)) < sum(relax(damped))
+    assert all(d.converged for d in fire.runs)
+    np.testing.assert_allclose(fire.P, damped.P, rtol=0, atol=1e-2 * np.max(np.abs(damped.P)))
+    assert np.max(np.abs(fire.D - damped.D)) < 0.15 * np.max(np.abs(damped.D))
+
+
+@pytest.mark.parametrize("make", [
+    lambda: gauss.GaussOptions(relax_fire=1),
+    lambda: gauss.GaussOptions(relax_fire="yes"),
+])
+def test_bad_values_are_refused_naming_the_field(make):
+    with pytest.raises(ValueError, match="relax_fire"):
+        make()
+
+
+def test_drive_refuses_a_non_boolean(prepared):
+    st, F = _compressed(prepared, mu=0.5)
+    with pytest.raises(ValueError, match="relax_fire"):
+        rve.drive(st, F, relax_fire="no")
+
+
+def test_scene_key_is_strict_and_old_task_keys_are_kept():
+    import tomllib
+    from pathlib import Path
+
+    from macro.spec import parse_scene
+    from services import fe2
+    from services.material import FarmMaterial
+
+    d = tomllib.loads((Path(__file__).resolve().parents[2] / "scenes" / "biaxial-smooth.toml").read_text())
+    assert parse_scene(d).tangent.relax_fire is False
+    d["tangent"]["relax_fire"] = "yes"
+    with pytest.raises(ValueError, match="tangent.relax_fire"):
+        parse_scene(d)
+    d["tangent"]["relax_fire"] = True
+    opts = fe2.gauss_options(parse_scene(d))
+    assert opts.relax_fire is True
+    on = FarmMaterial(None, "memory://", "dem", ["k"], opts)
+    off = FarmMaterial(None, "memory://", "dem", ["k"], gauss.GaussOptions())
+    assert on.opts_kw["relax_fire"] is True
+    assert "relax_fire" not in off.opts_kw       # a run without FIRE keeps the task keys it had
+    assert gauss.GaussOptions(**off.opts_kw) == gauss.GaussOptions()
