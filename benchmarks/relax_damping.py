@@ -51,10 +51,10 @@ def main() -> None:
             variants += [("eps 1e-5 (alpha 0)", gauss.GaussOptions(eps=1e-5)),
                          ("I x0.8 (alpha 0)", gauss.GaussOptions(inertial_iter=1.2e-3, inertial_tangent=1.2e-4)),
                          ("I / 3, alpha 0", gauss.GaussOptions(inertial_iter=5e-4, inertial_tangent=5e-5)),
-                         ("I / 3, alpha 0.7 (scene default)", gauss.GaussOptions(inertial_iter=5e-4, inertial_tangent=5e-5,
+                         ("I / 3, alpha 0.7", gauss.GaussOptions(inertial_iter=5e-4, inertial_tangent=5e-5,
                                                                                  relax_damping=0.7)),
                          ("I / 10, alpha 0", gauss.GaussOptions(inertial_iter=1.5e-4, inertial_tangent=1.5e-5)),
-                         ("I / 10, alpha 0.7", gauss.GaussOptions(inertial_iter=1.5e-4, inertial_tangent=1.5e-5,
+                         ("I / 10, alpha 0.7 (scene default)", gauss.GaussOptions(inertial_iter=1.5e-4, inertial_tangent=1.5e-5,
                                                                   relax_damping=0.7)),
                          ("I / 30, alpha 0", gauss.GaussOptions(inertial_iter=5e-5, inertial_tangent=5e-6))]
             if not args.no_fire:     # FIRE velocity control (tangent.relax_fire), alone and with damping

@@ -458,7 +458,8 @@ def advance(s, v, a, b, w, wa, wb, radius, mass, inertia, h, h_ref,
     P = sum f . v + t w of the undamped forces, P > 0 mixes the velocities towards the forces,
     v <- (1 - a) v + a |v| f / |f| (and so w with the torques), a = a0 0.99^k after 5 downhill
     steps in a row; P <= 0 stops every disc (v = w = 0, and the Gear derivatives) and resets a to
-    a0 = 0.1. Local damping, if also set, acts on the forces as above.
+    a0 = 0.1. Local damping, if also set, acts on the forces as above, after the power is taken
+    (the mixing then turns the velocities towards the damped forces).
 
     Arrays s, v, a, b (N,2), w, wa, wb (N,), h, h_ref (2,2), pft, pfn (M,), s_build (N,2),
     h_build (2,2) are updated in place. The pair list may be rebuilt, so the (possibly new)
