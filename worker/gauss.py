@@ -47,7 +47,7 @@ import numpy as np
 
 from worker import models
 from worker.types import DriveResult
-from worker.params import check_relax_damping
+from worker.params import check_relax_damping, check_relax_fire
 
 __all__ = [
     "KL_ORDER",
@@ -149,9 +149,7 @@ class GaussOptions:
         for name in ("df", "eps", "inertial_iter", "inertial_tangent", "tol", "fallback_floor"):
             object.__setattr__(self, name, _positive(name, getattr(self, name)))
         object.__setattr__(self, "relax_damping", check_relax_damping(self.relax_damping))
-        if not isinstance(self.relax_fire, (bool, np.bool_)):
-            raise ValueError(f"relax_fire: must be true or false, got {self.relax_fire!r}")
-        object.__setattr__(self, "relax_fire", bool(self.relax_fire))
+        object.__setattr__(self, "relax_fire", check_relax_fire(self.relax_fire))
         m = self.max_relax_steps
         if m is not None:
             if isinstance(m, bool) or not isinstance(m, (int, np.integer)) or m < 0:

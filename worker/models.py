@@ -6,7 +6,7 @@ installed (or not written yet) costs nothing until used.
 Interface a model module must provide (see ``docs/gauss.md``):
 
 - ``drive(state, F_target, *, nsteps=None, inertial_number=None, tol=1e-5,
-  max_relax_steps=None) -> worker.types.DriveResult``: drive the state from ``state.F`` to
+  max_relax_steps=None, relax_damping=None, relax_fire=False) -> worker.types.DriveResult``: drive the state from ``state.F`` to
   ``F_target`` along a straight line, relax, return the result (a new state);
 - states with a ``.F`` attribute, (2, 2) float64;
 - ``steps_for(state, F_target, inertial_number) -> int``: the number of drive steps ``drive``

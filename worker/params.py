@@ -11,6 +11,8 @@ import json
 import math
 from dataclasses import dataclass, field
 
+import numpy as np
+
 INTEGRATORS = ("gear", "verlet")
 
 # Stable time-step fractions of t_c = sqrt(m_min / k_n) with near-critical normal damping
@@ -207,6 +209,13 @@ def check_relax_damping(value, name: str = "relax_damping") -> float:
     if not 0.0 <= v < 1.0:
         raise ValueError(f"{name}: must be in [0, 1), got {v}")
     return v
+
+
+def check_relax_fire(value, name: str = "relax_fire") -> bool:
+    """The FIRE switch as a bool; a ValueError naming ``name`` for anything but true or false."""
+    if not isinstance(value, (bool, np.bool_)):
+        raise ValueError(f"{name}: must be true or false, got {value!r}")
+    return bool(value)
 
 
 def _positive(p: DemParams, *names: str) -> None:

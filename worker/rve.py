@@ -20,7 +20,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from . import kernels as K
-from .params import DemParams, check_relax_damping
+from .params import DemParams, check_relax_damping, check_relax_fire
 from .state import RVEState
 from .types import DriveResult
 
@@ -174,8 +174,7 @@ def advance(state: RVEState, control: dict, nsteps: int, *, relax: bool = False,
     if nsteps < 1:
         raise ValueError(f"nsteps must be >= 1, got {nsteps}")
     ld = state.params.relax_damping if relax_damping is None else check_relax_damping(relax_damping)
-    if not isinstance(relax_fire, (bool, np.bool_)):
-        raise ValueError(f"relax_fire: must be true or false, got {relax_fire!r}")
+    fire = check_relax_fire(relax_fire)
     p = state.params
     st = state.copy()
     mode, F0, F_end, target = _control_arrays(st, control)
@@ -198,7 +197,7 @@ def advance(state: RVEState, control: dict, nsteps: int, *, relax: bool = False,
             p.kn, p.kt, eta_fac, mu_, bool(p.attractive), st.dt, p.skin, integ,
             mode, F0, F_end, target, p.sigma0, tI, p.servo_gain, max_rate, st.servo_int, float(p.servo_ti),
             st.hdot, int(nsteps), bool(relax), float(tol_), float(p.servo_tol), int(p.check_every),
-            float(p.flip_tilt), ld, bool(relax_fire))
+            float(p.flip_tilt), ld, fire)
     except ZeroDivisionError:
         raise FloatingPointError("DEM integration blew up (division by zero): time step too large for the "
                                  "contact law?") from None
@@ -415,6 +414,7 @@ def drive(state: RVEState, F_target, *, nsteps: int | None = None, inertial_numb
     if np.linalg.det(Ft) <= 0.0:
         raise ValueError(f"F_target = {Ft.tolist()} would invert the cell (det F <= 0)")
     _check_state(state)
+    check_relax_fire(relax_fire)                 # before the drive, not after it
     p = state.params
     I = p.inertial_number if inertial_number is None else float(inertial_number)
     if not I > 0.0:
