@@ -2,6 +2,7 @@
 
     python3 benchmarks/hostile.py [--scenes oedometer biaxial isochoric shear] [--timeout 600]
                                   [--only NAME ...] [--jobs 1] [--json FILE] [--table FILE]
+                                  [--set KEY=VALUE ...]
 
 Each of the four scenes (one element, four Gauss points, a shared 64-disc sample, three steps to
 0.3 % strain, serial executor, no twin) is run once at its baseline settings and once per hostile
@@ -12,6 +13,8 @@ variant, one knob at a time:
 - a tiny RVE of 16 discs;
 - one large load step (the whole 0.3 % in one step; and 3 % in one step).
 
+``--set`` (dotted scene keys, TOML values, e.g. ``tangent.relax_fire=true``) changes every run,
+the baseline included, before its variant's knob: the same stress test of another setting.
 Every run is a separate process with a wall-time limit, so a hang would be reported, not suffered.
 Per run: status (finished / failed with the solver's or the material's message / error with
 the exception / time limit: not finished within --timeout, terminated by the harness), Newton iterations per step, cut-backs, unstable Gauss points (det Q <=
@@ -143,15 +146,26 @@ def main() -> None:
     ap.add_argument("--jobs", type=int, default=1,
                     help="runs at once, each in its own process (default 1; at most one per free core, or the "
                          "wall-time limit measures the contention)")
+    ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                    help="a scene option changed in every run (dotted key, TOML value), e.g. tangent.relax_fire=true")
     args = ap.parse_args()
     if args.jobs < 1:
         raise SystemExit(f"--jobs must be >= 1, got {args.jobs}")
+    from paper_figures import set_option
+
+    def spec_of(sc, var):
+        d = scene(sc, var)
+        for s in args.set:
+            set_option(d, s)
+        for sec, node in (("tangent", d["tangent"]), ("dem", d["material"]["dem"]), ("loading", d["loading"])):
+            node.update(var.get(sec, {}))              # the variant's own knob wins
+        return d
     todo = [(sc, name, var) for sc in args.scenes for name, var in VARIANTS.items()
             if not args.only or name in args.only]
 
     def go(item):
         sc, name, var = item
-        r = run_one(scene(sc, var), args.timeout)
+        r = run_one(spec_of(sc, var), args.timeout)
         r.update(scene=sc, variant=name)
         print(json.dumps({k: v for k, v in r.items() if k != "trace"}), flush=True)
         return r
