@@ -25,6 +25,7 @@ import numpy as np
 
 from macro.material import MaterialResponse
 from worker import gauss
+from worker.params import omit_absent
 
 from . import tasks
 from .executor import Dep, Job
@@ -67,8 +68,8 @@ class FarmMaterial:
         self.committed_keys = list(committed_keys)
         self.opts = opts
         # options added later are left out at their old meaning: task keys stay those of earlier runs
-        self.opts_kw = {f.name: getattr(opts, f.name) for f in dataclasses.fields(opts)
-                        if not (f.name in gauss.ABSENT_AS and getattr(opts, f.name) == gauss.ABSENT_AS[f.name])}
+        self.opts_kw = omit_absent({f.name: getattr(opts, f.name) for f in dataclasses.fields(opts)},
+                                   gauss.ABSENT_AS)
         self.f_grid = float(f_grid)
         self.merge_tol = float(merge_tol)
         eye = np.tile(np.eye(2), (self.n_points, 1, 1))

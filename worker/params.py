@@ -187,15 +187,17 @@ class DemParams:
 _ABSENT_AS = {"relax_damping": 0.0}
 
 
-def omit_absent(d: dict) -> dict:
+def omit_absent(d: dict, absent: dict | None = None) -> dict:
     """``d`` (keyed by field name) without the fields added later that hold the value an older
-    record without them meant: what names a stored state or a finished study piece stays the
-    same as before those fields existed. Values may be plain or ``describe()``'s
-    ``{"value": ...}``."""
+    record without them meant: what names a stored state, a finished study piece or a task
+    stays the same as before those fields existed. ``absent``: those fields and values (default:
+    the DEM parameters'). Values may be plain or ``describe()``'s ``{"value": ...}``."""
+    absent = _ABSENT_AS if absent is None else absent
+
     def plain(v):
         return v["value"] if isinstance(v, dict) and "value" in v else v
 
-    return {k: v for k, v in d.items() if not (k in _ABSENT_AS and plain(v) == _ABSENT_AS[k])}
+    return {k: v for k, v in d.items() if not (k in absent and plain(v) == absent[k])}
 
 
 def check_relax_damping(value, name: str = "relax_damping") -> float:
