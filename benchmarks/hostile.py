@@ -50,16 +50,23 @@ VARIANTS = {
 }
 
 
-def scene(name: str, variant: dict) -> dict:
+def scene(name: str, variant: dict, sets=()) -> dict:
+    """The scene of one run: the baseline, the ``--set`` options, then the variant's knob (which wins)."""
+    from paper_figures import set_option
+
     d = {"name": f"hostile-{name}", "scene": name, "sigma0": 1e5,
          "mesh": {"width": 0.05, "height": 0.05 if name in ("oedometer", "shear") else 0.1, "nx": 1, "ny": 1},
-         "loading": {"strain": 0.003, "steps": 3, **variant.get("loading", {})},
-         "material": {"kind": "dem", "samples": "shared", "dem": {"n": 64, "seed": 1, **variant.get("dem", {})}},
-         "tangent": {"method": "rate", "df": 0.01, "eps": 2e-5, **variant.get("tangent", {})},
+         "loading": {"strain": 0.003, "steps": 3},
+         "material": {"kind": "dem", "samples": "shared", "dem": {"n": 64, "seed": 1}},
+         "tangent": {"method": "rate", "df": 0.01, "eps": 2e-5},
          "solver": {"tol": 1e-4, "floor_tol": 1e-2, "max_iter": 20},
          "farm": {"twin": False}}
     if name in ("oedometer", "biaxial"):
         d["platen"] = "smooth"
+    for s in sets:
+        set_option(d, s)
+    for sec, node in (("tangent", d["tangent"]), ("dem", d["material"]["dem"]), ("loading", d["loading"])):
+        node.update(variant.get(sec, {}))
     return d
 
 
@@ -151,21 +158,12 @@ def main() -> None:
     args = ap.parse_args()
     if args.jobs < 1:
         raise SystemExit(f"--jobs must be >= 1, got {args.jobs}")
-    from paper_figures import set_option
-
-    def spec_of(sc, var):
-        d = scene(sc, var)
-        for s in args.set:
-            set_option(d, s)
-        for sec, node in (("tangent", d["tangent"]), ("dem", d["material"]["dem"]), ("loading", d["loading"])):
-            node.update(var.get(sec, {}))              # the variant's own knob wins
-        return d
     todo = [(sc, name, var) for sc in args.scenes for name, var in VARIANTS.items()
             if not args.only or name in args.only]
 
     def go(item):
         sc, name, var = item
-        r = run_one(spec_of(sc, var), args.timeout)
+        r = run_one(scene(sc, var, args.set), args.timeout)
         r.update(scene=sc, variant=name)
         print(json.dumps({k: v for k, v in r.items() if k != "trace"}), flush=True)
         return r
