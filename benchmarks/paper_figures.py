@@ -191,8 +191,8 @@ def main() -> None:
     from worker import element
     from worker.io import cached_prepare
 
-    for scene in args.scenes:           # a bad --set is refused before anything starts
-        scene_spec(scene, args.set)
+    # (scene file, run name, spec) of each run: a bad --set is refused before anything starts
+    runs = [(sc, f"{sc}-{args.tag}" if args.tag else sc, scene_spec(sc, args.set)) for sc in args.scenes]
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     store = RunStore(args.store)
@@ -201,9 +201,7 @@ def main() -> None:
     summary = json.loads(old.read_text()) if old.exists() else {}
     try:
         docs, walls = {}, {}
-        for scene in args.scenes:          # every FE2 run first (the twins' samples meanwhile)
-            spec = scene_spec(scene, args.set)
-            name = f"{scene}-{args.tag}" if args.tag else scene
+        for scene, name, spec in runs:     # every FE2 run first (the twins' samples meanwhile)
             t0 = time.perf_counter()
             known = name in store.run_ids()
             status = store.run_attrs(name).get("status") if known else None
@@ -228,9 +226,7 @@ def main() -> None:
                                     resume=resume)
             docs[name], walls[name] = doc, time.perf_counter() - t0
             print(f"{name}: {doc['status']} in {walls[name]:.0f} s, Newton {sum(doc['newton'])}", flush=True)
-        for scene in args.scenes:
-            spec = scene_spec(scene, args.set)
-            name = f"{scene}-{args.tag}" if args.tag else scene
+        for scene, name, spec in runs:
             test = fe2.TWIN_TEST[spec.scene]
             doc, wall_fe2 = docs[name], walls[name]
             fe = curves_of(test, doc["curves"])
