@@ -32,6 +32,22 @@ def prepared(sample_cache):
     return get
 
 
+@pytest.fixture
+def compressed(prepared):
+    """compressed(mu, integrator=None) -> (a prepared 100-disc state with that friction and
+    integrator, F of a 0.1 % axial compression): the relaxation tests' case."""
+    import numpy as np
+
+    def get(mu, integrator=None):
+        st = prepared(100)
+        st.params = st.params.replace(mu=mu, **({"integrator": integrator} if integrator else {}))
+        F = np.eye(2)
+        F[1, 1] = 1.0 - 1e-3
+        return st, F
+
+    return get
+
+
 @contextlib.contextmanager
 def _inproc_dask(n_workers: int):
     from distributed import Client, LocalCluster

@@ -8,19 +8,11 @@ from worker import gauss, rve
 from worker.params import DemParams
 
 
-def _compressed(prepared, mu):
-    st = prepared(100)
-    st.params = st.params.replace(mu=mu)
-    F = np.eye(2)
-    F[1, 1] = 1.0 - 1e-3
-    return st, F
-
-
-def test_frictionless_relaxation_reaches_the_same_equilibrium_in_fewer_steps(prepared):
+def test_frictionless_relaxation_reaches_the_same_equilibrium_in_fewer_steps(compressed):
     """Without friction the equilibrium near a stable packing is unique (a minimum of the elastic
     energy), so the damped and the undamped relaxation must end at the same stress, to within
     what the residual tolerance leaves; damping only shortens the path."""
-    st, F = _compressed(prepared, mu=0.0)
+    st, F = compressed(mu=0.0)
     tol = 1e-7
     r0 = rve.drive(st, F, inertial_number=1e-3, tol=tol)
     r7 = rve.drive(st, F, inertial_number=1e-3, tol=tol, relax_damping=0.7)
@@ -32,8 +24,8 @@ def test_frictionless_relaxation_reaches_the_same_equilibrium_in_fewer_steps(pre
     assert r7.extra["nsteps"] == r0.extra["nsteps"]  # the drive itself is never damped
 
 
-def test_with_friction_the_end_state_is_close_and_the_drive_unchanged(prepared):
-    st, F = _compressed(prepared, mu=0.5)
+def test_with_friction_the_end_state_is_close_and_the_drive_unchanged(compressed):
+    st, F = compressed(mu=0.5)
     r0 = rve.drive(st, F, inertial_number=1.5e-3)
     r7 = rve.drive(st, F, inertial_number=1.5e-3, relax_damping=0.7)
     assert r0.converged and r7.converged
@@ -44,15 +36,15 @@ def test_with_friction_the_end_state_is_close_and_the_drive_unchanged(prepared):
     np.testing.assert_array_equal(rz.P, r0.P)
 
 
-def test_damping_is_a_run_option_not_part_of_the_state(prepared):
-    st, F = _compressed(prepared, mu=0.5)
+def test_damping_is_a_run_option_not_part_of_the_state(compressed):
+    st, F = compressed(mu=0.5)
     r = rve.drive(st, F, inertial_number=1.5e-3, relax_damping=0.7)
     assert r.state.params == st.params
     assert r.state.params.relax_damping == 0.0
 
 
-def test_gauss_options_pass_it_to_every_run(prepared):
-    st, F = _compressed(prepared, mu=0.5)
+def test_gauss_options_pass_it_to_every_run(compressed):
+    st, F = compressed(mu=0.5)
     plain = gauss.evaluate_point("dem", st, np.eye(2), F, gauss.GaussOptions())
     damped = gauss.evaluate_point("dem", st, np.eye(2), F, gauss.GaussOptions(relax_damping=0.7))
     assert damped.base.dem_steps < plain.base.dem_steps

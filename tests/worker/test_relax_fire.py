@@ -5,20 +5,12 @@ import pytest
 from worker import gauss, rve
 
 
-def _compressed(prepared, mu, integrator=None):
-    st = prepared(100)
-    st.params = st.params.replace(mu=mu, **({"integrator": integrator} if integrator else {}))
-    F = np.eye(2)
-    F[1, 1] = 1.0 - 1e-3
-    return st, F
-
-
 @pytest.mark.parametrize("integrator", ["gear", "verlet"])
-def test_frictionless_relaxation_reaches_the_same_equilibrium_in_fewer_steps(prepared, integrator):
+def test_frictionless_relaxation_reaches_the_same_equilibrium_in_fewer_steps(compressed, integrator):
     """Without friction the equilibrium near a stable packing is a minimum of the elastic energy,
     unique nearby: FIRE and the plain dynamics must end at the same stress to within what the
     residual tolerance leaves, FIRE by a shorter path."""
-    st, F = _compressed(prepared, mu=0.0, integrator=integrator)
+    st, F = compressed(mu=0.0, integrator=integrator)
     tol = 1e-7
     r0 = rve.drive(st, F, inertial_number=1e-3, tol=tol)
     rf = rve.drive(st, F, inertial_number=1e-3, tol=tol, relax_fire=True)
@@ -29,11 +21,11 @@ def test_frictionless_relaxation_reaches_the_same_equilibrium_in_fewer_steps(pre
     assert rf.extra["nsteps"] == r0.extra["nsteps"]   # the drive itself is untouched
 
 
-def test_fire_stops_the_discs_when_they_run_uphill(prepared):
+def test_fire_stops_the_discs_when_they_run_uphill(compressed):
     """FIRE's rule P = f . v <= 0 -> v = 0: a relaxation that ends at its first check (one
     check_every window) from a state released with velocities pointing against the forces loses
     them at once, where the plain dynamics keeps its kinetic energy for many steps."""
-    st, _ = _compressed(prepared, mu=0.0)
+    st, _ = compressed(mu=0.0)
     f, t, *_ = rve.contact_state(st, static=True)
     kick = st.copy()
     scale = 1e-5 * np.mean(st.radius) / st.dt            # 1e-5 of a radius per step
@@ -47,8 +39,8 @@ def test_fire_stops_the_discs_when_they_run_uphill(prepared):
     assert np.sum(plain.v ** 2) > 0.5 * np.sum(kick.v ** 2)
 
 
-def test_with_friction_the_end_state_is_close_and_false_is_the_plain_run(prepared):
-    st, F = _compressed(prepared, mu=0.5)
+def test_with_friction_the_end_state_is_close_and_false_is_the_plain_run(compressed):
+    st, F = compressed(mu=0.5)
     r0 = rve.drive(st, F, inertial_number=1.5e-3)
     rf = rve.drive(st, F, inertial_number=1.5e-3, relax_fire=True)
     assert r0.converged and rf.converged
@@ -62,8 +54,8 @@ def test_with_friction_the_end_state_is_close_and_false_is_the_plain_run(prepare
     assert rf.state.params == st.params                                 # not part of the state
 
 
-def test_gauss_options_pass_it_to_every_run(prepared):
-    st, F = _compressed(prepared, mu=0.5)
+def test_gauss_options_pass_it_to_every_run(compressed):
+    st, F = compressed(mu=0.5)
     kw = dict(inertial_iter=1.5e-4, inertial_tangent=1.5e-5)
     damped = gauss.evaluate_point("dem", st, np.eye(2), F, gauss.GaussOptions(relax_damping=0.7, **kw))
     fire = gauss.evaluate_point("dem", st, np.eye(2), F, gauss.GaussOptions(relax_fire=True, **kw))
@@ -84,8 +76,8 @@ def test_bad_values_are_refused_naming_the_field(make):
         make()
 
 
-def test_drive_refuses_a_non_boolean(prepared):
-    st, F = _compressed(prepared, mu=0.5)
+def test_drive_refuses_a_non_boolean(compressed):
+    st, F = compressed(mu=0.5)
     with pytest.raises(ValueError, match="relax_fire"):
         rve.drive(st, F, relax_fire="no")
 
