@@ -26,6 +26,7 @@ import hashlib
 import json
 import logging
 import os
+import threading
 import time
 import uuid
 from pathlib import Path
@@ -245,9 +246,11 @@ class RunStore:
         return dict(self.root["states"].attrs.get("prepared", {}))
 
     def add_prepared(self, key: str, summary: dict) -> None:
-        d = self.prepared()
-        d[key] = {k: v for k, v in summary.items() if isinstance(v, (int, float, str, bool))}
-        self.root["states"].attrs["prepared"] = d
+        with _ATTRS_LOCK:
+            g = self.root["states"]   # opened inside the lock: its attributes as now stored
+            d = dict(g.attrs.get("prepared", {}))
+            d[key] = {k: v for k, v in summary.items() if isinstance(v, (int, float, str, bool))}
+            g.attrs["prepared"] = d
 
     # ------------------------------------------------------------------ runs
     def run_group(self, run_id: str):
@@ -260,8 +263,10 @@ class RunStore:
         g = self.root.require_group(f"runs/{run_id}")
         g.require_group("history")
         g.require_group("checkpoints")
-        g.attrs.update({"spec": json.dumps(spec), "created": time.time(), "status": "queued", **(attrs or {})})
-        return g
+        with _ATTRS_LOCK:
+            self.run_group(run_id).attrs.update({"spec": json.dumps(spec), "created": time.time(),
+                                                 "status": "queued", **(attrs or {})})
+        return self.run_group(run_id)
 
     def run_ids(self) -> list[str]:
         return sorted(self.root["runs"].group_keys())
@@ -271,7 +276,8 @@ class RunStore:
 
     def update_run(self, run_id: str, **attrs) -> None:
         attrs["updated"] = time.time()
-        self.run_group(run_id).attrs.update(attrs)
+        with _ATTRS_LOCK:   # the group is opened inside the lock: merged into the stored attributes
+            self.run_group(run_id).attrs.update(attrs)
 
     def spec(self, run_id: str) -> dict:
         return json.loads(self.run_group(run_id).attrs["spec"])
@@ -481,6 +487,13 @@ class _LRU:
 
 _STATE_CACHE = _LRU()
 _OPEN: dict[str, RunStore] = {}
+# zarr writes a group's attributes as one document: ``attrs.update`` reads it, merges and writes
+# it back. Two threads updating one run (a run's store writer and the manager's heartbeat, which
+# hold different RunStore objects on one URL) would each write back the document they read and
+# drop the other's keys (a run's final status or checkpoint lost to a heartbeat). Every
+# read-merge-write of attributes in this process takes this lock. Across processes a run has
+# one writer: the manager holding its lock (services/manager.py).
+_ATTRS_LOCK = threading.RLock()
 
 
 def open_store(url: str) -> RunStore:

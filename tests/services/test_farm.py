@@ -1,4 +1,5 @@
 """The task farm: farmed equals serial, dedup, store round trips, resume, worker loss, early errors."""
+import json
 import os
 import signal
 import threading
@@ -334,6 +335,43 @@ def test_ordered_writer_runs_in_order_and_stops_at_a_failure():
         w.drain()
     w._pool.shutdown()
     assert done == [0, 1, 2, 3, 4]
+
+
+def test_concurrent_attribute_updates_of_one_run_are_all_kept(tmp_path, monkeypatch):
+    """A run's driver and the manager's heartbeat update one run's attributes from two threads,
+    through two RunStore objects on one URL (the manager's own, the driver's open_store). zarr
+    writes the attributes as one document (read, merge, write back): each update must land,
+    none overwritten by the other thread's stale copy. The store is made slow between reading
+    a run's group and writing it, so without the store's lock the updates would interleave."""
+    from services.store import open_store
+
+    real = RunStore.run_group
+
+    def slow_group(self, run_id):
+        g = real(self, run_id)
+        time.sleep(0.002)
+        return g
+
+    monkeypatch.setattr(RunStore, "run_group", slow_group)
+    manager_side = RunStore(tmp_path / "s")
+    manager_side.create_run("r", {"scene": "t"})
+    driver_side = open_store(str(tmp_path / "s"))
+    n = 40
+
+    def updates(st, prefix):
+        for i in range(n):
+            st.update_run("r", **{f"{prefix}{i}": i})
+
+    threads = [threading.Thread(target=updates, args=(manager_side, "lock")),
+               threading.Thread(target=updates, args=(driver_side, "step"))]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    attrs = RunStore(tmp_path / "s").run_attrs("r")
+    missing = [f"{p}{i}" for p in ("lock", "step") for i in range(n) if attrs.get(f"{p}{i}") != i]
+    assert missing == []
+    assert attrs["status"] == "queued" and json.loads(attrs["spec"]) == {"scene": "t"}
 
 
 def _recording(monkeypatch):
