@@ -52,7 +52,7 @@ import numpy as np
 
 from . import acoustic, element, gauss, rve
 from .state import RVEState
-from .params import check_relax_damping
+from .params import check_relax_damping, check_relax_fire
 
 __all__ = ["StudySettings", "LOAD_DIRECTION", "fabric", "point_indices", "element_path", "evaluate_points",
            "stress_test", "run_study", "setting_label", "classify_points", "count_unstable", "summarise",
@@ -108,6 +108,8 @@ class StudySettings:
         the iteration one is 10 times larger, as in the paper's ranges).
     rel_noise : noise band of det Q relative to max|D|^2 (``worker.acoustic``).
     relax_damping : local damping alpha of the relaxations ending base and tangent runs (0: none).
+    relax_fire : FIRE relaxation (Bitzek et al. 2006) of those relaxations instead of plain
+        dynamics (``tangent.relax_fire``, docs/gauss.md).
     collapse_p : a base state whose pressure after relaxation is below collapse_p * sigma0 is
         ``collapsed`` (it unjammed at fixed F); its det Q <= noise is counted apart
         (``unstable_rigid`` excludes it).
@@ -132,6 +134,7 @@ class StudySettings:
     inertial_tangent: float = 1.5e-4
     tol: float | None = None
     relax_damping: float = 0.0   # local damping of the relaxations ending the Gauss-point runs
+    relax_fire: bool = False     # FIRE in those relaxations
     condensed: bool = True
     stress: bool = True
     stress_eps: tuple = (2.0e-7, 2.0e-6, 2.0e-5, 2.0e-4)
@@ -155,6 +158,7 @@ class StudySettings:
         if not isinstance(self.relax_damping, (int, float)):   # numbers only, as every field here
             raise ValueError(f"relax_damping: must be a number in [0, 1), got {self.relax_damping!r}")
         object.__setattr__(self, "relax_damping", check_relax_damping(self.relax_damping))
+        object.__setattr__(self, "relax_fire", check_relax_fire(self.relax_fire))
         K = self.strain / self.dE
         if abs(K - round(K)) > 1e-6 * K or round(K) < 2:
             raise ValueError(f"dE: strain / dE must be an integer >= 2, got {self.strain} / {self.dE} = {K:.6g}")
@@ -273,6 +277,7 @@ def element_path(state: RVEState, test: str, strain: float, dE: float, keep, *,
 def _opts(study: StudySettings, tol: float, df: float, eps: float, **kw) -> gauss.GaussOptions:
     base = dict(method="rate", df=df, eps=eps, inertial_iter=study.inertial_iter,
                 inertial_tangent=study.inertial_tangent, tol=tol, relax_damping=study.relax_damping,
+                relax_fire=study.relax_fire,
                 fallback_direction=LOAD_DIRECTION[study.test], fallback_floor=0.01 * study.dE)
     base.update(kw)
     return gauss.GaussOptions(**base)
@@ -424,6 +429,8 @@ class PartCache:
                  "test", "strain", "dE", "inertial_iter", "inertial_tangent", "rel_noise")}}
         if study.relax_damping:
             d["relax_damping"] = study.relax_damping
+        if study.relax_fire:
+            d["relax_fire"] = True
         return hashlib.sha256(json.dumps(d, sort_keys=True, default=str).encode()).hexdigest()[:16]
 
     def bind(self, case, fingerprint: str) -> None:

@@ -45,6 +45,9 @@ def register(sub) -> None:
                    help="inertial number of variation / perturbation runs (default 1.5e-4)")
     g.add_argument("--relax-damping", type=float, default=0.0,
                    help="local (Cundall) damping alpha of the relaxations ending base and tangent runs (default 0: none)")
+    g.add_argument("--relax-fire", action="store_true",
+                   help="FIRE relaxation (velocities turned along the forces, stopped when the power turns "
+                        "negative) in those relaxations (default: plain dynamics)")
     g.add_argument("--rel-noise", type=float, default=1e-6, help="det Q noise band / max|D|^2 (default 1e-6)")
     g.add_argument("--collapse-p", type=float, default=0.1,
                    help="base states with p < collapse_p sigma0 after relaxation count as collapsed (default 0.1)")
@@ -87,7 +90,7 @@ def study_from_args(args):
         df=args.df, eps=args.eps, df_list=tuple(args.df_list), df_list_eps=args.df_list_eps,
         eps_list=tuple(args.eps_list), eps_list_df=args.eps_list_df, sweep_n=sweep_n,
         inertial_iter=args.inertial_iter, inertial_tangent=args.inertial_tangent, tol=None,
-        relax_damping=args.relax_damping, condensed=not args.no_condensed, stress=not args.no_stress_test, stress_eps=tuple(args.stress_eps),
+        relax_damping=args.relax_damping, relax_fire=args.relax_fire, condensed=not args.no_condensed, stress=not args.no_stress_test, stress_eps=tuple(args.stress_eps),
         stress_inertial=tuple(args.stress_inertial), stress_tol=tuple(args.stress_tol), rel_noise=args.rel_noise,
         collapse_p=args.collapse_p, sweeps=not args.no_sweeps)
 

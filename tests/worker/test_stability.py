@@ -120,7 +120,8 @@ def test_estimate_wall_time(tiny):
 @pytest.mark.parametrize("kw, field", [
     (dict(test="triaxial"), "test"), (dict(strain=0.01, dE=3e-3), "dE"), (dict(points=0), "points"),
     (dict(sizes=()), "sizes"), (dict(df_list=(0.1, -1.0)), "df_list"), (dict(eps=0.0), "eps"),
-    (dict(tol=-1.0), "tol"), (dict(sweep_n=1), "sweep_n"), (dict(collapse_p=0.0), "collapse_p")])
+    (dict(tol=-1.0), "tol"), (dict(sweep_n=1), "sweep_n"), (dict(collapse_p=0.0), "collapse_p"),
+    (dict(relax_fire="yes"), "relax_fire"), (dict(relax_fire=1), "relax_fire")])
 def test_bad_settings_name_the_field(kw, field):
     with pytest.raises(ValueError, match=field):
         StudySettings(**kw)
@@ -237,3 +238,18 @@ def test_committed_full_size_pieces_keep_their_names():
     damped = study_from_args(build_parser().parse_args(["stability", "biaxial", "--sizes", "3025",
                                                         "--relax-damping", "0.7"]))
     assert PartCache.fingerprint(params.replace(n=3025, seed=1, relax_damping=0.7), damped, tol) != fp
+    fire = study_from_args(build_parser().parse_args(["stability", "biaxial", "--sizes", "3025", "--points", "11",
+                                                      "--relax-fire"]))
+    assert fire.relax_fire and not study.relax_fire
+    assert PartCache.fingerprint(params.replace(n=3025, seed=1), fire, tol) != fp
+
+
+def test_relax_fire_reaches_every_gauss_point_run_of_the_study():
+    """--relax-fire is passed to the options of every base and tangent run (the runs' own
+    behaviour with it: tests/worker/test_relax_fire.py)."""
+    from worker.stability import _opts
+
+    plain, fire = StudySettings(), StudySettings(relax_fire=True)
+    assert not _opts(plain, 1e-5, 0.01, 2e-5).relax_fire
+    assert _opts(fire, 1e-5, 0.01, 2e-5).relax_fire
+    assert _opts(fire, 1e-6, 0.01, 2e-6, inertial_tangent=5e-4, inertial_iter=5e-3).relax_fire
