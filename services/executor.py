@@ -286,6 +286,11 @@ class DaskExecutor:
         self.jobs = {k: j for k, j in self.jobs.items() if k in keep}
 
     def cancel(self) -> None:
-        if self.futures:
-            self.client.cancel(list(self.futures.values()))
+        """Drop the run's tasks: their futures are released, not ``client.cancel``-ed. Task keys
+        are content addresses, so another run of the same scene on this client may hold the
+        same keys, and ``client.cancel`` would cancel them under it (its results come back as
+        FutureCancelledError), as it would for a run submitting a cancelled run's keys again at
+        once. Released, a task no other run holds is forgotten by the scheduler before it
+        starts; one already running ends and its result is dropped (a running Python task
+        cannot be interrupted either way)."""
         self.release()

@@ -31,8 +31,8 @@ def batches(p=""):
 
 
 def run_both(ex, prefix=""):
-    """Results by key without the prefix (each executor gets keys of its own: a key cancelled on
-    the scheduler is not reused at once), and the counts."""
+    """Results by key without the prefix (each executor gets keys of its own, so that no result
+    of an earlier executor is still on the scheduler), and the counts."""
     first, second = batches(prefix)
     r1 = ex.run(first)
     r2 = ex.run(second)
@@ -80,3 +80,47 @@ def test_dependency_on_a_later_priority_is_refused_by_name(one_worker_client):
     with pytest.raises(RuntimeError, match="depends on late"):
         ex.run(jobs)
     ex.cancel()
+
+
+STARTED = []   # keys of slow_leaf calls (the in-process workers share this module)
+
+
+def slow_leaf(x, key):
+    STARTED.append(key)
+    time.sleep(0.3)
+    return {"v": x, "t0": time.perf_counter(), "key": key}
+
+
+@pytest.mark.distributed
+def test_cancelling_one_run_leaves_another_run_of_the_same_keys_running(one_worker_client):
+    """Task keys are content addresses, so two runs of one scene in one service share them
+    (the second is computed once). Cancelling the first must not cancel the second's tasks,
+    and a run resubmitting a cancelled run's keys at once (a user cancelling and submitting
+    the scene again) must get its results, not cancelled futures."""
+    first = DaskExecutor(one_worker_client)
+    second = DaskExecutor(one_worker_client)
+    jobs = [Job(f"shared-{i}", slow_leaf, (float(i),)) for i in range(4)]
+    first._submit_batch(jobs)           # the first run's tasks are queued / running
+    first.cancel()                      # the first run is cancelled while the second starts
+    res = second.run(jobs)
+    assert {k: v["v"] for k, v in res.items()} == {f"shared-{i}": float(i) for i in range(4)}
+    again = DaskExecutor(one_worker_client)   # cancelled, then submitted again at once
+    res2 = again.run(jobs)
+    assert {k: v["v"] for k, v in res2.items()} == {f"shared-{i}": float(i) for i in range(4)}
+    second.cancel()
+    again.cancel()
+
+
+@pytest.mark.distributed
+def test_a_cancelled_run_stops_its_queued_tasks(one_worker_client):
+    """Released rather than client-cancelled, the tasks of a cancelled run that no other run
+    holds still never start: on one worker thread, at most the one or two already handed to
+    it run (10 would take 3 s)."""
+    STARTED.clear()
+    ex = DaskExecutor(one_worker_client)
+    ex._submit_batch([Job(f"alone-{i}", slow_leaf, (float(i),)) for i in range(10)])
+    time.sleep(0.1)
+    ex.cancel()
+    time.sleep(3.5)
+    started = [k for k in STARTED if k.startswith("alone-")]
+    assert len(started) <= 2, started
