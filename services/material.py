@@ -89,7 +89,10 @@ class FarmMaterial:
         self.last_info: dict = {}
 
     # ------------------------------------------------------------------ jobs
-    def _point_jobs(self, g: int, F_use: np.ndarray, need_tangent: bool) -> tuple[str, list[Job], list[str]]:
+    def _point_jobs(self, g: int, F_use: np.ndarray, need_tangent: bool) -> tuple[str, list[Job], list[str], str]:
+        """A point's jobs: (base key, jobs, tangent keys, key of the job whose result holds the
+        base result's small part: the first tangent job, which carries it as ``"base"``, or the
+        summary job)."""
         ck = self.committed_keys[g]
         # the committed state: in a worker's memory since the last commit, else in the store
         src = Dep(self.committed_bkeys[g]) if self.committed_bkeys[g] is not None else ck
@@ -102,7 +105,8 @@ class FarmMaterial:
         # the caller gets the base result's small part from the variation (condensed) task, which
         # carries it; without one, from a summary task (one task per point less: each costs a few
         # ms of scheduling, against 50-250 ms of DEM work per task at 400 discs)
-        if not (need_tangent and self.opts.method in ("rate", "condensed")):
+        carried = need_tangent and self.opts.method in ("rate", "condensed")
+        if not carried:
             jobs.append(Job(_summary_key(bkey), tasks.summary_task, (Dep(bkey),), priority=1, counted=False))
         tkeys: list[str] = []
         if need_tangent:
@@ -128,7 +132,7 @@ class FarmMaterial:
                 ckey = task_key("condensed", self.model, bkey, opts=self.opts_kw)
                 jobs.append(Job(ckey, tasks.condensed_task, (self.store_url, self.model, Dep(bkey))))
                 tkeys.append(ckey)
-        return bkey, jobs, tkeys
+        return bkey, jobs, tkeys, (tkeys[0] if carried else _summary_key(bkey))
 
     def _tangent(self, res: dict, bkey: str, tkeys: list[str]) -> np.ndarray:
         m = self.opts.method
@@ -162,16 +166,18 @@ class FarmMaterial:
                     reps.append(g)
         jobs: list[Job] = []
         per_point = []
+        summaries = []
         for g in range(self.n_points):
-            bkey, pj, tkeys = self._point_jobs(g, F_use[g], need_tangent)
+            bkey, pj, tkeys, skey = self._point_jobs(g, F_use[g], need_tangent)
             jobs.extend(pj)
             per_point.append((bkey, tkeys))
+            summaries.append((bkey, skey))
         before = dataclasses.replace(self.executor.counts)
         t_call = time.perf_counter()
         res = self.executor.run(jobs)
         self.farm_call_s += time.perf_counter() - t_call
-        for bkey, tkeys in per_point:
-            res[bkey] = res[tkeys[0]]["base"] if tkeys and "base" in res[tkeys[0]] else res[_summary_key(bkey)]
+        for bkey, skey in summaries:
+            res[bkey] = res[skey] if skey == _summary_key(bkey) else res[skey]["base"]
         after = self.executor.counts
         new_keys = after.submitted - before.submitted
         P = np.zeros((self.n_points, 2, 2))

@@ -139,8 +139,9 @@ def test_summary_task_only_where_no_tangent_task_carries_the_base_result(method,
     key = store.put_state(standin.initial_state().to_dict())
     opts = gauss.GaussOptions(method=method)
     mat = FarmMaterial(SerialExecutor(), store.url, "standin", [key], opts)
-    _, jobs, _ = mat._point_jobs(0, np.array([[1.0, 0.0], [0.0, 0.999]]), with_d)
+    _, jobs, _, skey = mat._point_jobs(0, np.array([[1.0, 0.0], [0.0, 0.999]]), with_d)
     assert [j.fn.__name__ for j in jobs] == fns
+    assert {j.key: j.fn.__name__ for j in jobs}[skey] == ("summary_task" if "summary_task" in fns else fns[1])
     r = mat.evaluate(np.array([[[1.0, 0.0], [0.0, 0.999]]]), need_tangent=with_d)
     mat0 = FarmMaterial(SerialExecutor(), store.url, "standin", [key], opts)
     r0 = mat0.evaluate(np.array([[[1.0, 0.0], [0.0, 0.999]]]), need_tangent=False)
