@@ -210,16 +210,20 @@ def main() -> None:
             if known and status in ("finished", "failed") and store.run_attrs(name).get("result"):
                 doc = json.loads(store.run_attrs(name)["result"])   # ended earlier: its result
             elif resume and args.partial:
-                # an interrupted run reported as far as it got: its committed steps, and its twin
-                # (computed in the background by the run, lost with it) run again here
+                # an interrupted run reported as far as it got: its committed steps, and its twin,
+                # stored by the run once done, else (interrupted before) run again here
                 from worker.state import RVEState
 
-                sk = store.run_attrs(name)["samples"][0]
-                tw = element.run_test(RVEState.from_dict(store.get_state(sk)), fe2.TWIN_TEST[spec.scene],
-                                      spec.loading.strain, points=spec.farm.twin_points)
-                doc = fe2.build_result(store, name, spec, {"curves": element.columns(tw["curves"]),
-                                                           "dem_steps": tw["dem_steps"],
-                                                           "wall_time_s": tw["wall_time_s"]})
+                attrs = store.run_attrs(name)
+                if "twin" in attrs:
+                    twin = json.loads(attrs["twin"])
+                else:
+                    tw = element.run_test(RVEState.from_dict(store.get_state(attrs["samples"][0])),
+                                          fe2.TWIN_TEST[spec.scene], spec.loading.strain,
+                                          points=spec.farm.twin_points)
+                    twin = {"curves": element.columns(tw["curves"]), "dem_steps": tw["dem_steps"],
+                            "wall_time_s": tw["wall_time_s"]}
+                doc = fe2.build_result(store, name, spec, twin)
                 doc["status"] = f"partial: {len(doc['newton']) - 1} of {spec.loading.steps} steps"
             if doc is None:
                 doc = fe2.run_scene(None if resume else spec, store, name, executor=DaskExecutor(client),

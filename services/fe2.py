@@ -331,9 +331,24 @@ def run_scene(spec: SceneSpec | dict, store: RunStore, run_id: str | None = None
         writer.submit(_write_record, store, run_id, i, row,
                       dict(step=i, load_factor=rec.load_factor, tasks=totals(),
                            wall_time_s=wall_before + time.perf_counter() - t_start))
+        store_twin_if_done()
         report(step=i, load_factor=rec.load_factor, newton_iteration=0)
         if should_stop and should_stop():
             raise Cancelled(run_id)
+
+    twin_stored = {"done": False}
+
+    def store_twin_if_done() -> None:
+        # the twin, computed in the background on the farm, stored as soon as it is done (by the
+        # ordered writer, after the rows before it): a run interrupted later keeps it, and its
+        # resume does not submit it again. A serial executor computes it only when asked, at the end.
+        done = getattr(twin_handle, "done", None)
+        if twin_handle is None or twin_stored["done"] or done is None or not done():
+            return
+        if getattr(twin_handle, "status", "finished") != "finished":
+            return   # an error or a lost worker: raised at the end, where the result is taken
+        writer.submit(store.update_run, run_id, twin=json.dumps(twin_handle.result()))
+        twin_stored["done"] = True
 
     def on_checkpoint(cpd: dict) -> None:
         i = int(cpd["n_records"]) - 1
@@ -389,7 +404,7 @@ def run_scene(spec: SceneSpec | dict, store: RunStore, run_id: str | None = None
                          wall_time_s=wall_before + time.perf_counter() - t_start)
         raise
     twin = None
-    if twin_handle is not None:
+    if twin_handle is not None and not twin_stored["done"]:
         tw = twin_handle.result()
         store.update_run(run_id, twin=json.dumps(tw))
     if "twin" in store.run_attrs(run_id):

@@ -423,6 +423,37 @@ def test_only_checkpointed_committed_states_are_written(tmp_path, monkeypatch, e
         assert len(stored) < n_ref, (len(stored), n_ref)   # record 1 was never written
 
 
+TWIN_CALLS = []   # twin tasks run (the in-process workers share this module)
+_TWIN_TASK = fe2.twin_task
+
+
+def counted_twin_task(*a):
+    TWIN_CALLS.append(a[-1])
+    return _TWIN_TASK(*a)
+
+
+@pytest.mark.distributed
+def test_the_twin_is_stored_once_done_and_kept_by_an_interrupted_run(tmp_path, inproc_client, monkeypatch):
+    """The direct-DEM twin runs in the background on the farm; the run stores it as soon as it
+    is done. A run interrupted after that keeps it: its resume does not compute it again and
+    ends with the same twin."""
+    TWIN_CALLS.clear()
+    calls = TWIN_CALLS
+    monkeypatch.setattr(fe2, "twin_task", counted_twin_task)
+    store = RunStore(tmp_path / "store")
+    spec = parse_scene(scene(loading={"strain": 0.01, "steps": 10}))
+    with pytest.raises(fe2.Cancelled):
+        fe2.run_scene(spec, store, "r", executor=DaskExecutor(inproc_client),
+                      should_stop=lambda: "twin" in store.run_attrs("r"))
+    attrs = store.run_attrs("r")
+    assert attrs["status"] == "cancelled" and attrs["step"] < 10
+    stored = json.loads(attrs["twin"])
+    assert len(calls) == 1 and stored["test"] == fe2.TWIN_TEST[spec.scene]
+    doc = fe2.run_scene(None, store, "r", executor=DaskExecutor(inproc_client), resume=True)
+    assert doc["status"] == "finished" and len(calls) == 1
+    assert doc["twin"] == stored["curves"]
+
+
 @pytest.mark.distributed
 def test_killing_a_worker_loses_nothing(tmp_path, serial_oedo):
     from services.cluster import start_local_cluster
