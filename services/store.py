@@ -440,7 +440,10 @@ class RunStore:
 def _tree_bytes(entry: os.DirEntry) -> int:
     """Bytes of the regular files at or below a directory entry (symlinks not followed)."""
     if entry.is_file(follow_symlinks=False):
-        return entry.stat(follow_symlinks=False).st_size
+        try:
+            return entry.stat(follow_symlinks=False).st_size
+        except FileNotFoundError:   # a writer's temporary file (zarr's "*.partial"), renamed meanwhile
+            return 0
     if not entry.is_dir(follow_symlinks=False):
         return 0
     try:

@@ -229,6 +229,30 @@ def test_store_size_matches_a_full_walk_as_the_store_grows(tmp_path, prepared):
     assert store.size_bytes() > store.state_nbytes(key) // 4   # states are compressed, not absent
 
 
+def test_store_size_skips_a_file_renamed_during_the_walk(tmp_path):
+    """zarr writes metadata to a temporary "*.partial" file and renames it: a walk on the writer
+    thread (the checkpoint's size) can list such a file that is gone when it asks its size. It
+    counts 0 for it instead of failing the run (seen once in CI: FileNotFoundError)."""
+    from services.store import _tree_bytes
+
+    class Vanished:
+        path = str(tmp_path / "zarr.x.partial")
+
+        def is_file(self, follow_symlinks=True):
+            return True
+
+        def is_dir(self, follow_symlinks=True):
+            return False
+
+        def stat(self, follow_symlinks=True):
+            raise FileNotFoundError(2, "No such file or directory", self.path)
+
+    assert _tree_bytes(Vanished()) == 0
+    (tmp_path / "d").mkdir()
+    (tmp_path / "d" / "f").write_bytes(b"12345")
+    assert sum(_tree_bytes(e) for e in os.scandir(tmp_path)) == 5
+
+
 def test_history_rows_written_together_read_back_row_by_row(tmp_path):
     """A step's rows written in one call (open handles, concurrent writes) read back exactly, by a
     fresh store too, alongside rows written one at a time; truncation and rewrites keep the row
