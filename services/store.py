@@ -263,10 +263,10 @@ class RunStore:
         g = self.root.require_group(f"runs/{run_id}")
         g.require_group("history")
         g.require_group("checkpoints")
-        with _ATTRS_LOCK:
-            self.run_group(run_id).attrs.update({"spec": json.dumps(spec), "created": time.time(),
-                                                 "status": "queued", **(attrs or {})})
-        return self.run_group(run_id)
+        with _ATTRS_LOCK:   # opened inside the lock, as in update_run
+            g = self.run_group(run_id)
+            g.attrs.update({"spec": json.dumps(spec), "created": time.time(), "status": "queued", **(attrs or {})})
+        return g
 
     def run_ids(self) -> list[str]:
         return sorted(self.root["runs"].group_keys())

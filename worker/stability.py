@@ -426,11 +426,9 @@ class PartCache:
         desc = omit_absent(params.describe())
         d = {"version": PartCache.VERSION, "state_version": STATE_VERSION, "params": desc,
              "tol": tol, **{k: getattr(study, k) for k in (
-                 "test", "strain", "dE", "inertial_iter", "inertial_tangent", "rel_noise")}}
-        if study.relax_damping:
-            d["relax_damping"] = study.relax_damping
-        if study.relax_fire:
-            d["relax_fire"] = True
+                 "test", "strain", "dE", "inertial_iter", "inertial_tangent", "rel_noise")},
+             **omit_absent({"relax_damping": study.relax_damping, "relax_fire": study.relax_fire},
+                           {"relax_damping": 0.0, **gauss.ABSENT_AS})}
         return hashlib.sha256(json.dumps(d, sort_keys=True, default=str).encode()).hexdigest()[:16]
 
     def bind(self, case, fingerprint: str) -> None:
