@@ -29,6 +29,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import logging
 import time
 import tomllib
 from pathlib import Path
@@ -184,6 +185,13 @@ def main() -> None:
     if args.set and not args.tag:
         raise SystemExit("--set changes the scene: name the variant with --tag")
 
+    # the solver's per-step lines (iterations, residuals, cut-backs and their reasons) in the log
+    handler = logging.StreamHandler()
+    handler.setFormatter(logging.Formatter("%(asctime)s %(name)s: %(message)s"))
+    logging.getLogger("macro").addHandler(handler)
+    logging.getLogger("macro").setLevel(logging.INFO)
+
+    from macro.spec import parse_scene
     from services import fe2
     from services.cluster import start_local_cluster
     from services.executor import DaskExecutor
@@ -200,11 +208,14 @@ def main() -> None:
     old = out / "summary.json"      # rows of scenes not run this call are kept
     summary = json.loads(old.read_text()) if old.exists() else {}
     try:
-        docs, walls = {}, {}
+        docs, walls, specs = {}, {}, {}
         for scene, name, spec in runs:     # every FE2 run first (the twins' samples meanwhile)
             t0 = time.perf_counter()
             known = name in store.run_ids()
             status = store.run_attrs(name).get("status") if known else None
+            if known:       # a stored run is reported with its own spec, whatever the scene file says now
+                spec = parse_scene(store.spec(name))
+            specs[name] = spec
             resume = status in ("running", "cancelled")
             doc = None
             if known and status in ("finished", "failed") and store.run_attrs(name).get("result"):
@@ -230,7 +241,8 @@ def main() -> None:
                                     resume=resume)
             docs[name], walls[name] = doc, time.perf_counter() - t0
             print(f"{name}: {doc['status']} in {walls[name]:.0f} s, Newton {sum(doc['newton'])}", flush=True)
-        for scene, name, spec in runs:
+        for scene, name, _ in runs:
+            spec = specs[name]
             test = fe2.TWIN_TEST[spec.scene]
             doc, wall_fe2 = docs[name], walls[name]
             fe = curves_of(test, doc["curves"])

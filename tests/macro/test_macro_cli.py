@@ -18,13 +18,18 @@ def _parser():
 
 def test_fem_command_writes_result_and_plot(tmp_path, capsys):
     out = tmp_path / "out"
-    args = _parser().parse_args(["fem", str(SCENES / "biaxial-smooth-small.toml"), "--material", "neo-hookean",
+    # the scene file with a solver tolerance no default has, to see that the file's values are used
+    text = (SCENES / "biaxial-smooth-small.toml").read_text()
+    assert text.count("\ntol = 1.0e-3 ") == 1
+    scene = tmp_path / "biaxial-smooth-small.toml"
+    scene.write_text(text.replace("\ntol = 1.0e-3 ", "\ntol = 2.5e-4 "))
+    args = _parser().parse_args(["fem", str(scene), "--material", "neo-hookean",
                                  "--out", str(out), "--steps", "4"])
     assert args.func(args) == 0
     doc = json.loads((out / "result.json").read_text())
     assert doc["kind"] == "fem" and doc["test"] == "biaxial" and doc["dem_steps"] == 0
     assert doc["params"]["material"]["kind"] == "neo-hookean"
-    assert doc["params"]["loading"]["steps"] == 4 and doc["params"]["solver"]["tol"] == 1e-4  # from the scene file
+    assert doc["params"]["loading"]["steps"] == 4 and doc["params"]["solver"]["tol"] == 2.5e-4  # from the scene file
     assert doc["params"]["units"]["sigma0"] == "N/m"
     c = doc["curves"]
     n = len(c["E"])
