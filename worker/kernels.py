@@ -385,12 +385,23 @@ def contact_forces_p(s, v, w, radius, mass, h, hdot, pi, pj, pn, pft, pfn,
     return nslide
 
 
+# Force scale below which the residuals are not relative to the mean contact force any more:
+# RESIDUAL_FORCE_FLOOR sigma0 <r> (all discs), about 1e-6 of a contact force at the confining
+# stress. An unjammed cell (its contact network lost, the stress some 1e-12 sigma0) keeps a few
+# contacts whose overlaps are at the round-off of the positions; their net forces are noise of
+# the size of the forces themselves, so R = noise / <|f^c|> stays near 0.2 for ever (seen in an
+# FE2 run: a FIRE relaxation ran its 2e6-step cap). Above the floor nothing changes, bit for bit.
+RESIDUAL_FORCE_FLOOR = 1.0e-6
+
+
 @njit(cache=True, nogil=True)
-def residuals(f, t, radius, pi, pj, pfn, pft, ncont):
+def residuals(f, t, radius, pi, pj, pfn, pft, ncont, sigma0):
     """Force and torque residuals (DESIGN.md section 1), rattlers (< 2 contacts) excluded.
 
-    R_f = sqrt(mean |f_net|^2) / <|f^c|>,  R_t = sqrt(mean t_net^2) / (<|f^c|> <r>).
-    Both are 0 when there is no force-carrying contact.
+    R_f = sqrt(mean |f_net|^2) / f_s,  R_t = sqrt(mean t_net^2) / (f_s <r>),
+    f_s = max(<|f^c|>, RESIDUAL_FORCE_FLOOR sigma0 <r>_all): relative to the mean contact force,
+    unless that is below the floor (an unjammed cell). Both are 0 when there is no
+    force-carrying contact.
     """
     n = f.shape[0]
     sf = 0.0
@@ -412,12 +423,18 @@ def residuals(f, t, radius, pi, pj, pfn, pft, ncont):
     if nc == 0 or k == 0:
         return 0.0, 0.0
     fm /= nc
+    ra = 0.0
+    for i in range(n):
+        ra += radius[i]
+    floor = RESIDUAL_FORCE_FLOOR * sigma0 * ra / n
+    if fm < floor:
+        fm = floor
     rmean = sr / k
     return np.sqrt(sf / k) / fm, np.sqrt(st / k) / (fm * rmean)
 
 
 @njit(cache=True, nogil=True)
-def _stored_residuals(s, v, w, radius, mass, h, pi, pj, pn, pft, kn, kt, eta_fac, mu, attractive, dt):
+def _stored_residuals(s, v, w, radius, mass, h, pi, pj, pn, pft, kn, kt, eta_fac, mu, attractive, dt, sigma0):
     """Residuals of the stored state (forces re-evaluated, history untouched, no cell rate)."""
     n = s.shape[0]
     f = np.zeros((n, 2))
@@ -428,7 +445,7 @@ def _stored_residuals(s, v, w, radius, mass, h, pi, pj, pn, pft, kn, kt, eta_fac
     pfn2 = np.zeros(pft.shape[0])
     contact_forces(s, v, w, radius, mass, h, np.zeros((2, 2)), pi, pj, pn, pft2, pfn2,
                    kn, kt, eta_fac, mu, attractive, dt, False, f, tq, nc, stress)
-    return residuals(f, tq, radius, pi, pj, pfn2, pft2, nc)
+    return residuals(f, tq, radius, pi, pj, pfn2, pft2, nc, sigma0)
 
 
 # FIRE (relaxation option relax_fire): Bitzek et al., PRL 97, 170201 (2006), their parameters
@@ -702,7 +719,7 @@ def advance(s, v, a, b, w, wa, wb, radius, mass, inertia, h, h_ref,
             if relax:
                 # residual of the stored (corrected) state, not of the predicted one
                 rf, rt = _stored_residuals(s, v, w, radius, mass, h, pi, pj, pn, pft, kn, kt, eta_fac, mu,
-                                           attractive, dt)
+                                           attractive, dt, sigma0)
                 serr = _servo_error(mode, sig, target, sigma0)
                 if rf < tol and rt < tol and serr < servo_tol:
                     status = 0
@@ -712,7 +729,7 @@ def advance(s, v, a, b, w, wa, wb, radius, mass, inertia, h, h_ref,
     # a relaxation checked its last step already; a drive reports the residual it ends with
     if not relax and status != 3 and status != 2:
         rf, rt = _stored_residuals(s, v, w, radius, mass, h, pi, pj, pn, pft, kn, kt, eta_fac, mu,
-                                   attractive, dt)
+                                   attractive, dt, sigma0)
         serr = _servo_error(mode, sig, target, sigma0)
     for r in range(2):
         for q in range(2):

@@ -279,7 +279,7 @@ def measure(state: RVEState, static: bool = False, forces=None) -> Measures:
         slide = np.zeros_like(active)
     nr = nc >= 2
     z_nr = float(nc[nr].sum() / nr.sum()) if nr.any() else 0.0
-    rf, rt = K.residuals(f, t, state.radius, state.pi, state.pj, pfn, pft, nc)
+    rf, rt = K.residuals(f, t, state.radius, state.pi, state.pj, pfn, pft, nc, float(state.params.sigma0))
     m = state.mass
     ke = 0.5 * float(np.sum(m * np.sum(state.v ** 2, axis=1)) + np.sum(state.inertia * state.w ** 2))
     return Measures(sigma=sigma, P=P, F=F, p=pp, q=qq, skew=0.5 * (sigma[0, 1] - sigma[1, 0]),
