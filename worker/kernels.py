@@ -387,10 +387,10 @@ def contact_forces_p(s, v, w, radius, mass, h, hdot, pi, pj, pn, pft, pfn,
 
 # Force scale below which the residuals are not relative to the mean contact force any more:
 # RESIDUAL_FORCE_FLOOR sigma0 <r> (all discs), about 1e-6 of a contact force at the confining
-# stress. An unjammed cell (its contact network lost, the stress some 1e-12 sigma0) keeps a few
+# stress. An unjammed cell (its contact network lost, the stress 1e-12-1e-10 sigma0) keeps a few
 # contacts whose overlaps are at the round-off of the positions; their net forces are noise of
-# the size of the forces themselves, so R = noise / <|f^c|> stays near 0.2 for ever (seen in an
-# FE2 run: a FIRE relaxation ran its 2e6-step cap). Above the floor nothing changes, bit for bit.
+# the size of the forces themselves, so R = noise / <|f^c|> stays at 1e-2-0.2 for ever (seen in
+# an FE2 run: a FIRE relaxation ran its 2e6-step cap). Above the floor nothing changes, bit for bit.
 RESIDUAL_FORCE_FLOOR = 1.0e-6
 
 
