@@ -136,7 +136,8 @@ def create_app(manager: RunManagerProtocol, settings: Settings | None = None, *,
 
     def openapi() -> dict:
         # The scene body is read by a dependency (strict validation after the token check), so
-        # FastAPI does not know its model: add SceneSpec and the models it refers to.
+        # FastAPI does not know its model: add SceneSpec and the models it refers to (and the
+        # optional body of POST /runs/{id}/resume, read the same way).
         if app.openapi_schema is None:
             schema = get_openapi(title=app.title, version=app.version, description=app.description,
                                  routes=app.routes)
@@ -144,6 +145,7 @@ def create_app(manager: RunManagerProtocol, settings: Settings | None = None, *,
             comps = schema.setdefault("components", {}).setdefault("schemas", {})
             comps.update(scene.pop("$defs", {}))
             comps["SceneSpec"] = scene
+            comps["ResumeIn"] = runs.ResumeIn.model_json_schema(ref_template="#/components/schemas/{model}")
             app.openapi_schema = schema
         return app.openapi_schema
 

@@ -24,7 +24,7 @@ from pydantic import (BaseModel, ConfigDict, Field, StrictBool, StrictFloat, Str
                       ValidationError, model_validator)
 
 __all__ = ["MeshSpec", "LoadingSpec", "NeoHookeanSpec", "MaterialSpec", "TangentSpec", "SolverSpec",
-           "SceneSpec", "load_scene", "parse_scene", "units", "format_errors"]
+           "SceneSpec", "RESUME_SOLVER_KEYS", "load_scene", "parse_scene", "units", "format_errors"]
 
 SceneName = Literal["oedometer", "biaxial", "isochoric", "shear"]
 
@@ -176,6 +176,12 @@ class SolverSpec(_Spec):
         if self.accept_tol is not None and self.accept_tol < self.floor_tol:
             raise ValueError(f"solver.accept_tol ({self.accept_tol}) must be >= solver.floor_tol ({self.floor_tol})")
         return self
+
+
+# Solver options a run may change when it is resumed (services.fe2.change_solver): they decide how
+# the load path is stepped and when a step is accepted, not what the material or the elements
+# compute (solver.fbar does: it stays fixed, like every other section of the scene).
+RESUME_SOLVER_KEYS = tuple(k for k in SolverSpec.model_fields if k != "fbar")
 
 
 class SceneSpec(_Spec):

@@ -27,12 +27,13 @@ from datetime import datetime, timezone
 from typing import Callable
 
 import numpy as np
+from pydantic import ValidationError
 
 from macro.material import Material
 from macro.run import analytic_material
 from macro.scenes import problem_from_spec
 from macro.solver import solve
-from macro.spec import SceneSpec, parse_scene
+from macro.spec import RESUME_SOLVER_KEYS, SceneSpec, SolverSpec, format_errors, parse_scene
 from worker import acoustic, gauss
 
 from .executor import SerialExecutor
@@ -161,6 +162,53 @@ def detq_rows(F: np.ndarray, P: np.ndarray, D: np.ndarray, ref: np.ndarray | Non
                               reference=None if ref is None else float(ref[g]))
         mins[g], angles[g], unst[g], bands[g] = r.min, r.theta, r.unstable, r.noise_band
     return {"detq_min": mins, "detq_angle": angles, "unstable": unst, "noise_band": bands}
+
+
+def change_solver(store: RunStore, run_id: str, changes: dict) -> SceneSpec:
+    """Change solver options of a stored run before it is resumed (``rvefarm run --resume ID
+    --set solver.KEY=VALUE``, ``POST /runs/{id}/resume``).
+
+    The committed steps are kept as they are; the steps after the run's last checkpoint are taken
+    with the new options. The run's stored spec is rewritten and the change appended to its
+    ``solver_changes`` attribute (``after_record``: the last record kept, -1 before any
+    checkpoint; ``solver``: the options and their new values; ``before``: the old values), which
+    ``result.json`` reports.
+
+    Raises
+    ------
+    ValueError
+        An option that is not a resumable solver option (named, with the allowed ones), or a value
+        the scene's validation refuses (the field and its bound).
+    KeyError
+        No run ``run_id`` in the store.
+    """
+    if not isinstance(changes, dict) or not changes:
+        raise ValueError("solver changes: give at least one solver option and its new value")
+    for k in changes:
+        if k == "fbar":
+            raise ValueError("solver.fbar: the element formulation of the committed steps cannot change on resume")
+        if k not in RESUME_SOLVER_KEYS:
+            raise ValueError(f"solver.{k}: not a solver option that can change on resume "
+                             f"(one of {', '.join(RESUME_SOLVER_KEYS)})")
+    attrs = store.run_attrs(run_id)
+    d = store.spec(run_id)
+    before = {k: d.get("solver", {}).get(k, SolverSpec.model_fields[k].default) for k in changes}
+    d["solver"] = {**d.get("solver", {}), **changes}
+    try:   # strict, as the REST body: a "10" or a true is no number
+        SolverSpec.model_validate(d["solver"], strict=True)
+    except ValidationError as exc:
+        msg = format_errors(exc).replace("field '", "field 'solver.")
+        if msg.startswith("field 'solver.<scene>'"):
+            msg = msg.replace("field 'solver.<scene>': ", "", 1)
+        raise ValueError(f"run {run_id}: solver changes refused: {msg}") from None
+    spec = parse_scene(d, source=f"run {run_id} with the solver changes")
+    cp = attrs.get("checkpoint")
+    entry = {"after_record": -1 if cp is None else int(cp), "solver": dict(changes), "before": before,
+             "time": time.time()}
+    store.update_run(run_id, spec=json.dumps(spec.model_dump(mode="json", by_alias=True)),
+                     solver_changes=list(attrs.get("solver_changes", [])) + [entry])
+    log.info("run %s: solver options %s from record %d on", run_id, changes, entry["after_record"] + 1)
+    return spec
 
 
 def run_scene(spec: SceneSpec | dict, store: RunStore, run_id: str | None = None, *, executor=None,
@@ -497,5 +545,6 @@ def build_result(store: RunStore, run_id: str, spec: SceneSpec, twin: dict | Non
                     "task_total_time_s": float(np.nansum(h["task_total_s"])) if "task_total_s" in h else 0.0,
                     "farm_call_time_s": float(np.nansum(h["farm_call_s"])) if "farm_call_s" in h else 0.0},
         "samples": attrs.get("preparation"), "store_bytes": attrs.get("store_bytes"),
+        "solver_changes": attrs.get("solver_changes", []),
         "store_bytes_per_step": h["store_bytes"].tolist() if "store_bytes" in h else None,
     }

@@ -22,7 +22,7 @@ import numpy as np
 
 from . import fe2
 from .executor import DaskExecutor, SerialExecutor
-from .protocol import RunInfo, UnknownRun
+from .protocol import RunConflict, RunInfo, UnknownRun
 from .store import RunStore
 
 log = logging.getLogger(__name__)
@@ -239,6 +239,45 @@ class RunManager:
             self._cancel.add(run_id)
             if info.status == "queued":
                 self.store.update_run(run_id, status="cancelled")
+        return self.get(run_id)
+
+    def resume(self, run_id: str, solver: dict | None = None) -> RunInfo:
+        """Queue a failed or cancelled run again, from its last checkpoint, with ``solver``
+        options changed for the steps after it (:func:`services.fe2.change_solver`).
+
+        Raises
+        ------
+        UnknownRun
+            No such run.
+        RunConflict
+            The run is queued, running or finished.
+        ValueError
+            A solver option that cannot change, or a value out of its bounds (nothing is changed).
+        RuntimeError
+            The manager is shutting down.
+        """
+        if self._closing:
+            raise RuntimeError("the run manager is shutting down")
+        info = self.get(run_id)
+        if info.status in ("queued", "running"):
+            raise RunConflict(f"run {run_id!r} is {info.status}: it resumes by itself")
+        if info.status == "finished":
+            raise RunConflict(f"run {run_id!r} has finished: nothing to resume")
+        # the driver thread writes the final status and then lets go of the run: give it that moment
+        deadline = time.time() + 5.0
+        while True:
+            with self._lock:
+                busy = run_id in self._queued or run_id in self._driving
+                if not busy:
+                    self._cancel.discard(run_id)
+                    break
+            if time.time() > deadline:
+                raise RunConflict(f"run {run_id!r} is still stopping: try again")
+            time.sleep(0.02)
+        if solver:
+            fe2.change_solver(self.store, run_id, solver)
+        self.store.update_run(run_id, status="queued", error=None)
+        self._enqueue(run_id, resume=True)
         return self.get(run_id)
 
     def wait(self, run_id: str, timeout: float = 600.0) -> RunInfo:

@@ -41,6 +41,10 @@ class UnknownRun(KeyError):
     """No run with this id."""
 
 
+class RunConflict(RuntimeError):
+    """The run's status does not allow the request (e.g. resuming a running or finished run)."""
+
+
 class RunManagerProtocol(Protocol):
     def submit(self, spec: dict) -> str:
         """Validate a scene spec (dict in the scene-file shape), queue a run, return its id.
@@ -62,5 +66,10 @@ class RunManagerProtocol(Protocol):
 
     def cancel(self, run_id: str) -> RunInfo:
         """Cancel a queued or running run (its store is kept). Raises UnknownRun."""
+
+    def resume(self, run_id: str, solver: dict | None = None) -> RunInfo:
+        """Queue a failed or cancelled run again from its last checkpoint, ``solver`` options
+        changed for the steps after it. Raises UnknownRun, RunConflict (queued, running or
+        finished), ValueError (an option that cannot change or a value out of bounds, named)."""
 
     def close(self) -> None: ...

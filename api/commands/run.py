@@ -17,6 +17,9 @@ def register(sub) -> None:
     g.add_argument("--serial", action="store_true", help="no dask: run every task in this process")
     p.add_argument("--store", default="rvefarm-store", help="run store: a directory or an fsspec URL")
     p.add_argument("--resume", default=None, metavar="RUN_ID", help="continue a run from its last checkpoint")
+    p.add_argument("--set", action="append", default=[], metavar="solver.KEY=VALUE", dest="sets",
+                   help="with --resume: change a solver option (TOML value) for the steps after the checkpoint, "
+                        "e.g. solver.max_cutbacks=4 (repeatable; recorded in the run's solver_changes)")
     p.add_argument("--no-progress", action="store_true")
     p.set_defaults(func=run)
 
@@ -28,11 +31,17 @@ def run(args) -> int:
 
     if not args.resume and not args.scene:
         raise ValueError("give a scene file or --resume RUN_ID")
+    if args.sets and not args.resume:
+        raise ValueError("--set changes a stored run's solver options: use it with --resume RUN_ID "
+                         "(a new run takes its options from the scene file)")
+    changes = parse_solver_sets(args.sets)
     store = RunStore(args.store)  # refuses a store that is not writable, before any task
     if args.resume:
         if args.resume not in store.run_ids():
             raise ValueError(f"--resume: no run {args.resume!r} in store {args.store!r}")
         run_id, spec = args.resume, None
+        if changes:
+            fe2.change_solver(store, run_id, changes)
     else:
         spec = fe2.validate(load_scene(args.scene))
         run_id = fe2.new_run_id(spec.name)
@@ -79,3 +88,24 @@ def run(args) -> int:
     print(json.dumps({"run_id": run_id, "out": str(out), "status": doc["status"], "dem_steps": doc["dem_steps"],
                       "tasks": doc["tasks"], "wall_time_s": time.perf_counter() - t0}))
     return 0 if doc["status"] == "finished" else 1
+
+
+def parse_solver_sets(sets: list[str]) -> dict:
+    """``--set solver.KEY=VALUE`` (TOML value) into ``{KEY: value}``; a key outside the solver
+    section or a malformed item is refused, naming it."""
+    import tomllib
+
+    out = {}
+    for item in sets:
+        key, eq, text = item.partition("=")
+        key = key.strip()
+        if not eq or not text.strip():
+            raise ValueError(f"--set {item!r}: expected solver.KEY=VALUE")
+        section, dot, name = key.partition(".")
+        if section != "solver" or not dot or not name or "." in name:
+            raise ValueError(f"--set {key}: only solver options can change on resume (solver.KEY=VALUE)")
+        try:
+            out[name] = tomllib.loads(f"v = {text}")["v"]
+        except tomllib.TOMLDecodeError as exc:
+            raise ValueError(f"--set {key}: {text!r} is not a TOML value ({exc})") from None
+    return out

@@ -1,4 +1,4 @@
-"""``/runs``: submit, list, status and progress, det Q history, curves, cancel.
+"""``/runs``: submit, list, status and progress, det Q history, curves, cancel, resume.
 
 Thin routes: read from the run manager, shape into the response models, return. The request body
 of ``POST /runs`` is the scene spec itself (:class:`macro.spec.SceneSpec`, the shape of the scene
@@ -18,16 +18,17 @@ from typing import Annotated, Any
 
 from fastapi import APIRouter, Depends, HTTPException, Path, Request, Response, status
 from fastapi.exceptions import RequestValidationError
-from pydantic import ValidationError
+from pydantic import BaseModel, ConfigDict, Field, StrictBool, StrictFloat, StrictInt, StrictStr, ValidationError
 
 from macro.spec import SceneSpec
+from services.protocol import RunConflict
 
 from ..deps import ManagerDep, SettingsDep, TokenDep
 from ..models import (CurvesOut, DetQOut, ErrorOut, RunCreated, RunList, RunOut, ValidationErrorOut, columns,
                       finite, run_out)
 from ..settings import Settings
 
-__all__ = ["router", "check_limits", "scene_body", "SCENE_BODY_OPENAPI"]
+__all__ = ["router", "check_limits", "scene_body", "SCENE_BODY_OPENAPI", "ResumeIn", "RESUME_BODY_OPENAPI"]
 
 log = logging.getLogger(__name__)
 
@@ -185,3 +186,58 @@ def cancel_run(run_id: RunId, manager: ManagerDep, _auth: TokenDep) -> RunOut:
     if info.status == "cancelled":
         return run_out(info)
     return run_out(manager.cancel(run_id))
+
+
+class ResumeIn(BaseModel):
+    """Body of ``POST /runs/{id}/resume`` (optional): solver options for the steps after the
+    run's last checkpoint."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    solver: dict[str, StrictBool | StrictInt | StrictFloat | StrictStr | None] = Field(
+        default_factory=dict, description="solver options and their new values, e.g. "
+        '{"max_cutbacks": 4, "accept_tol": 0.05}; not solver.fbar')
+
+
+async def resume_body(request: Request) -> ResumeIn:
+    """The optional body of ``POST /runs/{id}/resume``, validated strictly (422 naming the field)."""
+    raw = await request.body()
+    if not raw.strip():
+        return ResumeIn()
+    try:
+        return ResumeIn.model_validate_json(raw, strict=True)
+    except ValidationError as exc:
+        raise RequestValidationError([{"type": e["type"], "loc": ("body", *e["loc"]), "msg": e["msg"],
+                                       "input": None if e["type"] == "json_invalid" else e.get("input")}
+                                      for e in exc.errors(include_url=False)]) from None
+
+
+RESUME_BODY_OPENAPI = {"requestBody": {
+    "required": False, "description": "optional: solver options to change for the steps after the checkpoint",
+    "content": {"application/json": {"schema": {"$ref": "#/components/schemas/ResumeIn"}}}}}
+
+
+@router.post("/{run_id}/resume", status_code=status.HTTP_202_ACCEPTED, response_model=RunOut,
+             summary="Resume a failed or cancelled run", openapi_extra=RESUME_BODY_OPENAPI,
+             responses={**_NOT_FOUND, **_UNAUTHORIZED, **_INVALID,
+                        409: {"model": ErrorOut, "description": "the run is queued, running or finished"},
+                        503: {"model": ErrorOut, "description": "the service is shutting down"}})
+def resume_run(run_id: RunId, manager: ManagerDep, _auth: TokenDep,
+               body: Annotated[ResumeIn, Depends(resume_body)]) -> RunOut:
+    """Queue a failed or cancelled run again from its last checkpoint (its committed steps are
+    kept), optionally with solver options changed for the steps after it (recorded in the run's
+    ``solver_changes``). A run failed at a step that would not converge may go on with, say, more
+    cut-backs or an ``accept_tol``.
+    """
+    solver = body.solver
+    try:
+        info = manager.resume(run_id, solver or None)
+    except RunConflict as exc:
+        raise HTTPException(status_code=status.HTTP_409_CONFLICT, detail=str(exc)) from None
+    except ValueError as exc:
+        raise RequestValidationError([{"type": "value_error", "loc": ("body", "solver"), "msg": str(exc),
+                                       "input": solver}]) from None
+    except RuntimeError as exc:
+        raise HTTPException(status_code=status.HTTP_503_SERVICE_UNAVAILABLE, detail=str(exc)) from None
+    log.info("resumed run %s%s", run_id, f" with solver {solver}" if solver else "")
+    return run_out(info)

@@ -1,5 +1,5 @@
 /* rvefarm dashboard: polls the REST API (GET /runs, /runs/{id}, /runs/{id}/curves, /runs/{id}/detq)
- * and redraws without reloading. Plots use plot.js (same package). No external scripts.
+ * and redraws without reloading; submits, cancels and resumes runs. Plots use plot.js (same package). No external scripts.
  */
 (function () {
   "use strict";
@@ -90,6 +90,10 @@
       const b = el("button", {"type": "button", "class": "cancel"}, "cancel");
       b.addEventListener("click", () => cancel(run.id));
       act.appendChild(b);
+    } else if (run.status === "failed" || run.status === "cancelled") {
+      const b = el("button", {"type": "button", "class": "resume"}, "resume");
+      b.addEventListener("click", () => resume(run.id));
+      act.appendChild(b);
     }
     tr.appendChild(act);
     tr.classList.toggle("selected", run.id === state.selected);
@@ -110,6 +114,23 @@
       await api(`/runs/${encodeURIComponent(id)}`, {method: "DELETE", auth: true});
     } catch (e) {
       alert(`cancel ${id}: ${e.message}` + (e.status === 401 ? " (enter the token)" : ""));
+    }
+    refresh();
+  }
+
+  // POST /runs/{id}/resume: from the last checkpoint, with solver options changed if given
+  async function resume(id) {
+    const text = window.prompt(`resume ${id} from its last checkpoint; solver options to change ` +
+                               `(JSON, e.g. {"max_cutbacks": 4}; empty: none):`, "");
+    if (text === null) return;
+    let solver = {};
+    if (text.trim()) {
+      try { solver = JSON.parse(text); } catch (e) { alert(`resume ${id}: not valid JSON: ${e.message}`); return; }
+    }
+    try {
+      await api(`/runs/${encodeURIComponent(id)}/resume`, {method: "POST", body: {solver: solver}, auth: true});
+    } catch (e) {
+      alert(`resume ${id}: ${e.message}` + (e.status === 401 ? " (enter the token)" : ""));
     }
     refresh();
   }

@@ -3,7 +3,7 @@ store and no solver, so the API tests and the fuzzer start no real run.
 
 Progress is a function of time, not of a thread: a run is ``queued`` for ``queue_s`` after its
 submission, then commits one macro step every ``step_s`` seconds and ends ``finished`` (or
-``failed`` at step 2 when its name starts with ``fail``). det Q per Gauss point decreases linearly
+``failed`` at step 2 when its name starts with ``fail``; resumed, it goes on from there to ``finished``). det Q per Gauss point decreases linearly
 with the load and crosses 0 for the upper half of the points, so a dashboard has unstable points to
 mark. ``clock`` may be replaced for deterministic tests.
 """
@@ -14,8 +14,10 @@ import threading
 import time
 import uuid
 
-from macro.spec import parse_scene
-from services.protocol import RunInfo, UnknownRun
+from pydantic import ValidationError
+
+from macro.spec import RESUME_SOLVER_KEYS, SolverSpec, parse_scene
+from services.protocol import RunConflict, RunInfo, UnknownRun
 
 _TERMINAL = ("finished", "failed", "cancelled")
 
@@ -37,7 +39,7 @@ class StubManager:
         run_id = uuid.uuid4().hex[:12]
         with self._lock:
             self._runs[run_id] = {"spec": parsed, "t0": self.clock(), "wall0": time.time(),
-                                  "cancelled_at": None}
+                                  "cancelled_at": None, "resumed": False}
             self.submitted.append(spec)
         return run_id
 
@@ -103,6 +105,22 @@ class StubManager:
                 r["cancelled_at"] = self.clock()
         return self.get(run_id)
 
+    def resume(self, run_id: str, solver: dict | None = None) -> RunInfo:
+        r = self._run(run_id)
+        step, status = self._state(r)
+        if status not in ("failed", "cancelled"):
+            raise RunConflict(f"run {run_id!r} is {status}: nothing to resume")
+        for k in solver or {}:
+            if k not in RESUME_SOLVER_KEYS:
+                raise ValueError(f"solver.{k}: not a solver option that can change on resume")
+        try:
+            SolverSpec.model_validate({**r["spec"].solver.model_dump(), **(solver or {})}, strict=True)
+        except ValidationError as exc:
+            raise ValueError(f"solver changes refused: {exc.errors()[0]['msg']}") from None
+        with self._lock:   # on from the step it reached
+            r.update(t0=self.clock() - step * self.step_s - self.queue_s, cancelled_at=None, resumed=True)
+        return self.get(run_id)
+
     def close(self) -> None:
         self.closed = True
 
@@ -118,7 +136,7 @@ class StubManager:
         t = r["cancelled_at"] if r["cancelled_at"] is not None else self.clock()
         elapsed = t - r["t0"] - self.queue_s
         step = 0 if elapsed < 0 else min(steps, int(elapsed / self.step_s) if self.step_s > 0 else steps)
-        if r["spec"].name.startswith("fail") and step >= 2:
+        if r["spec"].name.startswith("fail") and step >= 2 and not r["resumed"]:
             return 2, "failed"
         if r["cancelled_at"] is not None:
             return step, "cancelled"

@@ -115,3 +115,40 @@ def test_dashboard_shows_live_progress_and_detq(browser, make_app, live_server, 
         time.sleep(1.2)  # two more polls after the end: still no error
         errors = [e for e in browser.get_log("browser") if e["level"] == "SEVERE"]
         assert not errors, errors
+
+
+def test_dashboard_resumes_a_failed_run_with_solver_changes(browser, make_app, live_server):
+    """A failed run's row has a resume button; its prompt takes the solver changes (JSON), and the
+    run goes on to finished (the stub fails a run named fail-* at step 2 and finishes it when resumed)."""
+    from selenium.webdriver.common.by import By
+
+    manager = StubManager(step_s=0.05)
+    calls = []
+    real_resume = manager.resume
+
+    def resume(run_id, solver=None):
+        calls.append((run_id, solver))
+        return real_resume(run_id, solver)
+
+    manager.resume = resume
+    app = make_app(manager, poll_interval_s=0.3)
+    with live_server(app) as server:
+        spec = load_spec("biaxial-smooth-small", steps=6)
+        spec["name"] = "fail-then-resume"
+        run_id = httpx.post(f"{server.url}/runs", json=spec, timeout=10).json()["id"]
+        browser.get(server.url + "/")
+        row = f'tr[data-run="{run_id}"]'
+        wait_for(lambda: browser.find_elements(By.CSS_SELECTOR, f"{row} button.resume"), 15,
+                 "the failed run's resume button")
+        status = f'return document.querySelector(\'{row} .status\').textContent'
+        assert browser.execute_script(status) == "failed"
+        # the table is redrawn at every poll: click the button that is there now, after this call returns
+        browser.execute_script(f"setTimeout(() => document.querySelector('{row} button.resume').click(), 0)")
+        prompt = wait_for(lambda: browser.switch_to.alert, 5, "the resume prompt")
+        prompt.send_keys('{"max_cutbacks": 4}')
+        prompt.accept()
+        wait_for(lambda: browser.execute_script(status) == "finished", 20, "the resumed run to show as finished")
+        assert calls == [(run_id, {"max_cutbacks": 4})]
+        assert not browser.find_elements(By.CSS_SELECTOR, f"{row} button.resume")
+        errors = [e for e in browser.get_log("browser") if e["level"] == "SEVERE"]
+        assert not errors, errors

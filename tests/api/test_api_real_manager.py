@@ -111,6 +111,33 @@ def test_cancel_on_the_real_manager(real_app):
         assert c.get(f"/runs/{run_id}/detq").status_code == 200
 
 
+def test_resume_a_failed_run_with_more_iterations_on_the_real_manager(real_app):
+    """A neo-Hookean biaxial whose last step needs 5 Newton iterations (the others 4) fails there
+    with max_iter = 4; resumed over REST with max_iter = 20 it finishes, and its curves equal
+    those of a run with max_iter = 20 from the start (tests/services/test_resume_solver.py)."""
+    spec = {"name": "fail-at-the-last-step", "scene": "biaxial", "sigma0": 1.0e5, "mesh": {"nx": 2, "ny": 2},
+            "loading": {"strain": 0.6, "steps": 6}, "material": {"kind": "neo-hookean"},
+            "solver": {"tol": 1e-9, "floor_tol": 1e-9, "max_cutbacks": 0, "predictor": "none", "max_iter": 4}}
+    with TestClient(real_app) as c:
+        run_id = c.post("/runs", json=spec, headers=AUTH).json()["id"]
+        info = _poll(c, run_id, 60)
+        assert info["status"] == "failed" and "no convergence in 4 iterations" in info["error"], info
+        assert info["step"] == 5
+        r = c.post(f"/runs/{run_id}/resume", json={"solver": {"max_iter": "20"}}, headers=AUTH)
+        assert r.status_code == 422 and "solver.max_iter" in r.text, r.text        # strict: no string
+        r = c.post(f"/runs/{run_id}/resume", json={"solver": {"fbar": True}}, headers=AUTH)
+        assert r.status_code == 422 and "solver.fbar" in r.text, r.text
+        r = c.post(f"/runs/{run_id}/resume", json={"solver": {"max_iter": 20}}, headers=AUTH)
+        assert r.status_code == 202, r.text
+        info = _poll(c, run_id, 60)
+        assert info["status"] == "finished" and info["error"] is None, info
+        curves = c.get(f"/runs/{run_id}/curves").json()["curves"]
+        ref = uninterrupted_curves({**spec, "solver": {**spec["solver"], "max_iter": 20}})
+        for key in ("E", "sigma", "p", "q", "E_v"):
+            assert curves[key] == ref[key], key
+        assert c.post(f"/runs/{run_id}/resume", headers=AUTH).status_code == 409     # finished
+
+
 @pytest.mark.slow
 def test_tiny_dem_run_through_the_api(real_app):
     """A real FE2 run: 30-disc cells at 4 Gauss points, 2 steps, with its direct-DEM twin."""

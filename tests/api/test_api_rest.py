@@ -103,6 +103,48 @@ def test_failed_run_reports_its_error(make_app, spec):
     assert info["status"] == "failed" and "diverged" in info["error"]
 
 
+def test_resume_a_failed_run_with_solver_changes(make_app, spec):
+    spec["name"] = "fail-then-resume"
+    with TestClient(make_app(StubManager(step_s=0.0), token=TOKEN)) as c:
+        run_id = c.post("/runs", json=spec, headers=AUTH).json()["id"]
+        assert c.get(f"/runs/{run_id}").json()["status"] == "failed"
+        assert c.post(f"/runs/{run_id}/resume", json={"solver": {"max_cutbacks": 4}}).status_code == 401
+        r = c.post(f"/runs/{run_id}/resume", json={"solver": {"max_cutbacks": 4}}, headers=AUTH)
+        assert r.status_code == 202, r.text
+        assert c.get(f"/runs/{run_id}").json()["status"] == "finished"
+        # finished: nothing to resume; unknown: 404
+        r = c.post(f"/runs/{run_id}/resume", headers=AUTH)
+        assert r.status_code == 409 and "finished" in r.json()["detail"]
+        assert c.post("/runs/nope/resume", headers=AUTH).status_code == 404
+
+
+def test_resume_without_a_body_and_of_a_running_run(make_app, spec):
+    with TestClient(make_app(StubManager(step_s=10.0), token=TOKEN)) as c:
+        run_id = c.post("/runs", json=spec, headers=AUTH).json()["id"]
+        r = c.post(f"/runs/{run_id}/resume", headers=AUTH)
+        assert r.status_code == 409 and "running" in r.json()["detail"]
+        c.delete(f"/runs/{run_id}", headers=AUTH)
+        r = c.post(f"/runs/{run_id}/resume", headers=AUTH)
+        assert r.status_code == 202 and r.json()["status"] == "running"
+
+
+@pytest.mark.parametrize("body, loc", [
+    ({"solver": {"max_cutbacks": "4"}}, ["body", "solver"]),      # the manager's refusals: strict types,
+    ({"solver": {"frobnicate": 1}}, ["body", "solver"]),          # resumable options only
+    ({"solver": {"max_cutbacks": [4]}}, ["body", "solver", "max_cutbacks"]),   # no JSON scalar
+    ({"tangent": {}}, ["body", "tangent"]),
+    ([1], ["body"]),
+])
+def test_resume_bad_body_is_422_naming_the_field(make_app, spec, body, loc):
+    spec["name"] = "fail-then-resume"
+    with TestClient(make_app(StubManager(step_s=0.0), token=TOKEN)) as c:
+        run_id = c.post("/runs", json=spec, headers=AUTH).json()["id"]
+        r = c.post(f"/runs/{run_id}/resume", json=body, headers=AUTH)
+        assert r.status_code == 422, r.text
+        assert r.json()["detail"][0]["loc"][:len(loc)] == loc, r.json()
+        assert c.get(f"/runs/{run_id}").json()["status"] == "failed"    # nothing resumed
+
+
 @pytest.mark.parametrize("path", ["/runs/nope", "/runs/nope/detq", "/runs/nope/curves"])
 def test_unknown_run_is_404(client, path):
     r = client.get(path)

@@ -115,3 +115,32 @@ def test_cancelling_a_run_leaves_a_twin_run_of_the_same_scene_running(tmp_path, 
             assert m.wait(a, 60).status == "cancelled"
         finally:
             m.close()
+
+
+def test_resume_of_a_cancelled_run_is_not_cancelled_again(tmp_path):
+    """A run cancelled while queued stays in the manager's cancel set; resumed, it must run (the
+    set forgets it) and finish with the histories of a run never cancelled. The queued run is made
+    by hand, so the test does not depend on how fast a running run stops."""
+    from macro.spec import parse_scene
+    from services import fe2
+    from services.protocol import RunConflict
+
+    m = RunManager(None, str(tmp_path / "store"), resume=False)
+    try:
+        sp = parse_scene(nh_scene(steps=3))
+        m.store.create_run("q", sp.model_dump(mode="json", by_alias=True), {"name": sp.name, "scene": sp.scene, "steps": 3})
+        with pytest.raises(RunConflict, match="queued"):
+            m.resume("q")
+        assert m.cancel("q").status == "cancelled"
+        info = m.resume("q", {"max_cutbacks": 3})
+        assert info.status in ("queued", "running", "finished")
+        assert m.wait("q", 60).status == "finished"
+        ref = fe2.run_scene(parse_scene(nh_scene(steps=3)), RunStore(tmp_path / "ref"), "r")
+        assert m.curves("q")["curves"]["sigma"] == ref["curves"]["sigma"]
+        assert [c["solver"] for c in m.store.run_attrs("q")["solver_changes"]] == [{"max_cutbacks": 3}]
+        with pytest.raises(RunConflict, match="finished"):
+            m.resume("q")
+        with pytest.raises(UnknownRun):
+            m.resume("nope")
+    finally:
+        m.close()
