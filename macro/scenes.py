@@ -56,11 +56,13 @@ def _zero(lam: float) -> float:
     return 0.0
 
 
-def _oedometer(mesh: Mesh, sigma0: float, strain: float, platen: str) -> dict:
+def _platen_test(mesh: Mesh, strain: float, platen: str, held_sides: tuple[str, ...]) -> dict:
+    """The platen scenes' supports: ``held_sides`` at u_x = 0, bottom u_y = 0, the top pushed
+    down by lambda e H (and held at u_x = 0 under a rough platen)."""
     H, ns = mesh.height, mesh.node_sets
     p = _Prescriber()
-    p.add(ns["left"], 0, _zero)
-    p.add(ns["right"], 0, _zero)
+    for side in held_sides:
+        p.add(ns[side], 0, _zero)
     p.add(ns["bottom"], 1, _zero)
     p.add(ns["top"], 1, lambda lam: -lam * strain * H)
     if platen == "rough":
@@ -69,17 +71,13 @@ def _oedometer(mesh: Mesh, sigma0: float, strain: float, platen: str) -> dict:
     return dict(prescribed_dofs=dofs, prescribed_values=values, platen_nodes=ns["top"], platen_component=1)
 
 
+def _oedometer(mesh: Mesh, sigma0: float, strain: float, platen: str) -> dict:
+    return _platen_test(mesh, strain, platen, ("left", "right"))
+
+
 def _biaxial(mesh: Mesh, sigma0: float, strain: float, platen: str) -> dict:
-    H, ns = mesh.height, mesh.node_sets
-    p = _Prescriber()
-    p.add(ns["right"], 0, _zero)
-    p.add(ns["bottom"], 1, _zero)
-    p.add(ns["top"], 1, lambda lam: -lam * strain * H)
-    if platen == "rough":
-        p.add(ns["top"], 0, _zero)
-    dofs, values = p.finish()
-    return dict(prescribed_dofs=dofs, prescribed_values=values, pressure_segments=mesh.edges["left"],
-                pressure=sigma0, platen_nodes=ns["top"], platen_component=1)
+    return dict(_platen_test(mesh, strain, platen, ("right",)), pressure_segments=mesh.edges["left"],
+                pressure=sigma0)
 
 
 def _isochoric(mesh: Mesh, sigma0: float, strain: float, platen: str) -> dict:
