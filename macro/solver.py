@@ -404,7 +404,8 @@ def solve(problem: Problem, material: Material, options: SolverSpec | None = Non
             cut_run += 1
             n_cut += 1
             nw.D_keep, nw.D_age = D_start, age_start
-            log.info("%s: step lambda %.6g -> %.6g failed (%s); cut-back %d", problem.name, lam, lam1, att.reason, cut_run)
+            log.info("%s: step lambda %.6g -> %.6g failed (%s; best iterate %.3e); cut-back %d", problem.name, lam,
+                     lam1, att.reason, att.best_rho, cut_run)
             if att.best_a is not None:
                 tried.append((lam1, att.best_rho, att.best_a))
             if cut_run > opts.max_cutbacks:
@@ -414,8 +415,9 @@ def solve(problem: Problem, material: Material, options: SolverSpec | None = Non
                     dem_steps += att.dem_steps
                     n_forced += 1
                     log.warning("%s: step to load factor %.6g accepted at residual %.3e <= accept_tol %g "
-                                "after %d cut-backs (not in equilibrium to floor_tol)", problem.name, lam1,
-                                att.state.rho, opts.accept_tol, opts.max_cutbacks)
+                                "after %d cut-backs (%s)", problem.name, lam1, att.state.rho, opts.accept_tol,
+                                opts.max_cutbacks, "an earlier iterate than the attempt's last, within floor_tol"
+                                if att.state.rho <= opts.floor_tol else "not in equilibrium to floor_tol")
                 else:
                     status = "failed"
                     message = (f"step from load factor {lam:.6g} failed after {opts.max_cutbacks} cut-backs: "
