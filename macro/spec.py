@@ -231,7 +231,7 @@ def format_errors(exc: ValidationError) -> str:
     return "; ".join(lines)
 
 
-def parse_scene(data: dict, source: str = "scene") -> SceneSpec:
+def parse_scene(data: dict, source: str = "scene", strict: bool = False) -> SceneSpec:
     """Validate a dict into a :class:`SceneSpec`, raising ValueError with a readable message.
 
     Parameters
@@ -240,11 +240,13 @@ def parse_scene(data: dict, source: str = "scene") -> SceneSpec:
         The scene, e.g. a parsed TOML file or a REST body.
     source : str
         Named in the error message (a path).
+    strict : bool
+        No type coercion (a "10" or a true is no number), as the REST body is validated.
     """
     if not isinstance(data, dict):
         raise ValueError(f"{source}: a scene must be a table/object, got {type(data).__name__}")
     try:
-        return SceneSpec.model_validate(data)
+        return SceneSpec.model_validate(data, strict=strict)
     except ValidationError as exc:
         raise ValueError(f"{source}: invalid scene: {format_errors(exc)}") from None
 

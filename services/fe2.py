@@ -27,13 +27,12 @@ from datetime import datetime, timezone
 from typing import Callable
 
 import numpy as np
-from pydantic import ValidationError
 
 from macro.material import Material
 from macro.run import analytic_material
 from macro.scenes import problem_from_spec
 from macro.solver import solve
-from macro.spec import RESUME_SOLVER_KEYS, SceneSpec, SolverSpec, format_errors, parse_scene
+from macro.spec import RESUME_SOLVER_KEYS, SceneSpec, SolverSpec, parse_scene
 from worker import acoustic, gauss
 
 from .executor import SerialExecutor
@@ -194,14 +193,7 @@ def change_solver(store: RunStore, run_id: str, changes: dict) -> SceneSpec:
     d = store.spec(run_id)
     before = {k: d.get("solver", {}).get(k, SolverSpec.model_fields[k].default) for k in changes}
     d["solver"] = {**d.get("solver", {}), **changes}
-    try:   # strict, as the REST body: a "10" or a true is no number
-        SolverSpec.model_validate(d["solver"], strict=True)
-    except ValidationError as exc:
-        msg = format_errors(exc).replace("field '", "field 'solver.")
-        if msg.startswith("field 'solver.<scene>'"):
-            msg = msg.replace("field 'solver.<scene>': ", "", 1)
-        raise ValueError(f"run {run_id}: solver changes refused: {msg}") from None
-    spec = parse_scene(d, source=f"run {run_id} with the solver changes")
+    spec = parse_scene(d, source=f"run {run_id}: solver changes refused", strict=True)
     cp = attrs.get("checkpoint")
     entry = {"after_record": -1 if cp is None else int(cp), "solver": dict(changes), "before": before,
              "time": time.time()}
