@@ -241,12 +241,14 @@ def parse_scene(data: dict, source: str = "scene", strict: bool = False) -> Scen
     source : str
         Named in the error message (a path).
     strict : bool
-        No type coercion (a "10" or a true is no number), as the REST body is validated.
+        No type coercion anywhere (a "10" or a true is no number), as the REST body is validated.
+        False keeps the fields' own rules (the Strict* fields stay strict).
     """
     if not isinstance(data, dict):
         raise ValueError(f"{source}: a scene must be a table/object, got {type(data).__name__}")
     try:
-        return SceneSpec.model_validate(data, strict=strict)
+        # strict=False would switch the Strict* fields' own strictness off: pass None instead
+        return SceneSpec.model_validate(data, strict=True if strict else None)
     except ValidationError as exc:
         raise ValueError(f"{source}: invalid scene: {format_errors(exc)}") from None
 
