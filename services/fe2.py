@@ -304,7 +304,12 @@ def run_scene(spec: SceneSpec | dict, store: RunStore, run_id: str | None = None
                                               spec.loading.strain, spec.farm.twin_points)
 
     # ---- material and resume
-    cp = store.read_checkpoint(run_id) if resume else None
+    cp = usable_checkpoint(store, run_id, dem) if resume else None
+    if resume and cp is None and dem:
+        lost = [k for k in dict.fromkeys(sample_keys) if not store.has_state(k)]
+        if lost:
+            raise ValueError(f"store: run {run_id} has no checkpoint to resume from and its sample state "
+                             f"{lost[0]} is not in the store")
     if dem:
         opts = gauss_options(spec)
         if cp is not None:
@@ -470,6 +475,24 @@ def _write_checkpoint(store: RunStore, run_id: str, i: int, arrays: dict, cattrs
     nbytes = store.size_bytes()
     store.set_history_row(run_id, "store_bytes", i, np.int64(nbytes))
     store.update_run(run_id, tasks=tasks, store_bytes=nbytes)
+
+
+def usable_checkpoint(store: RunStore, run_id: str, dem: bool = True):
+    """The checkpoint a resume starts from: the newest complete one whose committed states are
+    all complete in the store (a state lost from the store makes its checkpoints unusable; the
+    resume then starts from the one before, and takes the steps after it again, to the same
+    bits). None when there is none: the run starts again from step 0."""
+    for step in store.checkpoint_steps(run_id):
+        cp = store.read_checkpoint(run_id, step)
+        keys = cp[2].get("committed_keys") if dem else None
+        lost = [k for k in dict.fromkeys(keys or []) if not store.has_state(k)]
+        if not lost:
+            if step != store.run_attrs(run_id).get("checkpoint"):
+                store.update_run(run_id, checkpoint=int(step))   # the later ones are not the run's any more
+            return cp
+        log.warning("run %s: checkpoint %d is not usable, its committed state %s is not in the store%s",
+                    run_id, step, lost[0], f" (and {len(lost) - 1} more)" if len(lost) > 1 else "")
+    return None
 
 
 def _close_quietly(writer) -> None:

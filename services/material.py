@@ -19,6 +19,7 @@ at most the merge tolerance in F, reported in ``info['merge_max_dF']``).
 from __future__ import annotations
 
 import dataclasses
+import logging
 import time
 
 import numpy as np
@@ -30,6 +31,9 @@ from worker.params import omit_absent
 from . import tasks
 from .executor import Dep, Job
 from .keys import grid_F, task_key
+from .store import open_store
+
+log = logging.getLogger(__name__)
 
 KL = gauss.KL_ORDER
 
@@ -231,13 +235,27 @@ class FarmMaterial:
                 writes.append((b, k))
         if not writes:
             return
-        t_call = time.perf_counter()
-        res = self.executor.run([Job(f"{b}-write", tasks.write_state_task, (self.store_url, Dep(b)), priority=2,
-                                     counted=False) for b, _ in writes])
-        self.farm_call_s += time.perf_counter() - t_call
-        for b, k in writes:
-            r = res[f"{b}-write"]
-            if r["state_key"] != k:
-                raise RuntimeError(f"flush: state written as {r['state_key']}, expected {k}")
-            self.task_total_s += float(r.get("task_total_s", 0.0))
-            self.stored.add(k)
+        store = open_store(self.store_url)
+        for attempt in ("write", "write-again"):
+            t_call = time.perf_counter()
+            res = self.executor.run([Job(f"{b}-{attempt}", tasks.write_state_task, (self.store_url, Dep(b)),
+                                         priority=2, counted=False) for b, _ in writes])
+            self.farm_call_s += time.perf_counter() - t_call
+            for b, k in writes:
+                r = res[f"{b}-{attempt}"]
+                if r["state_key"] != k:
+                    raise RuntimeError(f"flush: state written as {r['state_key']}, expected {k}")
+                self.task_total_s += float(r.get("task_total_s", 0.0))
+            # the checkpoint will name these states: each is checked in the store from here,
+            # and one that is not there is written again from the worker's memory
+            lost = [(b, k) for b, k in writes if not store.has_state(k)]
+            for b, k in writes:
+                if (b, k) not in lost:
+                    self.stored.add(k)
+            if not lost:
+                return
+            log.warning("flush: %d committed state(s) written but not in the store (%s...): writing them again",
+                        len(lost), lost[0][1][:12])
+            writes = lost
+        raise RuntimeError(f"flush: committed state {writes[0][1]} is not in the store {self.store_url} "
+                           "after two writes")

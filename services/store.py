@@ -369,6 +369,9 @@ class RunStore:
     # ------------------------------------------------------------------ checkpoints
     def write_checkpoint(self, run_id: str, step: int, arrays: dict[str, np.ndarray], attrs: dict[str, Any]) -> None:
         g = self.run_group(run_id)["checkpoints"].require_group(str(step))
+        if g.attrs.get("complete", False):
+            # a checkpoint of an earlier attempt rewritten: not complete while its arrays change
+            g.update_attributes({"complete": False})
         packed = {name: _c(arr) for name, arr in arrays.items()}
 
         async def write():
@@ -386,9 +389,22 @@ class RunStore:
         zsync(write())
         self.update_run(run_id, checkpoint=int(step))
 
-    def read_checkpoint(self, run_id: str) -> tuple[int, dict[str, np.ndarray], dict] | None:
+    def checkpoint_steps(self, run_id: str) -> list[int]:
+        """The steps of the run's complete checkpoints up to the latest one (the run attribute
+        ``checkpoint``), newest first. Groups past it are an abandoned attempt's, not the run's."""
         rg = self.run_group(run_id)
-        step = rg.attrs.get("checkpoint")
+        last = rg.attrs.get("checkpoint")
+        if last is None or "checkpoints" not in rg:
+            return []
+        cg = rg["checkpoints"]
+        steps = sorted((int(k) for k in cg.group_keys() if k.isdigit() and int(k) <= int(last)), reverse=True)
+        return [s for s in steps if cg[str(s)].attrs.get("complete", False)]
+
+    def read_checkpoint(self, run_id: str, step: int | None = None) -> tuple[int, dict[str, np.ndarray], dict] | None:
+        """The run's latest checkpoint, or the one at ``step``: (step, arrays, attributes)."""
+        rg = self.run_group(run_id)
+        if step is None:
+            step = rg.attrs.get("checkpoint")
         if step is None:
             return None
         g = rg["checkpoints"][str(step)]
@@ -474,18 +490,24 @@ class _LRU:
     def __init__(self, size: int = 64):
         self.size = size
         self.data: dict[str, dict] = {}
+        # the worker threads of an in-process cluster share it: a get's pop-and-reinsert must
+        # not let another thread's get of the same key miss in between, nor a put's eviction
+        # iterate the dict while another thread changes it
+        self._lock = threading.Lock()
 
     def get(self, key):
-        v = self.data.pop(key, None)
-        if v is not None:
-            self.data[key] = v
-        return v
+        with self._lock:
+            v = self.data.pop(key, None)
+            if v is not None:
+                self.data[key] = v
+            return v
 
     def put(self, key, value):
-        self.data.pop(key, None)
-        self.data[key] = value
-        while len(self.data) > self.size:
-            self.data.pop(next(iter(self.data)))
+        with self._lock:
+            self.data.pop(key, None)
+            self.data[key] = value
+            while len(self.data) > self.size:
+                self.data.pop(next(iter(self.data)))
 
 
 _STATE_CACHE = _LRU()

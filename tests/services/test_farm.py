@@ -317,6 +317,125 @@ def test_resume_after_interruption_gives_the_same_history(tmp_path):
     assert doc["dem_steps"] == ref["dem_steps"]
 
 
+def _interrupted_after(spec, store, record):
+    """Runs ``spec`` serially and cancels it after its record ``record`` (before that record's
+    checkpoint): the latest checkpoint is ``record - 1``."""
+    seen = []
+    with pytest.raises(fe2.Cancelled):
+        fe2.run_scene(spec, store, "r", executor=SerialExecutor(), progress=lambda p: seen.append(p.step),
+                      should_stop=lambda: bool(seen) and seen[-1] >= record)
+    return store.read_checkpoint("r")
+
+
+def test_a_lost_committed_state_resumes_from_the_checkpoint_before(tmp_path, caplog):
+    """A committed state that a checkpoint names but the store has lost (a damaged or partly
+    copied store) makes that checkpoint unusable: the resume starts from the one before it,
+    takes the lost step again, stores its state again, and ends with every history equal, bit for
+    bit, to an uninterrupted run's."""
+    import shutil
+
+    from services.store import _STATE_CACHE
+
+    spec = parse_scene(scene(loading={"strain": 0.004, "steps": 4}, farm={"twin": False}))
+    ref_store = RunStore(tmp_path / "ref")
+    ref = fe2.run_scene(spec, ref_store, "r", executor=SerialExecutor())
+    store = RunStore(tmp_path / "store")
+    step, _, cattrs = _interrupted_after(spec, store, 3)
+    assert step == 2
+    lost = cattrs["committed_keys"][0]
+    before = store.read_checkpoint("r", 1)[2]["committed_keys"]
+    assert lost not in before and all(store.has_state(k) for k in before)
+    shutil.rmtree(os.path.join(store.url, "states", lost))
+    _STATE_CACHE.data.clear()
+    assert not store.has_state(lost)
+    with caplog.at_level("WARNING", logger="services.fe2"):
+        doc = fe2.run_scene(None, store, "r", executor=SerialExecutor(), resume=True)
+    assert any("checkpoint 2 is not usable" in r.getMessage() and lost in r.getMessage() for r in caplog.records)
+    assert doc["status"] == "finished" and store.has_state(lost)
+    assert_same_histories(ref_store, store, "r")
+    assert doc["curves"] == ref["curves"] and doc["newton"] == ref["newton"]
+
+
+def test_a_resume_with_no_usable_checkpoint_and_no_sample_says_so(tmp_path):
+    import shutil
+
+    from services.store import _STATE_CACHE
+
+    spec = parse_scene(scene(loading={"strain": 0.002, "steps": 2}, farm={"twin": False}))
+    store = RunStore(tmp_path / "store")
+    _interrupted_after(spec, store, 1)
+    for key in set(store.root["states"].group_keys()):
+        shutil.rmtree(os.path.join(store.url, "states", key))
+    _STATE_CACHE.data.clear()
+    with pytest.raises(ValueError, match="no checkpoint to resume from and its sample state .* is not in the store"):
+        fe2.run_scene(None, store, "r", executor=SerialExecutor(), resume=True)
+
+
+def test_a_flushed_state_that_did_not_land_is_written_again(tmp_path, monkeypatch, caplog):
+    """The checkpoint names the committed states a flush wrote: each is checked in the store from
+    the driver's side, and one that is not there (its write lost) is written again from the
+    worker's memory before the checkpoint names it."""
+    from services import tasks
+
+    real = tasks.write_state_task
+    calls = []
+
+    def losing_first(store_url, base, task_key):
+        calls.append(task_key)
+        if len(calls) == 1:
+            return {"state_key": base["state_key"]}   # claims the write, writes nothing
+        return real(store_url, base, task_key)
+
+    monkeypatch.setattr(tasks, "write_state_task", losing_first)
+    store = RunStore(tmp_path / "store")
+    spec = parse_scene(scene(farm={"twin": False}))
+    with caplog.at_level("WARNING", logger="services.material"):
+        doc = fe2.run_scene(spec, store, "r", executor=SerialExecutor())
+    assert doc["status"] == "finished"
+    assert calls[0].endswith("-write") and calls[1] == calls[0][: -len("write")] + "write-again"
+    assert any("written but not in the store" in r.getMessage() for r in caplog.records)
+    for step in store.checkpoint_steps("r"):
+        assert all(store.has_state(k) for k in store.read_checkpoint("r", step)[2]["committed_keys"])
+
+
+def test_a_flush_whose_state_never_lands_fails_the_run(tmp_path, monkeypatch):
+    from services import tasks
+
+    monkeypatch.setattr(tasks, "write_state_task", lambda store_url, base, task_key: {"state_key": base["state_key"]})
+    store = RunStore(tmp_path / "store")
+    with pytest.raises(RuntimeError, match="is not in the store .* after two writes"):
+        fe2.run_scene(parse_scene(scene(farm={"twin": False})), store, "r", executor=SerialExecutor())
+    assert store.run_attrs("r")["status"] == "failed"
+
+
+def test_state_cache_is_safe_across_threads():
+    """The workers of an in-process cluster share the state cache: a state in it is found by
+    every thread at once (a get takes it out and puts it back: without the lock, another
+    thread's get in between missed it, 130 000 times in 400 000 here)."""
+    import sys
+
+    from services.store import _LRU
+
+    old = sys.getswitchinterval()
+    sys.setswitchinterval(1e-6)
+    try:
+        c = _LRU(size=8)
+        c.put("k", {"a": np.zeros(1)})
+        misses = []
+
+        def reader():
+            misses.append(sum(c.get("k") is None for _ in range(50_000)))
+
+        ts = [threading.Thread(target=reader) for _ in range(4)]
+        for t in ts:
+            t.start()
+        for t in ts:
+            t.join()
+    finally:
+        sys.setswitchinterval(old)
+    assert misses == [0, 0, 0, 0]
+
+
 def test_a_failed_store_write_fails_the_run_with_its_error(tmp_path, monkeypatch):
     """The history rows and checkpoints are written on a thread of their own while the run goes
     on; a write that fails there still stops the run, with the write's error as its message,
