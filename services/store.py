@@ -218,7 +218,12 @@ class RunStore:
         if hit is not None:
             return {k: v.copy() for k, v in hit.items()}
         if not self.has_state(key):
-            raise KeyError(f"store: no complete state {key}")
+            if "://" not in self.url and _complete_on_disk(os.path.join(self.url, "states", key)):
+                # the file says complete, the open group does not: open the group again
+                log.warning("store: state %s is complete on disk but not through the open group: reopening", key)
+                self.root = zarr.open_group(store=self.url, mode="a")
+            if not self.has_state(key):
+                raise KeyError(f"store: no complete state {key}")
         g = self.root[f"states/{key}"]
         flats = {}
         out = {}

@@ -199,6 +199,28 @@ def test_half_written_state_is_never_read_and_is_rewritten(tmp_path, prepared):
     assert store.put_state(d) == key                     # a complete state is not written again
 
 
+def test_a_state_on_disk_is_read_through_a_group_that_does_not_see_it(tmp_path, prepared, caplog):
+    """A state whose metadata on disk says complete is read even when the store's open group does
+    not show it (the group is opened again, with a warning), and its hash is still checked."""
+    import zarr
+
+    from services.store import _STATE_CACHE
+
+    store = RunStore(tmp_path / "store")
+    d = prepared(40).to_dict()
+    key = store.put_state(d)
+    store.root = zarr.open_group(store=str(tmp_path / "elsewhere"), mode="a")   # a group blind to it
+    _STATE_CACHE.data.clear()
+    with caplog.at_level("WARNING", logger="services.store"):
+        back = store.get_state(key)
+    assert any("complete on disk but not through the open group" in r.getMessage() for r in caplog.records)
+    for k in d:
+        np.testing.assert_array_equal(back[k], d[k])
+    _STATE_CACHE.data.clear()
+    with pytest.raises(KeyError, match="no complete state"):
+        store.get_state("0" * 64)
+
+
 def test_store_size_matches_a_full_walk_as_the_store_grows(tmp_path, prepared):
     """size_bytes remembers complete states' sizes; it must still equal a plain walk of every
     file after new states, a half-written state later completed, history rows and a second
