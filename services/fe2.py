@@ -306,7 +306,7 @@ def run_scene(spec: SceneSpec | dict, store: RunStore, run_id: str | None = None
     # ---- material and resume
     cp = usable_checkpoint(store, run_id, dem) if resume else None
     if resume and cp is None and dem:
-        lost = [k for k in dict.fromkeys(sample_keys) if not store.has_state(k)]
+        lost = store.missing_states(sample_keys)
         if lost:
             raise ValueError(f"store: run {run_id} has no checkpoint to resume from and its sample state "
                              f"{lost[0]} is not in the store")
@@ -485,7 +485,7 @@ def usable_checkpoint(store: RunStore, run_id: str, dem: bool = True):
     for step in store.checkpoint_steps(run_id):
         cp = store.read_checkpoint(run_id, step)
         keys = cp[2].get("committed_keys") if dem else None
-        lost = [k for k in dict.fromkeys(keys or []) if not store.has_state(k)]
+        lost = store.missing_states(keys or [])
         if not lost:
             if step != store.run_attrs(run_id).get("checkpoint"):
                 store.update_run(run_id, checkpoint=int(step))   # the later ones are not the run's any more

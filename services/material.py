@@ -248,14 +248,12 @@ class FarmMaterial:
                 self.task_total_s += float(r.get("task_total_s", 0.0))
             # the checkpoint will name these states: each is checked in the store from here,
             # and one that is not there is written again from the worker's memory
-            lost = [(b, k) for b, k in writes if not store.has_state(k)]
-            for b, k in writes:
-                if (b, k) not in lost:
-                    self.stored.add(k)
-            if not lost:
+            missing = set(store.missing_states(k for _, k in writes))
+            self.stored.update(k for _, k in writes if k not in missing)
+            if not missing:
                 return
+            writes = [(b, k) for b, k in writes if k in missing]
             log.warning("flush: %d committed state(s) written but not in the store (%s...): writing them again",
-                        len(lost), lost[0][1][:12])
-            writes = lost
+                        len(writes), writes[0][1][:12])
         raise RuntimeError(f"flush: committed state {writes[0][1]} is not in the store {self.store_url} "
                            "after two writes")

@@ -208,6 +208,10 @@ class RunStore:
         path = f"states/{key}"
         return path in self.root and bool(self.root[path].attrs.get("complete", False))
 
+    def missing_states(self, keys) -> list[str]:
+        """The keys, each once and in order, of the states that are not complete in the store."""
+        return [k for k in dict.fromkeys(keys) if not self.has_state(k)]
+
     def get_state(self, key: str) -> dict[str, np.ndarray]:
         """The dict of arrays of a complete state; its hash is checked against the key.
 
