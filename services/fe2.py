@@ -437,6 +437,9 @@ def run_scene(spec: SceneSpec | dict, store: RunStore, run_id: str | None = None
         result = solve(problem, _Watch(material), spec.solver, store_fields=True, callback=on_record,
                        checkpoint=on_checkpoint, resume=resume_dict)
         writer.close()   # every committed step's rows and checkpoint in the store
+        # the last step's futures (its committed states, stored now) are let go: the workers free
+        # them now, not when the garbage collector breaks the executor's cycle with this run
+        executor.release()
     except Cancelled:
         executor.cancel()
         _close_quietly(writer)
@@ -448,6 +451,8 @@ def run_scene(spec: SceneSpec | dict, store: RunStore, run_id: str | None = None
         store.update_run(run_id, status="failed", error=f"{type(exc).__name__}: {exc}",
                          wall_time_s=wall_before + time.perf_counter() - t_start)
         raise
+    finally:
+        executor.on_progress = None     # the run's progress callback is not kept by the executor
     twin = None
     if twin_handle is not None and not twin_stored["done"]:
         tw = twin_handle.result()

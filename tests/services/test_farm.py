@@ -619,6 +619,44 @@ def test_the_twin_is_stored_once_done_and_kept_by_an_interrupted_run(tmp_path, i
     assert doc["twin"] == stored["curves"]
 
 
+class _KeyLog(DaskExecutor):
+    """A DaskExecutor that remembers every key it submitted."""
+
+    def __init__(self, client):
+        super().__init__(client)
+        self.submitted_keys: set = set()
+
+    def _submit_batch(self, jobs):
+        self.submitted_keys.update(j.key for j in jobs)
+        super()._submit_batch(jobs)
+
+
+@pytest.mark.distributed
+def test_a_run_that_ends_lets_the_cluster_forget_its_tasks(tmp_path, inproc_client):
+    """At its end a run releases the futures of its last step (their states are in the store):
+    the scheduler forgets every task of the run, and the executor keeps no callback of it. Until
+    2026-12-17 they stayed until the garbage collector broke the executor's cycle with the run."""
+    store = RunStore(tmp_path / "store")
+    ex = _KeyLog(inproc_client)
+    spec = parse_scene(scene(material={"kind": "dem", "samples": "shared", "dem": {"n": 40, "seed": 3}},
+                             farm={"twin": False}))
+    doc = fe2.run_scene(spec, store, "r", executor=ex)
+    assert doc["status"] == "finished" and ex.submitted_keys
+    assert ex.futures == {} and ex.jobs == {} and ex.on_progress is None
+
+    def held(dask_scheduler, keys):
+        return [k for k in keys if k in dask_scheduler.tasks]
+
+    keys = sorted(ex.submitted_keys)
+    deadline = time.time() + 10.0
+    while (left := inproc_client.run_on_scheduler(held, keys=keys)) and time.time() < deadline:
+        time.sleep(0.05)
+    assert left == [], f"{len(left)} of {len(keys)} tasks still held by the scheduler"
+    # the states the run committed are in the store: nothing was lost by letting them go
+    _, _, cattrs = store.read_checkpoint("r")
+    assert cattrs["committed_keys"] and store.missing_states(cattrs["committed_keys"]) == []
+
+
 @pytest.mark.distributed
 def test_killing_a_worker_loses_nothing(tmp_path, serial_oedo):
     from services.cluster import start_local_cluster
