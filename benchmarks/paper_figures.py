@@ -262,7 +262,8 @@ def main() -> None:
                 wall_big = time.perf_counter() - t2
                 twbig, big_from = curves_of(test, element.columns(res["curves"])), None
             twins[f"DEM, {args.twin_n} discs"] = twbig
-            row = {"scene": name, "set": args.set, "twin_big_from": big_from, "test": test, "n": int(spec.material.dem.get("n", 400)), "status": doc["status"], "message": doc.get("message"),
+            row = {"scene": name, "set": args.set, "solver_changes": doc.get("solver_changes") or None,
+                   "twin_big_from": big_from, "test": test, "n": int(spec.material.dem.get("n", 400)), "status": doc["status"], "message": doc.get("message"),
                    "fe2_wall_s": doc["wall_time_s"], "fe2_wall_this_call_s": wall_fe2,
                    "newton": doc["newton"], "tasks": doc["tasks"], "dem_steps": doc["dem_steps"],
                    "twin400_wall_s": (doc.get("twin_info") or {}).get("wall_time_s"),
