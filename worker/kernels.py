@@ -17,7 +17,8 @@ with the lever arms a = r - d/2 to the contact point (d the overlap).
 
 Contact law (Cundall & Strack; paper section 3): overlap d = r_i + r_j - |l| > 0,
 f_n = k_n d - eta_n (v_rel . n) with eta_n = 2 zeta sqrt(m_eff k_n) (optionally clipped at 0);
-incremental tangential spring f_t += k_t (v_rel . t) dt, capped |f_t| <= mu |f_n|. The force on
+incremental tangential spring f_t += k_t (v_rel . t) dt, capped |f_t| <= mu max(f_n, 0) (a contact
+under net tension, the dashpot pulling with the attractive option, carries no friction). The force on
 i from j is f^c = -f_n n + f_t t; the torques on both discs are a f_t with the lever arms to the
 contact point a_i = r_i - d/2, a_j = r_j - d/2 (a_i + a_j = |l|, as LAMMPS), which also enter the
 spin part of v_rel: - (w_i a_i + w_j a_j) t.
@@ -28,7 +29,12 @@ tension positive, so a compressed packing has negative diagonal.
 Integrators: Gear's 4-value predictor-corrector for second-order equations (Allen & Tildesley,
 appendix E; corrector coefficients 1/6, 5/6, 1, 1/3) and velocity Verlet. Both carry the
 fluctuation velocity v, the acceleration a and (Gear) its time derivative b, so the state does
-not depend on the time step.
+not depend on the time step. Relaxations run either with that integrator at its fixed step
+(:func:`advance`, optionally with local damping) or with FIRE 2.0 and its adaptive step
+(:func:`fire_relax`); both share the cell update, the neighbour-list check and the contact law.
+
+Kernels compile with ``error_model="numpy"`` (a division by zero gives inf or NaN, caught by the
+finiteness check, instead of a Python exception and its branch in every division): same bits.
 
 Neighbour list: Verlet list of pairs (i < j, image n) closer than r_i + r_j + skin, built with
 cell lists in reduced coordinates, sorted by (i, j) so the contact order is fixed; tangential
@@ -55,17 +61,6 @@ VERLET = 1
 _C0 = 1.0 / 6.0
 _C1 = 5.0 / 6.0
 _C3 = 1.0 / 3.0
-
-# indices of the results vector returned by ``advance``
-RES_STEPS = 0
-RES_STATUS = 1        # 0 ok (drive done or relaxation converged), 1 step cap, 2 NaN, 3 cell too narrow
-RES_RF = 2            # force residual
-RES_RT = 3            # torque residual
-RES_SERVO = 4         # max relative servo error
-RES_REBUILDS = 5
-RES_FLIPS = 6
-RES_LEN = 7
-
 
 @njit(cache=True, nogil=True)
 def _perp_widths(h):
@@ -300,7 +295,7 @@ def contact_forces(s, v, w, radius, mass, h, hdot, pi, pj, pn, pft, pfn,
                             attractive, dt, update_history, f, t, ncont, stress, np.zeros(0))
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, error_model="numpy")
 def contact_forces_p(s, v, w, radius, mass, h, hdot, pi, pj, pn, pft, pfn,
                      kn, kt, eta_fac, mu, attractive, dt, update_history, f, t, ncont, stress, peta):
     """Contact forces, torques, force-carrying contact counts and Love stress sum (unnormalised).
@@ -358,7 +353,9 @@ def contact_forces_p(s, v, w, radius, mass, h, hdot, pi, pj, pn, pft, pfn,
         ft = pft[c]
         if update_history:
             ft += kt * vt * dt
-        cap = mu * abs(fn)
+        # Coulomb cap on the compressive part: a contact under net tension (the dashpot pulling,
+        # with the attractive option) carries no friction
+        cap = mu * fn if fn > 0.0 else 0.0
         if ft > cap:
             ft = cap
             nslide += 1
@@ -448,19 +445,162 @@ def _stored_residuals(s, v, w, radius, mass, h, pi, pj, pn, pft, kn, kt, eta_fac
     return residuals(f, tq, radius, pi, pj, pfn2, pft2, nc, sigma0)
 
 
-# FIRE (relaxation option relax_fire): Bitzek et al., PRL 97, 170201 (2006), their parameters
-FIRE_ALPHA0 = 0.1
-FIRE_FALPHA = 0.99
-FIRE_DELAY = 5
+# FIRE 2.0 (relaxation option relax_fire): Guenole et al., Comput. Mater. Sci. 175, 109584 (2020),
+# algorithm 2 with the semi-implicit Euler step, their published parameters. The time step adapts
+# between FIRE_DT_MIN dt0 and the cap dt_max (DemParams.fire_dt_max) and goes back to the state's
+# own dt when the relaxation ends.
+FIRE_N_DELAY = 20          # downhill steps before dt may grow and alpha shrink
+FIRE_F_INC = 1.1           # dt growth factor
+FIRE_F_DEC = 0.5           # dt cut on an uphill step
+FIRE_ALPHA0 = 0.25         # alpha_start
+FIRE_FALPHA = 0.99         # alpha decay
+FIRE_DT_MIN = 0.02         # dt_min as a fraction of the state's dt
+FIRE_N_NEG_MAX = 2000      # uphill steps in a row that end the relaxation (reported as the step cap)
+
+# indices of the results vector returned by ``advance`` and ``fire_relax``
+RES_STEPS = 0
+RES_STATUS = 1        # 0 ok (drive done or relaxation converged), 1 step cap, 2 NaN, 3 cell too narrow
+RES_RF = 2            # force residual
+RES_RT = 3            # torque residual
+RES_SERVO = 4         # max relative servo error
+RES_REBUILDS = 5
+RES_FLIPS = 6
+RES_DT = 7            # time step of the last step [s] (FIRE: the adapted one)
+RES_TIME = 8          # time integrated [s]
+RES_LEN = 9
 
 
 @njit(cache=True, nogil=True)
-def advance(s, v, a, b, w, wa, wb, radius, mass, inertia, h, h_ref,
-            pi, pj, pn, pft, pfn, s_build, h_build,
-            kn, kt, eta_fac, mu, attractive, dt, skin, integrator,
-            mode, F_start, F_end, target, sigma0, t_inertial, gain, max_rate, sint, t_integral, hdot_out,
-            nsteps, relax, tol, servo_tol, check_every, flip_thresh, relax_damping, relax_fire):
-    """Integrate the cell for up to ``nsteps`` steps, entirely in compiled code.
+def _current_F(h, h_ref, Fc):
+    """F = h h_ref^-1 as components (xx, xy, yx, yy) into ``Fc``."""
+    ref_inv = np.zeros((2, 2))
+    _inv2(h_ref, ref_inv)
+    for r in range(2):
+        for q in range(2):
+            Fc[2 * r + q] = h[r, 0] * ref_inv[0, q] + h[r, 1] * ref_inv[1, q]
+
+
+@njit(cache=True, nogil=True)
+def _cell_update(Fc, mode, F_start, F_end, target, sig, ctrl, sint, relax, step, nsteps, dt,
+                 h, h_ref, h_new, hdot, hmid, hmid_inv):
+    """The cell at t + dt: prescribed components linear in steps (held at F_end when relaxing),
+    servo components by the PI law; sets h, hdot (cell rate of the step), hmid and its inverse.
+    ``ctrl`` = (sigma0, t_inertial, gain, max_rate, t_integral)."""
+    sigma0, t_inertial, gain, max_rate, t_integral = ctrl
+    for c in range(4):
+        if mode[c] == 0:
+            if relax:
+                Fc[c] = F_end[c]
+            else:
+                Fc[c] = F_start[c] + (F_end[c] - F_start[c]) * (step + 1) / nsteps
+        elif mode[c] == 1:
+            r = c // 2
+            q = c % 2
+            sc = 0.5 * (sig[r, q] + sig[q, r])
+            e = (target[c] - sc) / sigma0
+            # PI servo: the integral removes the lag of a pure proportional servo under a
+            # steadily changing demand (dilatancy); it is part of the RVE state
+            sint[c] += e * dt / t_inertial
+            rate = gain * (e + sint[c] / t_integral) / t_inertial
+            if rate > max_rate:
+                rate = max_rate
+            elif rate < -max_rate:
+                rate = -max_rate
+            Fc[c] += rate * dt
+    if mode[0] == 2:
+        Fc[0] = 1.0 / Fc[3]
+    for r in range(2):
+        for q in range(2):
+            h_new[r, q] = Fc[2 * r] * h_ref[0, q] + Fc[2 * r + 1] * h_ref[1, q]
+    for r in range(2):
+        for q in range(2):
+            hdot[r, q] = (h_new[r, q] - h[r, q]) / dt
+            hmid[r, q] = 0.5 * (h_new[r, q] + h[r, q])
+            h[r, q] = h_new[r, q]
+    _inv2(hmid, hmid_inv)
+
+
+@njit(cache=True, nogil=True)
+def _list_update(s, radius, mass, eta_fac, h, h_ref, hmid, hmid_inv, hdot, hb_inv, s_build, h_build,
+                 pi, pj, pn, pft, pfn, peta, skin, cut, flip_thresh):
+    """Neighbour-list check: 2 max fluctuation displacement + |h h_b^-1 - I| cut < skin, else a
+    rebuild (with the cell reduction and the wrap). Returns (pi, pj, pn, pft, pfn, peta, rebuilt,
+    flips, narrow): the (possibly new) pair arrays, 0/1, the elementary flips, the cell too narrow."""
+    n = s.shape[0]
+    g00 = h[0, 0] * hb_inv[0, 0] + h[0, 1] * hb_inv[1, 0] - 1.0
+    g01 = h[0, 0] * hb_inv[0, 1] + h[0, 1] * hb_inv[1, 1]
+    g10 = h[1, 0] * hb_inv[0, 0] + h[1, 1] * hb_inv[1, 0]
+    g11 = h[1, 0] * hb_inv[0, 1] + h[1, 1] * hb_inv[1, 1] - 1.0
+    gnorm = np.sqrt(g00 * g00 + g01 * g01 + g10 * g10 + g11 * g11)
+    dmax2 = 0.0
+    for i in range(n):
+        e0 = s[i, 0] - s_build[i, 0]
+        e1 = s[i, 1] - s_build[i, 1]
+        x0 = h[0, 0] * e0 + h[0, 1] * e1
+        x1 = h[1, 0] * e0 + h[1, 1] * e1
+        dd = x0 * x0 + x1 * x1
+        if dd > dmax2:
+            dmax2 = dd
+    if 2.0 * np.sqrt(dmax2) + gnorm * cut < skin:
+        return pi, pj, pn, pft, pfn, peta, 0, 0, False
+    nfl = reduce_cell(h, h_ref, hmid, hdot, s, pn, flip_thresh)
+    if nfl > 0:
+        _inv2(hmid, hmid_inv)
+    wrap(s, pi, pj, pn)
+    w1, w2 = _perp_widths(h)
+    if w1 < 2.0 * cut or w2 < 2.0 * cut:
+        return pi, pj, pn, pft, pfn, peta, 0, nfl, True
+    ni, nj, nn = build_pairs(s, radius, h, skin)
+    pft = carry_history(pi, pj, pn, pft, ni, nj, nn)
+    pfn = np.zeros(ni.shape[0])
+    peta = pair_damping(ni, nj, mass, eta_fac)
+    for i in range(n):
+        s_build[i, 0] = s[i, 0]
+        s_build[i, 1] = s[i, 1]
+    for r in range(2):
+        for q in range(2):
+            h_build[r, q] = h[r, q]
+    _inv2(h_build, hb_inv)
+    return ni, nj, nn, pft, pfn, peta, 1, nfl, False
+
+
+@njit(cache=True, nogil=True)
+def _all_finite(s, v, w):
+    for i in range(s.shape[0]):
+        if not (np.isfinite(s[i, 0]) and np.isfinite(s[i, 1]) and np.isfinite(v[i, 0])
+                and np.isfinite(v[i, 1]) and np.isfinite(w[i])):
+            return False
+    return True
+
+
+@njit(cache=True, nogil=True)
+def _local_damping(f, tq, v, w, alpha):
+    """Cundall's local non-viscous damping: f - alpha |f| sign(v), componentwise, and so the torques."""
+    for i in range(f.shape[0]):
+        for d in range(2):
+            if v[i, d] > 0.0:
+                f[i, d] -= alpha * abs(f[i, d])
+            elif v[i, d] < 0.0:
+                f[i, d] += alpha * abs(f[i, d])
+        if w[i] > 0.0:
+            tq[i] -= alpha * abs(tq[i])
+        elif w[i] < 0.0:
+            tq[i] += alpha * abs(tq[i])
+
+
+@njit(cache=True, nogil=True)
+def _sigma(stress, h, sig):
+    area = abs(h[0, 0] * h[1, 1] - h[0, 1] * h[1, 0])
+    for r in range(2):
+        for q in range(2):
+            sig[r, q] = stress[r, q] / area
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
+def advance(s, v, a, b, w, wa, wb, radius, mass, inertia, h, h_ref, pairs, s_build, h_build,
+            law, dt, skin, integrator, mode, F_start, F_end, target, ctrl, sint, hdot_out,
+            nsteps, relax, tol, servo_tol, check_every, flip_thresh, relax_damping):
+    """Integrate the cell for up to ``nsteps`` steps at a fixed time step, in compiled code.
 
     Drive (``relax`` false): prescribed components of F go linearly from F_start to F_end over
     exactly ``nsteps`` steps; servo components follow their targets. Relaxation (``relax``
@@ -469,27 +609,25 @@ def advance(s, v, a, b, w, wa, wb, radius, mass, inertia, h, h_ref,
     relaxation only, ``relax_damping`` = alpha > 0 adds Cundall's local non-viscous damping: each
     component of a disc's force and torque is reduced by alpha |f| in the direction of its
     (fluctuating) velocity, f - alpha |f| sign(v). It changes the path to equilibrium, not the
-    equilibrium test: the residuals are those of the undamped contact forces.
-    ``relax_fire`` (relaxation only) adds FIRE velocity control (Bitzek et al. 2006, without its
-    time-step growth: the time step is the state's). After each step, with the power
-    P = sum f . v + t w of the undamped forces, P > 0 mixes the velocities towards the forces,
-    v <- (1 - a) v + a |v| f / |f| (and so w with the torques), a = a0 0.99^k after 5 downhill
-    steps in a row; P <= 0 stops every disc (v = w = 0, and the Gear derivatives) and resets a to
-    a0 = 0.1. Local damping, if also set, acts on the forces as above, after the power is taken
-    (the mixing then turns the velocities towards the damped forces).
+    equilibrium test: the residuals are those of the undamped contact forces. (FIRE relaxations:
+    :func:`fire_relax`.)
 
-    Arrays s, v, a, b (N,2), w, wa, wb (N,), h, h_ref (2,2), pft, pfn (M,), s_build (N,2),
-    h_build (2,2) are updated in place. The pair list may be rebuilt, so the (possibly new)
-    arrays pi, pj, pn, pft, pfn are returned with a results vector (see RES_*). ``hdot_out``
-    (2,2) receives the cell rate of the last step (the affine velocity field enters the dashpots
-    of the stored state).
+    Structured arguments: ``pairs`` = (pi, pj, pn, pft, pfn), the pair list and its history;
+    ``law`` = (kn, kt, eta_fac, mu, attractive), the contact law; ``ctrl`` = (sigma0, t_inertial,
+    gain, max_rate, t_integral), the servo. Arrays s, v, a, b (N,2), w, wa, wb (N,), h, h_ref
+    (2,2), s_build (N,2), h_build (2,2) are updated in place. The pair list may be rebuilt, so the
+    (possibly new) arrays pi, pj, pn, pft, pfn are returned with a results vector (see RES_*).
+    ``hdot_out`` (2,2) receives the cell rate of the last step (the affine velocity field enters
+    the dashpots of the stored state).
     """
+    pi, pj, pn, pft, pfn = pairs
+    kn, kt, eta_fac, mu, attractive = law
+    sigma0 = ctrl[0]
     n = s.shape[0]
     f = np.zeros((n, 2))
     tq = np.zeros(n)
     ncont = np.zeros(n, dtype=np.int64)
     stress = np.zeros((2, 2))
-    hinv = np.zeros((2, 2))
     hmid = np.zeros((2, 2))
     hmid_inv = np.zeros((2, 2))
     hdot = np.zeros((2, 2))
@@ -504,23 +642,14 @@ def advance(s, v, a, b, w, wa, wb, radius, mass, inertia, h, h_ref,
             rmax = radius[i]
     cut = 2.0 * rmax + skin
     _inv2(h_build, hb_inv)
-
-    # current F (components xx, xy, yx, yy)
-    ref_inv = np.zeros((2, 2))
-    _inv2(h_ref, ref_inv)
-    for r in range(2):
-        for q in range(2):
-            Fc[2 * r + q] = h[r, 0] * ref_inv[0, q] + h[r, 1] * ref_inv[1, q]
+    _current_F(h, h_ref, Fc)
 
     # stress at the current state (servo needs it before the first step)
     sig = np.zeros((2, 2))
     peta = pair_damping(pi, pj, mass, eta_fac)
     contact_forces_p(s, v, w, radius, mass, h, hdot, pi, pj, pn, pft.copy(), pfn,
                      kn, kt, eta_fac, mu, attractive, dt, False, f, tq, ncont, stress, peta)
-    area = abs(h[0, 0] * h[1, 1] - h[0, 1] * h[1, 0])
-    for r in range(2):
-        for q in range(2):
-            sig[r, q] = stress[r, q] / area
+    _sigma(stress, h, sig)
 
     step = 0
     status = 1
@@ -529,43 +658,9 @@ def advance(s, v, a, b, w, wa, wb, radius, mass, inertia, h, h_ref,
     serr = 0.0
     rebuilds = 0
     flips = 0
-    fire_a = FIRE_ALPHA0
-    fire_up = 0
-    fire_on = relax and relax_fire
-    pw = 0.0
     while step < nsteps:
-        # ---- cell at t + dt
-        for c in range(4):
-            if mode[c] == 0:
-                if relax:
-                    Fc[c] = F_end[c]
-                else:
-                    Fc[c] = F_start[c] + (F_end[c] - F_start[c]) * (step + 1) / nsteps
-            elif mode[c] == 1:
-                r = c // 2
-                q = c % 2
-                sc = 0.5 * (sig[r, q] + sig[q, r])
-                e = (target[c] - sc) / sigma0
-                # PI servo: the integral removes the lag of a pure proportional servo under a
-                # steadily changing demand (dilatancy); it is part of the RVE state
-                sint[c] += e * dt / t_inertial
-                rate = gain * (e + sint[c] / t_integral) / t_inertial
-                if rate > max_rate:
-                    rate = max_rate
-                elif rate < -max_rate:
-                    rate = -max_rate
-                Fc[c] += rate * dt
-        if mode[0] == 2:
-            Fc[0] = 1.0 / Fc[3]
-        for r in range(2):
-            for q in range(2):
-                h_new[r, q] = Fc[2 * r] * h_ref[0, q] + Fc[2 * r + 1] * h_ref[1, q]
-        for r in range(2):
-            for q in range(2):
-                hdot[r, q] = (h_new[r, q] - h[r, q]) / dt
-                hmid[r, q] = 0.5 * (h_new[r, q] + h[r, q])
-                h[r, q] = h_new[r, q]
-        _inv2(hmid, hmid_inv)
+        _cell_update(Fc, mode, F_start, F_end, target, sig, ctrl, sint, relax, step, nsteps, dt,
+                     h, h_ref, h_new, hdot, hmid, hmid_inv)
 
         # ---- predict / first half kick, and move
         if integrator == GEAR:
@@ -586,68 +681,21 @@ def advance(s, v, a, b, w, wa, wb, radius, mass, inertia, h, h_ref,
             s[i, 0] += hmid_inv[0, 0] * du[i, 0] + hmid_inv[0, 1] * du[i, 1]
             s[i, 1] += hmid_inv[1, 0] * du[i, 0] + hmid_inv[1, 1] * du[i, 1]
 
-        # ---- neighbour list check: 2 max fluctuation displacement + |h h_b^-1 - I| cut < skin
-        g00 = h[0, 0] * hb_inv[0, 0] + h[0, 1] * hb_inv[1, 0] - 1.0
-        g01 = h[0, 0] * hb_inv[0, 1] + h[0, 1] * hb_inv[1, 1]
-        g10 = h[1, 0] * hb_inv[0, 0] + h[1, 1] * hb_inv[1, 0]
-        g11 = h[1, 0] * hb_inv[0, 1] + h[1, 1] * hb_inv[1, 1] - 1.0
-        gnorm = np.sqrt(g00 * g00 + g01 * g01 + g10 * g10 + g11 * g11)
-        dmax2 = 0.0
-        for i in range(n):
-            e0 = s[i, 0] - s_build[i, 0]
-            e1 = s[i, 1] - s_build[i, 1]
-            x0 = h[0, 0] * e0 + h[0, 1] * e1
-            x1 = h[1, 0] * e0 + h[1, 1] * e1
-            dd = x0 * x0 + x1 * x1
-            if dd > dmax2:
-                dmax2 = dd
-        if 2.0 * np.sqrt(dmax2) + gnorm * cut >= skin:
-            nfl = reduce_cell(h, h_ref, hmid, hdot, s, pn, flip_thresh)
-            if nfl > 0:
-                flips += nfl
-                _inv2(hmid, hmid_inv)
-            wrap(s, pi, pj, pn)
-            w1, w2 = _perp_widths(h)
-            if w1 < 2.0 * cut or w2 < 2.0 * cut:
-                status = 3
-                break
-            ni, nj, nn = build_pairs(s, radius, h, skin)
-            pft = carry_history(pi, pj, pn, pft, ni, nj, nn)
-            pi, pj, pn = ni, nj, nn
-            pfn = np.zeros(pi.shape[0])
-            peta = pair_damping(pi, pj, mass, eta_fac)
-            for i in range(n):
-                s_build[i, 0] = s[i, 0]
-                s_build[i, 1] = s[i, 1]
-            for r in range(2):
-                for q in range(2):
-                    h_build[r, q] = h[r, q]
-            _inv2(h_build, hb_inv)
-            _inv2(h_ref, ref_inv)
-            rebuilds += 1
+        pi, pj, pn, pft, pfn, peta, rb, nfl, narrow = _list_update(
+            s, radius, mass, eta_fac, h, h_ref, hmid, hmid_inv, hdot, hb_inv, s_build, h_build,
+            pi, pj, pn, pft, pfn, peta, skin, cut, flip_thresh)
+        flips += nfl
+        rebuilds += rb
+        if narrow:
+            status = 3
+            break
 
         # ---- forces at the new (predicted) state
-        nslide = contact_forces_p(s, v, w, radius, mass, h, hdot, pi, pj, pn, pft, pfn,
-                                  kn, kt, eta_fac, mu, attractive, dt, True, f, tq, ncont, stress, peta)
-        area = abs(h[0, 0] * h[1, 1] - h[0, 1] * h[1, 0])
-        for r in range(2):
-            for q in range(2):
-                sig[r, q] = stress[r, q] / area
-        if fire_on:              # the power of the undamped forces, before any damping
-            pw = 0.0
-            for i in range(n):
-                pw += f[i, 0] * v[i, 0] + f[i, 1] * v[i, 1] + tq[i] * w[i]
+        contact_forces_p(s, v, w, radius, mass, h, hdot, pi, pj, pn, pft, pfn,
+                         kn, kt, eta_fac, mu, attractive, dt, True, f, tq, ncont, stress, peta)
+        _sigma(stress, h, sig)
         if relax and relax_damping > 0.0:
-            for i in range(n):
-                for d in range(2):
-                    if v[i, d] > 0.0:
-                        f[i, d] -= relax_damping * abs(f[i, d])
-                    elif v[i, d] < 0.0:
-                        f[i, d] += relax_damping * abs(f[i, d])
-                if w[i] > 0.0:
-                    tq[i] -= relax_damping * abs(tq[i])
-                elif w[i] < 0.0:
-                    tq[i] += relax_damping * abs(tq[i])
+            _local_damping(f, tq, v, w, relax_damping)
 
         # ---- correct / second half kick
         if integrator == GEAR:
@@ -675,45 +723,9 @@ def advance(s, v, a, b, w, wa, wb, radius, mass, inertia, h, h_ref,
                 wa[i] = tq[i] / inertia[i]
                 w[i] += 0.5 * dt * wa[i]
 
-        if fire_on:
-            if pw > 0.0:
-                vv = 0.0
-                ff = 0.0
-                ww = 0.0
-                tt = 0.0
-                for i in range(n):
-                    vv += v[i, 0] * v[i, 0] + v[i, 1] * v[i, 1]
-                    ff += f[i, 0] * f[i, 0] + f[i, 1] * f[i, 1]
-                    ww += w[i] * w[i]
-                    tt += tq[i] * tq[i]
-                cv = fire_a * np.sqrt(vv / ff) if ff > 0.0 else 0.0
-                cw = fire_a * np.sqrt(ww / tt) if tt > 0.0 else 0.0
-                for i in range(n):
-                    for d in range(2):
-                        v[i, d] = (1.0 - fire_a) * v[i, d] + cv * f[i, d]
-                    w[i] = (1.0 - fire_a) * w[i] + cw * tq[i]
-                fire_up += 1
-                if fire_up > FIRE_DELAY:
-                    fire_a *= FIRE_FALPHA
-            else:
-                for i in range(n):
-                    for d in range(2):
-                        v[i, d] = 0.0
-                        b[i, d] = 0.0
-                    w[i] = 0.0
-                    wb[i] = 0.0
-                fire_a = FIRE_ALPHA0
-                fire_up = 0
-
         step += 1
-        nan = False
         if (step % check_every == 0) or step == nsteps:
-            for i in range(n):
-                if not (np.isfinite(s[i, 0]) and np.isfinite(s[i, 1]) and np.isfinite(v[i, 0])
-                        and np.isfinite(v[i, 1]) and np.isfinite(w[i])):
-                    nan = True
-                    break
-            if nan:
+            if not _all_finite(s, v, w):
                 status = 2
                 break
             if relax:
@@ -741,4 +753,191 @@ def advance(s, v, a, b, w, wa, wb, radius, mass, inertia, h, h_ref,
     res[RES_SERVO] = serr
     res[RES_REBUILDS] = rebuilds
     res[RES_FLIPS] = flips
+    res[RES_DT] = dt
+    res[RES_TIME] = step * dt
+    return pi, pj, pn, pft, pfn, res
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
+def fire_relax(s, v, a, b, w, wa, wb, radius, mass, inertia, h, h_ref, pairs, s_build,
+               h_build, law, dt0, dt_max, skin, mode, F_end, target, ctrl, sint, hdot_out,
+               nsteps, tol, servo_tol, check_every, flip_thresh, relax_damping):
+    """FIRE 2.0 relaxation (Guenole et al. 2020, algorithm 2, semi-implicit Euler) at fixed
+    prescribed F (servo components active), up to ``nsteps`` steps, entirely in compiled code.
+
+    Each step, with the power P = sum f . v + t w of the (undamped) forces at the current state:
+    P > 0 for more than FIRE_N_DELAY steps in a row grows dt by FIRE_F_INC up to ``dt_max`` and
+    shrinks alpha by FIRE_FALPHA; P <= 0 halves dt (not below FIRE_DT_MIN dt0; not within the
+    first FIRE_N_DELAY steps), resets alpha to FIRE_ALPHA0, moves the discs back half a step and
+    stops them (v = w = 0), and takes the forces there at rest (the dashpots' part of the old ones
+    belonged to the velocities removed; one extra force evaluation per uphill step). Then the
+    semi-implicit Euler step with the mixing,
+
+        v += dt f / m,   v <- (1 - alpha) v + alpha |v| f / |f|   (and so w with the torques),
+        s += h^-1 dt v,
+
+    and the forces at the new positions (the contact law is the drive's, dashpots included: the
+    tangential springs advance by k_t v_t dt with the adapted dt). The relaxation stops at the first check (every
+    ``check_every`` steps) where R_f < tol, R_t < tol and the servo error < servo_tol, or after
+    FIRE_N_NEG_MAX uphill steps in a row (status 1, as the step cap). At the end a = f / m and
+    wa = t / I at the final state, b = wb = 0, so a drive goes on from it at its own dt. Arguments as :func:`advance`; ``relax_damping`` (local damping) acts on the forces
+    of the velocity update, after the power is taken.
+    """
+    pi, pj, pn, pft, pfn = pairs
+    kn, kt, eta_fac, mu, attractive = law
+    sigma0 = ctrl[0]
+    n = s.shape[0]
+    f = np.zeros((n, 2))
+    tq = np.zeros(n)
+    ncont = np.zeros(n, dtype=np.int64)
+    stress = np.zeros((2, 2))
+    hmid = np.zeros((2, 2))
+    hmid_inv = np.zeros((2, 2))
+    hdot = np.zeros((2, 2))
+    h_new = np.zeros((2, 2))
+    hb_inv = np.zeros((2, 2))
+    Fc = np.zeros(4)
+    res = np.zeros(RES_LEN)
+    rmax = 0.0
+    for i in range(n):
+        if radius[i] > rmax:
+            rmax = radius[i]
+    cut = 2.0 * rmax + skin
+    _inv2(h_build, hb_inv)
+    _current_F(h, h_ref, Fc)
+    sig = np.zeros((2, 2))
+    peta = pair_damping(pi, pj, mass, eta_fac)
+    for r in range(2):
+        for q in range(2):
+            hdot[r, q] = hdot_out[r, q]
+    # forces at the starting state, history untouched (the step that led here updated it)
+    contact_forces_p(s, v, w, radius, mass, h, hdot, pi, pj, pn, pft.copy(), pfn,
+                     kn, kt, eta_fac, mu, attractive, dt0, False, f, tq, ncont, stress, peta)
+    _sigma(stress, h, sig)
+    for r in range(2):
+        for q in range(2):
+            hdot[r, q] = 0.0
+
+    dt = dt0
+    dt_min = FIRE_DT_MIN * dt0
+    alpha = FIRE_ALPHA0
+    n_pos = 0
+    n_neg = 0
+    step = 0
+    status = 1
+    rf = 0.0
+    rt = 0.0
+    serr = 0.0
+    rebuilds = 0
+    flips = 0
+    time_ = 0.0
+    while step < nsteps:
+        pw = 0.0
+        for i in range(n):
+            pw += f[i, 0] * v[i, 0] + f[i, 1] * v[i, 1] + tq[i] * w[i]
+        if pw > 0.0:
+            n_pos += 1
+            n_neg = 0
+            if n_pos > FIRE_N_DELAY:
+                dt = min(dt * FIRE_F_INC, dt_max)
+                alpha *= FIRE_FALPHA
+        else:
+            n_pos = 0
+            n_neg += 1
+            if n_neg > FIRE_N_NEG_MAX:
+                break
+            if step >= FIRE_N_DELAY:
+                if dt * FIRE_F_DEC >= dt_min:
+                    dt *= FIRE_F_DEC
+                alpha = FIRE_ALPHA0
+            # half a step back, then stop; the forces there again, at rest: the dashpots' part of
+            # the old ones belonged to the velocities just removed (history untouched)
+            _inv2(h, hmid_inv)
+            for i in range(n):
+                x0 = 0.5 * dt * v[i, 0]
+                x1 = 0.5 * dt * v[i, 1]
+                s[i, 0] -= hmid_inv[0, 0] * x0 + hmid_inv[0, 1] * x1
+                s[i, 1] -= hmid_inv[1, 0] * x0 + hmid_inv[1, 1] * x1
+                v[i, 0] = 0.0
+                v[i, 1] = 0.0
+                w[i] = 0.0
+            contact_forces_p(s, v, w, radius, mass, h, hdot, pi, pj, pn, pft.copy(), pfn,
+                             kn, kt, eta_fac, mu, attractive, dt, False, f, tq, ncont, stress, peta)
+
+        # ---- the cell at t + dt (servo components only move it)
+        _cell_update(Fc, mode, F_end, F_end, target, sig, ctrl, sint, True, step, nsteps, dt,
+                     h, h_ref, h_new, hdot, hmid, hmid_inv)
+        if relax_damping > 0.0:
+            _local_damping(f, tq, v, w, relax_damping)
+
+        # ---- semi-implicit Euler with the FIRE mixing
+        vv = 0.0
+        ff = 0.0
+        ww = 0.0
+        tt = 0.0
+        for i in range(n):
+            for d in range(2):
+                v[i, d] += dt * f[i, d] / mass[i]
+                vv += v[i, d] * v[i, d]
+                ff += f[i, d] * f[i, d]
+            w[i] += dt * tq[i] / inertia[i]
+            ww += w[i] * w[i]
+            tt += tq[i] * tq[i]
+        cv = alpha * np.sqrt(vv / ff) if ff > 0.0 else 0.0
+        cw = alpha * np.sqrt(ww / tt) if tt > 0.0 else 0.0
+        for i in range(n):
+            for d in range(2):
+                v[i, d] = (1.0 - alpha) * v[i, d] + cv * f[i, d]
+            w[i] = (1.0 - alpha) * w[i] + cw * tq[i]
+            x0 = dt * v[i, 0]
+            x1 = dt * v[i, 1]
+            s[i, 0] += hmid_inv[0, 0] * x0 + hmid_inv[0, 1] * x1
+            s[i, 1] += hmid_inv[1, 0] * x0 + hmid_inv[1, 1] * x1
+        time_ += dt
+
+        pi, pj, pn, pft, pfn, peta, rb, nfl, narrow = _list_update(
+            s, radius, mass, eta_fac, h, h_ref, hmid, hmid_inv, hdot, hb_inv, s_build, h_build,
+            pi, pj, pn, pft, pfn, peta, skin, cut, flip_thresh)
+        flips += nfl
+        rebuilds += rb
+        if narrow:
+            status = 3
+            break
+        contact_forces_p(s, v, w, radius, mass, h, hdot, pi, pj, pn, pft, pfn,
+                         kn, kt, eta_fac, mu, attractive, dt, True, f, tq, ncont, stress, peta)
+        _sigma(stress, h, sig)
+
+        step += 1
+        if (step % check_every == 0) or step == nsteps:
+            if not _all_finite(s, v, w):
+                status = 2
+                break
+            rf, rt = _stored_residuals(s, v, w, radius, mass, h, pi, pj, pn, pft, kn, kt, eta_fac, mu,
+                                       attractive, dt, sigma0)
+            serr = _servo_error(mode, sig, target, sigma0)
+            if rf < tol and rt < tol and serr < servo_tol:
+                status = 0
+                break
+    if status == 1 or status == 0:
+        # the stored state's accelerations, for the drive that follows
+        contact_forces_p(s, v, w, radius, mass, h, hdot, pi, pj, pn, pft.copy(), pfn,
+                         kn, kt, eta_fac, mu, attractive, dt0, False, f, tq, ncont, stress, peta)
+        for i in range(n):
+            for d in range(2):
+                a[i, d] = f[i, d] / mass[i]
+                b[i, d] = 0.0
+            wa[i] = tq[i] / inertia[i]
+            wb[i] = 0.0
+    for r in range(2):
+        for q in range(2):
+            hdot_out[r, q] = hdot[r, q] if step > 0 else hdot_out[r, q]
+    res[RES_STEPS] = step
+    res[RES_STATUS] = status
+    res[RES_RF] = rf
+    res[RES_RT] = rt
+    res[RES_SERVO] = serr
+    res[RES_REBUILDS] = rebuilds
+    res[RES_FLIPS] = flips
+    res[RES_DT] = dt
+    res[RES_TIME] = time_
     return pi, pj, pn, pft, pfn, res

@@ -23,6 +23,9 @@ INTEGRATORS = ("gear", "verlet")
 # below velocity Verlet. Defaults sit below the limits with a margin.
 DT_DEFAULT = {"gear": 0.05, "verlet": 0.15}
 DT_LIMIT = {"gear": 0.064, "verlet": 0.215}
+# FIRE's adaptive step is capped by fire_dt_max; past this bound even an undamped linear chain is
+# unstable under the semi-implicit Euler step (2 / omega_max = 1 sqrt(m/k_n))
+FIRE_DT_MAX_LIMIT = 1.0
 
 
 @dataclass(frozen=True)
@@ -60,6 +63,9 @@ class DemParams:
     relax_damping : Cundall's local non-viscous damping alpha in [0, 1) during relaxations only
         (0: none; drives are never damped). Absent from ``to_json`` when 0, so states and keys
         made before it existed keep their hashes.
+    fire_dt_max : cap of FIRE's adaptive time step in relaxations, in units of
+        sqrt(m_min / k_n); the step starts from the integrator's dt and returns to it after the
+        relaxation. Absent from ``to_json`` at its default.
     """
 
     n: int = 400
@@ -89,6 +95,7 @@ class DemParams:
     check_every: int = 100
     flip_tilt: float = 0.6
     relax_damping: float = 0.0
+    fire_dt_max: float = 0.2
 
     def __post_init__(self) -> None:
         for f in dataclasses.fields(self):
@@ -120,6 +127,9 @@ class DemParams:
         if self.inertial_number > 0.5:
             raise ValueError(f"DEM parameter inertial_number must be <= 0.5 (quasi-static), got {self.inertial_number}")
         check_relax_damping(self.relax_damping, "DEM parameter relax_damping")
+        if not 0.0 < self.fire_dt_max <= FIRE_DT_MAX_LIMIT:
+            raise ValueError(f"DEM parameter fire_dt_max must be in (0, {FIRE_DT_MAX_LIMIT}] (units of "
+                             f"sqrt(m/k_n)), got {self.fire_dt_max}")
         if not self.flip_tilt > 0.5:
             raise ValueError(f"DEM parameter flip_tilt must be > 0.5, got {self.flip_tilt}")
         for name in ("max_relax_steps", "max_prep_steps", "check_every"):
@@ -174,6 +184,7 @@ class DemParams:
             "kappa": "1", "kt_ratio": "1", "mu": "1", "mu_prep": "1", "damping": "1 (zeta)",
             "dt_factor": "sqrt(m_min/k_n)", "inertial_number": "1", "prep_inertial_number": "1",
             "tol": "1", "servo_tol": "sigma0", "servo_gain": "1", "servo_ti": "t_I", "servo_max_i": "1",
+            "fire_dt_max": "sqrt(m/k_n)",
         }
         out = {}
         for k, v in dataclasses.asdict(self).items():
@@ -184,7 +195,7 @@ class DemParams:
 
 
 # fields added after states were first stored: the value an older JSON without them meant
-_ABSENT_AS = {"relax_damping": 0.0}
+_ABSENT_AS = {"relax_damping": 0.0, "fire_dt_max": 0.2}
 
 
 def omit_absent(d: dict, absent: dict | None = None) -> dict:

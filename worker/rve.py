@@ -123,6 +123,8 @@ class AdvanceInfo:
     servo_error: float
     rebuilds: int
     flips: int
+    dt_last: float = 0.0      # time step of the last step [s] (FIRE: the adapted one)
+    time: float = 0.0         # time integrated [s]
 
     @property
     def residual(self) -> float:
@@ -169,8 +171,9 @@ def advance(state: RVEState, control: dict, nsteps: int, *, relax: bool = False,
     """Run the compiled time loop on a copy of ``state``; return the new state and diagnostics.
 
     ``relax_damping`` (relaxations only; default ``state.params.relax_damping``) and
-    ``relax_fire`` (relaxations only: FIRE velocity control, see :func:`worker.kernels.advance`)
-    are options of this run, not of the state: the returned state keeps its parameters."""
+    ``relax_fire`` (relaxations only: FIRE 2.0 with its adaptive time step up to
+    ``params.fire_dt_max``, :func:`worker.kernels.fire_relax`) are options of this run, not of the
+    state: the returned state keeps its parameters."""
     if nsteps < 1:
         raise ValueError(f"nsteps must be >= 1, got {nsteps}")
     ld = state.params.relax_damping if relax_damping is None else check_relax_damping(relax_damping)
@@ -186,26 +189,30 @@ def advance(state: RVEState, control: dict, nsteps: int, *, relax: bool = False,
     m = st.mass
     mu_ = p.mu if mu is None else mu
     tol_ = p.tol if tol is None else tol
-    integ = K.GEAR if p.integrator == "gear" else K.VERLET
     tI = st.t_inertial
-    max_rate = p.servo_max_i / tI
-    eta_fac = 2.0 * p.damping * math.sqrt(p.kn)
-    try:
+    law = (float(p.kn), float(p.kt), 2.0 * p.damping * math.sqrt(p.kn), float(mu_), bool(p.attractive))
+    ctrl = (float(p.sigma0), float(tI), float(p.servo_gain), float(p.servo_max_i / tI), float(p.servo_ti))
+    pairs = (st.pi, st.pj, st.pn, st.pft, st.pfn)
+    if relax and fire:
+        dt_max = p.fire_dt_max * float(np.sqrt(m.min() / p.kn))
+        pi, pj, pn, pft, pfn, res = K.fire_relax(
+            st.s, st.v, st.a, st.b, st.w, st.wa, st.wb, st.radius, m, st.inertia,
+            st.h, st.h_ref, pairs, st.s_build, st.h_build, law, st.dt, max(dt_max, st.dt), p.skin,
+            mode, F_end, target, ctrl, st.servo_int, st.hdot, int(nsteps), float(tol_), float(p.servo_tol),
+            int(p.check_every), float(p.flip_tilt), ld)
+    else:
+        integ = K.GEAR if p.integrator == "gear" else K.VERLET
         pi, pj, pn, pft, pfn, res = K.advance(
             st.s, st.v, st.a, st.b, st.w, st.wa, st.wb, st.radius, m, st.inertia, st.h, st.h_ref,
-            st.pi, st.pj, st.pn, st.pft, st.pfn, st.s_build, st.h_build,
-            p.kn, p.kt, eta_fac, mu_, bool(p.attractive), st.dt, p.skin, integ,
-            mode, F0, F_end, target, p.sigma0, tI, p.servo_gain, max_rate, st.servo_int, float(p.servo_ti),
-            st.hdot, int(nsteps), bool(relax), float(tol_), float(p.servo_tol), int(p.check_every),
-            float(p.flip_tilt), ld, fire)
-    except ZeroDivisionError:
-        raise FloatingPointError("DEM integration blew up (division by zero): time step too large for the "
-                                 "contact law?") from None
+            pairs, st.s_build, st.h_build, law, st.dt, p.skin, integ, mode, F0, F_end, target, ctrl,
+            st.servo_int, st.hdot, int(nsteps), bool(relax), float(tol_), float(p.servo_tol),
+            int(p.check_every), float(p.flip_tilt), ld)
     st.pi, st.pj, st.pn, st.pft, st.pfn = pi, pj, pn, pft, pfn
     info = AdvanceInfo(steps=int(res[K.RES_STEPS]), status=int(res[K.RES_STATUS]),
                        residual_force=float(res[K.RES_RF]), residual_torque=float(res[K.RES_RT]),
                        servo_error=float(res[K.RES_SERVO]), rebuilds=int(res[K.RES_REBUILDS]),
-                       flips=int(res[K.RES_FLIPS]))
+                       flips=int(res[K.RES_FLIPS]), dt_last=float(res[K.RES_DT]),
+                       time=float(res[K.RES_TIME]))
     st.dem_steps += info.steps
     if info.status == 2:
         raise FloatingPointError("DEM integration produced NaN or inf (time step too large for the contact law?)")
@@ -274,7 +281,8 @@ def measure(state: RVEState, static: bool = False, forces=None) -> Measures:
     pp, qq = principal(sigma)
     active = (pfn != 0.0) | (pft != 0.0)
     n_act = int(active.sum())
-    slide = active & (np.abs(pft) >= state.params.mu * np.abs(pfn) * (1.0 - 1e-12)) & (state.params.mu * np.abs(pfn) > 0)
+    cap = state.params.mu * np.maximum(pfn, 0.0)      # the kernel's Coulomb cap: no friction under tension
+    slide = active & (np.abs(pft) >= cap * (1.0 - 1e-12)) & (cap > 0)
     if state.params.mu == 0.0:
         slide = np.zeros_like(active)
     nr = nc >= 2

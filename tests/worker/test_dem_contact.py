@@ -104,20 +104,55 @@ def test_coulomb_limit_exact():
 
 
 def test_sliding_disc_under_integration_slides_at_mu_fn():
-    # integrated: two discs in contact, one dragged tangentially at constant spin-free velocity by
-    # a large mass; the tangential force saturates at mu f_n (steady sliding)
+    # integrated: two overlapping discs spinning the same way, so their surfaces slide against each
+    # other while the overlap pushes them apart. The tangential force saturates at mu f_n while the
+    # contact is compressed; once the dashpot pulls (net tension, the attractive option) the contact
+    # carries no friction at all: the Coulomb cap is mu max(f_n, 0)
     p = DemParams(n=2, mu=0.3, damping=0.9, rho=2600.0)
     r = 3e-3
     d = 2e-5
     x = np.array([[0.02, 0.025], [0.02 + 2 * r - d, 0.025]])
     st = rve.make_state(x, np.array([r, r]), np.eye(2) * L, p)
-    # a cell shear drives the relative tangential motion: image-free pair, so use spins instead
     st.w[:] = [50.0, 50.0]  # both spin the same way: their surfaces slide against each other
     st.pft[:] = 0.0
+    seen = {"slide": 0, "tension": 0}
+    for k in range(1, 30):
+        st2, _ = hold(st, k)
+        _, _, _, _, pfn2, pft2 = rve.contact_state(st2)
+        fn, ft = pfn2[0], pft2[0]
+        assert abs(ft) <= p.mu * max(fn, 0.0) * (1 + 1e-12)
+        if fn > 0 and abs(ft) == pytest.approx(p.mu * fn, rel=1e-9):
+            seen["slide"] += 1
+        if fn < 0:
+            assert ft == 0.0
+            seen["tension"] += 1
+    # both regimes were crossed (measured: sliding from step 9, tension from step 17)
+    assert seen["slide"] >= 3 and seen["tension"] >= 3
+
+
+def test_no_friction_under_net_tension_hand_case():
+    # one pair, overlap 1e-5, separating at 1 m/s with tangential history 10 N/m: the dashpot
+    # term exceeds the spring, f_n = k_n delta - eta v_n < 0, so the cap mu max(f_n, 0) is 0
+    p = DemParams(n=2, mu=0.5, damping=0.9, attractive=True)
+    r = 3e-3
+    delta = 1e-5
+    x = np.array([[0.02, 0.025], [0.02 + 2 * r - delta, 0.025]])
+    st = rve.make_state(x, np.array([r, r]), np.eye(2) * L, p)
+    st.v[:] = [[-0.5, 0.0], [0.5, 0.0]]
+    st.pft[:] = 10.0
     f, t, nc, sigma, pfn, pft = rve.contact_state(st)
-    st2, _ = hold(st, 50)
-    _, _, _, _, pfn2, pft2 = rve.contact_state(st2)
-    assert abs(pft2[0]) == pytest.approx(p.mu * abs(pfn2[0]), rel=1e-9)
+    m = st.mass
+    eta = 2 * p.damping * math.sqrt(p.kn * m[0] * m[1] / (m[0] + m[1]))
+    fn = p.kn * delta - eta * 1.0
+    assert fn < 0
+    assert pfn[0] == pytest.approx(fn, rel=1e-12)
+    assert pft[0] == 0.0 and t[0] == 0.0 and t[1] == 0.0
+    assert f[0, 1] == 0.0 and f[0, 0] == pytest.approx(-fn, rel=1e-12)   # f on i = -f_n n: pulled towards j (+x)
+    # the same pair approaching: compressive, friction capped at mu f_n = 0.5 (k_n delta + eta)
+    st.v[:] = -st.v
+    _, _, _, _, pfn, pft = rve.contact_state(st)
+    assert pfn[0] == pytest.approx(p.kn * delta + eta, rel=1e-12)
+    assert pft[0] == pytest.approx(min(10.0, p.mu * pfn[0]), rel=1e-12)
 
 
 def test_love_stress_hand_computed():

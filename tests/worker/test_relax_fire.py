@@ -22,21 +22,46 @@ def test_frictionless_relaxation_reaches_the_same_equilibrium_in_fewer_steps(com
 
 
 def test_fire_stops_the_discs_when_they_run_uphill(compressed):
-    """FIRE's rule P = f . v <= 0 -> v = 0: a relaxation that ends at its first check (one
-    check_every window) from a state released with velocities pointing against the forces loses
-    them at once, where the plain dynamics keeps its kinetic energy for many steps."""
+    """FIRE's rule P = f . v <= 0 -> back half a step, v = 0: one step from a state released with
+    velocities pointing against the forces restarts from rest, v = dt f / m (then mixed towards
+    f), where the plain dynamics keeps its kinetic energy."""
     st, _ = compressed(mu=0.0)
     f, t, *_ = rve.contact_state(st, static=True)
     kick = st.copy()
     scale = 1e-5 * np.mean(st.radius) / st.dt            # 1e-5 of a radius per step
     kick.v[:] = -scale * f / np.max(np.abs(f))         # uphill everywhere: P < 0 at the first step
+    kick.w[:] = 0.0
     kick.a[:] = 0.0
     kick.b[:] = 0.0
     one = {"max_steps": 1}
     plain, _ = rve.relax(kick, **one)
-    fire, _ = rve.relax(kick, relax_fire=True, **one)
-    assert np.all(fire.v == 0.0) and np.all(fire.w == 0.0)
+    fire, info = rve.relax(kick, relax_fire=True, **one)
+    assert info.dt_last == st.dt                        # no growth within the first N_delay steps
+    # restarted from rest half a step back: what is left is one step's dt f / m, mixed
+    assert np.sum(fire.v ** 2) < 1e-6 * np.sum(kick.v ** 2)
     assert np.sum(plain.v ** 2) > 0.5 * np.sum(kick.v ** 2)
+
+
+def test_fire_time_step_adapts_and_returns_to_the_drives(compressed):
+    """FIRE 2.0's step grows by f_inc on downhill stretches up to fire_dt_max sqrt(m_min / k_n),
+    and the state keeps the integrator's dt: a drive after it runs at the drive's step. Without
+    friction the equilibrium is a minimum of the elastic energy, unique nearby: the fixed-step
+    relaxation finds the same one."""
+    from worker import kernels as K
+
+    st, F = compressed(mu=0.0, integrator="gear")
+    driven = rve.advance(st, {"xx": F[0, 0], "xy": 0.0, "yx": 0.0, "yy": F[1, 1]}, 200)[0]
+    r, info = rve.relax(driven, relax_fire=True, tol=1e-7)
+    assert info.status == 0
+    cap = st.params.fire_dt_max * np.sqrt(st.mass.min() / st.params.kn)
+    assert st.dt < info.dt_last <= cap * (1 + 1e-12)   # gear's dt is 0.05, the cap 0.2 sqrt(m_min / k_n)
+    assert info.time > info.steps * st.dt               # it integrated further than the fixed step would
+    assert r.dt == st.dt and np.all(r.b == 0.0)
+    plain, pinfo = rve.relax(driven, tol=1e-7)
+    assert info.steps < pinfo.steps / 5                  # measured: 2 400 against 75 500 at this tol
+    Pr, Pp = rve.measure(r).P, rve.measure(plain).P
+    assert np.max(np.abs(Pr - Pp)) < 1e-5 * np.max(np.abs(Pp))
+    assert K.FIRE_N_DELAY == 20 and K.FIRE_F_INC == 1.1 and K.FIRE_F_DEC == 0.5   # the published values
 
 
 def test_with_friction_the_end_state_is_close_and_false_is_the_plain_run(compressed):

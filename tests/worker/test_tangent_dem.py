@@ -111,8 +111,12 @@ def elastic400(prepared):
     """Perturbation (rate) tangent of a 400-disc sample at F = I in its elastic regime, and B."""
     st = prepared(400)
     # eps far below the strain at which the weakest contacts open or slide (f_min / (k_n <l>),
-    # about 2e-6 here) and relaxation far below the stress noise that eps can resolve
-    opts = gauss.GaussOptions(eps=2e-7, tol=1e-9, fallback_floor=1e-5)
+    # about 2e-6 here) and relaxation far below the stress noise that eps can resolve. The tangent
+    # runs are driven over 75 steps (inertial_tangent 1.5e-6): applied in one step (at the default
+    # 1.5e-4), the affine kick makes the dashpots of the weakest contacts pull (net tension), and
+    # such a contact carries no friction, so it loses its tangential spring: measured err 4e-4
+    # and a major-symmetry defect of 0.37 sigma0 then, 2.7e-6 and 2.7e-3 sigma0 with the drive
+    opts = gauss.GaussOptions(eps=2e-7, tol=1e-9, fallback_floor=1e-5, inertial_tangent=1.5e-6)
     res = gauss.evaluate_point("dem", st, np.eye(2), np.eye(2), opts)
     assert res.converged and res.fallback_used
     assert all(r.contacts_gained == 0 and r.contacts_lost == 0 for r in res.runs)
