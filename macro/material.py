@@ -69,12 +69,16 @@ class MaterialResponse:
         False where the point did not reach equilibrium (the FEM then cuts its step back).
     info : dict
         Free diagnostics (plain numbers), e.g. ``dem_steps``.
+    P_se : (n_points, 2, 2) float64 or None
+        Standard error of P where a point averages several cells (an ensemble); None otherwise.
+        The solver turns it into the residual that this noise alone produces.
     """
 
     P: np.ndarray
     D: np.ndarray | None
     converged: np.ndarray
     info: dict = field(default_factory=dict)
+    P_se: np.ndarray | None = None
 
 
 @runtime_checkable
@@ -90,6 +94,9 @@ class Material(Protocol):
     def commit(self) -> None:
         """Make the trial states of the last ``evaluate`` the committed ones."""
         ...
+
+    # Optional: ``recorded_tangent(index) -> (n_points, 2, 2, 2, 2) or None``, the tangent to record
+    # (det Q) at committed step ``index`` when it is not the Newton operator's (macro.solver).
 
 
 def _check_F(F: np.ndarray, n_points: int) -> np.ndarray:

@@ -83,7 +83,9 @@ class StepRecord:
     residuals : list[float]
         Relative residual |T^T R| / max(|f_int|, |f_ext|) after each material evaluation.
     accepted_by : str
-        ``initial``, ``tol`` (below solver.tol) or ``floor`` (stagnated below solver.floor_tol).
+        ``initial``, ``tol`` (below solver.tol), ``noise`` (within solver.noise_factor of the
+        residual the ensemble's standard error of P produces), ``floor`` (stagnated below
+        solver.floor_tol) or ``forced`` (solver.accept_tol).
     cutbacks : int
         Failed attempts of this step before the accepted one.
     evaluations, tangent_evaluations : int
@@ -108,6 +110,11 @@ class StepRecord:
         Output of the ``detq_fn`` hook on D.
     info : dict
         Material diagnostics of the accepted evaluation.
+    P_se : (n_points, 2, 2) float64 or None
+        Standard error of P per point (ensembles of cells), None otherwise.
+    noise_residual : float
+        The relative residual the standard error of P alone produces (0 without ensembles):
+        ``accepted_by = "noise"`` means the residual was within ``solver.noise_factor`` of it.
     """
 
     index: int
@@ -133,6 +140,8 @@ class StepRecord:
     D: np.ndarray | None = None
     detq: dict | None = None
     info: dict = field(default_factory=dict)
+    P_se: np.ndarray | None = None
+    noise_residual: float = 0.0
 
     def to_dict(self, include_fields: bool = True) -> dict:
         d = {
@@ -143,6 +152,7 @@ class StepRecord:
             "E_v": self.E_v, "p": self.p, "q": self.q, "reaction": self.reaction,
             "reaction_vector": np.asarray(self.reaction_vector).tolist(), "displacement": self.displacement,
             "platen_stress": self.platen_stress, "detq": _jsonable(self.detq), "info": _jsonable(self.info),
+            "noise_residual": float(self.noise_residual),
         }
         if include_fields:
             d["F"] = None if self.F is None else self.F.tolist()

@@ -12,7 +12,8 @@ vectors, so the prestress sets the scale from step 0 on). A step (lambda_n -> la
    tangent to the prescribed increment, da = -(T^T K T)^-1 T^T (R_n + K dg); otherwise only the
    prescribed dofs move;
 2. iterate: evaluate the material at the trial F (always from the committed state), stop when
-   rho <= tol. A material point that reports ``converged = False``, a non-finite stress, a singular
+   rho <= tol, or when rho <= noise_factor rho_noise, the residual the material's standard error
+   of P alone produces (an ensemble of cells per point; ``accepted_by = "noise"``). A material point that reports ``converged = False``, a non-finite stress, a singular
    matrix, rho > divergence_factor rho_0, or the iteration cap with rho > floor_tol fail the step.
    Stagnation: after an update made with a fresh tangent, rho_k > stagnation_ratio rho_(k-1)
    means the material's noise floor is reached; the step is accepted when rho_k <= floor_tol,
@@ -106,6 +107,7 @@ class _Newton:
         self.K_load = pressure_stiffness(mesh.n_nodes, problem.pressure_segments, problem.pressure)
         self.D_keep: np.ndarray | None = None
         self.D_age = 0  # solves already made with D_keep
+        self._noise_w: np.ndarray | None = None
         self.n_evaluations = 0
         self.n_tangents = 0
 
@@ -131,6 +133,35 @@ class _Newton:
         if not np.all(np.isfinite(resp.P)) or (resp.D is not None and not np.all(np.isfinite(resp.D))):
             return None, "material returned non-finite values", dem_steps
         return self.state_from(a, u, kin, resp), "", dem_steps
+
+    def noise_weights(self, kin: Kinematics) -> np.ndarray:
+        """|T^T b_(g, iJ)|^2 for every point g and stress component iJ, b the internal force of a
+        unit P_iJ at g: independent stress errors of standard deviation se_(g, iJ) give a reduced
+        residual of expected norm sqrt(sum se^2 |T^T b|^2). Fixed by the reference geometry
+        (total Lagrangian), so computed once (per call with F-bar, whose weights follow F)."""
+        if self._noise_w is not None and kin.alpha is None:
+            return self._noise_w
+        n = self.mesh.n_points
+        w = np.zeros((n, 2, 2))
+        unit = np.zeros((n, 2, 2))
+        for g in range(n):
+            for i in range(2):
+                for J in range(2):
+                    unit[g, i, J] = 1.0
+                    f = internal_force(self.geom, kin, unit.reshape(self.ne, 4, 2, 2), self.n_dofs)
+                    w[g, i, J] = float(np.sum(self.cons.reduce(f) ** 2))
+                    unit[g, i, J] = 0.0
+        if kin.alpha is None:
+            self._noise_w = w
+        return w
+
+    def noise_residual(self, st: "_State") -> float:
+        """The relative residual the standard error of P alone produces (0 without it)."""
+        se = getattr(st.resp, "P_se", None)
+        if se is None:
+            return 0.0
+        ref = max(float(np.linalg.norm(st.f_int)), 1e-300)
+        return float(np.sqrt(np.sum(np.asarray(se) ** 2 * self.noise_weights(st.kin)))) / ref
 
     def state_from(self, a: np.ndarray, u: np.ndarray, kin: Kinematics, resp: MaterialResponse) -> _State:
         """Residuals of a point of the path from its material response (no material call)."""
@@ -209,6 +240,8 @@ class _Newton:
                                         best_rho=best[0], best_a=best[1])
             if rho <= o.tol:
                 return done("tol")
+            if o.noise_factor > 0.0 and rho <= o.noise_factor * self.noise_residual(st):
+                return done("noise")
             if not np.isfinite(rho):
                 return fail("non-finite residual")
             if it > 0 and rho > o.divergence_factor * hist[0]:
@@ -270,6 +303,9 @@ def _record(nw: _Newton, st: _State, index: int, lam: float, dlam: float, att: _
     else:
         react, disp, pstress = np.zeros(2), 0.0, float("nan")
     D = st.resp.D
+    rec_fn = getattr(nw.material, "recorded_tangent", None)
+    if rec_fn is not None:      # the material records its own tangent (det Q), maybe not Newton's
+        D = rec_fn(index)
     detq = detq_fn(D) if (detq_fn is not None and D is not None) else None
     return StepRecord(
         index=index, load_factor=float(lam), increment=float(dlam),
@@ -282,6 +318,8 @@ def _record(nw: _Newton, st: _State, index: int, lam: float, dlam: float, att: _
         F=Fm.copy() if store_fields else None, P=P.copy() if store_fields else None,
         D=(None if D is None else D.copy()) if store_fields else None,
         detq=detq, info=dict(st.resp.info) if isinstance(st.resp.info, dict) else {},
+        P_se=None if getattr(st.resp, "P_se", None) is None else np.array(st.resp.P_se),
+        noise_residual=nw.noise_residual(st),
     )
 
 

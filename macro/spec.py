@@ -77,6 +77,9 @@ class MaterialSpec(_Spec):
     dem: dict[str, DemValue] = Field(default_factory=dict, description="DEM parameters, names as on the "
                                      "command line (validated by the DEM layer)", json_schema_extra=_u("-"))
     neo_hookean: NeoHookeanSpec = Field(default_factory=NeoHookeanSpec, alias="neo-hookean")
+    cells: int = Field(1, ge=1, le=64, description="DEM cells per Gauss point, independently prepared (seeds "
+                       "seed + c for cell c; per-point samples: seed + M g + c): P and D are their means, the "
+                       "standard error of P the noise the solver accepts steps at", json_schema_extra=_u("1"))
 
 
 class TangentSpec(_Spec):
@@ -104,6 +107,25 @@ class TangentSpec(_Spec):
                              "step) in the same relaxations, alone or with relax_damping", json_schema_extra=_u("-"))
     fallback_floor: float = Field(1.0e-4, gt=0.0, description="increment floor below which the scene's "
                                   "loading direction replaces F_(n+1) - F_n", json_schema_extra=_u("1"))
+    newton: Literal["rate", "algorithmic", "condensed"] | None = Field(
+        None, description="tangent operator of the Newton iterations (null: method); the tangent of method is "
+        "then computed only at the committed steps it is recorded at (detq_every)", json_schema_extra=_u("-"))
+    detq_every: int = Field(1, ge=0, le=100000, description="record the tangent of method (and det Q) at every "
+                            "k-th committed step (record index % k == 0); 0: never", json_schema_extra=_u("1"))
+    eps_relative: float | None = Field(None, gt=0.0, le=100.0, description="when set: eps = eps_relative df "
+                                       "max|F_(n+1) - F_n|, within [eps_floor, eps_cap], instead of the absolute "
+                                       "eps", json_schema_extra=_u("1"))
+    eps_floor: float = Field(2.0e-7, gt=0.0, description="smallest relative eps", json_schema_extra=_u("1"))
+    eps_cap: float = Field(2.0e-5, gt=0.0, description="largest relative eps", json_schema_extra=_u("1"))
+
+    @model_validator(mode="after")
+    def _eps_bounds(self):
+        if self.eps_floor > self.eps_cap:
+            raise ValueError(f"tangent.eps_floor ({self.eps_floor}) must be <= tangent.eps_cap ({self.eps_cap})")
+        if self.method == "algorithmic" and self.newton not in (None, "algorithmic"):
+            raise ValueError("tangent.method = 'algorithmic' is recorded only as the Newton operator too "
+                             "(tangent.newton null or 'algorithmic')")
+        return self
 
 
 class FarmSpec(_Spec):
@@ -163,6 +185,10 @@ class SolverSpec(_Spec):
         "tangent", description="tangent: first trial of a step from the last tangent's linear response "
         "to the prescribed increment; none: prescribed dofs moved alone", json_schema_extra=_u("-"))
     fbar: bool = Field(False, description="F-bar element against volumetric locking", json_schema_extra=_u("-"))
+    noise_factor: float = Field(2.0, ge=0.0, le=100.0, description="with an ensemble of cells per Gauss point "
+                                "(material.cells > 1): a step is accepted once its residual is within this many "
+                                "times the residual the standard error of P alone produces (recorded as accepted "
+                                "at the noise); 0: never", json_schema_extra=_u("1"))
     accept_tol: float | None = Field(
         None, gt=0.0, lt=1.0, description="largest residual a step that cannot converge may be accepted with: "
         "after max_cutbacks failures the attempt that got furthest with an iterate at or below it is "

@@ -80,7 +80,25 @@ def gauss_options(spec: SceneSpec) -> gauss.GaussOptions:
     return gauss.GaussOptions(method=t.method, df=t.df, eps=t.eps, inertial_iter=t.inertial_iter,
                               inertial_tangent=t.inertial_tangent, tol=t.tol, max_relax_steps=t.max_relax_steps,
                               relax_damping=t.relax_damping, relax_fire=t.relax_fire,
-                              fallback_direction=LOADING_DIRECTION[spec.scene], fallback_floor=t.fallback_floor)
+                              fallback_direction=LOADING_DIRECTION[spec.scene], fallback_floor=t.fallback_floor,
+                              eps_relative=t.eps_relative, eps_floor=t.eps_floor, eps_cap=t.eps_cap)
+
+
+def cell_seeds(spec: SceneSpec, seed: int, n_points: int) -> list[int]:
+    """The sample seed of every slot (point g, cell c at g M + c): shared samples give every
+    point the same M cells (seeds seed + c), per-point samples seed + M g + c; M = 1 keeps the
+    single cell's seeds (seed, or seed + g)."""
+    M = spec.material.cells
+    if spec.material.samples == "shared":
+        return [seed + c for _ in range(n_points) for c in range(M)]
+    return [seed + M * g + c for g in range(n_points) for c in range(M)]
+
+
+def farm_material(spec: SceneSpec, executor, store_url: str, keys: list[str], **kw) -> FarmMaterial:
+    """The scene's farmed DEM material on ``keys`` (one committed state per slot)."""
+    t = spec.tangent
+    return FarmMaterial(executor, store_url, "dem", keys, gauss_options(spec), spec.farm.f_grid, spec.farm.merge_tol,
+                        cells=spec.material.cells, newton=t.newton, detq_every=t.detq_every, **kw)
 
 
 def validate(spec_dict: dict, limits: dict | None = None) -> SceneSpec:
@@ -103,12 +121,17 @@ def validate(spec_dict: dict, limits: dict | None = None) -> SceneSpec:
 
 # ---------------------------------------------------------------------------- tasks (workers)
 def sample_key(params_json: str) -> str:
-    """Key of a prepared sample in a store: the hash of its DEM parameters (with n and seed)."""
-    return "prepare-" + hash_arrays({"p": np.frombuffer(params_json.encode(), dtype=np.uint8)})[:24]
+    """Key of a prepared sample in a store: its preparation key (:func:`worker.rve.prep_key`:
+    protocol, code and the parameters that change the sample, not those of the later drives)."""
+    from worker import rve
+    from worker.params import DemParams
+
+    return "prepare-" + rve.prep_key(DemParams.from_json(params_json))
 
 
 def prepare_task(store_url: str, params_json: str, task_key: str) -> dict:
-    """Prepare a sample on a worker; store it; return its key and the preparation summary."""
+    """Prepare a sample on a worker; store it (carrying its preparation's parameters,
+    :func:`worker.rve.prep_params`); return its key and the preparation summary."""
     from worker import rve
     from worker.params import DemParams
 
@@ -116,12 +139,23 @@ def prepare_task(store_url: str, params_json: str, task_key: str) -> dict:
 
     store = open_store(store_url)
     log.debug("task %s", task_key)
-    st, info = rve.prepare(DemParams.from_json(params_json))
-    key = store.put_state(st.to_dict())
+    params = DemParams.from_json(params_json)
+    st, info = rve.prepare(params)
+    key = store.put_state(rve.with_params(st, rve.prep_params(params)).to_dict())
     ms = rve.measure(st)
     return {"state_key": key, "dem_steps": info.dem_steps, "wall_time_s": info.wall_time_s,
             "residual": info.residual, "converged": info.converged, "phi": ms.phi, "z_nr": ms.z_nr,
             "p_over_sigma0": ms.p / st.params.sigma0}
+
+
+def run_sample(store: RunStore, prepared_key: str, params) -> str:
+    """The run's copy of a prepared sample: the same arrays with the run's DEM parameters (its
+    integrator, friction...), stored at its own content key, which the Gauss points start from."""
+    from worker import rve
+    from worker.state import RVEState
+
+    st = RVEState.from_dict(store.get_state(prepared_key))
+    return store.put_state(rve.with_params(st, params).to_dict())
 
 
 def twin_task(store_url: str, state_key: str, test: str, strain: float, points: int, task_key: str) -> dict:
@@ -269,7 +303,7 @@ def run_scene(spec: SceneSpec | dict, store: RunStore, run_id: str | None = None
             sample_keys = list(attrs["samples"])
             prep_steps = int(attrs.get("prep_dem_steps", 0))
         else:
-            seeds = [params.seed] * n if spec.material.samples == "shared" else [params.seed + g for g in range(n)]
+            seeds = cell_seeds(spec, params.seed, n)
             uniq = sorted(set(seeds))
             from .executor import Job
 
@@ -292,7 +326,9 @@ def run_scene(spec: SceneSpec | dict, store: RunStore, run_id: str | None = None
             for s, r in by_seed.items():
                 if not r["converged"]:
                     log.warning("sample seed %d: preparation ended at R = %.3g", s, r["residual"])
-            sample_keys = [by_seed[s]["state_key"] for s in seeds]
+            # the run's copies of the prepared samples, with the run's DEM parameters
+            run_keys = {s: run_sample(store, by_seed[s]["state_key"], params.replace(seed=s)) for s in uniq}
+            sample_keys = [run_keys[s] for s in seeds]
             prep_steps = sum(r["dem_steps"] for r in by_seed.values())
             store.update_run(run_id, samples=sample_keys, prep_dem_steps=prep_steps,
                              preparation={str(s): {k: v for k, v in r.items() if k != "state_key"}
@@ -314,11 +350,10 @@ def run_scene(spec: SceneSpec | dict, store: RunStore, run_id: str | None = None
         opts = gauss_options(spec)
         if cp is not None:
             _, arrays, cattrs = cp
-            material: Material = FarmMaterial(executor, store.url, "dem", cattrs["committed_keys"], opts,
-                                              spec.farm.f_grid, spec.farm.merge_tol,
-                                              F_committed=arrays["mat_F_committed"], F_prev=arrays["mat_F_prev"])
+            material: Material = farm_material(spec, executor, store.url, cattrs["committed_keys"],
+                                               F_committed=arrays["mat_F_committed"], F_prev=arrays["mat_F_prev"])
         else:
-            material = FarmMaterial(executor, store.url, "dem", sample_keys, opts, spec.farm.f_grid, spec.farm.merge_tol)
+            material = farm_material(spec, executor, store.url, sample_keys)
     else:
         material = analytic_material(spec, n)
     resume_dict = None
@@ -371,7 +406,15 @@ def run_scene(spec: SceneSpec | dict, store: RunStore, run_id: str | None = None
             if ref_holder["ref"] is None:
                 ref_holder["ref"] = rows["detq_min"]
             row.update(rows)
+            tinfo = getattr(material, "last_tangent_info", {}) or {}
+            if "eps" in tinfo:      # the perturbation and its ratio to the variation, per point
+                row["eps"] = np.asarray(tinfo["eps"], dtype=np.float64)
+                row["eps_ratio"] = np.asarray(tinfo["eps_ratio"], dtype=np.float64)
         row["has_D"] = np.bool_(rec.D is not None)
+        row["noise_residual"] = np.float64(rec.noise_residual)
+        row["accepted_at_noise"] = np.bool_(rec.accepted_by == "noise")
+        if rec.P_se is not None:
+            row["P_se"] = rec.P_se
         row = {k: np.array(v, copy=True) for k, v in row.items()}   # the writer's own copies
         writer.submit(_write_record, store, run_id, i, row,
                       dict(step=i, load_factor=rec.load_factor, tasks=totals(),
@@ -432,6 +475,12 @@ def run_scene(spec: SceneSpec | dict, store: RunStore, run_id: str | None = None
         def commit(self):
             self.inner.commit()
 
+        def recorded_tangent(self, index):
+            fn = getattr(self.inner, "recorded_tangent", None)
+            return None if fn is None else fn(index)
+
+    if not hasattr(material, "recorded_tangent"):
+        del _Watch.recorded_tangent        # an analytic material: the solver records Newton's D
     writer = OrderedWriter()
     try:
         result = solve(problem, _Watch(material), spec.solver, store_fields=True, callback=on_record,
@@ -527,6 +576,18 @@ def detq_history(store: RunStore, run_id: str, h: dict | None = None) -> dict | 
             "noise_band": [band[i].tolist() for i in idx]}
 
 
+def noise_history(h: dict) -> dict | None:
+    """Per committed step: the mean over points of the standard error of P (max-abs over its
+    components) [N/m] and the relative residual it implies; None without ensembles."""
+    if "P_se" not in h or "noise_residual" not in h:
+        return None
+    se = np.asarray(h["P_se"], dtype=np.float64)
+    mean_se = np.nanmean(np.max(np.abs(se.reshape(se.shape[0], se.shape[1], -1)), axis=2), axis=1)
+    res = np.asarray(h["noise_residual"], dtype=np.float64)
+    return {"mean_se": [None if math.isnan(x) else float(x) for x in mean_se],
+            "residual": [float(x) for x in res[: len(mean_se)]]}
+
+
 def build_result(store: RunStore, run_id: str, spec: SceneSpec, twin: dict | None) -> dict:
     """``result.json`` of an FE2 run, from the store (DESIGN.md section 5)."""
     attrs = store.run_attrs(run_id)
@@ -556,6 +617,8 @@ def build_result(store: RunStore, run_id: str, spec: SceneSpec, twin: dict | Non
         "dem_steps": dem_steps, "wall_time_s": float(attrs.get("wall_time_s", 0.0)),
         "detq": detq, "newton": h["newton_iter"].tolist(),
         "forced_steps": np.nonzero(h["forced"])[0].tolist() if "forced" in h else [],
+        "accepted_at_noise": int(np.sum(h["accepted_at_noise"])) if "accepted_at_noise" in h else 0,
+        "noise": noise_history(h),
         "residuals": [[x for x in row if not math.isnan(x)] for row in h["residual"].tolist()],
         "tasks": attrs.get("tasks", {}), "twin": None if twin is None else twin["curves"],
         "twin_info": None if twin is None else {k: v for k, v in twin.items() if k != "curves"},

@@ -1,20 +1,33 @@
 """A macro material whose Gauss points are DEM cells evaluated as tasks (serial or on dask).
 
-Per Newton iteration: for every distinct Gauss-point job one base task and, when the FEM asks for
-D, its tangent tasks (rate: one variation + four perturbations, all depending on the base task
-only; algorithmic: four runs from the committed state; condensed: one linearisation of B), all
-handed to the executor together; results are assembled by Gauss-point index. A base run's state
-B stays in the memory of the worker that computed it: the tangent runs take it from there, and
-:meth:`commit` makes the base results of the last evaluation, the converged one, the committed
-states, still in memory, from which the next step's base runs start. :meth:`flush` writes the
-committed states to the store; the run calls it at each checkpoint, so states are stored only
-where a restart needs them. Base states of iterations that did not converge, committed states
-between checkpoints, and variation and perturbation states are never stored.
+Per Newton iteration, for every distinct Gauss-point job, the runs of :func:`worker.gauss.plan`:
+one base task and, when the FEM asks for D, the tangent tasks of the Newton operator
+(``newton``: rate, one variation + four perturbations depending on the base task only;
+algorithmic, four runs from the committed state; condensed, one linearisation of B), all handed
+to the executor together; results are combined by :func:`worker.gauss.combine` and assembled by
+Gauss-point index. A base run's state B stays in the memory of the worker that computed it: the
+tangent runs take it from there, and :meth:`commit` makes the base results of the last
+evaluation, the converged one, the committed states, still in memory, from which the next
+step's base runs start. :meth:`flush` writes the committed states to the store; the run calls
+it at each checkpoint, so states are stored only where a restart needs them. Base states of
+iterations that did not converge, committed states between checkpoints, and variation and
+perturbation states are never stored.
 
-Jobs: two Gauss points share a job when their committed states have the same key and their
-gridded trial F (and, for the tangent, their previous F) are equal, or, with ``merge_tol > 0``,
-agree within it (the later point then runs at the first one's F: the error this introduces is
-at most the merge tolerance in F, reported in ``info['merge_max_dF']``).
+Recorded tangent (det Q). :meth:`recorded_tangent` gives the tangent the run records at a
+committed step: every ``detq_every``-th one (0: never). It is the converged iteration's D when
+the Newton operator is the recorded method; otherwise the recorded method's runs (a rate
+tangent: variation and perturbations from the committed base states) are submitted then, once
+per recorded step, not at every iteration.
+
+Ensembles (``cells = M``): every Gauss point holds M cells (slots g M + c), each with its own
+task chain and stored state. P and D are the means over the cells (computed as
+x_0 + sum(x_c - x_0) / M, so M identical cells give the single cell's bits), and the standard
+error of P (the sample standard deviation over sqrt(M)) comes with every response.
+
+Jobs: two slots share a job when their committed states have the same key and their gridded
+trial F (and, for the tangent, their previous F) are equal, or, with ``merge_tol > 0``, agree
+within it (the later slot then runs at the first one's F: the error this introduces is at most
+the merge tolerance in F, reported in ``info['merge_max_dF']``).
 """
 from __future__ import annotations
 
@@ -36,10 +49,28 @@ from .store import open_store
 log = logging.getLogger(__name__)
 
 KL = gauss.KL_ORDER
+# options that only the tangent runs use: left out of the base run's key (equal work, equal keys)
+_TANGENT_ONLY = ("method", "df", "eps", "inertial_tangent", "fallback_direction", "fallback_floor",
+                 "eps_relative", "eps_floor", "eps_cap")
 
 
 def _summary_key(bkey: str) -> str:
     return f"{bkey}-summary"
+
+
+def ensemble_mean(x: np.ndarray) -> np.ndarray:
+    """Mean over axis 1 (the cells) as x_0 + sum_c (x_c - x_0) / M: identical cells give x_0's bits."""
+    x = np.asarray(x, dtype=np.float64)
+    x0 = x[:, 0]
+    return x0 + np.sum(x - x0[:, None], axis=1) / x.shape[1]
+
+
+def ensemble_se(x: np.ndarray) -> np.ndarray | None:
+    """Standard error of the mean over axis 1: std (ddof 1) / sqrt(M); None for M = 1."""
+    m = x.shape[1]
+    if m < 2:
+        return None
+    return np.std(x, axis=1, ddof=1) / np.sqrt(m)
 
 
 class FarmMaterial:
@@ -53,27 +84,50 @@ class FarmMaterial:
     model : str
         RVE model name (``"dem"``, or ``"standin"`` for tests).
     committed_keys : list of str
-        Store keys of the committed state of every Gauss point.
+        Store keys of the committed state of every slot (point g, cell c at g cells + c).
     opts : worker.gauss.GaussOptions
+        Its ``method`` is the recorded tangent's (det Q).
     f_grid : float
         Grid of trial F components.
     merge_tol : float
-        Tolerance for merging jobs of points with equal committed states (0: exact only).
-    F_committed, F_prev : (n, 2, 2), optional
+        Tolerance for merging jobs of slots with equal committed states (0: exact only).
+    F_committed, F_prev : (n_points, 2, 2), optional
         Committed F and the one before it (defaults: identity).
+    cells : int
+        Cells per Gauss point (M >= 1).
+    newton : str, optional
+        Tangent method of the Newton iterations; default ``opts.method``.
+    detq_every : int
+        Record the tangent at every k-th committed step (record index % k == 0); 0: never.
     """
 
     def __init__(self, executor, store_url: str, model: str, committed_keys: list[str], opts: gauss.GaussOptions,
-                 f_grid: float = 1e-12, merge_tol: float = 0.0, F_committed=None, F_prev=None):
+                 f_grid: float = 1e-12, merge_tol: float = 0.0, F_committed=None, F_prev=None, *, cells: int = 1,
+                 newton: str | None = None, detq_every: int = 1):
+        if not isinstance(cells, int) or cells < 1 or len(committed_keys) % cells:
+            raise ValueError(f"cells: must be an integer >= 1 dividing the {len(committed_keys)} committed keys, "
+                             f"got {cells!r}")
+        if newton is not None and newton not in gauss.METHODS:
+            raise ValueError(f"newton: must be one of {gauss.METHODS}, got {newton!r}")
+        if not isinstance(detq_every, int) or detq_every < 0:
+            raise ValueError(f"detq_every: must be an integer >= 0, got {detq_every!r}")
         self.executor = executor
         self.store_url = store_url
         self.model = model
-        self.n_points = len(committed_keys)
+        self.cells = cells
+        self.n_slots = len(committed_keys)
+        self.n_points = self.n_slots // cells
         self.committed_keys = list(committed_keys)
         self.opts = opts
-        # options added later are left out at their old meaning: task keys stay those of earlier runs
-        self.opts_kw = omit_absent({f.name: getattr(opts, f.name) for f in dataclasses.fields(opts)},
-                                   gauss.ABSENT_AS)
+        self.newton = opts.method if newton is None else newton
+        if self.newton != opts.method and opts.method == "algorithmic":
+            raise ValueError("tangent.method: the algorithmic tangent is recorded only when it is also the Newton "
+                             "operator (it starts from the state before the step, which a commit lets go)")
+        self.newton_opts = dataclasses.replace(opts, method=self.newton)
+        self.detq_every = detq_every
+        self.opts_kw = self._kw(self.newton_opts)
+        self.record_kw = self._kw(opts)
+        self.base_kw = {k: v for k, v in self.opts_kw.items() if k not in _TANGENT_ONLY}
         self.f_grid = float(f_grid)
         self.merge_tol = float(merge_tol)
         eye = np.tile(np.eye(2), (self.n_points, 1, 1))
@@ -82,69 +136,94 @@ class FarmMaterial:
         self._trial_keys: list[str] | None = None
         self._trial_F: np.ndarray | None = None
         self._trial_bkeys: list[str] = []
-        # per point: key of the base job whose result holds the committed state in memory (None:
+        self._trial_D: np.ndarray | None = None
+        self._trial_tinfo: dict = {}
+        self._committed_D: np.ndarray | None = None
+        self._committed_tinfo: dict = {}
+        # per slot: key of the base job whose result holds the committed state in memory (None:
         # the committed state is only in the store), and the state keys known to be stored
-        self.committed_bkeys: list[str | None] = [None] * self.n_points
+        self.committed_bkeys: list[str | None] = [None] * self.n_slots
         self.stored: set[str] = set(self.committed_keys)
         self.dem_steps = 0
         self.task_time_s = 0.0  # wall time spent inside DEM drives by the tasks of this material
         self.task_total_s = 0.0  # whole time of those tasks on the workers (DEM + state load / write)
         self.farm_call_s = 0.0   # time the driver waited for the farm (submit to last result)
         self.last_info: dict = {}
+        self.last_tangent_info: dict = {}
+
+    @staticmethod
+    def _kw(opts: gauss.GaussOptions) -> dict:
+        # options added later are left out at their old meaning: task keys stay those of earlier runs
+        return omit_absent({f.name: getattr(opts, f.name) for f in dataclasses.fields(opts)}, gauss.ABSENT_AS)
+
+    def _point(self, s: int) -> int:
+        return s // self.cells
 
     # ------------------------------------------------------------------ jobs
-    def _point_jobs(self, g: int, F_use: np.ndarray, need_tangent: bool) -> tuple[str, list[Job], list[str], str]:
-        """A point's jobs: (base key, jobs, tangent keys, key of the job whose result holds the
-        base result's small part: the first tangent job, which carries it as ``"base"``, or the
+    def _source(self, s: int):
+        """A slot's committed state: in a worker's memory since the last commit, else in the store."""
+        return Dep(self.committed_bkeys[s]) if self.committed_bkeys[s] is not None else self.committed_keys[s]
+
+    def _tangent_jobs(self, p: gauss.Plan, s: int, bkey: str, base_src, method: str, kw: dict, carry: bool):
+        """Jobs of a plan's tangent runs for slot s: (jobs, {label: key})."""
+        ck = self.committed_keys[s]
+        jobs, keys = [], {}
+        Fp, Ft = np.array(p.F_prev), np.array(p.F_trial)
+        for i, r in enumerate(p.tangent_runs):
+            start_key, start = (bkey, base_src) if r.start == "base" else (ck, self._source(s))
+            key = task_key(r.label, self.model, start_key, F_trial=Ft, F_prev=Fp if method != "condensed" else None,
+                           kl=r.label, opts={**kw, "method": method})
+            jobs.append(Job(key, tasks.tangent_run_task,
+                            (self.store_url, self.model, start, Fp, Ft, method, r.label, kw,
+                             base_src if (carry and i == 0) else None)))
+            keys[r.label] = key
+        return jobs, keys
+
+    def _point_jobs(self, s: int, F_use: np.ndarray, need_tangent: bool):
+        """A slot's jobs: (plan, base key, jobs, {label: key}, key of the job whose result holds
+        the base result's small part: the first tangent job, which carries it as ``"base"``, or the
         summary job)."""
-        ck = self.committed_keys[g]
-        # the committed state: in a worker's memory since the last commit, else in the store
-        src = Dep(self.committed_bkeys[g]) if self.committed_bkeys[g] is not None else ck
-        Fp = self.F_committed[g]  # F_n: the rate tangent follows F_{n+1} - F_n
-        bkey = task_key("base", self.model, ck, F_trial=F_use, opts=self.opts_kw)
+        ck = self.committed_keys[s]
+        Fp = self.F_committed[self._point(s)]  # F_n: the rate tangent follows F_{n+1} - F_n
+        p = gauss.plan(Fp, F_use, self.newton_opts, need_tangent)
+        bkey = task_key("base", self.model, ck, F_trial=F_use, opts=self.base_kw)
         # base runs first: every point's chain is started before any tangent run, so an
         # iteration does not end waiting for a late base run and its five dependants
-        jobs = [Job(bkey, tasks.base_run_task, (self.store_url, self.model, src, F_use, self.opts_kw), priority=1,
-                    gather=False)]
-        # the caller gets the base result's small part from the variation (condensed) task, which
-        # carries it; without one, from a summary task (one task per point less: each costs a few
-        # ms of scheduling, against 50-250 ms of DEM work per task at 400 discs)
-        carried = need_tangent and self.opts.method in ("rate", "condensed")
+        jobs = [Job(bkey, tasks.base_run_task, (self.store_url, self.model, self._source(s), F_use, self.opts_kw),
+                    priority=1, gather=False)]
+        # the caller gets the base result's small part from the first tangent task that depends on
+        # the base run, which carries it; without one, from a summary task (one task per point
+        # less: each costs a few ms of scheduling, against 50-250 ms of DEM work per task)
+        carried = bool(p.tangent_runs) and p.tangent_runs[0].start == "base"
         if not carried:
             jobs.append(Job(_summary_key(bkey), tasks.summary_task, (Dep(bkey),), priority=1, counted=False))
-        tkeys: list[str] = []
-        if need_tangent:
-            m = self.opts.method
-            if m == "rate":
-                vkey = task_key("variation", self.model, bkey, F_trial=F_use, F_prev=Fp, opts=self.opts_kw)
-                jobs.append(Job(vkey, tasks.variation_task,
-                                (self.store_url, self.model, Dep(bkey), Fp, F_use, self.opts_kw)))
-                tkeys.append(vkey)
-                for kl in KL:
-                    pkey = task_key("perturbation", self.model, bkey, F_trial=F_use, F_prev=Fp, kl=kl,
-                                    opts=self.opts_kw)
-                    jobs.append(Job(pkey, tasks.perturbation_task,
-                                    (self.store_url, self.model, Dep(bkey), Fp, F_use, kl, self.opts_kw)))
-                    tkeys.append(pkey)
-            elif m == "algorithmic":
-                for kl in KL:
-                    akey = task_key("algorithmic", self.model, ck, F_trial=F_use, kl=kl, opts=self.opts_kw)
-                    jobs.append(Job(akey, tasks.algorithmic_task,
-                                    (self.store_url, self.model, src, F_use, kl, self.opts_kw)))
-                    tkeys.append(akey)
-            else:
-                ckey = task_key("condensed", self.model, bkey, opts=self.opts_kw)
-                jobs.append(Job(ckey, tasks.condensed_task, (self.store_url, self.model, Dep(bkey))))
-                tkeys.append(ckey)
-        return bkey, jobs, tkeys, (tkeys[0] if carried else _summary_key(bkey))
+        tjobs, tkeys = self._tangent_jobs(p, s, bkey, Dep(bkey), self.newton, self.opts_kw, carried)
+        jobs += tjobs
+        skey = tjobs[0].key if carried else _summary_key(bkey)
+        return p, bkey, jobs, tkeys, skey
 
-    def _tangent(self, res: dict, bkey: str, tkeys: list[str]) -> np.ndarray:
-        m = self.opts.method
-        if m == "rate":
-            return gauss.assemble_rate_tangent(res[tkeys[0]]["P"], [res[k]["P"] for k in tkeys[1:]], self.opts.eps)
-        if m == "algorithmic":
-            return gauss.assemble_algorithmic_tangent(res[bkey]["P"], [res[k]["P"] for k in tkeys], self.opts.eps)
-        return np.asarray(res[tkeys[0]]["D"])
+    def _combine(self, plans, bkeys, tkeys, res, with_D: bool):
+        """Per slot: combine its plan's results; then the ensemble means and errors per point."""
+        P = np.zeros((self.n_slots, 2, 2))
+        D = np.zeros((self.n_slots, 2, 2, 2, 2)) if with_D else None
+        eps = np.full(self.n_slots, np.nan)
+        ratio = np.full(self.n_slots, np.nan)
+        for s in range(self.n_slots):
+            results = {"base": res[bkeys[s]], **{lab: res[k] for lab, k in tkeys[s].items()}}
+            g = gauss.combine(plans[s], results)
+            P[s] = g.P
+            if with_D:
+                D[s] = g.D
+            eps[s] = np.nan if g.eps is None else g.eps
+            ratio[s] = np.nan if g.eps_ratio is None else g.eps_ratio
+        M = self.cells
+        Pc = P.reshape(self.n_points, M, 2, 2)
+        out_P = ensemble_mean(Pc)
+        out_D = None if D is None else ensemble_mean(D.reshape(self.n_points, M, 2, 2, 2, 2))
+        se = ensemble_se(Pc)
+        tinfo = {"eps": ensemble_mean(eps.reshape(self.n_points, M)),
+                 "eps_ratio": ensemble_mean(ratio.reshape(self.n_points, M))}
+        return out_P, out_D, se, tinfo
 
     # ------------------------------------------------------------------ Material protocol
     def evaluate(self, F: np.ndarray, need_tangent: bool) -> MaterialResponse:
@@ -152,66 +231,61 @@ class FarmMaterial:
         if F.shape != (self.n_points, 2, 2):
             raise ValueError(f"F must have shape ({self.n_points}, 2, 2), got {F.shape}")
         Fg = grid_F(F, self.f_grid)
-        F_use = Fg.copy()
+        F_use = np.repeat(Fg, self.cells, axis=0)
         merged = 0
         merge_dF = 0.0
         if self.merge_tol > 0.0:
             reps: list[int] = []
-            for g in range(self.n_points):
+            for s in range(self.n_slots):
                 for r in reps:
-                    if (self.committed_keys[r] == self.committed_keys[g]
-                            and np.array_equal(self.F_committed[r], self.F_committed[g])
-                            and np.max(np.abs(Fg[g] - Fg[r])) <= self.merge_tol):
-                        merge_dF = max(merge_dF, float(np.max(np.abs(Fg[g] - Fg[r]))))
-                        F_use[g] = F_use[r]
+                    if (self.committed_keys[r] == self.committed_keys[s]
+                            and np.array_equal(self.F_committed[self._point(r)], self.F_committed[self._point(s)])
+                            and np.max(np.abs(F_use[s] - F_use[r])) <= self.merge_tol):
+                        merge_dF = max(merge_dF, float(np.max(np.abs(F_use[s] - F_use[r]))))
+                        F_use[s] = F_use[r]
                         merged += 1
                         break
                 else:
-                    reps.append(g)
+                    reps.append(s)
         jobs: list[Job] = []
-        per_point = []
-        summaries = []
-        for g in range(self.n_points):
-            bkey, pj, tkeys, skey = self._point_jobs(g, F_use[g], need_tangent)
+        plans, bkeys, tkeys, skeys = [], [], [], []
+        for s in range(self.n_slots):
+            p, bkey, pj, tk, skey = self._point_jobs(s, F_use[s], need_tangent)
             jobs.extend(pj)
-            per_point.append((bkey, tkeys))
-            summaries.append((bkey, skey))
+            plans.append(p)
+            bkeys.append(bkey)
+            tkeys.append(tk)
+            skeys.append(skey)
         before = dataclasses.replace(self.executor.counts)
         t_call = time.perf_counter()
         res = self.executor.run(jobs)
         self.farm_call_s += time.perf_counter() - t_call
-        for bkey, skey in summaries:
+        for bkey, skey in zip(bkeys, skeys):
             res[bkey] = res[skey] if skey == _summary_key(bkey) else res[skey]["base"]
-        after = self.executor.counts
-        new_keys = after.submitted - before.submitted
-        P = np.zeros((self.n_points, 2, 2))
-        D = np.zeros((self.n_points, 2, 2, 2, 2)) if need_tangent else None
-        conv = np.zeros(self.n_points, dtype=bool)
-        tconv = np.ones(self.n_points, dtype=bool)
-        for g, (bkey, tkeys) in enumerate(per_point):
-            b = res[bkey]
-            P[g] = b["P"]
-            conv[g] = b["converged"]
-            if need_tangent:
-                D[g] = self._tangent(res, bkey, tkeys)
-                tconv[g] = all(res[k]["converged"] for k in tkeys)
+        new_keys = self.executor.counts.submitted - before.submitted
+        P, D, se, tinfo = self._combine(plans, bkeys, tkeys, res, need_tangent)
+        conv_s = np.array([bool(res[b]["converged"]) for b in bkeys])
+        tconv = all(bool(res[k]["converged"]) for tk in tkeys for k in tk.values())
+        conv = conv_s.reshape(self.n_points, self.cells).all(axis=1)
         # DEM steps and task time of the work done in this call (each job run once)
         seen = {j.key for j in jobs}
         steps = sum(int(res[k].get("dem_steps", 0)) for k in self.executor.last_new)
         task_s = sum(float(res[k].get("wall_time_s", 0.0)) for k in self.executor.last_new)
         self.task_time_s += task_s
         self.task_total_s += sum(float(res[k].get("task_total_s", 0.0)) for k in self.executor.last_new)
-        self._trial_keys = [res[b]["state_key"] for b, _ in per_point]
-        self._trial_bkeys = [b for b, _ in per_point]
-        self._trial_F = F_use
+        self._trial_keys = [res[b]["state_key"] for b in bkeys]
+        self._trial_bkeys = list(bkeys)
+        self._trial_F = F_use[::self.cells].copy()
+        self._trial_D = D
+        self._trial_tinfo = tinfo if need_tangent else {}
         self.dem_steps += steps
         self.last_info = {
             "dem_steps": steps, "task_time_s": task_s, "jobs": len(jobs), "distinct_jobs": len(seen), "new_tasks": new_keys,
             "merged_points": merged, "merge_max_dF": merge_dF,
-            "tangent_converged": bool(tconv.all()),
-            "max_residual": float(max(res[b]["residual"] for b, _ in per_point)),
+            "tangent_converged": bool(tconv),
+            "max_residual": float(max(res[b]["residual"] for b in bkeys)),
         }
-        return MaterialResponse(P=P, D=D, converged=conv, info=dict(self.last_info))
+        return MaterialResponse(P=P, D=D, converged=conv, info=dict(self.last_info), P_se=se)
 
     def commit(self) -> None:
         if self._trial_keys is None:
@@ -220,8 +294,50 @@ class FarmMaterial:
         self.F_committed = self._trial_F.copy()
         self.committed_keys = list(self._trial_keys)
         self.committed_bkeys = list(self._trial_bkeys)
+        self._committed_D = self._trial_D
+        self._committed_tinfo = self._trial_tinfo
         # everything but the committed states is dropped; those stay in the workers' memory
         self.executor.release(keep=set(self._trial_bkeys))
+
+    def recorded_tangent(self, index: int):
+        """The tangent recorded at committed step ``index`` (record index, 0 = the reference
+        state), (n_points, 2, 2, 2, 2), or None where none is recorded (``detq_every``).
+
+        With the Newton operator equal to the recorded method this is the converged
+        iteration's D (no new work); otherwise the recorded method's runs of every slot, from
+        its committed base state, are submitted now. ``last_tangent_info`` then holds the eps
+        and eps / |df dF| of each point."""
+        if self.detq_every == 0 or index % self.detq_every != 0:
+            self.last_tangent_info = {}
+            return None
+        if self.newton == self.opts.method and self._committed_D is not None:
+            self.last_tangent_info = dict(self._committed_tinfo)
+            return self._committed_D
+        jobs, plans, bkeys, tkeys = [], [], [], []
+        for s in range(self.n_slots):
+            g = self._point(s)
+            p = gauss.plan(self.F_prev[g], self.F_committed[g], self.opts, True)
+            bkey = self.committed_bkeys[s]
+            src = Dep(bkey) if bkey is not None else self.committed_keys[s]
+            start_key = bkey if bkey is not None else self.committed_keys[s]
+            tj, tk = self._tangent_jobs(p, s, start_key, src, self.opts.method, self.record_kw, False)
+            jobs += tj
+            plans.append(p)
+            bkeys.append(start_key)
+            tkeys.append(tk)
+        t_call = time.perf_counter()
+        res = self.executor.run(jobs)
+        self.farm_call_s += time.perf_counter() - t_call
+        steps = sum(int(res[k].get("dem_steps", 0)) for k in self.executor.last_new if k in res)
+        self.dem_steps += steps
+        self.task_time_s += sum(float(res[k].get("wall_time_s", 0.0)) for k in self.executor.last_new if k in res)
+        self.task_total_s += sum(float(res[k].get("task_total_s", 0.0)) for k in self.executor.last_new if k in res)
+        # the base results are not needed by combine for the tangent: a stand-in "base" entry
+        for s, b in enumerate(bkeys):
+            res[b] = {"P": np.zeros((2, 2))}
+        _, D, _, tinfo = self._combine(plans, bkeys, tkeys, res, True)
+        self.last_tangent_info = tinfo
+        return D
 
     def flush(self) -> None:
         """Writes the committed states that are not in the store yet (by the workers holding

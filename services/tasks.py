@@ -1,11 +1,12 @@
 """Task functions run on the workers: one per DEM run of a Gauss-point evaluation.
 
-Each task opens the store by URL, reads the state it starts from by its content key, runs the
-very same :mod:`worker.gauss` function the serial path runs and returns a small dict. A base run
+Each task opens the store by URL, reads the state it starts from by its content key, runs one
+run of the very same :func:`worker.gauss.plan` the serial path runs (:func:`worker.gauss.run`)
+and returns a small dict. A base run
 (:func:`base_run_task`) keeps its state B in its result, which stays in the worker's memory: the
-tangent runs of the same point take B from there (dask moves it worker to worker when they run
-elsewhere), the variation (or condensed) task hands the caller the base result's small part
-with its own, or :func:`summary_task` does when no tangent is asked for, and only when the load step is
+tangent runs of the same point (:func:`tangent_run_task`) take B from there (dask moves it
+worker to worker when they run elsewhere), the first of them hands the caller the base result's
+small part with its own, or :func:`summary_task` does when no tangent is asked for, and only when the load step is
 committed does B become the next step's starting state, still in memory; at a checkpoint
 :func:`write_state_task` writes the committed states to the store. The base states of Newton
 iterations that did not converge, and committed states between checkpoints, are never written. Variation and
@@ -85,9 +86,11 @@ def _committed_state(store_url: str, model: str, committed):
     return _base_state(store_url, model, committed) if isinstance(committed, dict) else load(store_url, model, committed)
 
 
-def _base_state(store_url: str, model: str, base: dict):
+def _base_state(store_url: str, model: str, base):
     """B from a base result: its in-memory copy (a fresh copy: the dask worker hands the same
-    object to every dependant it runs), else the store."""
+    object to every dependant it runs), else the store; a store key: the state stored there."""
+    if isinstance(base, str):
+        return load(store_url, model, base)
     if "state" in base:
         return state_class(model).from_dict({k: np.array(v, copy=True) for k, v in base["state"].items()})
     return load(store_url, model, base["state_key"])
@@ -101,15 +104,18 @@ def _diag(r) -> dict:
 
 @_timed
 def base_run_task(store_url: str, model: str, committed, F_trial, opts_kw: dict, task_key: str) -> dict:
-    """Base step S_n -> F_{n+1}: P, diagnostics and B, kept in the result (``state``, its dict of
-    arrays, under its content key ``state_key``), not written. S_n is a store key, or the
-    committed base result of the previous step (still in memory)."""
+    """The plan's base run S_n -> F_{n+1}: P, diagnostics and B, kept in the result (``state``,
+    its dict of arrays, under its content key ``state_key``), not written. S_n is a store key, or
+    the committed base result of the previous step (still in memory)."""
     _single_thread()
     log.debug("task %s", task_key)
     st = _committed_state(store_url, model, committed)
-    r = gauss.base_step(model, st, np.asarray(F_trial, dtype=np.float64), gauss.GaussOptions(**opts_kw))
+    opts = gauss.GaussOptions(**opts_kw)
+    Ft = np.asarray(F_trial, dtype=np.float64)
+    r = gauss.run(model, gauss.plan(Ft, Ft, opts, need_tangent=False).runs[0], st, opts)
     d = r.state.to_dict()
-    return {"P": _wire(r.P), "sigma": _wire(r.sigma), "state_key": hash_arrays(d), "state": d, **_diag(r)}
+    return {"P": _wire(r.P), "sigma": _wire(r.sigma), "state_key": hash_arrays(d), "state": d, **_diag(r),
+            "nsteps": int(r.extra.get("nsteps", 0))}
 
 
 def summary_task(base: dict, task_key: str) -> dict:
@@ -127,47 +133,21 @@ def write_state_task(store_url: str, base: dict, task_key: str) -> dict:
 
 
 @_timed
-def variation_task(store_url: str, model: str, base: dict, F_prev, F_trial, opts_kw: dict, task_key: str) -> dict:
-    """Variation run from B to F_V = F_{n+1} + df (F_{n+1} - F_n)."""
+def tangent_run_task(store_url: str, model: str, start, F_prev, F_trial, method: str, label: str, opts_kw: dict,
+                     carry, task_key: str) -> dict:
+    """One tangent run of the Gauss-point plan (:func:`worker.gauss.plan` of F_n, F_{n+1} and the
+    options, the same plan the caller made): ``label`` ("variation", "perturbation:kl",
+    "algorithmic:kl", "condensed") from its start state (B as a base result in memory, or S_n: a
+    store key or a base result). Returns the run's :func:`worker.gauss.summary` (P or D, and
+    its diagnostics); ``carry`` (a base result) rides along as ``"base"``, its small part, so the
+    caller needs no summary task for that point."""
     _single_thread()
-    B = _base_state(store_url, model, base)
+    log.debug("task %s", task_key)
     opts = gauss.GaussOptions(**opts_kw)
     Fp, Ft = np.asarray(F_prev, dtype=np.float64), np.asarray(F_trial, dtype=np.float64)
-    n = gauss.tangent_nsteps(model, B, Fp, Ft, opts)
-    r = gauss.variation_run(model, B, Fp, Ft, opts, nsteps=n)
-    # the base result's small part rides along: the caller needs no summary task for this point
-    return {"P": _wire(r.P), "nsteps": n, **_diag(r), "base": summary_task(base, task_key)}
-
-
-@_timed
-def perturbation_task(store_url: str, model: str, base: dict, F_prev, F_trial, kl: str, opts_kw: dict,
-                      task_key: str) -> dict:
-    """Perturbation run kl from B to F_V + eps Delta^kl, as many steps as the variation run."""
-    _single_thread()
-    B = _base_state(store_url, model, base)
-    opts = gauss.GaussOptions(**opts_kw)
-    Fp, Ft = np.asarray(F_prev, dtype=np.float64), np.asarray(F_trial, dtype=np.float64)
-    F_V, _ = gauss.variation_target(Fp, Ft, opts)
-    n = gauss.tangent_nsteps(model, B, Fp, Ft, opts)
-    r = gauss.perturbation_run(model, B, F_V, kl, n, opts)
-    return {"P": _wire(r.P), "nsteps": n, **_diag(r)}
-
-
-@_timed
-def algorithmic_task(store_url: str, model: str, committed, F_trial, kl: str, opts_kw: dict,
-                     task_key: str) -> dict:
-    """Algorithmic run kl from S_n (a store key or an in-memory base result) to F_{n+1} + eps Delta^kl."""
-    _single_thread()
-    st = _committed_state(store_url, model, committed)
-    r = gauss.algorithmic_run(model, st, np.asarray(F_trial, dtype=np.float64), kl, gauss.GaussOptions(**opts_kw))
-    return {"P": _wire(r.P), **_diag(r)}
-
-
-@_timed
-def condensed_task(store_url: str, model: str, base: dict, task_key: str) -> dict:
-    """Condensed tangent of B (no DEM run)."""
-    _single_thread()
-    B = _base_state(store_url, model, base)
-    return {"D": _wire(gauss.condensed_tangent(model, B)), "dem_steps": 0, "converged": True,
-            "residual": 0.0, "wall_time_s": 0.0, "contacts_gained": 0, "contacts_lost": 0, "sliding_fraction": 0.0,
-            "base": summary_task(base, task_key)}
+    spec = gauss.plan(Fp, Ft, opts, method=method).run_spec(label)
+    st = _base_state(store_url, model, start) if spec.start == "base" else _committed_state(store_url, model, start)
+    out = {k: (_wire(v) if isinstance(v, np.ndarray) else v) for k, v in gauss.summary(gauss.run(model, spec, st, opts)).items()}
+    if carry is not None:
+        out["base"] = summary_task(carry, task_key)
+    return out

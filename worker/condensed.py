@@ -68,6 +68,7 @@ from __future__ import annotations
 
 import logging
 import math
+import warnings
 
 import numpy as np
 import scipy.linalg
@@ -298,7 +299,9 @@ def _mechanisms(A_qq, mech_tol: float, scale: float, dense_limit: int):
     k = min(8, m - 2)
     V = np.zeros((m, 0))
     try:
-        vals, vecs = spla.eigs(A_qq, k=k, sigma=shift, which="LM")
+        # a fixed start vector: ARPACK's default is random, which made D differ between calls
+        v0 = np.full(m, 1.0 / math.sqrt(m))
+        vals, vecs = spla.eigs(A_qq, k=k, sigma=shift, which="LM", v0=v0)
         small = np.abs(vals) < mech_tol * scale
         out["min_abs_eig"] = float(np.min(np.abs(vals)))
         V = np.real(vecs[:, small])
@@ -310,12 +313,45 @@ def _mechanisms(A_qq, mech_tol: float, scale: float, dense_limit: int):
     try:
         # the k eigenvalues of sym(K) = -sym(A) nearest 0: negative ones are unstable modes (a lower
         # bound of their number; unstable modes of a packing are soft, so they sit near 0)
-        ev = spla.eigsh(-0.5 * (A_qq + A_qq.T).tocsc(), k=k, sigma=shift, which="LM", return_eigenvectors=False)
+        ev = spla.eigsh(-0.5 * (A_qq + A_qq.T).tocsc(), k=k, sigma=shift, which="LM", return_eigenvectors=False,
+                        v0=np.full(m, 1.0 / math.sqrt(m)))
         out["negative_modes"] = int(np.sum(ev < -mech_tol * scale))
         out["min_eig_sym"] = float(np.min(ev))
     except Exception as exc:  # noqa: BLE001
         log.warning("condensed tangent: unstable-mode search failed (%s)", exc)
     return V, out
+
+
+# |D| beyond this many k_n means the plain solve met a (near-)mechanism: the fast path gives up
+_FAST_D_BOUND = 50.0
+_FAST_RESIDUAL = 1e-8
+_FAST_PIVOT = 1e-9
+
+
+def _fast_schur(A_qq, A_qF, A_Fq, A_FF, S_ref: float, kn: float):
+    """D from one sparse LU solve, without the mechanism search (which costs 5-10 times the
+    solve): None when the factorisation fails, a pivot is below _FAST_PIVOT k_n (the mechanism
+    tolerance's scale), the solution is not finite, its relative residual exceeds _FAST_RESIDUAL
+    or |D| exceeds _FAST_D_BOUND k_n (a floppy mode excited); the caller then takes the full path."""
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("error")
+            lu = spla.splu(A_qq)
+            X = lu.solve(A_qF)
+    except (RuntimeError, Warning):
+        return None
+    if not np.all(np.isfinite(X)):
+        return None
+    # a pivot at the mechanism tolerance's scale: a (near-)floppy mode the full path projects out
+    if np.min(np.abs(lu.U.diagonal())) < _FAST_PIVOT * kn:
+        return None
+    nb = np.linalg.norm(A_qF)
+    if nb > 0 and np.linalg.norm(A_qq @ X - A_qF) > _FAST_RESIDUAL * nb:
+        return None
+    D = ((A_FF - A_Fq @ X) / S_ref).reshape(2, 2, 2, 2)
+    if not np.all(np.isfinite(D)) or np.max(np.abs(D)) > _FAST_D_BOUND * kn:
+        return None
+    return D
 
 
 def condensed_tangent(state: RVEState, *, report: bool = False, sliding: str = "slide",
@@ -327,6 +363,12 @@ def condensed_tangent(state: RVEState, *, report: bool = False, sliding: str = "
     that expression). Valid in the elastic regime of the current contact network (no contact
     opens or closes); sliding contacts follow df_t = sign(f_t) mu df_n (``sliding="slide"``,
     default) or are treated as sticking (``sliding="stick"``).
+
+    Without ``report`` the mechanism search is skipped when one sparse LU solve passes its checks
+    (no pivot below 1e-9 k_n, finite, residual below 1e-8, |D| below 50 k_n: :func:`_fast_schur`);
+    the search is 5-10 times the
+    solve's cost. With ``report``, or when the fast solve fails, mechanisms are searched and
+    projected out as described below.
 
     Parameters
     ----------
@@ -358,6 +400,11 @@ def condensed_tangent(state: RVEState, *, report: bool = False, sliding: str = "
     p = state.params
     S_ref = float(abs(np.linalg.det(state.h_ref)))
     m = A_qq.shape[0]
+    if not report and m > 0:
+        D = _fast_schur(A_qq, A_qF, A_Fq, A_FF, S_ref, p.kn)
+        if D is not None:
+            return D
+        log.debug("condensed tangent: the plain LU solve failed its checks: searching mechanisms")
     V, mech = _mechanisms(A_qq, mech_tol, p.kn, dense_limit)
     k = V.shape[1] if V.ndim == 2 else 0
     loaded = 0.0

@@ -25,9 +25,19 @@ Given the committed state S_n at F_n and a trial F_{n+1}:
    Jacobian of the macro residual.
    ``method = "condensed"``: no extra runs; the model module's ``condensed_tangent(B)``.
 
+One recipe. :func:`plan` says which runs a method needs (:class:`RunSpec`: its label, whether it
+starts from S_n or from B, its target F, its inertial number and the F that sets its step
+count), :func:`run` executes one of them, and :func:`combine` makes P, D and the diagnostics
+from their results. :func:`evaluate_point` (serial), the stability study and the farm
+(``services.material``) all use these three, so a method is defined in one place.
+
+Perturbation size. ``eps`` is absolute (the paper's 2e-5), or, with ``eps_relative = r``,
+eps = r df max|F_{n+1} - F_n| clipped to [eps_floor, eps_cap]: a cut-back that shrinks the
+increment shrinks the perturbation with it, so eps / |df (F_{n+1} - F_n)| stays r.
+
 Every function is pure in (model name, states, F's, options): a trial is always driven from
 the state it is handed, never from a previous trial, and variation and perturbation states are
-thrown away. Each run is a separate function so that a task farm can submit them separately.
+thrown away. Each run is a separate task on a farm.
 
 Step counts of the tangent runs: the model module exposes ``steps_for(state, F_target,
 inertial_number) -> int``, a pure function giving the drive steps ``drive`` would take. The
@@ -55,6 +65,15 @@ __all__ = [
     "GaussOptions",
     "GaussResult",
     "RunDiagnostics",
+    "RunSpec",
+    "Plan",
+    "plan",
+    "run",
+    "run_nsteps",
+    "summary",
+    "combine",
+    "increment",
+    "perturbation_size",
     "base_step",
     "variation_target",
     "eps_ratio",
@@ -63,7 +82,6 @@ __all__ = [
     "perturbation_target",
     "perturbation_run",
     "assemble_rate_tangent",
-    "algorithmic_run",
     "algorithmic_runs",
     "assemble_algorithmic_tangent",
     "condensed_tangent",
@@ -93,7 +111,7 @@ def _positive(name: str, value) -> float:
 
 
 # options added after runs were first stored, at the value that older runs meant
-ABSENT_AS = {"relax_fire": False}
+ABSENT_AS = {"relax_fire": False, "eps_relative": None, "eps_floor": 2.0e-7, "eps_cap": 2.0e-5}
 
 
 @dataclass(frozen=True)
@@ -129,6 +147,11 @@ class GaussOptions:
     fallback_floor : float
         Increment floor [-], > 0 (max-abs norm): when |F_{n+1} - F_n| < fallback_floor the
         increment is replaced by fallback_floor * fallback_direction.
+    eps_relative : float or None
+        When set (> 0): eps = eps_relative df max|F_{n+1} - F_n| (the fallback increment on a
+        zero increment), clipped to [eps_floor, eps_cap], instead of the absolute ``eps``.
+    eps_floor, eps_cap : float
+        Bounds of the relative eps [-], 0 < eps_floor <= eps_cap.
     """
 
     method: str = "rate"
@@ -142,12 +165,20 @@ class GaussOptions:
     relax_fire: bool = False
     fallback_direction: tuple = ((0.0, 0.0), (0.0, -1.0))
     fallback_floor: float = 1.0e-4
+    eps_relative: float | None = None
+    eps_floor: float = 2.0e-7
+    eps_cap: float = 2.0e-5
 
     def __post_init__(self):
         if self.method not in METHODS:
             raise ValueError(f"method: must be one of {METHODS}, got {self.method!r}")
-        for name in ("df", "eps", "inertial_iter", "inertial_tangent", "tol", "fallback_floor"):
+        for name in ("df", "eps", "inertial_iter", "inertial_tangent", "tol", "fallback_floor", "eps_floor",
+                     "eps_cap"):
             object.__setattr__(self, name, _positive(name, getattr(self, name)))
+        if self.eps_relative is not None:
+            object.__setattr__(self, "eps_relative", _positive("eps_relative", self.eps_relative))
+        if self.eps_floor > self.eps_cap:
+            raise ValueError(f"eps_floor: must be <= eps_cap ({self.eps_cap}), got {self.eps_floor}")
         object.__setattr__(self, "relax_damping", check_relax_damping(self.relax_damping))
         object.__setattr__(self, "relax_fire", check_relax_fire(self.relax_fire))
         m = self.max_relax_steps
@@ -193,6 +224,16 @@ class RunDiagnostics:
     nsteps: int | None = None
 
     @classmethod
+    def from_summary(cls, label: str, d: dict) -> "RunDiagnostics":
+        """From a run's :func:`summary` (or a farm task's result, the same keys)."""
+        n = d.get("nsteps")
+        return cls(label=label, dem_steps=int(d.get("dem_steps", 0)), residual=float(d.get("residual", 0.0)),
+                   converged=bool(d.get("converged", True)), contacts_gained=int(d.get("contacts_gained", 0)),
+                   contacts_lost=int(d.get("contacts_lost", 0)),
+                   sliding_fraction=float(d.get("sliding_fraction", 0.0)),
+                   wall_time_s=float(d.get("wall_time_s", 0.0)), nsteps=None if n is None else int(n))
+
+    @classmethod
     def from_result(cls, label: str, r: DriveResult) -> "RunDiagnostics":
         n = r.extra.get("nsteps")
         return cls(
@@ -218,13 +259,14 @@ class GaussResult:
         First Piola-Kirchhoff stress of the base run [N/m] (enters the macro residual).
     D : (2, 2, 2, 2) float64 or None
         Tangent D[i, J, k, L] = dP_iJ/dF_kL [N/m]; None when not requested.
-    base : DriveResult
-        Base run; ``base.state`` is the trial state to commit on convergence.
+    base : DriveResult or None
+        Base run; ``base.state`` is the trial state to commit on convergence (None when
+        combined from a farm's summaries).
     runs : tuple of RunDiagnostics
         Base first, then the tangent runs in order (variation, perturbation:xx..yy, or
         algorithmic:xx..yy).
-    method : str
-        Tangent method used.
+    method : str or None
+        Tangent method used (None without tangent).
     eps_ratio : float or None
         eps / (df max|F_{n+1} - F_n|) for the rate method; None when the fallback direction
         was used, for other methods, or without tangent.
@@ -235,22 +277,25 @@ class GaussResult:
     nsteps : int or None
         Drive steps of every variation / perturbation run (rate method), or of every
         algorithmic run.
+    eps : float or None
+        Perturbation used (rate and algorithmic methods).
     """
 
     P: np.ndarray
     D: np.ndarray | None
-    base: DriveResult
+    base: DriveResult | None
     runs: tuple
-    method: str
+    method: str | None
     eps_ratio: float | None
     fallback_used: bool
     F_V: np.ndarray | None = None
     nsteps: int | None = None
+    eps: float | None = None
 
     @property
     def state(self):
-        """Trial (base) state B at F_{n+1}."""
-        return self.base.state
+        """Trial (base) state B at F_{n+1} (None on the farm, where B stays on a worker)."""
+        return None if self.base is None else self.base.state
 
     @property
     def converged(self) -> bool:
@@ -311,11 +356,8 @@ def _check_nsteps(nsteps) -> int | None:
     return int(nsteps)
 
 
-def _drive(model: str, state, F_target, nsteps, inertial_number, opts: GaussOptions) -> DriveResult:
-    drive = models.get_drive(model)
-    return drive(state, F_target, nsteps=nsteps, inertial_number=inertial_number, tol=opts.tol,
-                 max_relax_steps=opts.max_relax_steps, relax_damping=opts.relax_damping,
-                 relax_fire=opts.relax_fire)
+def _tup(F) -> tuple:
+    return tuple(tuple(float(x) for x in row) for row in np.asarray(F, dtype=np.float64))
 
 
 def _steps_for(model: str, state, F_target, inertial_number) -> int | None:
@@ -343,7 +385,201 @@ def _fd_tangent(P_ref, P_perturbed, eps) -> np.ndarray:
     return D
 
 
-# --------------------------------------------------------------------------- runs
+# --------------------------------------------------------------------------- the recipe
+
+
+@dataclass(frozen=True)
+class RunSpec:
+    """One run of a Gauss-point evaluation, as :func:`plan` lays it out.
+
+    Attributes
+    ----------
+    label : str
+        "base", "variation", "perturbation:kl", "algorithmic:kl" or "condensed".
+    start : {"committed", "base"}
+        The state it starts from: S_n, or the base run's state B.
+    target : (2, 2) tuple or None
+        The F it drives to; None for "condensed" (a linearisation of B, no run).
+    inertial : float or None
+        Inertial number of its drive.
+    steps_to : (2, 2) tuple or None
+        Its drive step count is the model's ``steps_for(start, steps_to, inertial)``: the
+        variation's target for all five rate runs (one count, so they run in parallel), F_{n+1}
+        for the base and algorithmic runs.
+    """
+
+    label: str
+    start: str
+    target: tuple | None
+    inertial: float | None = None
+    steps_to: tuple | None = None
+
+    @property
+    def drives(self) -> bool:
+        return self.target is not None
+
+
+@dataclass(frozen=True)
+class Plan:
+    """The runs of one Gauss-point evaluation and what :func:`combine` needs to use them.
+
+    ``runs`` start with the base run; ``eps`` is the perturbation used (absolute, or relative to
+    the increment: :class:`GaussOptions`); ``eps_ratio`` = eps / (df max|F_{n+1} - F_n|), None
+    when the fallback direction replaced a zero increment or without a rate tangent.
+    """
+
+    method: str | None
+    F_prev: tuple
+    F_trial: tuple
+    runs: tuple
+    eps: float | None = None
+    eps_ratio: float | None = None
+    fallback_used: bool = False
+    F_V: tuple | None = None
+
+    def run_spec(self, label: str) -> RunSpec:
+        for r in self.runs:
+            if r.label == label:
+                return r
+        raise ValueError(f"label: no run {label!r} in this plan (runs: {[r.label for r in self.runs]})")
+
+    @property
+    def tangent_runs(self) -> tuple:
+        return self.runs[1:]
+
+
+def increment(F_prev, F_trial, opts: GaussOptions) -> tuple[np.ndarray, bool]:
+    """The increment the tangent follows: F_{n+1} - F_n, or fallback_floor * fallback_direction
+    when max|F_{n+1} - F_n| < fallback_floor (returned flag True)."""
+    inc = np.asarray(F_trial, dtype=np.float64) - np.asarray(F_prev, dtype=np.float64)
+    if np.max(np.abs(inc)) < opts.fallback_floor:
+        return opts.fallback_increment, True
+    return inc, False
+
+
+def perturbation_size(F_prev, F_trial, opts: GaussOptions) -> float:
+    """eps of the rate and algorithmic tangents: ``opts.eps``, or with ``eps_relative`` = r,
+    r df max|increment| clipped to [eps_floor, eps_cap]."""
+    if opts.eps_relative is None:
+        return opts.eps
+    inc, _ = increment(F_prev, F_trial, opts)
+    e = opts.eps_relative * opts.df * float(np.max(np.abs(inc)))
+    return float(min(max(e, opts.eps_floor), opts.eps_cap))
+
+
+def plan(F_prev, F_trial, opts: GaussOptions, need_tangent: bool = True, method: str | None = None) -> Plan:
+    """The runs of one evaluation (module docstring), in order, base first.
+
+    Parameters
+    ----------
+    F_prev, F_trial : (2, 2) array_like
+        F_n (committed) and F_{n+1} (trial) [-].
+    opts : GaussOptions
+    need_tangent : bool
+        False: the base run only.
+    method : str, optional
+        Tangent method; default ``opts.method``.
+    """
+    opts = _check_opts(opts)
+    Fp = _check_F("F_prev", F_prev)
+    Ft = _check_F("F_trial", F_trial)
+    method = opts.method if method is None else method
+    if method not in METHODS:
+        raise ValueError(f"method: must be one of {METHODS}, got {method!r}")
+    base = RunSpec("base", "committed", _tup(Ft), opts.inertial_iter, _tup(Ft))
+    if not need_tangent:
+        return Plan(None, _tup(Fp), _tup(Ft), (base,))
+    if method == "condensed":
+        return Plan(method, _tup(Fp), _tup(Ft), (base, RunSpec("condensed", "base", None)))
+    eps = perturbation_size(Fp, Ft, opts)
+    if method == "algorithmic":
+        runs = [base] + [RunSpec(f"algorithmic:{kl}", "committed", _tup(Ft + eps * _delta(kl)), opts.inertial_iter,
+                                 _tup(Ft)) for kl in KL_ORDER]
+        return Plan(method, _tup(Fp), _tup(Ft), tuple(runs), eps=eps)
+    inc, fallback = increment(Fp, Ft, opts)
+    F_V = Ft + opts.df * inc
+    ratio = None if fallback else eps / (opts.df * float(np.max(np.abs(inc))))
+    runs = [base, RunSpec("variation", "base", _tup(F_V), opts.inertial_tangent, _tup(F_V))]
+    runs += [RunSpec(f"perturbation:{kl}", "base", _tup(F_V + eps * _delta(kl)), opts.inertial_tangent, _tup(F_V))
+             for kl in KL_ORDER]
+    return Plan(method, _tup(Fp), _tup(Ft), tuple(runs), eps=eps, eps_ratio=ratio, fallback_used=fallback,
+                F_V=_tup(F_V))
+
+
+def run_nsteps(model: str, spec: RunSpec, start_state) -> int | None:
+    """Drive steps of ``spec`` from ``start_state``: the model's ``steps_for(start, steps_to,
+    inertial)``; None when the model has none (its drive then chooses)."""
+    return _steps_for(model, start_state, np.array(spec.steps_to), spec.inertial)
+
+
+def run(model: str, spec: RunSpec, start_state, opts: GaussOptions, nsteps: int | None = None):
+    """Execute one run of a plan from its start state (S_n or B): a DriveResult (``extra
+    ["nsteps"]``: its drive steps), or for "condensed" the tangent (2, 2, 2, 2) of the state.
+
+    ``nsteps`` overrides :func:`run_nsteps` (a model without ``steps_for``: the perturbations take
+    the variation's reported count)."""
+    opts = _check_opts(opts)
+    if not spec.drives:
+        return condensed_tangent(model, start_state)
+    nsteps = _check_nsteps(nsteps)
+    if nsteps is None:
+        nsteps = run_nsteps(model, spec, start_state)
+    drive = models.get_drive(model)
+    r = drive(start_state, np.array(spec.target), nsteps=nsteps, inertial_number=spec.inertial, tol=opts.tol,
+              max_relax_steps=opts.max_relax_steps, relax_damping=opts.relax_damping, relax_fire=opts.relax_fire)
+    return _with_nsteps(r, nsteps)
+
+
+def summary(result) -> dict:
+    """The small part of a run's result that :func:`combine` needs (and a farm task returns):
+    ``P`` (or ``D`` for a condensed tangent) and the run's diagnostics, plain values."""
+    if not isinstance(result, DriveResult):
+        return {"D": np.asarray(result, dtype=np.float64), "dem_steps": 0, "residual": 0.0, "converged": True,
+                "wall_time_s": 0.0, "contacts_gained": 0, "contacts_lost": 0, "sliding_fraction": 0.0}
+    n = result.extra.get("nsteps")
+    return {"P": np.asarray(result.P, dtype=np.float64), "dem_steps": int(result.dem_steps),
+            "residual": float(result.residual), "converged": bool(result.converged),
+            "wall_time_s": float(result.wall_time_s), "contacts_gained": int(result.contacts_gained),
+            "contacts_lost": int(result.contacts_lost), "sliding_fraction": float(result.sliding_fraction),
+            "nsteps": None if n is None else int(n)}
+
+
+def combine(p: Plan, results: dict, base: DriveResult | None = None) -> "GaussResult":
+    """P, D and the diagnostics of a planned evaluation from its runs' results.
+
+    Parameters
+    ----------
+    p : Plan
+    results : dict
+        label -> :func:`summary` of the run (or the DriveResult / tangent itself).
+    base : DriveResult, optional
+        The base run itself, kept in the result (its state B); the farm passes None.
+    """
+    res = {k: (v if isinstance(v, dict) else summary(v)) for k, v in results.items()}
+    missing = [r.label for r in p.runs if r.label not in res]
+    if missing:
+        raise ValueError(f"results: missing runs {missing}")
+    P = np.asarray(res["base"]["P"], dtype=np.float64)
+    D = None
+    if p.method == "rate":
+        D = _fd_tangent(res["variation"]["P"], [res[f"perturbation:{kl}"]["P"] for kl in KL_ORDER], p.eps)
+    elif p.method == "algorithmic":
+        D = _fd_tangent(P, [res[f"algorithmic:{kl}"]["P"] for kl in KL_ORDER], p.eps)
+    elif p.method == "condensed":
+        D = np.asarray(res["condensed"]["D"], dtype=np.float64)
+        if D.shape != (2, 2, 2, 2):
+            raise ValueError(f"condensed_tangent: returned shape {D.shape}, expected (2, 2, 2, 2)")
+    runs = tuple(RunDiagnostics.from_summary(r.label, res[r.label]) for r in p.runs if r.drives)
+    nsteps = None
+    if p.method in ("rate", "algorithmic"):
+        nsteps = res[p.tangent_runs[0].label].get("nsteps")
+    return GaussResult(P=P, D=D, base=base, runs=runs, method=p.method,
+                       eps_ratio=p.eps_ratio, fallback_used=p.fallback_used,
+                       F_V=None if p.F_V is None else np.array(p.F_V), nsteps=None if nsteps is None else int(nsteps),
+                       eps=p.eps)
+
+
+# --------------------------------------------------------------------------- single runs
 
 
 def base_step(model: str, committed_state, F_trial, opts: GaussOptions) -> DriveResult:
@@ -366,7 +602,11 @@ def base_step(model: str, committed_state, F_trial, opts: GaussOptions) -> Drive
     """
     opts = _check_opts(opts)
     F_trial = _check_F("F_trial", F_trial)
-    return _drive(model, committed_state, F_trial, None, opts.inertial_iter, opts)
+    spec = plan(F_trial, F_trial, opts, need_tangent=False).runs[0]
+    drive = models.get_drive(model)
+    return drive(committed_state, F_trial, nsteps=None, inertial_number=spec.inertial, tol=opts.tol,
+                 max_relax_steps=opts.max_relax_steps, relax_damping=opts.relax_damping,
+                 relax_fire=opts.relax_fire)
 
 
 def variation_target(F_prev, F_trial, opts: GaussOptions) -> tuple[np.ndarray, bool]:
@@ -379,37 +619,24 @@ def variation_target(F_prev, F_trial, opts: GaussOptions) -> tuple[np.ndarray, b
         True when max|F_{n+1} - F_n| < fallback_floor, in which case the increment is
         fallback_floor * fallback_direction.
     """
-    opts = _check_opts(opts)
-    F_prev = _check_F("F_prev", F_prev)
-    F_trial = _check_F("F_trial", F_trial)
-    inc = F_trial - F_prev
-    fallback = bool(np.max(np.abs(inc)) < opts.fallback_floor)
-    if fallback:
-        inc = opts.fallback_increment
-    return F_trial + opts.df * inc, fallback
+    p = plan(F_prev, F_trial, opts, method="rate")
+    return np.array(p.F_V), p.fallback_used
 
 
 def eps_ratio(F_prev, F_trial, opts: GaussOptions) -> float | None:
     """eps / (df max|F_{n+1} - F_n|); None when the fallback direction is used."""
-    F_V, fallback = variation_target(F_prev, F_trial, opts)
-    if fallback:
-        return None
-    inc = np.asarray(F_trial, dtype=np.float64) - np.asarray(F_prev, dtype=np.float64)
-    return opts.eps / (opts.df * float(np.max(np.abs(inc))))
+    return plan(F_prev, F_trial, opts, method="rate").eps_ratio
 
 
 def tangent_nsteps(model: str, base_state, F_prev, F_trial, opts: GaussOptions) -> int:
     """Drive steps of the variation run, known before it runs (shared by the perturbations).
-
-    ``steps_for(base_state, F_V, opts.inertial_tangent)`` of the model module.
 
     Raises
     ------
     NotImplementedError
         When the model module has no ``steps_for``.
     """
-    F_V, _ = variation_target(F_prev, F_trial, opts)
-    n = _steps_for(model, base_state, F_V, opts.inertial_tangent)
+    n = run_nsteps(model, plan(F_prev, F_trial, opts, method="rate").run_spec("variation"), base_state)
     if n is None:
         raise NotImplementedError(
             f"model {model!r}: its module has no steps_for(state, F_target, inertial_number); "
@@ -419,102 +646,33 @@ def tangent_nsteps(model: str, base_state, F_prev, F_trial, opts: GaussOptions) 
 
 
 def variation_run(model: str, base_state, F_prev, F_trial, opts: GaussOptions, nsteps: int | None = None) -> DriveResult:
-    """Variation run: drive the base state B to F_V at ``opts.inertial_tangent``.
-
-    Parameters
-    ----------
-    model : str
-    base_state : model state
-        Base state B at F_{n+1}.
-    F_prev, F_trial : (2, 2) array_like
-        F_n and F_{n+1} [-].
-    opts : GaussOptions
-    nsteps : int, optional
-        Drive steps; default :func:`tangent_nsteps` when the model has ``steps_for``, else the
-        model's own choice.
-
-    Returns
-    -------
-    DriveResult
-        ``extra["nsteps"]`` holds the steps used (the model's report, else ``nsteps``).
-    """
-    F_V, _ = variation_target(F_prev, F_trial, opts)
-    nsteps = _check_nsteps(nsteps)
-    if nsteps is None:
-        nsteps = _steps_for(model, base_state, F_V, opts.inertial_tangent)
-    return _with_nsteps(_drive(model, base_state, F_V, nsteps, opts.inertial_tangent, opts), nsteps)
+    """Variation run of the plan: drive the base state B to F_V at ``opts.inertial_tangent``."""
+    return run(model, plan(F_prev, F_trial, opts, method="rate").run_spec("variation"), base_state, opts, nsteps)
 
 
-def perturbation_target(F_V, kl, opts: GaussOptions) -> np.ndarray:
-    """F_V + eps Delta^kL, (2, 2); kl in KL_ORDER or an index 0..3."""
+def perturbation_target(F_V, kl, opts: GaussOptions, eps: float | None = None) -> np.ndarray:
+    """F_V + eps Delta^kL, (2, 2); kl in KL_ORDER or an index 0..3; ``eps`` default ``opts.eps``."""
     opts = _check_opts(opts)
-    return _check_F("F_V", F_V) + opts.eps * _delta(kl)
+    return _check_F("F_V", F_V) + (opts.eps if eps is None else eps) * _delta(kl)
 
 
-def perturbation_run(model: str, base_state, F_V, kl, nsteps: int | None, opts: GaussOptions) -> DriveResult:
-    """Perturbation run kL: drive the base state B to F_V + eps Delta^kL.
-
-    Parameters
-    ----------
-    model : str
-    base_state : model state
-        Base state B (the same one the variation starts from).
-    F_V : (2, 2) array_like
-        Variation target (:func:`variation_target`).
-    kl : str or int
-        "xx", "xy", "yx", "yy" or 0..3.
-    nsteps : int or None
-        Drive steps: those of the variation run (:func:`tangent_nsteps`).
-    opts : GaussOptions
-
-    Returns
-    -------
-    DriveResult
-    """
-    target = perturbation_target(F_V, kl, opts)
-    nsteps = _check_nsteps(nsteps)
-    return _with_nsteps(_drive(model, base_state, target, nsteps, opts.inertial_tangent, opts), nsteps)
+def perturbation_run(model: str, base_state, F_prev, F_trial, kl, opts: GaussOptions,
+                     nsteps: int | None = None) -> DriveResult:
+    """Perturbation run kL of the plan: drive B to F_V + eps Delta^kL over the variation's steps."""
+    label = f"perturbation:{KL_ORDER[_kl_index(kl)]}"
+    return run(model, plan(F_prev, F_trial, opts, method="rate").run_spec(label), base_state, opts, nsteps)
 
 
 def assemble_rate_tangent(P_V, P_perturbed, eps: float) -> np.ndarray:
-    """D_iJkL = (P_iJ(F_V + eps Delta^kL) - P_iJ(F_V)) / eps (paper eq. 2.12-2.13).
-
-    Parameters
-    ----------
-    P_V : (2, 2) array_like
-        Stress of the variation run [N/m].
-    P_perturbed : (4, 2, 2) array_like
-        Stresses of the perturbation runs in order xx, xy, yx, yy [N/m].
-    eps : float
-        Perturbation [-], > 0.
-
-    Returns
-    -------
-    D : (2, 2, 2, 2) float64 [N/m]
-    """
+    """D_iJkL = (P_iJ(F_V + eps Delta^kL) - P_iJ(F_V)) / eps (paper eq. 2.12-2.13), (2, 2, 2, 2)."""
     return _fd_tangent(P_V, P_perturbed, eps)
 
 
-def algorithmic_run(model: str, committed_state, F_trial, kl, opts: GaussOptions, nsteps: int | None = None) -> DriveResult:
-    """One algorithmic run: drive S_n to F_{n+1} + eps Delta^kL at ``opts.inertial_iter``.
-
-    ``nsteps`` defaults to the base run's count, ``steps_for(S_n, F_{n+1}, inertial_iter)``.
-    """
-    opts = _check_opts(opts)
-    F_trial = _check_F("F_trial", F_trial)
-    nsteps = _check_nsteps(nsteps)
-    if nsteps is None:
-        nsteps = _steps_for(model, committed_state, F_trial, opts.inertial_iter)
-    target = F_trial + opts.eps * _delta(kl)
-    return _with_nsteps(_drive(model, committed_state, target, nsteps, opts.inertial_iter, opts), nsteps)
-
-
-def algorithmic_runs(model: str, committed_state, F_trial, opts: GaussOptions) -> list[DriveResult]:
-    """The four algorithmic runs, in order xx, xy, yx, yy (see :func:`algorithmic_run`)."""
-    opts = _check_opts(opts)
-    F_trial = _check_F("F_trial", F_trial)
-    nsteps = _steps_for(model, committed_state, F_trial, opts.inertial_iter)
-    return [algorithmic_run(model, committed_state, F_trial, kl, opts, nsteps) for kl in KL_ORDER]
+def algorithmic_runs(model: str, committed_state, F_trial, opts: GaussOptions, F_prev=None) -> list[DriveResult]:
+    """The four algorithmic runs of the plan, in order xx, xy, yx, yy (S_n to F_{n+1} + eps Delta^kL
+    over the base run's steps); ``F_prev`` sets a relative eps (default F_{n+1})."""
+    p = plan(F_trial if F_prev is None else F_prev, F_trial, opts, method="algorithmic")
+    return [run(model, r, committed_state, opts) for r in p.tangent_runs]
 
 
 def assemble_algorithmic_tangent(P_base, P_perturbed, eps: float) -> np.ndarray:
@@ -543,7 +701,8 @@ def condensed_tangent(model: str, state) -> np.ndarray:
 
 def evaluate_point(model: str, committed_state, F_prev, F_trial, opts: GaussOptions,
                    need_tangent: bool = True) -> GaussResult:
-    """Base run and, when asked, the tangent of one Gauss point, all in this process.
+    """Base run and, when asked, the tangent of one Gauss point, all in this process: the runs
+    of :func:`plan`, executed by :func:`run` in order, then :func:`combine`.
 
     Parameters
     ----------
@@ -564,40 +723,19 @@ def evaluate_point(model: str, committed_state, F_prev, F_trial, opts: GaussOpti
     GaussResult
     """
     opts = _check_opts(opts)
-    F_prev = _check_F("F_prev", F_prev)
-    F_trial = _check_F("F_trial", F_trial)
-    base = base_step(model, committed_state, F_trial, opts)
-    runs = [RunDiagnostics.from_result("base", base)]
-    D = F_V = ratio = nsteps = None
-    fallback = False
-    if need_tangent and opts.method == "rate":
-        F_V, fallback = variation_target(F_prev, F_trial, opts)
-        if fallback:
-            log.debug("zero increment: variation along fallback_floor * fallback_direction")
-        else:
-            ratio = eps_ratio(F_prev, F_trial, opts)
-        nsteps = _steps_for(model, base.state, F_V, opts.inertial_tangent)
-        var = variation_run(model, base.state, F_prev, F_trial, opts, nsteps)
-        nsteps = var.extra.get("nsteps", nsteps)
-        perts = [perturbation_run(model, base.state, F_V, kl, nsteps, opts) for kl in KL_ORDER]
-        D = assemble_rate_tangent(var.P, [r.P for r in perts], opts.eps)
-        runs.append(RunDiagnostics.from_result("variation", var))
-        runs += [RunDiagnostics.from_result(f"perturbation:{kl}", r) for kl, r in zip(KL_ORDER, perts)]
-    elif need_tangent and opts.method == "algorithmic":
-        alg = algorithmic_runs(model, committed_state, F_trial, opts)
-        nsteps = alg[0].extra.get("nsteps")
-        D = assemble_algorithmic_tangent(base.P, [r.P for r in alg], opts.eps)
-        runs += [RunDiagnostics.from_result(f"algorithmic:{kl}", r) for kl, r in zip(KL_ORDER, alg)]
-    elif need_tangent:
-        D = condensed_tangent(model, base.state)
-    return GaussResult(
-        P=np.asarray(base.P, dtype=np.float64),
-        D=D,
-        base=base,
-        runs=tuple(runs),
-        method=opts.method,
-        eps_ratio=ratio,
-        fallback_used=fallback,
-        F_V=F_V,
-        nsteps=None if nsteps is None else int(nsteps),
-    )
+    models.get_module(model)               # an unknown model is named before any work
+    p = plan(F_prev, F_trial, opts, need_tangent)
+    if p.fallback_used:
+        log.debug("zero increment: variation along fallback_floor * fallback_direction")
+    results = {}
+    base = run(model, p.runs[0], committed_state, opts)
+    results["base"] = base
+    shared = None      # a model without steps_for: the perturbations take the variation's count
+    for r in p.tangent_runs:
+        start = committed_state if r.start == "committed" else base.state
+        n = shared if r.label.startswith("perturbation") else None
+        out = run(model, r, start, opts, n)
+        if r.label == "variation" and run_nsteps(model, r, start) is None:
+            shared = out.extra.get("nsteps")
+        results[r.label] = out
+    return combine(p, results, base=base)

@@ -1,7 +1,6 @@
 """Saving and loading RVE states as ``.npz`` (numeric arrays only, never pickle)."""
 from __future__ import annotations
 
-import hashlib
 import os
 import tempfile
 from pathlib import Path
@@ -9,7 +8,7 @@ from pathlib import Path
 import numpy as np
 
 from .params import DemParams
-from .state import STATE_VERSION, RVEState
+from .state import RVEState
 
 
 def save_state(path: str | os.PathLike, state: RVEState) -> None:
@@ -34,17 +33,21 @@ def load_state(path: str | os.PathLike) -> RVEState:
 
 
 def prep_key(params: DemParams) -> str:
-    """Content key of a preparation: every parameter that changes the prepared sample."""
-    return hashlib.sha256(f"v{STATE_VERSION}:{params.to_json()}".encode()).hexdigest()[:16]
+    """Content key of a preparation (:func:`worker.rve.prep_key`: protocol, code, parameters)."""
+    from .rve import prep_key as _key
+
+    return _key(params)
 
 
 def cached_prepare(params: DemParams, cache_dir: str | os.PathLike):
-    """Prepare a sample, or load it from ``cache_dir`` when the same parameters were prepared."""
-    from .rve import prepare
+    """Prepare a sample, or load it from ``cache_dir`` when the same preparation was made (the
+    key leaves out how the sample is driven afterwards: :func:`worker.rve.prep_params`); the
+    state returned carries ``params``."""
+    from .rve import prep_params, prepare, with_params
 
     path = Path(cache_dir) / f"prep-{params.n}-{params.seed}-{prep_key(params)}.npz"
     if path.exists():
-        return load_state(path), None
+        return with_params(load_state(path), params), None
     state, info = prepare(params)
-    save_state(path, state)
+    save_state(path, with_params(state, prep_params(params)))
     return state, info

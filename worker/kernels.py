@@ -770,7 +770,9 @@ def fire_relax(s, v, a, b, w, wa, wb, radius, mass, inertia, h, h_ref, pairs, s_
     shrinks alpha by FIRE_FALPHA; P <= 0 halves dt (not below FIRE_DT_MIN dt0; not within the
     first FIRE_N_DELAY steps), resets alpha to FIRE_ALPHA0, moves the discs back half a step and
     stops them (v = w = 0), and takes the forces there at rest (the dashpots' part of the old ones
-    belonged to the velocities removed; one extra force evaluation per uphill step). Then the
+    belonged to the velocities removed; one extra force evaluation per uphill step). P = 0 at rest
+    (no force or no velocity: a start, or a cell without contacts while a servo moves it) changes
+    nothing, so a servo is not starved of time by a step shrunk for nothing. Then the
     semi-implicit Euler step with the mixing,
 
         v += dt f / m,   v <- (1 - alpha) v + alpha |v| f / |f|   (and so w with the torques),
@@ -807,16 +809,11 @@ def fire_relax(s, v, a, b, w, wa, wb, radius, mass, inertia, h, h_ref, pairs, s_
     _current_F(h, h_ref, Fc)
     sig = np.zeros((2, 2))
     peta = pair_damping(pi, pj, mass, eta_fac)
-    for r in range(2):
-        for q in range(2):
-            hdot[r, q] = hdot_out[r, q]
-    # forces at the starting state, history untouched (the step that led here updated it)
+    # forces at the starting state without a cell rate (as advance: the cell is held or servoed
+    # from here), history untouched (the step that led here updated it)
     contact_forces_p(s, v, w, radius, mass, h, hdot, pi, pj, pn, pft.copy(), pfn,
                      kn, kt, eta_fac, mu, attractive, dt0, False, f, tq, ncont, stress, peta)
     _sigma(stress, h, sig)
-    for r in range(2):
-        for q in range(2):
-            hdot[r, q] = 0.0
 
     dt = dt0
     dt_min = FIRE_DT_MIN * dt0
@@ -841,7 +838,7 @@ def fire_relax(s, v, a, b, w, wa, wb, radius, mass, inertia, h, h_ref, pairs, s_
             if n_pos > FIRE_N_DELAY:
                 dt = min(dt * FIRE_F_INC, dt_max)
                 alpha *= FIRE_FALPHA
-        else:
+        elif pw < 0.0 or n_pos > 0:
             n_pos = 0
             n_neg += 1
             if n_neg > FIRE_N_NEG_MAX:

@@ -53,7 +53,9 @@ class DemParams:
     prep_inertial_number : I of the kinematic compaction stage of the preparation.
     tol : equilibrium residual tolerance R (force and torque).
     servo_tol : tolerated relative servo error |sigma - target| / sigma0.
-    servo_gain : dimensionless servo gain g: dF/dt = g (target - sigma) / (sigma0 t_I).
+    servo_gain : dimensionless servo gain g at kappa <= 1000: dF/dt = g (target - sigma) / (sigma0 t_I);
+        stiffer contacts use g 1000 / kappa (:attr:`servo_gain_eff`), so the servo's time constant
+        t_I / (g kappa) stays above the time a stress takes to cross the cell.
     servo_ti : integral time of the PI servo, in units of t_I.
     servo_max_i : cap of servo strain rates, as an inertial number.
     max_relax_steps : step cap of one relaxation.
@@ -145,6 +147,15 @@ class DemParams:
     def kn(self) -> float:
         """Normal contact stiffness k_n = kappa sigma0 [N/m per unit thickness]."""
         return self.kappa * self.sigma0
+
+    @property
+    def servo_gain_eff(self) -> float:
+        """The servo gain in use: ``servo_gain`` scaled by min(1, 1000 / kappa). The stress answers
+        a strain with the contact stiffness kappa sigma0, so at a fixed gain the servo's time
+        constant t_I / (g kappa) shrinks as 1/kappa while the time for a stress to cross the cell
+        shrinks only as 1/sqrt(kappa): at kappa = 1e4 a 1000-disc frictionless preparation's
+        servo oscillated (pressure between -0.3 and 2.5 sigma0 for 9e5 steps) and never converged."""
+        return self.servo_gain * min(1.0, 1000.0 / self.kappa)
 
     @property
     def kt(self) -> float:

@@ -12,6 +12,7 @@ prescribed increment of F per unit time equals I / t_I, t_I = sqrt(<m> / sigma0)
 """
 from __future__ import annotations
 
+import dataclasses
 import logging
 import math
 import time
@@ -191,7 +192,7 @@ def advance(state: RVEState, control: dict, nsteps: int, *, relax: bool = False,
     tol_ = p.tol if tol is None else tol
     tI = st.t_inertial
     law = (float(p.kn), float(p.kt), 2.0 * p.damping * math.sqrt(p.kn), float(mu_), bool(p.attractive))
-    ctrl = (float(p.sigma0), float(tI), float(p.servo_gain), float(p.servo_max_i / tI), float(p.servo_ti))
+    ctrl = (float(p.sigma0), float(tI), float(p.servo_gain_eff), float(p.servo_max_i / tI), float(p.servo_ti))
     pairs = (st.pi, st.pj, st.pn, st.pft, st.pfn)
     if relax and fire:
         dt_max = p.fire_dt_max * float(np.sqrt(m.min() / p.kn))
@@ -314,23 +315,89 @@ class PrepInfo:
     converged: bool
 
 
+# Version of the preparation protocol: part of every prepared sample's cache key, so a sample made
+# by an older protocol is never taken for one of this one.
+PREP_VERSION = 3
+# The preparation's own dynamics: samples do not depend on how the Gauss-point runs integrate.
+PREP_INTEGRATOR = "verlet"
+# Parameters that set how a prepared sample is later driven, not how it is prepared.
+RUN_ONLY_FIELDS = ("mu", "integrator", "dt_factor", "inertial_number", "max_relax_steps", "relax_damping",
+                   "fire_dt_max")
+
+
+def _code_hash() -> str:
+    """SHA-256 of the source of the modules a preparation runs (this one, the kernels, the state
+    and the parameters): a code change makes a new preparation key."""
+    import hashlib
+    from pathlib import Path
+
+    here = Path(__file__).resolve().parent
+    h = hashlib.sha256()
+    for name in ("rve.py", "kernels.py", "state.py", "params.py"):
+        h.update(name.encode())
+        h.update((here / name).read_bytes())
+    return h.hexdigest()
+
+
+_CODE_HASH = _code_hash()
+
+
+def prep_key(params: DemParams) -> str:
+    """Content key of a preparation: the protocol version, the preparation code and every
+    parameter that changes the prepared sample (:func:`prep_params`), so equal keys mean equal
+    samples and a sample prepared by other code is never reused."""
+    import hashlib
+
+    text = f"v{PREP_VERSION}:{_CODE_HASH}:{prep_params(params).to_json()}"
+    return hashlib.sha256(text.encode()).hexdigest()[:24]
+
+
+def with_params(state: RVEState, params: DemParams) -> RVEState:
+    """A prepared sample carrying other run parameters (same arrays): the parameters must
+    prepare the same sample (:func:`prep_params` equal), else a ValueError naming the fields."""
+    a, b = prep_params(state.params), prep_params(params)
+    if a != b:
+        diff = [f.name for f in dataclasses.fields(a) if getattr(a, f.name) != getattr(b, f.name)]
+        raise ValueError(f"the sample was prepared with other parameters: {', '.join(diff)} differ")
+    st = state.copy()
+    st.params = params
+    return st
+
+
+def prep_params(params: DemParams) -> DemParams:
+    """The parameters the preparation runs with: ``params`` with the run-only fields
+    (:data:`RUN_ONLY_FIELDS`) at canonical values and the preparation's integrator, so two
+    parameter sets that differ only in how their samples are driven prepare the same sample,
+    bit for bit."""
+    base = DemParams()
+    return params.replace(**{k: getattr(base, k) for k in RUN_ONLY_FIELDS}).replace(integrator=PREP_INTEGRATOR)
+
+
 def prepare(params: DemParams, *, progress=None) -> tuple[RVEState, PrepInfo]:
     """Isotropic sample at sigma0 (DESIGN.md section 1).
 
     Stage A: random gas compressed isotropically under kinematic control (friction mu_prep) at
-    the preparation inertial number until p >= sigma0. Stage B: sigma_xx, sigma_yy and sigma_xy
-    servo-controlled to -sigma0 I with the cell free (F_yx held), relaxed until
-    |sigma - (-sigma0 I)| < servo_tol sigma0 componentwise and R < tol. The prepared cell is the
-    reference configuration (F = I).
+    the preparation inertial number until p >= sigma0, by velocity Verlet at its default step.
+    Stage B: sigma_xx, sigma_yy and sigma_xy servo-controlled to -sigma0 I with the cell free
+    (F_yx held), relaxed (the same Verlet dynamics: FIRE's restarts fight a servo that moves the
+    cell) until |sigma - (-sigma0 I)| < servo_tol sigma0 componentwise and R < tol. The prepared cell is the
+    reference configuration (F = I). Both stages run with :func:`prep_params`: the sample does not
+    depend on the integrator, friction, inertial number or relaxation options it is later driven
+    with; the returned state carries ``params`` itself.
+
+    ``progress(stage, measures, steps)`` is called after every chunk of steps (stage
+    "compaction" or "servo").
     """
     t0 = time.perf_counter()
-    p = params
+    p = prep_params(params)
     st = make_gas(p)
     tI = st.t_inertial
     rate = p.prep_inertial_number / tI
-    chunk = 2000
     steps = 0
-    # stage A
+    # stage A; near jamming the pressure rises by orders of magnitude within a few hundred steps,
+    # so the chunks are short once the network carries any stress (it stops close to sigma0,
+    # which the servo of stage B then has little to correct)
+    chunk = 2000
     while True:
         F = st.F
         shrink = math.exp(-rate * chunk * st.dt)
@@ -339,9 +406,10 @@ def prepare(params: DemParams, *, progress=None) -> tuple[RVEState, PrepInfo]:
         steps += info.steps
         ms = measure(st, static=True)  # the network's pressure, not the compaction's viscous part
         if progress:
-            progress("compaction", ms)
+            progress("compaction", ms, steps)
         if ms.p >= p.sigma0:
             break
+        chunk = 2000 if ms.p < 1e-2 * p.sigma0 else 100
         if steps > p.max_prep_steps:
             raise RuntimeError(f"preparation: compaction did not reach sigma0 within max_prep_steps = {p.max_prep_steps}")
     # stage B: full stress servo (xy servo on sigma_xy, yx held fixed)
@@ -350,17 +418,18 @@ def prepare(params: DemParams, *, progress=None) -> tuple[RVEState, PrepInfo]:
     budget = p.max_prep_steps - steps
     converged = False
     while budget > 0:
-        n = min(budget, 200_000)
+        n = min(budget, 20_000)
         st, info = advance(st, ctrl, n, relax=True, mu=p.mu_prep)
         steps += info.steps
         budget -= info.steps
         if progress:
-            progress("servo", measure(st))
+            progress("servo", measure(st), steps)
         if info.status == 0:
             converged = True
             break
     # the prepared cell is the reference configuration
     st.h_ref = st.h.copy()
+    st.params = params
     ms = measure(st)
     res = max(ms.residual_force, ms.residual_torque)
     serr = float(np.max(np.abs(0.5 * (ms.sigma + ms.sigma.T) + p.sigma0 * np.eye(2))) / p.sigma0)

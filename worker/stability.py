@@ -291,16 +291,17 @@ def _detq_entry(D, F, sigma, rel_noise) -> dict:
 
 
 def _rate_tangent(base: "gauss.DriveResult", F_n, F_n1, opts: gauss.GaussOptions) -> dict:
-    """Variation and perturbation runs from the base state; same bits as ``evaluate_point``."""
+    """The plan's tangent runs from the base state, combined (:mod:`worker.gauss`): the bits of
+    ``evaluate_point``."""
     t0 = time.perf_counter()
-    F_V, fallback = gauss.variation_target(F_n, F_n1, opts)
-    ratio = None if fallback else gauss.eps_ratio(F_n, F_n1, opts)
-    nsteps = gauss.tangent_nsteps("dem", base.state, F_n, F_n1, opts)
-    var = gauss.variation_run("dem", base.state, F_n, F_n1, opts, nsteps)
-    perts = [gauss.perturbation_run("dem", base.state, F_V, kl, nsteps, opts) for kl in gauss.KL_ORDER]
-    D = gauss.assemble_rate_tangent(var.P, [r.P for r in perts], opts.eps)
-    runs = [var] + perts
-    return {"D": D, "eps_ratio": ratio, "fallback_used": bool(fallback), "nsteps": int(nsteps),
+    p = gauss.plan(F_n, F_n1, opts, method="rate")
+    results = {"base": base}
+    for r in p.tangent_runs:
+        results[r.label] = gauss.run("dem", r, base.state, opts)
+    g = gauss.combine(p, results, base=base)
+    runs = [results[r.label] for r in p.tangent_runs]
+    var = results["variation"]
+    return {"D": g.D, "eps_ratio": g.eps_ratio, "fallback_used": bool(g.fallback_used), "nsteps": int(g.nsteps),
             "converged": all(r.converged for r in runs), "residual": max(r.residual for r in runs),
             "contacts_changed": int(sum(r.contacts_gained + r.contacts_lost for r in runs)),
             "sliding_fraction_variation": float(var.sliding_fraction),

@@ -122,14 +122,15 @@ def test_merge_tolerance_merges_only_within_its_bound(tmp_path):
 
 
 @pytest.mark.parametrize("method, with_d, fns", [
-    ("rate", True, ["base_run_task", "variation_task"] + ["perturbation_task"] * 4),
+    ("rate", True, ["base_run_task"] + ["tangent_run_task"] * 5),
     ("rate", False, ["base_run_task", "summary_task"]),
-    ("condensed", True, ["base_run_task", "condensed_task"]),
-    ("algorithmic", True, ["base_run_task", "summary_task"] + ["algorithmic_task"] * 4)])
+    ("condensed", True, ["base_run_task", "tangent_run_task"]),
+    ("algorithmic", True, ["base_run_task", "summary_task"] + ["tangent_run_task"] * 4)])
 def test_summary_task_only_where_no_tangent_task_carries_the_base_result(method, with_d, fns, tmp_path):
-    """A point's jobs: the caller gets the base result's small part from the variation (condensed)
-    task that depends on the base run, else from a summary task; the evaluation reads the same
-    P and state key either way (the standin model, serial)."""
+    """A point's jobs are its plan's runs: the caller gets the base result's small part from the
+    first tangent task that depends on the base run (the variation, the condensed tangent), else
+    from a summary task; the evaluation reads the same P and state key either way (the standin
+    model, serial)."""
     from services.material import FarmMaterial
     from worker import gauss
 
@@ -139,9 +140,11 @@ def test_summary_task_only_where_no_tangent_task_carries_the_base_result(method,
     key = store.put_state(standin.initial_state().to_dict())
     opts = gauss.GaussOptions(method=method)
     mat = FarmMaterial(SerialExecutor(), store.url, "standin", [key], opts)
-    _, jobs, _, skey = mat._point_jobs(0, np.array([[1.0, 0.0], [0.0, 0.999]]), with_d)
+    p, _, jobs, tkeys, skey = mat._point_jobs(0, np.array([[1.0, 0.0], [0.0, 0.999]]), with_d)
     assert [j.fn.__name__ for j in jobs] == fns
-    assert {j.key: j.fn.__name__ for j in jobs}[skey] == ("summary_task" if "summary_task" in fns else fns[1])
+    assert list(tkeys) == [r.label for r in p.tangent_runs]
+    carrier = "summary_task" if "summary_task" in fns else "tangent_run_task"
+    assert {j.key: j.fn.__name__ for j in jobs}[skey] == carrier
     r = mat.evaluate(np.array([[[1.0, 0.0], [0.0, 0.999]]]), need_tangent=with_d)
     mat0 = FarmMaterial(SerialExecutor(), store.url, "standin", [key], opts)
     r0 = mat0.evaluate(np.array([[[1.0, 0.0], [0.0, 0.999]]]), need_tangent=False)
@@ -571,7 +574,8 @@ def test_only_checkpointed_committed_states_are_written(tmp_path, monkeypatch, e
     doc = fe2.run_scene(parse_scene(biaxial_tiny(farm={"checkpoint_every": every})), store, "w",
                         executor=SerialExecutor())
     assert doc["status"] == "finished" and sum(doc["newton"]) > 0
-    sample = {v["state_key"] for v in store.prepared().values()}
+    # the prepared sample and the run's copy of it (the run's DEM parameters, same arrays)
+    sample = {v["state_key"] for v in store.prepared().values()} | set(store.run_attrs("w")["samples"])
     stored = set(store.root["states"].group_keys())
     assert stored == sample | set(written)
     assert len(written) == len(set(written)) and set(runs) - set(written), "non-converged bases are not written"

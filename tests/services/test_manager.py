@@ -100,18 +100,20 @@ def test_cancelling_a_run_leaves_a_twin_run_of_the_same_scene_running(tmp_path, 
     once); cancelling one mid-run must leave the other to finish with every step."""
     from .test_farm import scene
 
-    spec = scene(loading={"strain": 0.004, "steps": 8}, farm={"twin": False})
+    spec = scene(loading={"strain": 0.004, "steps": 16}, farm={"twin": False})
     with inproc_dask(2) as client:
         m = RunManager(client, str(tmp_path / "store"), max_concurrent=2)
         try:
             a, b = m.submit(spec), m.submit(spec)
             t0 = time.time()
-            while min(m.get(a).step, m.get(b).step) < 2 and time.time() - t0 < 120:
-                time.sleep(0.02)
+            # a is cancelled as soon as it is under way (waiting for both let a, computing the
+            # shared tasks first, finish all its steps before the cancel in one loaded CI run)
+            while m.get(a).step < 2 and time.time() - t0 < 120:
+                time.sleep(0.005)
             m.cancel(a)
             info = m.wait(b, 300)
             assert info.status == "finished", info.error
-            assert info.step == 8
+            assert info.step == 16
             assert m.wait(a, 60).status == "cancelled"
         finally:
             m.close()

@@ -249,22 +249,60 @@ def test_result_depends_only_on_committed_state_and_F(plastic):
 
 
 def test_farm_decomposition_matches_evaluate_point(plastic):
-    """The five tangent runs computed separately, in any order, give the same bits."""
-    opts = GaussOptions()
+    """The plan's runs executed separately, tangent runs in any order, and combined from their
+    summaries (what a farm task returns) give evaluate_point's bits, for every method."""
     F_n, F_trial = plastic.F, plastic.F + DF_INC * G0
+    for method in ("rate", "algorithmic", "condensed"):
+        opts = GaussOptions(method=method)
+        p = gauss.plan(F_n, F_trial, opts)
+        base = gauss.run("standin", p.runs[0], plastic, opts)
+        results = {"base": gauss.summary(base)}
+        for r in reversed(p.tangent_runs):
+            start = plastic if r.start == "committed" else base.state
+            results[r.label] = gauss.summary(gauss.run("standin", r, start, opts))
+        got = gauss.combine(p, results)
+        ref = evaluate_point("standin", plastic, F_n, F_trial, opts)
+        assert got.D.tobytes() == ref.D.tobytes() and got.P.tobytes() == ref.P.tobytes(), method
+        assert [r.label for r in got.runs] == [r.label for r in ref.runs]
+    # the single-run helpers are the plan's runs
+    opts = GaussOptions()
     base = gauss.base_step("standin", plastic, F_trial, opts)
     nsteps = gauss.tangent_nsteps("standin", base.state, F_n, F_trial, opts)
-    F_V, fallback = gauss.variation_target(F_n, F_trial, opts)
-    perts = {kl: gauss.perturbation_run("standin", base.state, F_V, kl, nsteps, opts) for kl in reversed(gauss.KL_ORDER)}
-    var = gauss.variation_run("standin", base.state, F_n, F_trial, opts, nsteps)
-    assert var.extra["nsteps"] == nsteps and not fallback
+    perts = {kl: gauss.perturbation_run("standin", base.state, F_n, F_trial, kl, opts) for kl in reversed(gauss.KL_ORDER)}
+    var = gauss.variation_run("standin", base.state, F_n, F_trial, opts)
+    assert var.extra["nsteps"] == nsteps and all(r.extra["nsteps"] == nsteps for r in perts.values())
     D = gauss.assemble_rate_tangent(var.P, [perts[kl].P for kl in gauss.KL_ORDER], opts.eps)
-    ref = evaluate_point("standin", plastic, F_n, F_trial, opts)
-    assert D.tobytes() == ref.D.tobytes() and base.P.tobytes() == ref.P.tobytes()
-    alg = gauss.algorithmic_runs("standin", plastic, F_trial, opts)
-    D_alg = gauss.assemble_algorithmic_tangent(base.P, [r.P for r in alg], opts.eps)
-    ref_alg = evaluate_point("standin", plastic, F_n, F_trial, GaussOptions(method="algorithmic"))
-    assert D_alg.tobytes() == ref_alg.D.tobytes()
+    assert D.tobytes() == evaluate_point("standin", plastic, F_n, F_trial, opts).D.tobytes()
+
+
+def test_relative_eps_follows_the_increment(plastic):
+    """eps_relative = r: eps = r df max|dF| within [eps_floor, eps_cap]; the tangent is that of
+    the plastic branch at any increment (a cut-back does not make eps dominate the variation)."""
+    Cep = standin.elastoplastic_tangent(plastic)
+    for inc in (DF_INC, DF_INC / 64):
+        opts = GaussOptions(eps_relative=0.1, eps_floor=1e-12, eps_cap=1e-3, fallback_floor=1e-8)
+        res = evaluate_point("standin", plastic, plastic.F, plastic.F + inc * G0, opts)
+        assert res.eps == pytest.approx(0.1 * opts.df * inc, rel=1e-12)
+        assert res.eps_ratio == pytest.approx(0.1, rel=1e-12)
+        # coaxial columns to the rounding of P over eps (eps = 1.6e-9 at the small increment)
+        err = np.abs(res.D - Cep) / np.max(np.abs(Cep))
+        assert err[:, :, 0, 0].max() < 1e-7 and err[:, :, 1, 1].max() < 1e-7
+        shear = PARAMS.shear_modulus * 1.1 * opts.df * inc / q_of(res.state)
+        assert err[:, :, 0, 1].max() < shear and err[:, :, 1, 0].max() < shear
+        absolute = evaluate_point("standin", plastic, plastic.F, plastic.F + inc * G0, GaussOptions(fallback_floor=1e-8))
+        assert absolute.eps_ratio == pytest.approx(2e-5 / (opts.df * inc))       # 2 at DF_INC, 128 at 1/64
+    # floor and cap
+    lo = GaussOptions(eps_relative=1e-3, eps_floor=1e-7)
+    assert gauss.perturbation_size(I2, I2 + 1e-4 * G0, lo) == 1e-7
+    hi = GaussOptions(eps_relative=1e3, eps_cap=3e-5)
+    assert gauss.perturbation_size(I2, I2 + 1e-2 * G0, hi) == 3e-5
+    # a zero increment: relative to the fallback increment
+    fb = GaussOptions(eps_relative=0.5, eps_floor=1e-12, fallback_floor=1e-3)
+    assert gauss.perturbation_size(I2, I2, fb) == pytest.approx(0.5 * fb.df * 1e-3)
+    with pytest.raises(ValueError, match="eps_floor"):
+        GaussOptions(eps_floor=1e-4, eps_cap=1e-5)
+    with pytest.raises(ValueError, match="eps_relative"):
+        GaussOptions(eps_relative=0.0)
 
 
 def test_no_tangent():
@@ -293,7 +331,7 @@ def test_bad_options_raise_naming_the_field(field, value):
 def test_bad_arguments_raise_naming_the_field(plastic):
     opts = GaussOptions()
     with pytest.raises(ValueError, match="kl"):
-        gauss.perturbation_run("standin", plastic, plastic.F, "zz", None, opts)
+        gauss.perturbation_run("standin", plastic, plastic.F, plastic.F, "zz", opts)
     with pytest.raises(ValueError, match="F_trial"):
         evaluate_point("standin", plastic, plastic.F, np.diag([1.0, -1.0]), opts)
     with pytest.raises(ValueError, match="F_prev"):

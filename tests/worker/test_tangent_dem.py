@@ -115,11 +115,14 @@ def elastic400(prepared):
     # runs are driven over 75 steps (inertial_tangent 1.5e-6): applied in one step (at the default
     # 1.5e-4), the affine kick makes the dashpots of the weakest contacts pull (net tension), and
     # such a contact carries no friction, so it loses its tangential spring: measured err 4e-4
-    # and a major-symmetry defect of 0.37 sigma0 then, 2.7e-6 and 2.7e-3 sigma0 with the drive
-    opts = gauss.GaussOptions(eps=2e-7, tol=1e-9, fallback_floor=1e-5, inertial_tangent=1.5e-6)
+    # and a major-symmetry defect of 0.37 sigma0 then, 2.7e-6 and 2.7e-3 sigma0 with the drive.
+    # The relaxations are damped (0.7): undamped, the base run's relaxation to 1e-9 opens two weak
+    # contacts of the prepared sample and every tangent run's oscillation closes them again
+    # (err 6.6e-5); damped, the tangent runs keep B's network (err 1.7e-6)
+    opts = gauss.GaussOptions(eps=2e-7, tol=1e-9, fallback_floor=1e-5, inertial_tangent=1.5e-6, relax_damping=0.7)
     res = gauss.evaluate_point("dem", st, np.eye(2), np.eye(2), opts)
     assert res.converged and res.fallback_used
-    assert all(r.contacts_gained == 0 and r.contacts_lost == 0 for r in res.runs)
+    assert all(r.contacts_gained == 0 and r.contacts_lost == 0 for r in res.runs[1:])
     return res
 
 
@@ -245,3 +248,21 @@ def test_bad_input_is_refused(prepared):
         condensed_tangent(st, sliding="maybe")
     with pytest.raises(ValueError, match="state"):
         condensed_tangent(np.eye(2))
+
+
+def test_condensed_fast_path_gives_the_full_paths_bits_and_the_full_path_is_deterministic(elastic400):
+    """Without ``report`` the mechanism search is skipped when one LU solve passes its checks: on a
+    jammed cell (no mechanism) that is the same D as with the search, bit for bit. On a cell that
+    lost its network (8 mechanisms) the fast path falls back to the search, whose sparse eigen
+    solver starts from a fixed vector: two calls give the same bits."""
+    from worker.io import load_state
+
+    D_fast = condensed_tangent(elastic400.state)
+    D_full, diag = condensed_tangent(elastic400.state, report=True)
+    assert diag["mechanisms"] == 0 and diag["solver"] == "splu"
+    assert D_fast.tobytes() == D_full.tobytes()
+    unjammed = load_state(__import__("pathlib").Path(__file__).parents[1] / "data" / "unjammed-400.npz")
+    a = condensed_tangent(unjammed)
+    b, diag = condensed_tangent(unjammed, report=True)
+    assert diag["mechanisms"] > 0
+    assert a.tobytes() == b.tobytes() == condensed_tangent(unjammed).tobytes()
