@@ -63,6 +63,10 @@ class RunOut(_Out):
     wall_time_s: float = Field(0.0, description="[s]")
     error: str | None = Field(None, description="why the run failed")
     timings: dict[str, Any] = Field(default_factory=dict, description="named wall times [s]")
+    noise: dict[str, Any] | None = Field(None, description="with material.cells > 1: the last committed step "
+                                         "(step), the standard error of P per Gauss point (P_se, max-abs "
+                                         "component, N/m) and the relative residual it implies (residual)")
+    accepted_at_noise: int = Field(0, description="committed steps accepted at the ensemble's noise")
 
 
 class RunList(_Out):
@@ -90,7 +94,7 @@ class DetQOut(BaseModel):
 
 
 class CurvesOut(BaseModel):
-    """Macro curves, one entry per output point (DESIGN.md section 5 ``curves``), and the
+    """Macro curves, one entry per output point (docs/design.md section 5 ``curves``), and the
     direct-DEM twin's curves when it was run."""
 
     model_config = ConfigDict(extra="allow")

@@ -1,9 +1,9 @@
-"""The one settings object of the REST service (DESIGN.md section 4).
+"""The one settings object of the REST service (docs/design.md section 4).
 
 Every knob of ``rvefarm serve`` and of :func:`api.app.create_app` lives in :class:`Settings`; values
 come from keyword arguments (the command line) over environment variables over the defaults.
 Environment variables are ``RVEFARM_<FIELD>`` in upper case (``RVEFARM_MAX_DISCS=2000``), and the
-API token is ``RVEFARM_TOKEN`` (DESIGN.md section 5). An empty ``RVEFARM_TOKEN`` means no token.
+API token is ``RVEFARM_TOKEN`` (docs/design.md section 5). An empty ``RVEFARM_TOKEN`` means no token.
 
 Size limits are checked on submit (:func:`api.routes.runs.check_limits`), so that no request starts a 10^9-disc RVE or
 a million-element mesh by accident; a refused spec answers 422 naming the field and the bound.

@@ -1,5 +1,5 @@
 #!/usr/bin/env python3
-"""Stable time-step fraction of the DEM integrators (DESIGN.md section 6, docs/benchmarks.md).
+"""Stable time-step fraction of the DEM integrators (docs/design.md section 6, docs/benchmarks.md).
 
 The time step is dt = f sqrt(m_min / k_n). For each integrator (gear, verlet), normal damping
 zeta (0.98, 0.5, 0 by default) and system, a bisection on f finds the largest stable fraction:
@@ -33,7 +33,7 @@ same holds for the normal springs of the equal-disc patch (its 2D stiffness sum 
 lambda_max = 6 for the hexagonal crystal, modal damping ratio up to 1.7 zeta); that "theory"
 neglects the tangential springs and the spins, which the mu = 0 variant (``--mu 0``) shows
 do not set the limit there. The script
-builds the one-step amplification matrix of each integrator as DESIGN.md section 6 describes it
+builds the one-step amplification matrix of each integrator as docs/design.md section 6 describes it
 (Gear: 4-value predictor, forces incl. the dashpot at the predicted state, corrector
 c = (1/6, 5/6, 1, 1/3); velocity Verlet: half kick, drift, dashpot at the half-step velocity,
 half kick) and bisects on its spectral radius (max over lambda) <= 1.
@@ -221,7 +221,7 @@ def _verlet_map(wdt: float, cdt: float) -> np.ndarray:
 
 
 def _gear_map(wdt: float, cdt: float) -> np.ndarray:
-    """one step of Gear's 4-value predictor-corrector (DESIGN.md section 6), dt = 1 units,
+    """one step of Gear's 4-value predictor-corrector (docs/design.md section 6), dt = 1 units,
     Nordsieck state (r0, r1, r2, r3) = (x, v, a/2, b/6); forces at the predicted state"""
     c = (1.0 / 6.0, 5.0 / 6.0, 1.0, 1.0 / 3.0)
     M = np.zeros((4, 4))

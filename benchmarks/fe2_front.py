@@ -24,7 +24,6 @@ twin runs in the background on the same workers and is in it. Writes ``OUT/front
 from __future__ import annotations
 
 import argparse
-import copy
 import json
 import shutil
 import sys
@@ -96,7 +95,7 @@ def errors(e, syy, qp, e_ref, syy_ref, qp_ref) -> dict:
             "qp_mean": float(rq.mean()), "points": int(m.sum())}
 
 
-def run_one(label: str, overrides: dict, args, client, sample_store: Path | None) -> dict:
+def run_one(label: str, overrides: dict, args, client, sample_store: Path | None, run_id: str) -> dict:
     from macro.spec import parse_scene
     from services import fe2
     from services.executor import DaskExecutor
@@ -108,7 +107,7 @@ def run_one(label: str, overrides: dict, args, client, sample_store: Path | None
             shutil.copytree(sample_store, f"{d}/store")
         store = RunStore(f"{d}/store")
         t0 = time.perf_counter()
-        doc = fe2.run_scene(spec, store, "front", executor=DaskExecutor(client))
+        doc = fe2.run_scene(spec, store, run_id, executor=DaskExecutor(client))   # a new run: its own samples
         wall = time.perf_counter() - t0
         if sample_store is not None and not sample_store.exists():
             shutil.copytree(f"{d}/store", sample_store)
@@ -144,6 +143,20 @@ def table(rows: list, ref: dict | None) -> str:
     return "\n".join(lines) + "\n"
 
 
+def save(jpath: Path, args, rows: dict, ref: dict | None) -> list:
+    """Write the JSON (rows in the variants' order, errors against the reference when there is one)."""
+    ordered = [rows[lab] for lab, _ in VARIANTS if lab in rows]
+    if ref is not None:
+        e_r, s_r, q_r = (np.asarray(ref["curves"][k]) for k in ("e", "syy", "qp"))
+        for r in ordered:
+            c = r["curves"]
+            r["error_ref"] = errors(np.asarray(c["e"]), np.asarray(c["syy"]), np.asarray(c["qp"]), e_r, s_r, q_r)
+    doc = {"command": "python3 benchmarks/fe2_front.py " + " ".join(sys.argv[1:]), "strain": args.strain,
+           "steps": args.steps, "workers": args.workers, "today": TODAY, "rows": ordered, "reference": ref}
+    jpath.write_text(json.dumps(doc, indent=1))
+    return ordered
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--strain", type=float, default=0.01)
@@ -170,23 +183,16 @@ def main() -> None:
     sample_store = out / "_sample_store"
     try:
         variants = VARIANTS if not args.only else [v for v in VARIANTS if any(o in v[0] for o in args.only)]
-        for label, ov in variants:
-            rows[label] = run_one(label, ov, args, client, sample_store)
+        for i, (label, ov) in enumerate(variants):
+            rows[label] = run_one(label, ov, args, client, sample_store, f"v{i}")
+            save(jpath, args, rows, ref)      # each row as soon as it is measured
         if not args.no_fine:
-            ref = run_one(*FINE, args, client, sample_store)
+            ref = run_one(*FINE, args, client, sample_store, "fine")
     finally:
         client.close()
         cluster.close()
         shutil.rmtree(sample_store, ignore_errors=True)
-    ordered = [rows[lab] for lab, _ in VARIANTS if lab in rows]
-    if ref is not None:
-        e_r, s_r, q_r = (np.asarray(ref["curves"][k]) for k in ("e", "syy", "qp"))
-        for r in ordered:
-            c = r["curves"]
-            r["error_ref"] = errors(np.asarray(c["e"]), np.asarray(c["syy"]), np.asarray(c["qp"]), e_r, s_r, q_r)
-    doc = {"command": "python3 benchmarks/fe2_front.py " + " ".join(sys.argv[1:]), "strain": args.strain,
-           "steps": args.steps, "workers": args.workers, "today": TODAY, "rows": ordered, "reference": ref}
-    jpath.write_text(json.dumps(doc, indent=1))
+    ordered = save(jpath, args, rows, ref)
     md = table(ordered, ref)
     if ref is not None:
         md += f"\nFine reference: {ref['label']}, {ref['status']}, {ref['wall_s']:.0f} s, {ref['iterations']} iterations.\n"

@@ -1,4 +1,4 @@
-"""Macro scale: total-Lagrangian Q4 finite elements driven by a material protocol (DESIGN.md section 3).
+"""Macro scale: total-Lagrangian Q4 finite elements driven by a material protocol (docs/design.md section 3).
 
 Modules: :mod:`~macro.mesh` (structured rectangles, node sets), :mod:`~macro.element` (Q4, 2 x 2
 Gauss), :mod:`~macro.assembly` (F, internal forces, stiffness, F-bar), :mod:`~macro.loads`

@@ -1,6 +1,6 @@
 """Total-Lagrangian kinematics, internal forces and consistent stiffness, all elements at once.
 
-Per element e, Gauss point g, node a (DESIGN.md section 3):
+Per element e, Gauss point g, node a (docs/design.md section 3):
 
     F_iJ = d_iJ + sum_a u_ai dN_a/dX_J
     f_ai = sum_g P_iJ dN_a/dX_J w det J0

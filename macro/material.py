@@ -333,14 +333,18 @@ class Noisy:
     amplitude : float
         Relative noise level, >= 0.
     seed : int
+    report_se : bool
+        Also report the noise's standard deviation as the standard error of P (``P_se``), as an
+        ensemble of cells measures it.
     """
 
-    def __init__(self, material: Material, amplitude: float, seed: int = 0):
+    def __init__(self, material: Material, amplitude: float, seed: int = 0, report_se: bool = False):
         if not amplitude >= 0.0:
             raise ValueError(f"amplitude must be >= 0, got {amplitude!r}")
         self.inner = material
         self.amplitude = float(amplitude)
         self.seed = int(seed)
+        self.report_se = bool(report_se)
         self.n_points = material.n_points
         self._calls = 0
 
@@ -350,7 +354,8 @@ class Noisy:
         self._calls += 1
         scale = np.linalg.norm(r.P, axis=(1, 2))[:, None, None]
         P = r.P + self.amplitude * scale * rng.standard_normal(r.P.shape)
-        return MaterialResponse(P=P, D=r.D, converged=r.converged, info=r.info)
+        se = np.broadcast_to(self.amplitude * scale, r.P.shape).copy() if self.report_se else None
+        return MaterialResponse(P=P, D=r.D, converged=r.converged, info=r.info, P_se=se)
 
     def commit(self) -> None:
         self.inner.commit()

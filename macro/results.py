@@ -1,7 +1,7 @@
 """Per-step outputs of a macro run: plain dataclasses, a JSON-able dict and the mean measures.
 
 Specimen means over the Gauss points (reference weights dV = w det J0, V = sum dV, current
-volume v = sum J dV, J = det F), tension positive (DESIGN.md section 1):
+volume v = sum J dV, J = det F), tension positive (docs/design.md section 1):
 
     sigma_mean = (1/v) sum sigma J dV,    sigma = P F_m^T / det F_m   (F_m: the F the material saw),
     E = (1/V) sum (F - I) dV            (mean nominal strain, = platen displacement / H for E_yy),
@@ -222,7 +222,7 @@ class FEMResult:
         return self.steps[-1]
 
     def curves(self) -> dict:
-        """Lists with one entry per output point (DESIGN.md section 5 ``curves``)."""
+        """Lists with one entry per output point (docs/design.md section 5 ``curves``)."""
         s = self.steps
         return {
             "load_factor": [r.load_factor for r in s],

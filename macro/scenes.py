@@ -1,4 +1,4 @@
-"""The four element tests of the paper (section 5) as boundary-value problems (DESIGN.md section 3).
+"""The four element tests of the paper (section 5) as boundary-value problems (docs/design.md section 3).
 
 Domain [0, W] x [0, H], load factor lambda in [0, 1], e the final nominal strain magnitude,
 d(lambda) = lambda e H the platen displacement (downward):

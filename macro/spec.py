@@ -1,4 +1,4 @@
-"""Typed scene specification (DESIGN.md section 5), shared by scene files, the CLI and the REST API.
+"""Typed scene specification (docs/design.md section 5), shared by scene files, the CLI and the REST API.
 
 Frozen pydantic v2 models; unknown keys are refused everywhere except in the free
 ``[material.dem]`` table (DEM parameters, validated by the DEM layer). Units are SI and stated per
@@ -83,7 +83,7 @@ class MaterialSpec(_Spec):
 
 
 class TangentSpec(_Spec):
-    """How the DEM tangent D = dP/dF is obtained (DESIGN.md section 2)."""
+    """How the DEM tangent D = dP/dF is obtained (docs/design.md section 2)."""
 
     method: Literal["rate", "algorithmic", "condensed"] = Field("rate", json_schema_extra=_u("-"))
     df: float = Field(0.01, gt=0.0, description="variation step", json_schema_extra=_u("1"))
@@ -103,8 +103,9 @@ class TangentSpec(_Spec):
                                  "relaxation ending every Gauss-point run; drives are never damped (0: none, "
                                  "as the paper)",
                                  json_schema_extra=_u("1"))
-    relax_fire: StrictBool = Field(False, description="FIRE velocity control (Bitzek et al. 2006, at the DEM time "
-                             "step) in the same relaxations, alone or with relax_damping", json_schema_extra=_u("-"))
+    relax_fire: StrictBool = Field(False, description="FIRE 2.0 relaxations (Guenole et al. 2020; adaptive time "
+                                   "step up to material.dem fire_dt_max sqrt(m_min/k_n)), alone or with relax_damping",
+                                   json_schema_extra=_u("-"))
     fallback_floor: float = Field(1.0e-4, gt=0.0, description="increment floor below which the scene's "
                                   "loading direction replaces F_(n+1) - F_n", json_schema_extra=_u("1"))
     newton: Literal["rate", "algorithmic", "condensed"] | None = Field(
@@ -129,7 +130,7 @@ class TangentSpec(_Spec):
 
 
 class FarmSpec(_Spec):
-    """How Gauss-point jobs are farmed out and stored (DESIGN.md section 4)."""
+    """How Gauss-point jobs are farmed out and stored (docs/design.md section 4)."""
 
     f_grid: float = Field(1.0e-12, gt=0.0, le=1.0e-6, description="grid of trial F components: the DEM runs "
                           "at the gridded F, so equal work gets equal task keys", json_schema_extra=_u("1"))
@@ -311,3 +312,61 @@ def units(model: type[BaseModel] = SceneSpec, prefix: str = "") -> dict[str, str
             extra = f.json_schema_extra if isinstance(f.json_schema_extra, dict) else {}
             out[key] = str(extra.get("unit", "-"))
     return out
+
+
+def reference_markdown() -> str:
+    """The scene-spec reference (docs/scene.md): every table and key with its type, default, unit
+    and description, generated from the models, so the document cannot drift from the code."""
+    import json as _json
+
+    import typing
+
+    def name_of(ann) -> str:
+        origin, args = typing.get_origin(ann), typing.get_args(ann)
+        if origin is typing.Literal:
+            return " \\| ".join(f"`{a}`" for a in args)
+        if origin is typing.Union or type(ann).__name__ == "UnionType":
+            return " or ".join(name_of(a) for a in args)
+        if origin is dict:
+            return "table"
+        if ann is type(None):
+            return "null"
+        return {"StrictBool": "bool", "StrictInt": "int", "StrictFloat": "float"}.get(
+            getattr(ann, "__name__", str(ann)), getattr(ann, "__name__", str(ann)))
+
+    def typ(f) -> str:
+        return name_of(f.annotation)
+
+    def default(f) -> str:
+        if f.default_factory is not None:
+            return "(table)" if isinstance(f.annotation, type) and issubclass(f.annotation, BaseModel) else "{}"
+        if f.is_required():
+            return "required"
+        return "`" + _json.dumps(f.default) + "`"
+
+    def section(model: type[BaseModel], name: str) -> list[str]:
+        out = [f"## `{name}`" if name else "## top level", "", (model.__doc__ or "").strip(), "",
+               "| key | type | default | unit | description |", "|---|---|---|---|---|"]
+        subs = []
+        for key, f in model.model_fields.items():
+            key = f.alias or key
+            ann = f.annotation
+            if isinstance(ann, type) and issubclass(ann, BaseModel):
+                subs.append((ann, f"{name}.{key}" if name else key))
+                out.append(f"| `{key}` | table | | | see `[{name + '.' if name else ''}{key}]` |")
+                continue
+            extra = f.json_schema_extra if isinstance(f.json_schema_extra, dict) else {}
+            desc = (f.description or "").replace("|", "\\|")
+            out.append(f"| `{key}` | {typ(f)} | {default(f)} | {extra.get('unit', '-')} | {desc} |")
+        out.append("")
+        for m, n in subs:
+            out += section(m, n)
+        return out
+
+    head = ["# Scene specification", "",
+            "Generated from `macro.spec` (`python3 -c \"from macro.spec import reference_markdown; "
+            "print(reference_markdown(), end='')\" > docs/scene.md`; a test checks it is current). Scene files "
+            "(TOML), `rvefarm run`, `rvefarm fem` and `POST /runs` (JSON) validate into the same model; unknown "
+            "keys are refused, and every error names the field and its bound. `[material.dem]` takes DEM "
+            "parameters by their command-line names (docs/cli.md).", ""]
+    return "\n".join(head + section(SceneSpec, "")) + "\n"

@@ -12,7 +12,7 @@ single writer of the run's histories. Order of work:
    writes its history rows (F, P, D, det Q, curves, Newton residuals), and a checkpoint (the
    solver state, the committed state keys and counters) every ``farm.checkpoint_every`` steps
    and at the end;
-4. ``result.json`` (DESIGN.md section 5, ``kind: "fe2"``), built from the store, so a resumed run
+4. ``result.json`` (docs/design.md section 5, ``kind: "fe2"``), built from the store, so a resumed run
    and an uninterrupted one write the same file (timings aside).
 """
 from __future__ import annotations
@@ -371,6 +371,8 @@ def run_scene(spec: SceneSpec | dict, store: RunStore, run_id: str | None = None
     ref_detq = None if ref_detq is None or ref_detq.shape[0] == 0 else ref_detq[0]
     ref_holder = {"ref": ref_detq}
     last_index = {"i": -1}
+    kept = store.history(run_id, "accepted_at_noise")      # the rows kept by a resume (truncated above)
+    at_noise = {"n": 0 if kept is None else int(np.sum(kept))}
     steps_seen = {"n": 0, "t": 0.0, "a": 0.0, "f": 0.0}
 
     def on_record(rec) -> None:
@@ -416,9 +418,15 @@ def run_scene(spec: SceneSpec | dict, store: RunStore, run_id: str | None = None
         if rec.P_se is not None:
             row["P_se"] = rec.P_se
         row = {k: np.array(v, copy=True) for k, v in row.items()}   # the writer's own copies
+        extra = {}
+        if rec.P_se is not None:
+            at_noise["n"] += int(rec.accepted_by == "noise")
+            extra = {"noise": {"step": int(i), "residual": float(rec.noise_residual),
+                               "P_se": np.max(np.abs(rec.P_se.reshape(rec.P_se.shape[0], -1)), axis=1).tolist()},
+                     "accepted_at_noise": at_noise["n"]}
         writer.submit(_write_record, store, run_id, i, row,
                       dict(step=i, load_factor=rec.load_factor, tasks=totals(),
-                           wall_time_s=wall_before + time.perf_counter() - t_start))
+                           wall_time_s=wall_before + time.perf_counter() - t_start, **extra))
         store_twin_if_done()
         report(step=i, load_factor=rec.load_factor, newton_iteration=0)
         if should_stop and should_stop():
@@ -589,7 +597,7 @@ def noise_history(h: dict) -> dict | None:
 
 
 def build_result(store: RunStore, run_id: str, spec: SceneSpec, twin: dict | None) -> dict:
-    """``result.json`` of an FE2 run, from the store (DESIGN.md section 5)."""
+    """``result.json`` of an FE2 run, from the store (docs/design.md section 5)."""
     attrs = store.run_attrs(run_id)
     h = store.histories(run_id)
     nrec = h["load"].shape[0]

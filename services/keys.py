@@ -1,4 +1,4 @@
-"""Task keys from content (DESIGN.md section 4): equal work has equal keys and runs once.
+"""Task keys from content (docs/design.md section 4): equal work has equal keys and runs once.
 
 A key hashes the task kind, the model, the key of the state the task starts from (itself the
 SHA-256 of that state's arrays, parameters included), the trial F on the grid, the previous F

@@ -211,6 +211,7 @@ class RunManager:
             created=float(a.get("created", 0.0)), updated=float(a.get("updated", 0.0)),
             wall_time_s=float(a.get("wall_time_s", 0.0)), error=a.get("error"),
             timings={"wall_time_s": float(a.get("wall_time_s", 0.0))},
+            noise=a.get("noise"), accepted_at_noise=int(a.get("accepted_at_noise", 0)),
         )
 
     def detq(self, run_id: str) -> dict:

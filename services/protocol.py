@@ -32,6 +32,10 @@ class RunInfo:
     wall_time_s: float = 0.0
     error: str | None = None
     timings: dict = field(default_factory=dict)
+    # ensembles of cells (material.cells > 1): the last committed step's standard error of P per
+    # point (max-abs component) [N/m] and the residual it implies; steps accepted at that noise
+    noise: dict | None = None
+    accepted_at_noise: int = 0
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
@@ -62,7 +66,7 @@ class RunManagerProtocol(Protocol):
         "angle": [...], "unstable": [...], "noise_band": [[per gp] per step]}. Raises UnknownRun."""
 
     def curves(self, run_id: str) -> dict:
-        """{"curves": [...per output point, DESIGN.md section 5 keys...], "twin": {...} | None}."""
+        """{"curves": [...per output point, docs/design.md section 5 keys...], "twin": {...} | None}."""
 
     def cancel(self, run_id: str) -> RunInfo:
         """Cancel a queued or running run (its store is kept). Raises UnknownRun."""

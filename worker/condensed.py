@@ -1,6 +1,6 @@
 """Condensed (static) tangent of a periodic DEM cell: the linearised contact network.
 
-DESIGN.md section 2, "Condensed tangent". No extra DEM runs: the contact network of the current
+docs/design.md section 2, "Condensed tangent". No extra DEM runs: the contact network of the current
 (relaxed) state is linearised and the disc degrees of freedom are condensed onto F.
 
 Kinematics of a variation. Reduced coordinates s_i and reference branches are held, the cell

@@ -1,4 +1,4 @@
-"""Direct DEM element tests of one periodic cell under mixed control (DESIGN.md section 1).
+"""Direct DEM element tests of one periodic cell under mixed control (docs/design.md section 1).
 
 Components not listed are prescribed as zero (no rotation):
 
@@ -53,7 +53,7 @@ def curve_point(state: RVEState, info: rve.AdvanceInfo | None = None) -> dict:
 
 
 def columns(points: list[dict]) -> dict[str, list]:
-    """Curves as DESIGN.md section 5 has them: one list per quantity, one entry per output point."""
+    """Curves as docs/design.md section 5 has them: one list per quantity, one entry per output point."""
     return {k: [pt[k] for pt in points] for k in points[0]} if points else {}
 
 

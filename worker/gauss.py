@@ -1,4 +1,4 @@
-"""Gauss-point evaluation: stress and tangent of one RVE for a trial F (DESIGN.md section 2).
+"""Gauss-point evaluation: stress and tangent of one RVE for a trial F (docs/design.md section 2).
 
 Given the committed state S_n at F_n and a trial F_{n+1}:
 

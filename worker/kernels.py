@@ -1,6 +1,6 @@
 """Compiled kernels of the periodic 2D DEM (numba, ``cache=True``, float64/int64 only).
 
-Kinematics (DESIGN.md section 1). The cell matrix ``h`` (2x2, columns = cell vectors) maps
+Kinematics (docs/design.md section 1). The cell matrix ``h`` (2x2, columns = cell vectors) maps
 reduced coordinates to positions, x_i = h s_i. The deformation gradient of the cell is
 F = h h_ref^-1. Velocities split into the affine field L x (L = dh/dt h^-1) and the fluctuation
 v~_i = h ds_i/dt, which is what is integrated:
@@ -393,7 +393,7 @@ RESIDUAL_FORCE_FLOOR = 1.0e-6
 
 @njit(cache=True, nogil=True)
 def residuals(f, t, radius, pi, pj, pfn, pft, ncont, sigma0):
-    """Force and torque residuals (DESIGN.md section 1), rattlers (< 2 contacts) excluded.
+    """Force and torque residuals (docs/design.md section 1), rattlers (< 2 contacts) excluded.
 
     R_f = sqrt(mean |f_net|^2) / f_s,  R_t = sqrt(mean t_net^2) / (f_s <r>),
     f_s = max(<|f^c|>, RESIDUAL_FORCE_FLOOR sigma0 <r>_all): relative to the mean contact force,

@@ -1,6 +1,6 @@
 """DEM parameters: one frozen, validated dataclass (SI units, 2D: forces per unit thickness).
 
-Option names follow DESIGN.md section 5 (``--n``, ``--seed``, ``--mu``, ``--mu-prep``,
+Option names follow docs/design.md section 5 (``--n``, ``--seed``, ``--mu``, ``--mu-prep``,
 ``--kappa``, ``--kt-ratio``, ``--damping``, ``--rho``, ``--inertial-number``, ``--tol``,
 ``--integrator``, ``--dt-factor``); the dataclass fields are the same names with underscores.
 """
@@ -18,7 +18,7 @@ INTEGRATORS = ("gear", "verlet")
 # Stable time-step fractions of t_c = sqrt(m_min / k_n) with near-critical normal damping
 # (zeta = 0.98), measured with ``benchmarks/dt_stability.py`` on a patch of the smallest discs
 # (largest stable / smallest unstable: gear 0.064 / 0.066, verlet 0.217 / 0.218; docs/benchmarks.md;
-# DESIGN.md section 6 quoted 0.065 and 0.22): Gear's
+# docs/design.md section 6 quoted 0.065 and 0.22): Gear's
 # predictor-corrector evaluates the dashpot at predicted velocities and is stable only far
 # below velocity Verlet. Defaults sit below the limits with a margin.
 DT_DEFAULT = {"gear": 0.05, "verlet": 0.15}

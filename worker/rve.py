@@ -1,7 +1,7 @@
 """Drivers of one periodic DEM cell: sample preparation, drives, relaxation, measurements.
 
 The time loops run in :func:`worker.kernels.advance` (compiled); this module validates,
-allocates, chooses the control of each component of F (DESIGN.md section 1) and measures.
+allocates, chooses the control of each component of F (docs/design.md section 1) and measures.
 
 Control of a drive: a dict with, per component name in ("xx", "xy", "yx", "yy"), either a float
 (the prescribed final F component) or ``("stress", target)`` (servo to Cauchy sigma_c = target
@@ -374,7 +374,7 @@ def prep_params(params: DemParams) -> DemParams:
 
 
 def prepare(params: DemParams, *, progress=None) -> tuple[RVEState, PrepInfo]:
-    """Isotropic sample at sigma0 (DESIGN.md section 1).
+    """Isotropic sample at sigma0 (docs/design.md section 1).
 
     Stage A: random gas compressed isotropically under kinematic control (friction mu_prep) at
     the preparation inertial number until p >= sigma0, by velocity Verlet at its default step.

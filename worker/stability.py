@@ -1,6 +1,6 @@
 """Micro-scale stability study: det Q of the DEM tangent along direct element tests.
 
-Paper section 4 (figures 5 to 8) and DESIGN.md section 2. A direct DEM element test (biaxial by
+Paper section 4 (figures 5 to 8) and docs/design.md section 2. A direct DEM element test (biaxial by
 default; any of ``worker.element.TESTS``) is run from a prepared sample as a continuous
 quasi-static drive and sampled every reference increment dE of its loading parameter (axial
 strain, or shear strain for ``shear``). At M of the K = strain / dE samples, k, the path state

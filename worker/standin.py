@@ -2,7 +2,7 @@
 
 A 2D small-strain Drucker-Prager material (in 2D the Mohr-Coulomb criterion, since
 q/p = sin(phi)) with linear isotropic hardening and radial return. It lets the Gauss-point
-recipe of DESIGN.md section 2 (paper eq. 2.12-2.13) be tested against a tangent known exactly.
+recipe of docs/design.md section 2 (paper eq. 2.12-2.13) be tested against a tangent known exactly.
 
 Kinematics (small strain; fine for a stand-in)::
 

@@ -42,7 +42,7 @@ _ARRAYS = {
 
 @dataclass
 class RVEState:
-    """State of a periodic cell of discs (DESIGN.md section 1). Arrays as in ``_ARRAYS``."""
+    """State of a periodic cell of discs (docs/design.md section 1). Arrays as in ``_ARRAYS``."""
 
     s: np.ndarray
     v: np.ndarray

@@ -17,7 +17,7 @@ class DriveResult:
     F : (2, 2) float64, deformation gradient reached (relative to the reference cell).
     P : (2, 2) float64, first Piola-Kirchhoff stress [N/m], P = J sigma F^-T.
     sigma : (2, 2) float64, Cauchy stress [N/m], tension positive (full, possibly slightly skew).
-    residual : equilibrium residual R reached (dimensionless, DESIGN.md section 1).
+    residual : equilibrium residual R reached (dimensionless, docs/design.md section 1).
     converged : True when residual < tol within the step cap.
     dem_steps : time steps integrated (drive plus relaxation); 0 for analytic models.
     wall_time_s : wall-clock time of the drive [s].

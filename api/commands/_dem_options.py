@@ -1,4 +1,4 @@
-"""DEM options shared by the subcommands (names: DESIGN.md section 5)."""
+"""DEM options shared by the subcommands (names: docs/design.md section 5)."""
 from __future__ import annotations
 
 import argparse

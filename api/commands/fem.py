@@ -1,6 +1,6 @@
 """``rvefarm fem SCENE.toml``: run a scene on the FEM alone, with the analytic material.
 
-Writes ``OUT/result.json`` (DESIGN.md section 5: ``kind = "fem"``, ``test``, ``params`` with
+Writes ``OUT/result.json`` (docs/design.md section 5: ``kind = "fem"``, ``test``, ``params`` with
 units, ``curves``, ``newton``, ``dem_steps = 0``, ``wall_time_s``, plus ``status``,
 ``step0_residual``, ``residuals`` and, unless ``--no-fields``, per-step Gauss-point F, P, D) and
 ``OUT/curves.png``, and prints a one-line JSON summary.

@@ -1,4 +1,4 @@
-"""``rvefarm serve``: the REST service and dashboard on a dask cluster (DESIGN.md section 4).
+"""``rvefarm serve``: the REST service and dashboard on a dask cluster (docs/design.md section 4).
 
 Embedded default: a local dask cluster (scheduler and its dashboard on 127.0.0.1), the run manager
 on a local zarr directory store, and the FastAPI app under uvicorn on 127.0.0.1:8000. At scale:

@@ -1,4 +1,4 @@
-"""`rvefarm prepare` and `rvefarm dem`: the JSON and files DESIGN.md section 5 promises."""
+"""`rvefarm prepare` and `rvefarm dem`: the JSON and files docs/design.md section 5 promises."""
 import json
 
 import numpy as np

@@ -6,7 +6,7 @@ The Cauchy stress of the neo-Hookean stand-in is written here from its closed fo
     sigma(F) = G / J^2 (b - tr(b)/2 I) + (K ln J / J - sigma0) I + k_f / (2 J) (I4 - 1) (F a) (x) (F a),
 
 and each scene's homogeneous solution is the material point under the scene's mixed control
-(DESIGN.md section 1), solved with scipy.optimize.brentq.
+(docs/design.md section 1), solved with scipy.optimize.brentq.
 """
 from __future__ import annotations
 

@@ -78,6 +78,49 @@ def test_noise_floor_above_floor_tol_cuts_back_then_fails():
     assert len(res.steps) == 1  # only the initial state was accepted
 
 
+def test_the_noise_residual_is_the_expected_residual_of_independent_stress_errors():
+    """rho_noise = sqrt(sum se^2 |T^T b|^2) / |f_int|: the root mean square of the reduced residual
+    that independent errors of standard deviation se per point and component give. Checked
+    against 4000 random draws (the mean square within 5 %, its sampling error about 2 %)."""
+    from macro.assembly import internal_force
+    from macro.solver import _Newton
+
+    spec, problem, mat = _setup(n=2, steps=1)
+    nw = _Newton(problem, mat, spec.solver)
+    st, _, _ = nw.evaluate(np.zeros(nw.cons.n_free), 0.0, False)
+    rng = np.random.default_rng(7)
+    se = rng.uniform(0.5, 2.0, st.resp.P.shape) * 1e2
+    st.resp = st.resp.__class__(P=st.resp.P, D=None, converged=st.resp.converged, P_se=se)
+    rho = nw.noise_residual(st)
+    ms = 0.0
+    draws = 4000
+    for _ in range(draws):
+        dP = se * rng.standard_normal(se.shape)
+        f = internal_force(nw.geom, st.kin, dP.reshape(nw.ne, 4, 2, 2), nw.n_dofs)
+        ms += float(np.sum(nw.cons.reduce(f) ** 2))
+    expected = np.sqrt(ms / draws) / np.linalg.norm(st.f_int)
+    assert rho == pytest.approx(expected, rel=0.05)
+
+
+def test_steps_within_the_measured_noise_are_accepted_at_the_noise():
+    """A material whose stress noise (1e-7 relative) is measured and reported, as an ensemble of
+    cells reports the standard error of P: with tolerances below the noise and no floor the run
+    stops at a stagnated step (noise_factor 0); with noise_factor 2 every step is accepted once
+    its residual is within twice the residual the noise produces, recorded as such."""
+    spec, problem, mat = _setup(steps=3, tol=1e-12, floor_tol=1e-12, max_cutbacks=1, noise_factor=0.0)
+    off = solve(problem, Noisy(mat, 1e-7, seed=3, report_se=True), spec.solver)
+    assert off.status == "failed" and "stagnated" in off.message
+    opts = spec.solver.model_copy(update={"noise_factor": 2.0})
+    on = solve(problem, Noisy(analytic_material(spec, problem.mesh.n_points), 1e-7, seed=3, report_se=True), opts)
+    assert on.finished
+    for rec in on.steps[1:]:
+        assert rec.accepted_by == "noise"
+        assert rec.noise_residual > 0 and rec.residuals[-1] <= 2.0 * rec.noise_residual
+        assert rec.P_se is not None
+    exact = solve(problem, analytic_material(spec, problem.mesh.n_points), spec.solver.model_copy(update={"tol": 1e-10}))
+    np.testing.assert_allclose(on.final.sigma, exact.final.sigma, rtol=1e-5)
+
+
 def test_material_non_convergence_triggers_cutback_and_run_finishes():
     strain, steps, limit = 0.1, 2, 0.012
     spec, problem, mat = _setup("oedometer", "smooth", n=2, strain=strain, steps=steps)

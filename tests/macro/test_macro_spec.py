@@ -143,3 +143,14 @@ def test_file_errors(tmp_path):
     neg.write_text(CONTRACT.replace("width = 0.05", "width = -0.05"))
     with pytest.raises(ValueError, match=r"neg.toml: invalid scene: field 'mesh.width'"):
         load_scene(neg)
+
+
+def test_the_scene_reference_in_docs_is_current():
+    """docs/scene.md is generated from the models (macro.spec.reference_markdown): a field added,
+    removed or changed without regenerating it fails here."""
+    from pathlib import Path
+
+    from macro.spec import reference_markdown
+
+    doc = Path(__file__).resolve().parents[2] / "docs" / "scene.md"
+    assert doc.read_text() == reference_markdown(), "regenerate docs/scene.md (command at its top)"

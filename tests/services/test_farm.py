@@ -321,8 +321,12 @@ def biaxial_tiny(**over):
                  solver={"tol": 1e-3, "floor_tol": 1e-2}, **over)
 
 
-def test_resume_after_interruption_gives_the_same_history(tmp_path):
-    spec = parse_scene(biaxial_tiny())
+@pytest.mark.parametrize("over", [
+    {},
+    {"material": {"cells": 2}, "tangent": {"newton": "condensed", "detq_every": 2}},
+], ids=["default", "ensemble-condensed-newton"])
+def test_resume_after_interruption_gives_the_same_history(tmp_path, over):
+    spec = parse_scene(biaxial_tiny(**over))
     ref_store = RunStore(tmp_path / "ref")
     ref = fe2.run_scene(spec, ref_store, "r", executor=SerialExecutor())
     assert ref["status"] == "finished" and len(ref["newton"]) == 4 and max(ref["newton"]) > 0
@@ -340,6 +344,12 @@ def test_resume_after_interruption_gives_the_same_history(tmp_path):
     assert_same_histories(ref_store, store, "r")
     assert doc["curves"] == ref["curves"] and doc["newton"] == ref["newton"]
     assert doc["dem_steps"] == ref["dem_steps"]
+    assert doc["noise"] == ref["noise"] and doc["accepted_at_noise"] == ref["accepted_at_noise"]
+    if over:    # two cells per point: a noise per step, det Q at records 0 and 2 only
+        assert doc["noise"] is not None and len(doc["noise"]["residual"]) == 4
+        assert doc["detq"]["steps"] == [0, 2]
+        for k in ("P_se", "eps", "eps_ratio"):
+            np.testing.assert_array_equal(store.history("r", k), ref_store.history("r", k), err_msg=k)
 
 
 def _interrupted_after(spec, store, record):
@@ -767,3 +777,92 @@ def test_second_run_reuses_the_prepared_sample(tmp_path):
     assert all(v.get("reused") for v in b["samples"].values())
     assert store.run_attrs("a")["samples"] == store.run_attrs("b")["samples"]
     np.testing.assert_array_equal(store.history("a", "P"), store.history("b", "P"))
+
+
+def _standin_problem(steps=3):
+    """A 1-element neo-Hookean-shaped biaxial problem (4 points) for the stand-in farm material."""
+    from macro.scenes import problem_from_spec
+
+    d = scene(name="sb", scene="biaxial", platen="smooth", loading={"strain": 0.004, "steps": steps},
+              solver={"tol": 1e-8, "floor_tol": 1e-6})
+    return problem_from_spec(parse_scene(d)), parse_scene(d).solver
+
+
+def _standin_run(tmp_path, keys, cells=1, **kw):
+    from macro.solver import solve
+    from services.material import FarmMaterial
+    from worker import gauss
+
+    problem, opts = _standin_problem()
+    store = RunStore(tmp_path / "store")
+    mat = FarmMaterial(SerialExecutor(), store.url, "standin", keys, gauss.GaussOptions(), cells=cells, **kw)
+    return solve(problem, mat, opts), mat
+
+
+def test_an_ensemble_of_identical_cells_gives_the_single_cells_bits(tmp_path):
+    """M cells that are the same state: P and D are their means, computed so that they equal the
+    single cell's bits, every step; the standard error of P is 0, so no step is accepted at the
+    noise; the identical cells' tasks are deduplicated (one cell's work per point)."""
+    from worker import standin
+
+    store = RunStore(tmp_path / "store")
+    key = store.put_state(standin.initial_state().to_dict())
+    one, m1 = _standin_run(tmp_path, [key] * 4)
+    four, m4 = _standin_run(tmp_path, [key] * 16, cells=4)
+    assert one.finished and four.finished and len(one.steps) == len(four.steps) == 4
+    for a, b in zip(one.steps, four.steps):
+        assert a.P.tobytes() == b.P.tobytes() and a.D.tobytes() == b.D.tobytes()
+        assert a.residuals == b.residuals
+        assert b.P_se is not None and not b.P_se.any() and b.noise_residual == 0.0
+        assert b.accepted_by in ("initial", "tol")
+    assert m4.executor.counts.submitted == m1.executor.counts.submitted
+
+
+def test_an_ensemble_of_different_cells_averages_and_measures_its_noise(tmp_path):
+    """Four different cells per point (the stand-in at four friction coefficients): P is their
+    mean, P_se their sample standard deviation over 2, both checked against the cells run alone."""
+    from services.material import FarmMaterial
+    from worker import gauss, standin
+
+    store = RunStore(tmp_path / "store")
+    keys = [store.put_state(standin.initial_state(standin.StandinParams(friction=f)).to_dict())
+            for f in (0.4, 0.5, 0.6, 0.7)]
+    F = np.tile(np.eye(2), (1, 1, 1))
+    F[0, 1, 1] = 0.99
+    F[0, 0, 0] = 1.004
+    mat = FarmMaterial(SerialExecutor(), store.url, "standin", keys, gauss.GaussOptions(), cells=4)
+    r = mat.evaluate(F, need_tangent=True)
+    singles = [FarmMaterial(SerialExecutor(), store.url, "standin", [k], gauss.GaussOptions()).evaluate(F, True)
+               for k in keys]
+    Ps = np.array([x.P[0] for x in singles])
+    Ds = np.array([x.D[0] for x in singles])
+    np.testing.assert_allclose(r.P[0], Ps.mean(axis=0), rtol=1e-14, atol=1e-9)
+    np.testing.assert_allclose(r.D[0], Ds.mean(axis=0), rtol=1e-14, atol=1e-3)
+    np.testing.assert_allclose(r.P_se[0], Ps.std(axis=0, ddof=1) / 2.0, rtol=1e-12, atol=1e-9)
+    assert r.P_se[0].max() > 0
+
+
+def test_condensed_newton_records_the_rate_tangent_at_every_kth_committed_step(tmp_path):
+    """tangent.newton = condensed, method rate, detq_every 2: the Newton iterations use the
+    condensed operator (the stand-in's elastic tangent: exact while it stays elastic, as here), the
+    records 0 and 2 carry the rate tangent of the committed state, the same bits as
+    evaluate_point's with that state's increment, and the others none; the same answer as a rate
+    Newton run to the tolerance."""
+    from worker import gauss, standin
+
+    store = RunStore(tmp_path / "store")
+    key = store.put_state(standin.initial_state().to_dict())
+    cond, mat = _standin_run(tmp_path, [key] * 4, newton="condensed", detq_every=2)
+    rate, _ = _standin_run(tmp_path, [key] * 4)
+    assert cond.finished and rate.finished
+    assert [r.D is not None for r in cond.steps] == [True, False, True, False]
+    for a, b in zip(cond.steps, rate.steps):
+        np.testing.assert_allclose(a.sigma, b.sigma, rtol=1e-7, atol=1e-9)
+    # the recorded tangent at record 2: evaluate_point from record 1's committed state
+    from services.keys import grid_F
+
+    F1, F2 = (grid_F(cond.steps[k].F[0], 1e-12) for k in (1, 2))     # the material runs at the gridded F
+    r1 = gauss.evaluate_point("standin", standin.initial_state(), np.eye(2), F1, gauss.GaussOptions(),
+                              need_tangent=False)
+    r2 = gauss.evaluate_point("standin", r1.state, F1, F2, gauss.GaussOptions())
+    assert r2.D.tobytes() == cond.steps[2].D[0].tobytes()

@@ -1,4 +1,4 @@
-"""Gauss-point recipe (DESIGN.md section 2) on the analytic stand-in, whose tangent is known.
+"""Gauss-point recipe (docs/design.md section 2) on the analytic stand-in, whose tangent is known.
 
 Tolerances. The stand-in is piecewise linear in the strain increment as long as the deviator's
 principal axes stay fixed (coaxial paths): then radial return is exact and the finite
