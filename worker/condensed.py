@@ -74,10 +74,11 @@ import numpy as np
 import scipy.linalg
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
+from numba import njit
 
 from .state import RVEState
 
-__all__ = ["ContactNetwork", "contact_network", "assemble", "condensed_tangent", "SLIDING_MODES"]
+__all__ = ["ContactNetwork", "contact_network", "assemble", "assemble_reference", "condensed_tangent", "SLIDING_MODES"]
 
 log = logging.getLogger(__name__)
 
@@ -166,8 +167,193 @@ def _retained(net: ContactNetwork, nd: int, sticking: np.ndarray):
     return disc, keep_c, spin & disc
 
 
+@njit(cache=True, nogil=True)
+def _assemble_kernel(ci, cj, n, t, L, fn, ft, dist, ri, rj, slide, kn, kt, mu_eff, idx_u, idx_w, Finv, m):
+    """Per-contact blocks of the linearised network and their assembly (the einsum chain of
+    :func:`assemble_reference`, contact by contact): COO triplets of A_qq, dense A_qF (m, 4),
+    A_Fq (4, m) and A_FF (4, 4). Unknowns with index -1 (pinned, rattlers, free spins) are
+    skipped."""
+    C = ci.shape[0]
+    rows = np.empty(36 * C, dtype=np.int64)
+    cols = np.empty(36 * C, dtype=np.int64)
+    vals = np.empty(36 * C)
+    A_qF = np.zeros((m, 4))
+    A_Fq = np.zeros((4, m))
+    A_FF = np.zeros((4, 4))
+    Bm = np.zeros((2, 6))
+    Bm[0, 0] = -1.0
+    Bm[1, 1] = -1.0
+    Bm[0, 2] = 1.0
+    Bm[1, 3] = 1.0
+    K = np.zeros((2, 2))
+    T = np.zeros(2)
+    dfdx = np.zeros((2, 6))
+    dtdx = np.zeros(6)
+    ndlx = np.zeros(6)
+    G = np.zeros((2, 4))
+    dfdF = np.zeros((2, 4))
+    dtdF = np.zeros(4)
+    ndlF = np.zeros(4)
+    e = np.zeros(6)
+    e2 = np.zeros(6)
+    loc = np.zeros((6, 6))
+    locF = np.zeros((6, 4))
+    FinvB = np.zeros((2, 6))
+    for a in range(2):
+        for k in range(6):
+            FinvB[a, k] = Finv[a, 0] * Bm[0, k] + Finv[a, 1] * Bm[1, k]
+    gidx = np.zeros(6, dtype=np.int64)
+    nz = 0
+    for c in range(C):
+        nx, ny = n[c, 0], n[c, 1]
+        tx, ty = t[c, 0], t[c, 1]
+        sg = 1.0 if ft[c] > 0.0 else (-1.0 if ft[c] < 0.0 else 0.0)
+        if slide[c]:
+            T[0] = -(sg * mu_eff * kn) * nx
+            T[1] = -(sg * mu_eff * kn) * ny
+            rc = 0.0
+        else:
+            T[0] = kt * tx
+            T[1] = kt * ty
+            rc = -kt
+        gf = fn[c] / dist[c]
+        gt = ft[c] / dist[c]
+        nv = (nx, ny)
+        tv = (tx, ty)
+        for a in range(2):
+            for b in range(2):
+                K[a, b] = kn * nv[a] * nv[b] + tv[a] * T[b] - gf * tv[a] * tv[b] - gt * nv[a] * tv[b]
+        half = 0.5 * (ri[c] + rj[c] - dist[c])
+        for k in range(6):
+            e[k] = 0.0
+            e2[k] = 0.0
+        e[4] = (ri[c] - half) / ri[c]
+        e[5] = (rj[c] - half) / rj[c]
+        e2[4] = ft[c] / (2.0 * ri[c])
+        e2[5] = ft[c] / (2.0 * rj[c])
+        for k in range(6):
+            for a in range(2):
+                dfdx[a, k] = K[a, 0] * Bm[0, k] + K[a, 1] * Bm[1, k] + rc * tv[a] * e[k]
+            dtdx[k] = T[0] * Bm[0, k] + T[1] * Bm[1, k] + rc * e[k]
+            ndlx[k] = nx * Bm[0, k] + ny * Bm[1, k]
+        G[0, 0] = L[c, 0]
+        G[0, 1] = L[c, 1]
+        G[1, 2] = L[c, 0]
+        G[1, 3] = L[c, 1]
+        for k in range(4):
+            for a in range(2):
+                dfdF[a, k] = K[a, 0] * G[0, k] + K[a, 1] * G[1, k]
+            dtdF[k] = T[0] * G[0, k] + T[1] * G[1, k]
+            ndlF[k] = nx * G[0, k] + ny * G[1, k]
+        # rows: +df on i (0, 1), -df on j (2, 3), torque / r on i, j (4, 5)
+        for k in range(6):
+            loc[0, k] = dfdx[0, k] + e[0] * dtdx[k] + e2[0] * ndlx[k]
+            loc[1, k] = dfdx[1, k] + e[1] * dtdx[k] + e2[1] * ndlx[k]
+            loc[2, k] = -dfdx[0, k] + e[2] * dtdx[k] + e2[2] * ndlx[k]
+            loc[3, k] = -dfdx[1, k] + e[3] * dtdx[k] + e2[3] * ndlx[k]
+            loc[4, k] = e[4] * dtdx[k] + e2[4] * ndlx[k]
+            loc[5, k] = e[5] * dtdx[k] + e2[5] * ndlx[k]
+        for k in range(4):
+            locF[0, k] = dfdF[0, k] + e[0] * dtdF[k] + e2[0] * ndlF[k]
+            locF[1, k] = dfdF[1, k] + e[1] * dtdF[k] + e2[1] * ndlF[k]
+            locF[2, k] = -dfdF[0, k] + e[2] * dtdF[k] + e2[2] * ndlF[k]
+            locF[3, k] = -dfdF[1, k] + e[3] * dtdF[k] + e2[3] * ndlF[k]
+            locF[4, k] = e[4] * dtdF[k] + e2[4] * ndlF[k]
+            locF[5, k] = e[5] * dtdF[k] + e2[5] * ndlF[k]
+        i = ci[c]
+        j = cj[c]
+        gidx[0] = idx_u[i, 0]
+        gidx[1] = idx_u[i, 1]
+        gidx[2] = idx_u[j, 0]
+        gidx[3] = idx_u[j, 1]
+        gidx[4] = idx_w[i]
+        gidx[5] = idx_w[j]
+        f0 = -fn[c] * nx + ft[c] * tx
+        f1 = -fn[c] * ny + ft[c] * ty
+        fv = (f0, f1)
+        for r in range(6):
+            if gidx[r] < 0:
+                continue
+            for k in range(6):
+                if gidx[k] >= 0:
+                    rows[nz] = gidx[r]
+                    cols[nz] = gidx[k]
+                    vals[nz] = loc[r, k]
+                    nz += 1
+            for k in range(4):
+                A_qF[gidx[r], k] += locF[r, k]
+        # stress rows iJ = 2 i + J: df_i L_J + f_i (F^-1 (u_j - u_i))_J
+        for a in range(2):
+            for J in range(2):
+                for k in range(6):
+                    if gidx[k] >= 0:
+                        A_Fq[2 * a + J, gidx[k]] += dfdx[a, k] * L[c, J] + fv[a] * FinvB[J, k]
+                for k in range(4):
+                    A_FF[2 * a + J, k] += dfdF[a, k] * L[c, J]
+    return rows[:nz], cols[:nz], vals[:nz], A_qF, A_Fq, A_FF
+
+
 def assemble(state: RVEState, *, sliding: str = "slide"):
     """Sparse Jacobian blocks of the linearised network (module docstring, eq. 2-3).
+
+    Returns
+    -------
+    A_qq : scipy.sparse.csc_matrix (m, m); A_qF : (m, 4); A_Fq : (4, m); A_FF : (4, 4)
+        d(net force, torque / r of retained discs; S_ref P) / d(u, r theta; F) [N/m].
+    info : dict
+        ``dof_disc`` (m,) disc of each unknown, ``dof_kind`` (m,) 0 u_x, 1 u_y, 2 r theta,
+        counts of rattlers, free spins, contacts, sliding contacts, the network itself.
+    """
+    if sliding not in SLIDING_MODES:
+        raise ValueError(f"sliding: must be one of {SLIDING_MODES}, got {sliding!r}")
+    p = state.params
+    nd = state.n
+    net = contact_network(state)
+    kn, kt, mu = p.kn, p.kt, p.mu
+    slide_eff = np.ones(net.size, dtype=bool) if (mu == 0.0 or kt == 0.0) else (
+        net.sliding.copy() if sliding == "slide" else np.zeros(net.size, dtype=bool))
+    disc, keep_c, spin = _retained(net, nd, ~slide_eff)
+    Finv = np.linalg.inv(state.F)
+
+    # unknown numbering: u_x, u_y of every retained disc but the pinned one, then r theta of spinning discs
+    kept = np.flatnonzero(disc)
+    pinned = int(kept[0]) if kept.size else -1
+    idx_u = -np.ones((nd, 2), dtype=np.int64)
+    movable = kept[kept != pinned]
+    idx_u[movable, 0] = 2 * np.arange(movable.size)
+    idx_u[movable, 1] = 2 * np.arange(movable.size) + 1
+    nu = 2 * movable.size
+    spinning = np.flatnonzero(spin)
+    idx_w = -np.ones(nd, dtype=np.int64)
+    idx_w[spinning] = nu + np.arange(spinning.size)
+    m = nu + spinning.size
+    dof_disc = np.concatenate([np.repeat(movable, 2), spinning]).astype(np.int64)
+    dof_kind = np.concatenate([np.tile([0, 1], movable.size), np.full(spinning.size, 2)]).astype(np.int64)
+
+    c = np.flatnonzero(keep_c)
+    i, j = net.i[c], net.j[c]
+    mu_eff = mu if (mu > 0.0 and kt > 0.0) else 0.0
+    ri, rj = state.radius[i], state.radius[j]
+    rows, cols, vals, A_qF, A_Fq, A_FF = _assemble_kernel(
+        i, j, np.ascontiguousarray(net.n[c]), np.ascontiguousarray(net.t[c]), np.ascontiguousarray(net.L[c]),
+        net.fn[c], net.ft[c], net.dist[c], ri, rj, slide_eff[c], float(kn), float(kt), float(mu_eff),
+        idx_u, idx_w, np.ascontiguousarray(Finv), int(m))
+    A_qq = sp.coo_matrix((vals, (rows, cols)), shape=(m, m)).tocsc()
+    info = {
+        "dof_disc": dof_disc, "dof_kind": dof_kind, "network": net,
+        "contacts": int(net.size), "contacts_used": int(c.size),
+        "sliding_contacts": int(np.sum(net.sliding & keep_c)) if (mu > 0.0 and kt > 0.0) else 0,
+        "rattlers": int(nd - disc.sum()),
+        "free_spins": int(disc.sum() - spinning.size),
+        "pinned_disc": pinned,
+        "unknowns": int(m),
+    }
+    return A_qq, A_qF, A_Fq, A_FF, info
+
+
+def assemble_reference(state: RVEState, *, sliding: str = "slide"):
+    """:func:`assemble` written with numpy per-contact blocks and einsum: the slow, obvious
+    reference of the compiled assembly (tests compare the two).
 
     Returns
     -------

@@ -266,3 +266,23 @@ def test_condensed_fast_path_gives_the_full_paths_bits_and_the_full_path_is_dete
     b, diag = condensed_tangent(unjammed, report=True)
     assert diag["mechanisms"] > 0
     assert a.tobytes() == b.tobytes() == condensed_tangent(unjammed).tobytes()
+
+
+@pytest.mark.parametrize("sliding", ["slide", "stick"])
+def test_compiled_assembly_equals_the_numpy_reference(prepared, sliding):
+    """The compiled per-contact assembly (condensed._assemble_kernel) against the einsum reference,
+    on a state driven 1 % in biaxial compression without relaxation (sliding contacts present)."""
+    from worker import condensed
+
+    st = prepared(100)
+    F = np.diag([1.0 / 0.99, 0.99])
+    driven, _ = rve.advance(st, {"xx": F[0, 0], "xy": 0.0, "yx": 0.0, "yy": F[1, 1]}, 2000)
+    a = condensed.assemble(driven, sliding=sliding)
+    b = condensed.assemble_reference(driven, sliding=sliding)
+    if sliding == "slide":
+        assert a[4]["sliding_contacts"] > 0
+    for x, y in zip(a[:4], b[:4]):
+        x = x.toarray() if hasattr(x, "toarray") else x
+        y = y.toarray() if hasattr(y, "toarray") else y
+        assert np.max(np.abs(x - y)) <= 1e-14 * np.max(np.abs(y))
+    assert {k: v for k, v in a[4].items() if k != "network"} .keys() == {k for k in b[4] if k != "network"}
