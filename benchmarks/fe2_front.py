@@ -39,7 +39,7 @@ sys.path.insert(0, str(ROOT))
 
 TODAY = {"material.dem.integrator": "gear", "tangent.relax_damping": 0.7, "tangent.relax_fire": False,
          "tangent.inertial_iter": 1.5e-4, "tangent.inertial_tangent": 1.5e-5, "solver.tol": 1e-3,
-         "tangent.newton": "rate"}
+         "solver.floor_tol": 1e-2, "tangent.newton": "rate"}
 FIRE = {"material.dem.integrator": "verlet", "tangent.relax_damping": 0.0, "tangent.relax_fire": True}
 VARIANTS = [
     ("today (gear, damped 0.7, Ii 1.5e-4)", {}),

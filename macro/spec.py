@@ -88,9 +88,9 @@ class TangentSpec(_Spec):
     method: Literal["rate", "algorithmic", "condensed"] = Field("rate", json_schema_extra=_u("-"))
     df: float = Field(0.01, gt=0.0, description="variation step", json_schema_extra=_u("1"))
     eps: float = Field(2.0e-5, gt=0.0, description="perturbation of F (absolute)", json_schema_extra=_u("1"))
-    # defaults measured on the run time / error front (docs/time_vs_error.md): with the damped
-    # relaxation, inertial numbers 10x below the paper's (1.5e-3, 1.5e-4) are cheaper and far
-    # closer to the quasi-static limit
+    # scene defaults, measured on the FE2 time / error front at the paper's size (docs/fe2_front.md):
+    # FIRE 2.0 relaxations at inertial numbers 10x below the paper's (1.5e-3, 1.5e-4); the paper's
+    # own settings are worker.gauss.PAPER_SETTINGS
     inertial_iter: float = Field(1.5e-4, gt=0.0, le=0.5, description="inertial number of base (iteration) "
                                  "runs (the paper: 1.5e-3)", json_schema_extra=_u("1"))
     inertial_tangent: float = Field(1.5e-5, gt=0.0, le=0.5, description="inertial number of variation and "
@@ -99,11 +99,11 @@ class TangentSpec(_Spec):
                        json_schema_extra=_u("1"))
     max_relax_steps: int | None = Field(None, ge=1, description="relaxation step cap (default: the DEM's)",
                                         json_schema_extra=_u("1"))
-    relax_damping: float = Field(0.7, ge=0.0, lt=1.0, description="local (Cundall) damping alpha of the "
+    relax_damping: float = Field(0.0, ge=0.0, lt=1.0, description="local (Cundall) damping alpha of the "
                                  "relaxation ending every Gauss-point run; drives are never damped (0: none, "
                                  "as the paper)",
                                  json_schema_extra=_u("1"))
-    relax_fire: StrictBool = Field(False, description="FIRE 2.0 relaxations (Guenole et al. 2020; adaptive time "
+    relax_fire: StrictBool = Field(True, description="FIRE 2.0 relaxations (Guenole et al. 2020; adaptive time "
                                    "step up to material.dem fire_dt_max sqrt(m_min/k_n)), alone or with relax_damping",
                                    json_schema_extra=_u("-"))
     fallback_floor: float = Field(1.0e-4, gt=0.0, description="increment floor below which the scene's "
@@ -150,9 +150,11 @@ class FarmSpec(_Spec):
 class SolverSpec(_Spec):
     """Incremental Newton-Raphson options (all dimensionless)."""
 
-    tol: float = Field(1.0e-6, gt=0.0, lt=1.0, description="relative residual |T^T R| / |f| for convergence",
+    # tol 1e-3: above the DEM stress noise; 1e-4 cost 1.7 times the wall time for the same answer and
+    # 1e-6 took 7-19 Newton iterations per step where 1e-3 took 3-4 (docs/time_vs_error.md)
+    tol: float = Field(1.0e-3, gt=0.0, lt=1.0, description="relative residual |T^T R| / |f| for convergence",
                        json_schema_extra=_u("1"))
-    floor_tol: float = Field(1.0e-3, gt=0.0, lt=1.0, description="looser tolerance accepted when the "
+    floor_tol: float = Field(1.0e-2, gt=0.0, lt=1.0, description="looser tolerance accepted when the "
                              "residual stagnates (material noise floor)", json_schema_extra=_u("1"))
     max_iter: int = Field(20, ge=1, le=1000, description="Newton iterations per step", json_schema_extra=_u("1"))
     stagnation_ratio: float = Field(0.9, gt=0.0, le=1.0, description="stagnation when r_k > ratio r_(k-1) "

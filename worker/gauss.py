@@ -110,6 +110,12 @@ def _positive(name: str, value) -> float:
     return v
 
 
+# The paper's Gauss-point settings: GaussOptions' own defaults (the API, the stability study).
+# The FE2 scenes' defaults differ where the time / error front moved them (macro.spec.TangentSpec:
+# inertial numbers 1.5e-4 / 1.5e-5, FIRE 2.0 relaxations).
+PAPER_SETTINGS = {"method": "rate", "df": 0.01, "eps": 2.0e-5, "inertial_iter": 1.5e-3, "inertial_tangent": 1.5e-4,
+                  "tol": 1.0e-5, "relax_damping": 0.0, "relax_fire": False}
+
 # options added after runs were first stored, at the value that older runs meant
 ABSENT_AS = {"relax_fire": False, "eps_relative": None, "eps_floor": 2.0e-7, "eps_cap": 2.0e-5}
 

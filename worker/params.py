@@ -46,7 +46,9 @@ class DemParams:
     damping : zeta, normal viscous damping as a fraction of critical per pair.
     attractive : allow the total normal force to turn attractive (LAMMPS default, True) or
         clip it at 0 (False).
-    integrator : "gear" (third-order predictor-corrector, default) or "verlet".
+    integrator : "verlet" (velocity Verlet, default: its stable step is three times Gear's, so it
+        costs a third per unit strain, with the same physics on the LAMMPS checks) or "gear"
+        (the paper's third-order predictor-corrector).
     dt_factor : time step as a fraction of sqrt(m_min / k_n); None takes the integrator default.
     skin : Verlet-list skin [m].
     inertial_number : I = strain_rate sqrt(<m> / sigma0) of drives (iterations).
@@ -82,7 +84,7 @@ class DemParams:
     mu_prep: float = 0.0
     damping: float = 0.98
     attractive: bool = True
-    integrator: str = "gear"
+    integrator: str = "verlet"
     dt_factor: float | None = None
     skin: float = 5.0e-4
     inertial_number: float = 1.0e-3

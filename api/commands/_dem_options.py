@@ -16,8 +16,8 @@ DEM_OPTIONS = (
     ("--sigma0", "sigma0", float, "confining stress [N/m] (default 1e5)"),
     ("--inertial-number", "inertial_number", float, "inertial number of drives (default 1e-3)"),
     ("--tol", "tol", float, "equilibrium residual tolerance (default 1e-5)"),
-    ("--integrator", "integrator", str, "gear (default) | verlet"),
-    ("--dt-factor", "dt_factor", float, "time step / sqrt(m_min/k_n) (default: gear 0.05, verlet 0.15)"),
+    ("--integrator", "integrator", str, "verlet (default) | gear"),
+    ("--dt-factor", "dt_factor", float, "time step / sqrt(m_min/k_n) (default: verlet 0.15, gear 0.05)"),
 )
 
 
