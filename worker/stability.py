@@ -400,10 +400,11 @@ class PartCache:
     a temporary file and renamed (a half-written entry is never read). The fingerprint hashes
     everything an entry depends on: the DEM parameters of the case (with n and seed), the study's
     path and tangent settings (test, strain, dE, inertial numbers, tolerance, noise band) and the
-    state layout version. JSON keeps floats exactly (``repr`` round trip), so an entry read back
-    has the bits it was computed with. ``root=None`` keeps entries in memory only.
-    The code itself is not in the fingerprint: bump ``VERSION`` when a change alters the numbers
-    a piece holds (or use a new directory).
+    state layout version, and the preparation key of the case's sample (its protocol, the code and
+    the parameters that make it: pieces computed on another sample are never taken). JSON keeps
+    floats exactly (``repr`` round trip), so an entry read back has the bits it was computed with.
+    ``root=None`` keeps entries in memory only. Bump ``VERSION`` when a change alters the numbers
+    a piece holds without changing its sample (or use a new directory).
     """
 
     VERSION = 1
@@ -425,7 +426,11 @@ class PartCache:
 
         # settings added later enter only when set, so that earlier pieces keep their names
         desc = omit_absent(params.describe())
+        from .rve import prep_key
+
+        # the sample the pieces are computed on: its preparation's protocol, code and parameters
         d = {"version": PartCache.VERSION, "state_version": STATE_VERSION, "params": desc,
+             "sample": prep_key(params),
              "tol": tol, **{k: getattr(study, k) for k in (
                  "test", "strain", "dE", "inertial_iter", "inertial_tangent", "rel_noise")},
              **omit_absent({"relax_damping": study.relax_damping, "relax_fire": study.relax_fire},

@@ -20,9 +20,9 @@ def test_fem_command_writes_result_and_plot(tmp_path, capsys):
     out = tmp_path / "out"
     # the scene file with a solver tolerance no default has, to see that the file's values are used
     text = (SCENES / "biaxial-smooth-small.toml").read_text()
-    assert text.count("\ntol = 1.0e-3 ") == 1
+    assert text.count("\nmax_iter = 20") == 1
     scene = tmp_path / "biaxial-smooth-small.toml"
-    scene.write_text(text.replace("\ntol = 1.0e-3 ", "\ntol = 2.5e-4 "))
+    scene.write_text(text.replace("\nmax_iter = 20", "\ntol = 2.5e-4\nmax_iter = 20"))
     args = _parser().parse_args(["fem", str(scene), "--material", "neo-hookean",
                                  "--out", str(out), "--steps", "4"])
     assert args.func(args) == 0

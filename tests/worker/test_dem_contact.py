@@ -116,7 +116,7 @@ def test_sliding_disc_under_integration_slides_at_mu_fn():
     st.w[:] = [50.0, 50.0]  # both spin the same way: their surfaces slide against each other
     st.pft[:] = 0.0
     seen = {"slide": 0, "tension": 0}
-    for k in range(1, 30):
+    for k in range(1, 40):
         st2, _ = hold(st, k)
         _, _, _, _, pfn2, pft2 = rve.contact_state(st2)
         fn, ft = pfn2[0], pft2[0]
@@ -126,8 +126,9 @@ def test_sliding_disc_under_integration_slides_at_mu_fn():
         if fn < 0:
             assert ft == 0.0
             seen["tension"] += 1
-    # both regimes were crossed (measured: sliding from step 9, tension from step 17)
-    assert seen["slide"] >= 3 and seen["tension"] >= 3
+    # both regimes were crossed (measured with Verlet, the default: 2 steps at the sliding limit,
+    # then 20 under tension)
+    assert seen["slide"] >= 2 and seen["tension"] >= 3
 
 
 def test_no_friction_under_net_tension_hand_case():
@@ -208,7 +209,7 @@ def test_affine_drive_gives_no_kick():
 
 @pytest.mark.parametrize("kw,field", [
     (dict(n=1), "n"), (dict(r_min=-1e-3), "r_min"), (dict(r_min=3e-3, r_max=2e-3), "r_max"),
-    (dict(mu=-0.1), "mu"), (dict(kappa=0.0), "kappa"), (dict(dt_factor=0.1), "dt_factor"),
+    (dict(mu=-0.1), "mu"), (dict(kappa=0.0), "kappa"), (dict(integrator="gear", dt_factor=0.1), "dt_factor"),
     (dict(integrator="verlet", dt_factor=0.3), "dt_factor"), (dict(kappa=float("nan")), "kappa"),
     (dict(integrator="euler"), "integrator"), (dict(damping=1.0), "damping"),
 ])

@@ -216,10 +216,11 @@ def test_command_line(tmp_path, sample_cache, prepared):
     assert main(["stability", "--sizes", "100", "--points", "0", "--out", str(out)]) == 2
 
 
-def test_committed_full_size_pieces_keep_their_names():
-    """The pieces of the full-size study committed in docs/ (docs/stability.md section 4.2) are
-    found by a rerun of its command only while the fingerprint of those settings is unchanged:
-    a setting added later (relax_damping) must not enter it at its old meaning, 0."""
+def test_pieces_are_named_by_their_sample_and_settings():
+    """A piece of the study is found again only for the same sample (its preparation key: protocol,
+    code, parameters) and settings. The pieces committed in docs/ (docs/stability.md section 4.2)
+    were computed on samples of the earlier preparation protocol: a rerun of their command does not
+    take them; settings added later (relax_damping, relax_fire) enter the name only when set."""
     import tarfile
     from pathlib import Path
 
@@ -234,7 +235,11 @@ def test_committed_full_size_pieces_keep_their_names():
     params, study = params_from_args(args), study_from_args(args)
     tol = params.tol if study.tol is None else study.tol
     fp = PartCache.fingerprint(params.replace(n=3025, seed=1), study, tol)
-    assert len(names) > 200 and all(n.startswith(f"{fp}-N3025-s1-k") for n in names)
+    assert len(names) > 200 and not any(n.startswith(f"{fp}-") for n in names)
+    assert PartCache.fingerprint(params.replace(n=3025, seed=1), study, tol) == fp           # stable
+    assert PartCache.fingerprint(params.replace(n=3025, seed=1, kappa=2000.0), study, tol) != fp   # another sample
+    # a run-only parameter that the preparation leaves out still names the pieces (their numbers change)
+    assert PartCache.fingerprint(params.replace(n=3025, seed=1, mu=0.3), study, tol) != fp
     damped = study_from_args(build_parser().parse_args(["stability", "biaxial", "--sizes", "3025",
                                                         "--relax-damping", "0.7"]))
     assert PartCache.fingerprint(params.replace(n=3025, seed=1, relax_damping=0.7), damped, tol) != fp
