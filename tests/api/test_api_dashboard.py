@@ -36,7 +36,11 @@ def _missing() -> str | None:
     return None
 
 
-pytestmark = pytest.mark.skipif(_missing() is not None, reason=_missing() or "")
+# A local run without a browser skips these tests and says why; CI (.ci/run sets
+# RVEFARM_REQUIRE_BROWSER=1 after installing chromium) fails instead of skipping.
+if os.environ.get("RVEFARM_REQUIRE_BROWSER") == "1" and _missing() is not None:
+    raise RuntimeError(f"RVEFARM_REQUIRE_BROWSER=1 but {_missing()}")
+pytestmark = pytest.mark.skipif(_missing() is not None, reason=f"local run without a browser: {_missing()}")
 
 
 @pytest.fixture
