@@ -17,7 +17,9 @@ vectors, so the prestress sets the scale from step 0 on). A step (lambda_n -> la
    matrix, rho > divergence_factor rho_0, or the iteration cap with rho > floor_tol fail the step.
    Stagnation: after an update made with a fresh tangent, rho_k > stagnation_ratio rho_(k-1)
    means the material's noise floor is reached; the step is accepted when rho_k <= floor_tol,
-   else it fails. After an update with a reused tangent, the same symptom only forces a fresh D;
+   else it fails. A step that fails for any reason but had an iterate at or below floor_tol is
+   accepted at that iterate instead (evaluated again: the same trial F, the same response).
+   After an update with a reused tangent, the same symptom only forces a fresh D;
 3. on success: ``material.commit()``, record the outputs; after ``easy_steps`` steps in a row with
    at most ``easy_iterations`` corrections the increment grows by ``growth_factor`` up to
    ``max_growth`` times the nominal 1/steps (1 by default: the nominal step); a step that needed
@@ -225,9 +227,25 @@ class _Newton:
             evals += 1
             tangents += int(need_D)
             dem += ds
-            if st is None:
+
+            def fail(why: str) -> _Attempt:
+                # the attempt's best iterate within floor_tol is accepted at once (as a stagnation
+                # at the floor would be) rather than cut back: a noisy material's residual can
+                # rise again past it (seen past the biaxial's peak: best 6.9e-3, last 1.7e-2)
+                if best[1] is not None and best[0] <= o.floor_tol:
+                    if st is not None and np.array_equal(best[1], a):
+                        return _Attempt(True, st, hist, it, evals, tangents, accepted_by="floor", dem_steps=dem)
+                    sb, _, db = self.evaluate(best[1], lam1, True)   # the same trial F: the same response
+                    if sb is not None and sb.rho <= o.floor_tol:
+                        if sb.resp.D is not None:
+                            self.D_keep, self.D_age = sb.resp.D, 0
+                        return _Attempt(True, sb, hist + [sb.rho], it, evals + 1, tangents + 1,
+                                        accepted_by="floor", dem_steps=dem + db)
                 return _Attempt(False, None, hist, it, evals, tangents, reason=why, dem_steps=dem,
                                 best_rho=best[0], best_a=best[1])
+
+            if st is None:
+                return fail(why)
             if st.resp.D is not None:
                 self.D_keep, self.D_age, force_D = st.resp.D, 0, False
             rho = st.rho
@@ -236,8 +254,6 @@ class _Newton:
                 best = [rho, a.copy()]
             log.debug("  lambda=%.6g it=%d rho=%.3e tangent=%s", lam1, it, rho, need_D)
             done = lambda by: _Attempt(True, st, hist, it, evals, tangents, accepted_by=by, dem_steps=dem)  # noqa: E731
-            fail = lambda why: _Attempt(False, None, hist, it, evals, tangents, reason=why, dem_steps=dem,  # noqa: E731
-                                        best_rho=best[0], best_a=best[1])
             if rho <= o.tol:
                 return done("tol")
             if o.noise_factor > 0.0 and rho <= o.noise_factor * self.noise_residual(st):

@@ -121,6 +121,46 @@ def test_steps_within_the_measured_noise_are_accepted_at_the_noise():
     np.testing.assert_allclose(on.final.sigma, exact.final.sigma, rtol=1e-5)
 
 
+def test_a_failed_step_is_accepted_at_its_best_iterate_within_floor_tol():
+    """A material whose stress at one point jumps by +-60 % from the fourth new trial F of a step on (a 400-disc
+    cell past the peak does so) and that answers a repeated F as before (the farm's tasks do): the
+    residual dips below floor_tol at the third iterate, then rises and stagnates above it. The step
+    is accepted at that best iterate (evaluated again, same answer) instead of being cut back."""
+    from macro.material import MaterialResponse
+
+    class Jumpy:
+        def __init__(self, inner):
+            self.inner, self.n_points = inner, inner.n_points
+            self.memo, self.new = {}, 0
+
+        def evaluate(self, F, need_tangent):
+            key = np.asarray(F).tobytes()
+            if key not in self.memo:
+                self.new += 1
+                r = self.inner.evaluate(F, True)
+                P = r.P.copy()
+                if self.new >= 4:        # one point's stress jumps by 60 %, either way
+                    P[0] *= 1.0 + 0.6 * (-1.0) ** self.new
+                self.memo[key] = MaterialResponse(P=P, D=r.D, converged=r.converged)
+            return self.memo[key]
+
+        def commit(self):
+            self.inner.commit()
+            self.memo, self.new = {}, 0
+
+    spec, problem, mat = _setup(steps=1, tol=1e-12, floor_tol=3e-2, max_cutbacks=0, predictor="none")
+    res = solve(problem, Jumpy(mat), spec.solver)
+    assert res.finished and res.n_cutbacks == 0
+    rec = res.final
+    assert rec.accepted_by == "floor"
+    r = rec.residuals
+    assert min(r[:-1]) <= 3e-2 and r[-2] > 3e-2           # the last iterate had risen above the floor
+    assert r[-1] == min(r[:-1])                           # accepted at the best one, the same answer
+    # without the rule (the material jumps from the start) the same step has no such iterate: it fails
+    spec, problem, mat = _setup(steps=1, tol=1e-12, floor_tol=1e-4, max_cutbacks=0, predictor="none")
+    assert solve(problem, Jumpy(mat), spec.solver).status == "failed"
+
+
 def test_material_non_convergence_triggers_cutback_and_run_finishes():
     strain, steps, limit = 0.1, 2, 0.012
     spec, problem, mat = _setup("oedometer", "smooth", n=2, strain=strain, steps=steps)
