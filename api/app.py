@@ -12,12 +12,15 @@ builds a dask client itself (``rvefarm serve`` does, see :mod:`api.commands.serv
 """
 from __future__ import annotations
 
+import math
+
 import logging
 import re
 from contextlib import asynccontextmanager
 
 from fastapi import FastAPI, Request
-from fastapi.exception_handlers import http_exception_handler, request_validation_exception_handler
+from fastapi.encoders import jsonable_encoder
+from fastapi.exception_handlers import http_exception_handler
 from fastapi.exceptions import HTTPException, RequestValidationError
 from fastapi.openapi.utils import get_openapi
 from fastapi.responses import JSONResponse
@@ -174,7 +177,9 @@ def create_app(manager: RunManagerProtocol, settings: Settings | None = None, *,
             except HTTPException as denied:
                 return JSONResponse({"detail": denied.detail}, status_code=denied.status_code,
                                     headers=denied.headers)
-        return await request_validation_exception_handler(request, exc)
+        # the errors echo the input: a NaN, an Infinity or a 1e400 (parsed as inf) cannot be encoded
+        # as JSON, so non-finite numbers are answered as their names
+        return JSONResponse({"detail": _json_safe(jsonable_encoder(exc.errors()))}, status_code=422)
 
     @app.exception_handler(StarletteHTTPException)
     async def _http_error(request: Request, exc: StarletteHTTPException):
@@ -191,3 +196,14 @@ def create_app(manager: RunManagerProtocol, settings: Settings | None = None, *,
         return JSONResponse({"detail": "request body nested too deeply"}, status_code=400)
 
     return app
+
+
+def _json_safe(x):
+    """``x`` with every non-finite float replaced by "NaN", "Infinity" or "-Infinity" (JSON has none)."""
+    if isinstance(x, float) and not math.isfinite(x):
+        return "NaN" if x != x else ("Infinity" if x > 0 else "-Infinity")
+    if isinstance(x, dict):
+        return {k: _json_safe(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [_json_safe(v) for v in x]
+    return x

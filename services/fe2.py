@@ -55,10 +55,21 @@ class Cancelled(Exception):
     """The run was cancelled (its store is kept)."""
 
 
+RUN_ID_PATTERN = r"^[A-Za-z0-9][A-Za-z0-9._:-]{0,199}$"
+"""Every run id matches it (the routes use it too): ASCII, starting with a letter or digit,
+at most 200 characters (a file name in the store's directory)."""
+
+
 def new_run_id(name: str) -> str:
+    """An id for a run named ``name``: an ASCII slug of the name (letters, digits, '-', '_'; other
+    characters become '-', runs of them one; at most 60), a UTC stamp and a random suffix. A name
+    with no ASCII letter or digit gives "run"."""
     stamp = datetime.now(timezone.utc).strftime("%Y%m%dT%H%M%S")
-    safe = "".join(c if c.isalnum() or c in "-_" else "-" for c in name)[:60]
-    return f"{safe}-{stamp}-{uuid.uuid4().hex[:6]}"
+    slug = "".join(c if (c.isascii() and (c.isalnum() or c in "-_")) else "-" for c in name)
+    while "--" in slug:
+        slug = slug.replace("--", "-")
+    slug = slug.strip("-_")[:60].rstrip("-_") or "run"
+    return f"{slug}-{stamp}-{uuid.uuid4().hex[:6]}"
 
 
 def dem_params(spec: SceneSpec):

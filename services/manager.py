@@ -181,8 +181,15 @@ class RunManager:
         except _Interrupted:
             executor.cancel()
             self.store.update_run(run_id, status="running", error=None)  # resumable by the next manager
-        except Exception:
+        except Exception as exc:
             log.exception("run %s failed", run_id)
+            # a failure in any phase (a sample's preparation, the store, the solver) is recorded
+            # with its reason, so that no take-over scan queues the run again by itself
+            try:
+                if self.store.run_attrs(run_id).get("status") in ("queued", "running"):
+                    self.store.update_run(run_id, status="failed", error=f"{type(exc).__name__}: {exc}")
+            except Exception:
+                log.exception("run %s: its failure could not be recorded", run_id)
         finally:
             with self._lock:
                 self._driving.discard(run_id)

@@ -15,12 +15,14 @@ from __future__ import annotations
 
 import logging
 from typing import Annotated, Any
+from urllib.parse import quote
 
 from fastapi import APIRouter, Depends, HTTPException, Path, Request, Response, status
 from fastapi.exceptions import RequestValidationError
 from pydantic import BaseModel, ConfigDict, Field, StrictBool, StrictFloat, StrictInt, StrictStr, ValidationError
 
 from macro.spec import SceneSpec
+from services.fe2 import RUN_ID_PATTERN
 from services.protocol import RunConflict
 
 from ..deps import ManagerDep, SettingsDep, TokenDep
@@ -35,8 +37,7 @@ log = logging.getLogger(__name__)
 router = APIRouter(prefix="/runs", tags=["runs"])
 
 # Run ids are made by the manager; this pattern only keeps path tricks and junk out.
-RunId = Annotated[str, Path(description="run id, as answered by POST /runs",
-                            pattern=r"^\w[\w.:-]{0,199}$")]
+RunId = Annotated[str, Path(description="run id, as answered by POST /runs", pattern=RUN_ID_PATTERN)]
 
 SCENE_BODY_OPENAPI = {"requestBody": {
     "required": True, "description": "a scene spec: the same typed spec as the scene files (scenes/*.toml), as JSON",
@@ -131,7 +132,7 @@ def submit_run(_auth: TokenDep, spec: SceneBody, manager: ManagerDep, settings: 
                                        "input": None}]) from None
     except RuntimeError as exc:  # the manager is shutting down
         raise HTTPException(status_code=status.HTTP_503_SERVICE_UNAVAILABLE, detail=str(exc)) from None
-    response.headers["Location"] = f"/runs/{run_id}"
+    response.headers["Location"] = f"/runs/{quote(str(run_id), safe='')}"
     log.info("submitted run %s (%s)", run_id, spec.name)
     return RunCreated(id=str(run_id))
 

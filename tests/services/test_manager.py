@@ -146,3 +146,23 @@ def test_resume_of_a_cancelled_run_is_not_cancelled_again(tmp_path):
             m.resume("nope")
     finally:
         m.close()
+
+
+def test_a_run_that_fails_while_its_sample_is_prepared_is_failed_and_not_retried(tmp_path):
+    """A DEM scene whose preparation raises (a step cap too small for the compaction) was left
+    "running" and queued again by every take-over scan. Now it is "failed" with the reason, and
+    stays so across scans (lock timeout 1 s, scans every 0.5 s)."""
+    from .test_farm import scene
+
+    spec = scene(material={"dem": {"n": 40, "seed": 1, "max_prep_steps": 10}}, farm={"twin": False})
+    m = RunManager(None, str(tmp_path / "store"), lock_timeout=1.0, heartbeat=0.1)
+    try:
+        rid = m.submit(spec)
+        info = m.wait(rid, 60)
+        assert info.status == "failed", info
+        assert "max_prep_steps" in (info.error or ""), info.error
+        time.sleep(2.5)                               # several take-over scans
+        assert m.get(rid).status == "failed"
+        assert m.store.run_attrs(rid).get("lock") is None
+    finally:
+        m.close()
