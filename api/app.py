@@ -52,6 +52,47 @@ Sign convention: continuum mechanics, tension positive; SI units, 2D stresses in
 """
 
 
+class RequestGuard:
+    """ASGI middleware against cross-site requests and DNS rebinding, in every mode (with or without
+    a token): a Host header outside ``allowed`` (None: any) is a 400; a mutating request from
+    another origin (an ``Origin`` header whose host and port differ from the Host) is a 403; a
+    request with a body that is not ``application/json`` is a 415 (a browser's form or text/plain
+    POST, which needs no preflight, never reaches a route)."""
+
+    def __init__(self, app, allowed: frozenset | None) -> None:
+        self.app, self.allowed = app, allowed
+
+    async def __call__(self, scope, receive, send):
+        if scope["type"] != "http":
+            return await self.app(scope, receive, send)
+        headers = {k.decode("latin-1").lower(): v.decode("latin-1") for k, v in scope.get("headers") or []}
+        host = headers.get("host", "")
+        name = host.rsplit(":", 1)[0] if not host.endswith("]") else host
+        if self.allowed is not None and name.lower() not in self.allowed:
+            return await self._deny(scope, receive, send, 400, f"Host {host!r} is not served here "
+                                    "(allowed: the loopback names, --host and RVEFARM_ALLOWED_HOSTS)")
+        if scope["method"] in MUTATING:
+            origin = headers.get("origin")
+            if origin is not None and origin != "null":
+                from urllib.parse import urlsplit
+
+                o = urlsplit(origin)
+                if (o.netloc or "").lower() != host.lower():
+                    return await self._deny(scope, receive, send, 403, f"cross-origin request from {origin!r} refused")
+            elif origin == "null":
+                return await self._deny(scope, receive, send, 403, "cross-origin request from an opaque origin refused")
+            length = headers.get("content-length", "0")
+            has_body = (length.isdigit() and int(length) > 0) or "transfer-encoding" in headers
+            ctype = headers.get("content-type", "").split(";")[0].strip().lower()
+            if has_body and ctype != "application/json":
+                return await self._deny(scope, receive, send, 415, "a request body must be application/json")
+        return await self.app(scope, receive, send)
+
+    @staticmethod
+    async def _deny(scope, receive, send, code: int, detail: str):
+        await JSONResponse({"detail": detail}, status_code=code)(scope, receive, send)
+
+
 class BodySizeLimit:
     """ASGI middleware: 413 for a request body above ``limit`` bytes (declared or streamed)."""
 
@@ -158,6 +199,7 @@ def create_app(manager: RunManagerProtocol, settings: Settings | None = None, *,
     app.include_router(dashboard.router)
     app.mount("/static", StaticFiles(directory=dashboard.STATIC_DIR), name="static")
     app.add_middleware(BodySizeLimit, limit=settings.max_body_bytes)
+    app.add_middleware(RequestGuard, allowed=settings.host_allow_list)
 
     @app.exception_handler(UnknownRun)
     async def _unknown_run(request: Request, exc: UnknownRun) -> JSONResponse:

@@ -19,6 +19,7 @@ from pydantic import BaseModel, ConfigDict, Field, SecretStr, ValidationError
 __all__ = ["Settings", "is_loopback", "check_bind"]
 
 ENV_PREFIX = "RVEFARM_"
+MIN_TOKEN_LENGTH = 16
 
 
 class Settings(BaseModel):
@@ -42,6 +43,18 @@ class Settings(BaseModel):
     max_steps: int = Field(10000, ge=1, description="bound on loading.steps")
     max_body_bytes: int = Field(65536, ge=1024, description="bound on a request body [bytes]")
     poll_interval_s: float = Field(1.5, gt=0.0, le=60.0, description="dashboard refresh period [s]")
+    allowed_hosts: str = Field("", description="comma-separated Host names the API answers besides the "
+                               "loopback names and --host (RVEFARM_ALLOWED_HOSTS); '*' answers any")
+
+    @property
+    def host_allow_list(self) -> frozenset[str] | None:
+        """Host header names answered (lower case, no port), or None for any: the loopback names,
+        ``host`` itself and ``allowed_hosts``; a wildcard bind (0.0.0.0, ::) with no list, or '*',
+        answers any (such a bind needs a token)."""
+        extra = {h.strip().lower() for h in self.allowed_hosts.split(",") if h.strip()}
+        if "*" in extra or (self.host in ("0.0.0.0", "::") and not extra):
+            return None
+        return frozenset({"127.0.0.1", "localhost", "::1", "[::1]", self.host.lower()} | extra)
 
     @property
     def token_value(self) -> str | None:
@@ -104,8 +117,13 @@ def check_bind(settings: Settings) -> None:
     Raises
     ------
     ValueError
-        When ``settings.host`` is not a loopback address and no token is configured.
+        When ``settings.host`` is not a loopback address and no token is configured, or the
+        token is shorter than ``MIN_TOKEN_LENGTH`` characters.
     """
     if not is_loopback(settings.host) and settings.token_value is None:
         raise ValueError(f"refusing to bind {settings.host!r} (not a loopback address) without a token: "
                          "set RVEFARM_TOKEN, or bind 127.0.0.1")
+    token = settings.token_value
+    if token is not None and len(token) < MIN_TOKEN_LENGTH:
+        raise ValueError(f"RVEFARM_TOKEN: a token of {len(token)} characters is too short to resist guessing: "
+                         f"give at least {MIN_TOKEN_LENGTH} (e.g. openssl rand -hex 32)")

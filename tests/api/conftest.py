@@ -56,7 +56,7 @@ def make_app():
 def client(make_app):
     """A TestClient on the stub manager, token configured."""
     from fastapi.testclient import TestClient
-    with TestClient(make_app(token=TOKEN)) as c:
+    with TestClient(make_app(token=TOKEN), base_url="http://127.0.0.1") as c:
         yield c
 
 

@@ -62,7 +62,7 @@ def test_any_name_gives_an_addressable_run_on_the_real_manager(tmp_path):
 
     manager = RunManager(None, str(tmp_path / "store"), max_concurrent=1)
     try:
-        with TestClient(create_app(manager, Settings(token=TOKEN, store=str(tmp_path / "store")))) as c:
+        with TestClient(create_app(manager, Settings(token=TOKEN, store=str(tmp_path / "store"))), base_url="http://127.0.0.1") as c:
             for name in ("тест", "中" * 60, "/abs/path", "(my run)"):
                 spec = {"name": name, "scene": "biaxial", "platen": "smooth", "sigma0": 1e5,
                         "mesh": {"nx": 1, "ny": 1}, "loading": {"strain": 0.01, "steps": 2},
@@ -75,3 +75,36 @@ def test_any_name_gives_an_addressable_run_on_the_real_manager(tmp_path):
                 assert c.get(f"/runs/{rid}/curves").status_code == 200
     finally:
         manager.close()
+
+
+def test_cross_site_requests_are_refused_in_the_no_token_mode(make_app):
+    """Without a token, a browser page elsewhere could POST to a loopback service: a text/plain
+    body (no preflight) is a 415, an Origin other than the service's a 403, a Host name the
+    service does not serve (DNS rebinding) a 400. Reads stay open."""
+    app = make_app()                                   # no token
+    with TestClient(app, base_url="http://127.0.0.1") as c:
+        body = json.dumps(load_spec())
+        r = c.post("/runs", content=body, headers={"Content-Type": "text/plain", "Origin": "http://evil.example"})
+        assert r.status_code in (403, 415), r.text
+        r = c.post("/runs", content=body, headers={"Content-Type": "text/plain"})
+        assert r.status_code == 415, r.text
+        r = c.post("/runs", content=body, headers={"Content-Type": "application/json", "Origin": "http://evil.example"})
+        assert r.status_code == 403, r.text
+        r = c.post("/runs", content=body, headers={"Content-Type": "application/json", "Origin": "null"})
+        assert r.status_code == 403, r.text
+        r = c.post("/runs", content=body, headers={"Content-Type": "application/json", "Origin": "http://127.0.0.1"})
+        assert r.status_code == 202, r.text                                          # same origin
+        assert c.get("/runs").status_code == 200
+        assert c.get("/runs", headers={"Host": "attacker.example"}).status_code == 400
+        assert c.get("/health", headers={"Host": "localhost:8000"}).status_code == 200
+    wide = make_app(allowed_hosts="farm.lab.example")
+    with TestClient(wide, base_url="http://farm.lab.example") as c:
+        assert c.get("/health").status_code == 200
+
+
+def test_a_short_token_is_refused_at_start():
+    from api.settings import MIN_TOKEN_LENGTH, Settings, check_bind
+
+    with pytest.raises(ValueError, match="RVEFARM_TOKEN"):
+        check_bind(Settings(token="t" * (MIN_TOKEN_LENGTH - 1)))
+    check_bind(Settings(token="t" * MIN_TOKEN_LENGTH))

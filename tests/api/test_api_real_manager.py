@@ -69,7 +69,7 @@ def _check_histories(c: TestClient, run_id: str, spec: dict) -> tuple[dict, dict
 
 def test_rest_flow_on_the_real_manager(real_app):
     spec = load_spec("oedometer-small")
-    with TestClient(real_app) as c:
+    with TestClient(real_app, base_url="http://127.0.0.1") as c:
         assert c.post("/runs", json=spec).status_code == 401
         bad = copy.deepcopy(spec)
         bad["mesh"]["width"] = 0
@@ -98,7 +98,7 @@ def test_rest_flow_on_the_real_manager(real_app):
 def test_cancel_on_the_real_manager(real_app):
     spec = load_spec("oedometer-small", steps=5000)
     spec["name"] = "to-cancel"
-    with TestClient(real_app) as c:
+    with TestClient(real_app, base_url="http://127.0.0.1") as c:
         run_id = c.post("/runs", json=spec, headers=AUTH).json()["id"]
         assert c.delete(f"/runs/{run_id}").status_code == 401
         r = c.delete(f"/runs/{run_id}", headers=AUTH)
@@ -118,7 +118,7 @@ def test_resume_a_failed_run_with_more_iterations_on_the_real_manager(real_app):
     spec = {"name": "fail-at-the-last-step", "scene": "biaxial", "sigma0": 1.0e5, "mesh": {"nx": 2, "ny": 2},
             "loading": {"strain": 0.6, "steps": 6}, "material": {"kind": "neo-hookean"},
             "solver": {"tol": 1e-9, "floor_tol": 1e-9, "max_cutbacks": 0, "predictor": "none", "max_iter": 4}}
-    with TestClient(real_app) as c:
+    with TestClient(real_app, base_url="http://127.0.0.1") as c:
         run_id = c.post("/runs", json=spec, headers=AUTH).json()["id"]
         info = _poll(c, run_id, 60)
         assert info["status"] == "failed" and "no convergence in 4 iterations" in info["error"], info
@@ -144,7 +144,7 @@ def test_tiny_dem_run_through_the_api(real_app):
     spec = load_spec("oedometer-small", kind="dem", steps=2)
     spec["material"]["dem"] = {"n": 30, "seed": 1}
     spec["farm"] = {"twin_points": 5}
-    with TestClient(real_app) as c:
+    with TestClient(real_app, base_url="http://127.0.0.1") as c:
         r = c.post("/runs", json=spec, headers=AUTH)
         assert r.status_code == 202, r.text
         info = _poll(c, r.json()["id"], 240)

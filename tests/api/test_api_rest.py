@@ -55,7 +55,7 @@ def test_curves_twin_and_record_lists_are_columns(make_app, spec):
             return {"curves": [{k: v[i] for k, v in cols.items()} for i in range(n)],
                     "twin": {"curves": cols}}
 
-    with TestClient(make_app(Records(step_s=0.0))) as c:
+    with TestClient(make_app(Records(step_s=0.0)), base_url="http://127.0.0.1") as c:
         run_id = c.post("/runs", json=spec).json()["id"]
         out = c.get(f"/runs/{run_id}/curves").json()
     assert len(out["curves"]["E"]) == len(out["twin"]["E"]) == spec["loading"]["steps"] + 1
@@ -69,7 +69,7 @@ def test_non_finite_numbers_become_null(make_app, spec):
             d["noise_band"] = float("inf")
             return d
 
-    with TestClient(make_app(NaNs(step_s=0.0))) as c:
+    with TestClient(make_app(NaNs(step_s=0.0)), base_url="http://127.0.0.1") as c:
         run_id = c.post("/runs", json=spec).json()["id"]
         r = c.get(f"/runs/{run_id}/detq")
     assert r.status_code == 200
@@ -77,7 +77,7 @@ def test_non_finite_numbers_become_null(make_app, spec):
 
 
 def test_cancel(make_app, spec):
-    with TestClient(make_app(StubManager(step_s=10.0), token=TOKEN)) as c:
+    with TestClient(make_app(StubManager(step_s=10.0), token=TOKEN), base_url="http://127.0.0.1") as c:
         run_id = c.post("/runs", json=spec, headers=AUTH).json()["id"]
         assert c.delete(f"/runs/{run_id}").status_code == 401
         r = c.delete(f"/runs/{run_id}", headers=AUTH)
@@ -89,7 +89,7 @@ def test_cancel(make_app, spec):
 
 
 def test_cancel_finished_run_is_a_conflict(make_app, spec):
-    with TestClient(make_app(StubManager(step_s=0.0))) as c:
+    with TestClient(make_app(StubManager(step_s=0.0)), base_url="http://127.0.0.1") as c:
         run_id = c.post("/runs", json=spec).json()["id"]
         r = c.delete(f"/runs/{run_id}")
     assert r.status_code == 409 and "finished" in r.json()["detail"]
@@ -97,7 +97,7 @@ def test_cancel_finished_run_is_a_conflict(make_app, spec):
 
 def test_failed_run_reports_its_error(make_app, spec):
     spec["name"] = "fail-on-purpose"
-    with TestClient(make_app(StubManager(step_s=0.0))) as c:
+    with TestClient(make_app(StubManager(step_s=0.0)), base_url="http://127.0.0.1") as c:
         run_id = c.post("/runs", json=spec).json()["id"]
         info = c.get(f"/runs/{run_id}").json()
     assert info["status"] == "failed" and "diverged" in info["error"]
@@ -105,7 +105,7 @@ def test_failed_run_reports_its_error(make_app, spec):
 
 def test_resume_a_failed_run_with_solver_changes(make_app, spec):
     spec["name"] = "fail-then-resume"
-    with TestClient(make_app(StubManager(step_s=0.0), token=TOKEN)) as c:
+    with TestClient(make_app(StubManager(step_s=0.0), token=TOKEN), base_url="http://127.0.0.1") as c:
         run_id = c.post("/runs", json=spec, headers=AUTH).json()["id"]
         assert c.get(f"/runs/{run_id}").json()["status"] == "failed"
         assert c.post(f"/runs/{run_id}/resume", json={"solver": {"max_cutbacks": 4}}).status_code == 401
@@ -119,7 +119,7 @@ def test_resume_a_failed_run_with_solver_changes(make_app, spec):
 
 
 def test_resume_without_a_body_and_of_a_running_run(make_app, spec):
-    with TestClient(make_app(StubManager(step_s=10.0), token=TOKEN)) as c:
+    with TestClient(make_app(StubManager(step_s=10.0), token=TOKEN), base_url="http://127.0.0.1") as c:
         run_id = c.post("/runs", json=spec, headers=AUTH).json()["id"]
         r = c.post(f"/runs/{run_id}/resume", headers=AUTH)
         assert r.status_code == 409 and "running" in r.json()["detail"]
@@ -137,7 +137,7 @@ def test_resume_without_a_body_and_of_a_running_run(make_app, spec):
 ])
 def test_resume_bad_body_is_422_naming_the_field(make_app, spec, body, loc):
     spec["name"] = "fail-then-resume"
-    with TestClient(make_app(StubManager(step_s=0.0), token=TOKEN)) as c:
+    with TestClient(make_app(StubManager(step_s=0.0), token=TOKEN), base_url="http://127.0.0.1") as c:
         run_id = c.post("/runs", json=spec, headers=AUTH).json()["id"]
         r = c.post(f"/runs/{run_id}/resume", json=body, headers=AUTH)
         assert r.status_code == 422, r.text
@@ -179,14 +179,14 @@ def test_reads_are_open_with_a_token_configured(client):
 
 
 def test_no_token_configured_means_no_auth(make_app, spec):
-    with TestClient(make_app()) as c:
+    with TestClient(make_app(), base_url="http://127.0.0.1") as c:
         assert c.post("/runs", json=spec).status_code == 202
 
 
 def test_settings_swapped_through_dependency_overrides(make_app, spec):
     app = make_app()
     app.dependency_overrides[get_settings] = lambda: Settings(token="other", max_steps=5)
-    with TestClient(app) as c:
+    with TestClient(app, base_url="http://127.0.0.1") as c:
         assert c.post("/runs", json=spec).status_code == 401
         r = c.post("/runs", json=spec, headers={"Authorization": "Bearer other"})
         assert r.status_code == 422 and r.json()["detail"][0]["loc"] == ["body", "loading", "steps"]
@@ -195,7 +195,7 @@ def test_settings_swapped_through_dependency_overrides(make_app, spec):
 def test_manager_swapped_through_dependency_overrides(make_app, spec):
     app, other = make_app(), StubManager(step_s=0.0)
     app.dependency_overrides[get_manager] = lambda: other
-    with TestClient(app) as c:
+    with TestClient(app, base_url="http://127.0.0.1") as c:
         c.post("/runs", json=spec)
     assert len(other.submitted) == 1
 
@@ -259,7 +259,7 @@ def test_size_limits_are_422_naming_field_and_bound(client, spec, edit, field, b
 
 def test_limits_are_settings(make_app, spec):
     spec["material"]["dem"]["n"] = 64
-    with TestClient(make_app(max_discs=50)) as c:
+    with TestClient(make_app(max_discs=50), base_url="http://127.0.0.1") as c:
         r = c.post("/runs", json=spec)
     assert r.status_code == 422 and "max_discs = 50" in r.json()["detail"][0]["msg"]
 
@@ -299,7 +299,7 @@ def test_info_has_no_secret(client):
 
 def test_lifespan_closes_the_manager(make_app):
     m = StubManager()
-    with TestClient(make_app(m)):
+    with TestClient(make_app(m), base_url="http://127.0.0.1"):
         assert not m.closed
     assert m.closed
 
@@ -313,6 +313,6 @@ def test_settings_from_env_and_bind_rule():
         Settings.from_env({"RVEFARM_MAX_DISCS": "many"})
     assert is_loopback("127.0.0.1") and is_loopback("localhost") and is_loopback("::1")
     assert not is_loopback("0.0.0.0") and not is_loopback("192.0.2.1") and not is_loopback("example.org")
-    check_bind(Settings(host="0.0.0.0", token="t"))
+    check_bind(Settings(host="0.0.0.0", token="t" * 16))
     with pytest.raises(ValueError, match="RVEFARM_TOKEN"):
         check_bind(Settings(host="0.0.0.0"))

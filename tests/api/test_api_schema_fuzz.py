@@ -25,7 +25,8 @@ from stub_manager import StubManager  # noqa: E402
 
 MAX_EXAMPLES = 30
 
-app = create_app(StubManager(step_s=0.01), Settings(token=TOKEN))
+# schemathesis's ASGI client sends Host: testserver (allowed here, as a deployment would list its name)
+app = create_app(StubManager(step_s=0.01), Settings(token=TOKEN, allowed_hosts="testserver"))
 schema = schemathesis.openapi.from_asgi("/openapi.json", app)
 
 
@@ -41,4 +42,5 @@ def test_no_server_error_without_the_token(case):
     response = case.call()
     case.validate_response(response, checks=[not_a_server_error])
     if case.method.upper() in ("POST", "DELETE") and case.method.upper() == case.operation.method.upper():
-        assert response.status_code in (401, 413), response.text
+        # 401 (no token), 413 (too large) or 415 (not JSON: refused before the token is looked at)
+        assert response.status_code in (401, 413, 415), response.text
