@@ -3,7 +3,6 @@ helpers to start and stop subprocesses by PID (for the deployment and restart te
 from __future__ import annotations
 
 import copy
-import importlib.util
 import os
 import signal
 import socket
@@ -23,8 +22,6 @@ from stub_manager import StubManager  # noqa: E402
 
 TOKEN = "test-token-0123456789"
 AUTH = {"Authorization": f"Bearer {TOKEN}"}
-HAVE_MANAGER = importlib.util.find_spec("services.manager") is not None
-NO_MANAGER = "services.manager (the real run manager) is not in this tree yet"
 
 
 def load_spec(name: str = "oedometer-small", kind: str = "neo-hookean", **loading) -> dict:

@@ -17,7 +17,7 @@ from pathlib import Path
 import pytest
 import yaml
 
-from conftest import (AUTH, HAVE_MANAGER, NO_MANAGER, ROOT, TOKEN, free_port, http_json, load_spec, progressed,
+from conftest import (AUTH, ROOT, TOKEN, free_port, http_json, load_spec, progressed,
                       rvefarm_argv, uninterrupted_curves, wait_http_ok, wait_run)
 
 
@@ -75,7 +75,6 @@ def test_serve_refuses_a_public_address_without_a_token(processes):
 
 
 @pytest.mark.distributed
-@pytest.mark.skipif(not HAVE_MANAGER, reason=NO_MANAGER)
 @pytest.mark.skipif(_dask_cli() is None, reason="the dask command line is not installed")
 def test_scheduler_worker_and_serve_as_separate_processes(processes, tmp_path):
     dask = _dask_cli()

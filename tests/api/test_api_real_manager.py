@@ -5,8 +5,7 @@
 - a restart of ``rvefarm serve`` mid-run: the run resumes from the store and finishes, and its
   curves equal those of an uninterrupted run of the same spec (nothing lost, nothing doubled).
 
-Scenes use the neo-hookean stand-in (no DEM: seconds per run). Skipped, with the reason, while
-``services.manager`` is absent.
+Scenes use the neo-hookean stand-in (no DEM: seconds per run).
 """
 from __future__ import annotations
 
@@ -15,10 +14,12 @@ import copy
 import pytest
 from fastapi.testclient import TestClient
 
-from conftest import (AUTH, HAVE_MANAGER, NO_MANAGER, TOKEN, free_port, http_json, load_spec, progressed,
+from conftest import (AUTH, TOKEN, free_port, http_json, load_spec, progressed,
                       rvefarm_argv, uninterrupted_curves, wait_for, wait_http_ok, wait_run)
 
-pytestmark = [pytest.mark.distributed, pytest.mark.skipif(not HAVE_MANAGER, reason=NO_MANAGER)]
+import services.manager  # noqa: E402,F401 - the project's own module: a missing one fails, never skips
+
+pytestmark = [pytest.mark.distributed]
 
 TERMINAL = ("finished", "failed", "cancelled")
 
