@@ -10,11 +10,11 @@ builds a dask client itself (``rvefarm serve`` does, see :mod:`api.commands.serv
   mutating request without the token gets 401 before any validation detail;
 - a body above ``settings.max_body_bytes``: 413; JSON nested too deeply to parse: 400.
 """
+
 from __future__ import annotations
 
-import math
-
 import logging
+import math
 import re
 from contextlib import asynccontextmanager
 
@@ -69,8 +69,13 @@ class RequestGuard:
         host = headers.get("host", "")
         name = host.rsplit(":", 1)[0] if not host.endswith("]") else host
         if self.allowed is not None and name.lower() not in self.allowed:
-            return await self._deny(scope, receive, send, 400, f"Host {host!r} is not served here "
-                                    "(allowed: the loopback names, --host and RVEFARM_ALLOWED_HOSTS)")
+            return await self._deny(
+                scope,
+                receive,
+                send,
+                400,
+                f"Host {host!r} is not served here (allowed: the loopback names, --host and RVEFARM_ALLOWED_HOSTS)",
+            )
         if scope["method"] in MUTATING:
             origin = headers.get("origin")
             if origin is not None and origin != "null":
@@ -132,8 +137,9 @@ class BodySizeLimit:
         return await self.app(scope, replay, send)
 
     async def _too_large(self, scope, receive, send):
-        response = JSONResponse({"detail": f"request body larger than max_body_bytes = {self.limit} bytes"},
-                                status_code=413)
+        response = JSONResponse(
+            {"detail": f"request body larger than max_body_bytes = {self.limit} bytes"}, status_code=413
+        )
         await response(scope, receive, send)
 
 
@@ -147,8 +153,7 @@ def _allowed_methods(app: FastAPI, path: str) -> list[str]:
     return sorted(methods)
 
 
-def create_app(manager: RunManagerProtocol, settings: Settings | None = None, *,
-               close_manager: bool = True) -> FastAPI:
+def create_app(manager: RunManagerProtocol, settings: Settings | None = None, *, close_manager: bool = True) -> FastAPI:
     """Build the app.
 
     Parameters
@@ -183,8 +188,7 @@ def create_app(manager: RunManagerProtocol, settings: Settings | None = None, *,
         # FastAPI does not know its model: add SceneSpec and the models it refers to (and the
         # optional body of POST /runs/{id}/resume, read the same way).
         if app.openapi_schema is None:
-            schema = get_openapi(title=app.title, version=app.version, description=app.description,
-                                 routes=app.routes)
+            schema = get_openapi(title=app.title, version=app.version, description=app.description, routes=app.routes)
             scene = SceneSpec.model_json_schema(ref_template="#/components/schemas/{model}")
             comps = schema.setdefault("components", {}).setdefault("schemas", {})
             comps.update(scene.pop("$defs", {}))
@@ -217,8 +221,7 @@ def create_app(manager: RunManagerProtocol, settings: Settings | None = None, *,
             try:
                 require_token(settings, creds)
             except HTTPException as denied:
-                return JSONResponse({"detail": denied.detail}, status_code=denied.status_code,
-                                    headers=denied.headers)
+                return JSONResponse({"detail": denied.detail}, status_code=denied.status_code, headers=denied.headers)
         # the errors echo the input: a NaN, an Infinity or a 1e400 (parsed as inf) cannot be encoded
         # as JSON, so non-finite numbers are answered as their names
         return JSONResponse({"detail": _json_safe(jsonable_encoder(exc.errors()))}, status_code=422)

@@ -5,6 +5,7 @@ Each subcommand lives in its own module under :mod:`api.commands` and exposes
 ``macro``, ``services``) lazily inside its handler so that ``rvefarm --help``
 stays fast.
 """
+
 from __future__ import annotations
 
 import argparse

@@ -5,6 +5,7 @@ with plain dicts and :class:`services.protocol.RunInfo`; the helpers here shape 
 models. JSON has no NaN or infinity, so :func:`finite` turns non-finite numbers (a det Q not yet
 computed, say) into ``null`` and numpy scalars and arrays into Python numbers and lists.
 """
+
 from __future__ import annotations
 
 import math
@@ -14,8 +15,20 @@ from pydantic import BaseModel, ConfigDict, Field
 
 from services.protocol import STATUSES, RunInfo
 
-__all__ = ["RunCreated", "RunOut", "RunList", "DetQOut", "CurvesOut", "Health", "ServiceInfo",
-           "ErrorOut", "ValidationErrorOut", "finite", "run_out", "columns"]
+__all__ = [
+    "RunCreated",
+    "RunOut",
+    "RunList",
+    "DetQOut",
+    "CurvesOut",
+    "Health",
+    "ServiceInfo",
+    "ErrorOut",
+    "ValidationErrorOut",
+    "finite",
+    "run_out",
+    "columns",
+]
 
 Status = Literal[STATUSES]  # type: ignore[valid-type]
 
@@ -63,9 +76,12 @@ class RunOut(_Out):
     wall_time_s: float = Field(0.0, description="[s]")
     error: str | None = Field(None, description="why the run failed")
     timings: dict[str, Any] = Field(default_factory=dict, description="named wall times [s]")
-    noise: dict[str, Any] | None = Field(None, description="with material.cells > 1: the last committed step "
-                                         "(step), the standard error of P per Gauss point (P_se, max-abs "
-                                         "component, N/m) and the relative residual it implies (residual)")
+    noise: dict[str, Any] | None = Field(
+        None,
+        description="with material.cells > 1: the last committed step "
+        "(step), the standard error of P per Gauss point (P_se, max-abs "
+        "component, N/m) and the relative residual it implies (residual)",
+    )
     accepted_at_noise: int = Field(0, description="committed steps accepted at the ensemble's noise")
 
 
@@ -80,17 +96,22 @@ class DetQOut(BaseModel):
     model_config = ConfigDict(extra="allow")
 
     id: str
-    load: list[float | None] = Field(default_factory=list, description="load per step (nominal strain "
-                                     "or load factor, as the manager records)")
-    min: list[list[float | None]] = Field(default_factory=list, description="[step][gauss point] "
-                                          "minimum of det Q over theta")
-    angle: list[list[float | None]] = Field(default_factory=list, description="[step][gauss point] "
-                                            "theta of the minimum [rad]")
-    unstable: list[list[bool | None]] = Field(default_factory=list, description="[step][gauss point] "
-                                              "det Q <= 0 (beyond the noise band)")
+    load: list[float | None] = Field(
+        default_factory=list, description="load per step (nominal strain or load factor, as the manager records)"
+    )
+    min: list[list[float | None]] = Field(
+        default_factory=list, description="[step][gauss point] minimum of det Q over theta"
+    )
+    angle: list[list[float | None]] = Field(
+        default_factory=list, description="[step][gauss point] theta of the minimum [rad]"
+    )
+    unstable: list[list[bool | None]] = Field(
+        default_factory=list, description="[step][gauss point] det Q <= 0 (beyond the noise band)"
+    )
     noise_band: float | list[float | None] | list[list[float | None]] | None = Field(
-        None, description="det Q within this band of 0 is noise: one value, one per step, or one per "
-        "step and Gauss point")
+        None,
+        description="det Q within this band of 0 is noise: one value, one per step, or one per step and Gauss point",
+    )
 
 
 class CurvesOut(BaseModel):
@@ -100,8 +121,9 @@ class CurvesOut(BaseModel):
     model_config = ConfigDict(extra="allow")
 
     id: str
-    curves: dict[str, list[Any]] = Field(default_factory=dict, description="E, sigma, p, q, E_v, ... "
-                                         "each a list over output points")
+    curves: dict[str, list[Any]] = Field(
+        default_factory=dict, description="E, sigma, p, q, E_v, ... each a list over output points"
+    )
     twin: dict[str, list[Any]] | None = Field(None, description="the direct-DEM twin's curves, or null")
 
 

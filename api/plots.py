@@ -1,4 +1,5 @@
 """Plots of result curves (matplotlib, Agg backend)."""
+
 from __future__ import annotations
 
 from pathlib import Path
@@ -74,7 +75,13 @@ def plot_fe2(doc: dict, out: str | Path) -> None:
     xl = "shear strain E_xy [-]" if shear else "axial strain -E_yy [-]"
     fig, ax = plt.subplots(1, 3, figsize=(14, 4.2))
     qp = np.array(c["q"]) / np.where(np.array(c["p"]) > 0, np.array(c["p"]), np.nan)
-    ax[0].plot(x, -S[:, 1, 1] if not shear else S[:, 0, 1], "b-o", ms=3, label="FE2 " + ("-sigma_yy" if not shear else "sigma_xy"))
+    ax[0].plot(
+        x,
+        -S[:, 1, 1] if not shear else S[:, 0, 1],
+        "b-o",
+        ms=3,
+        label="FE2 " + ("-sigma_yy" if not shear else "sigma_xy"),
+    )
     ax[1].plot(x, c["E_v"], "b-o", ms=3, label="FE2")
     ax[2].plot(x, qp, "b-o", ms=3, label="FE2")
     tw = doc.get("twin")
@@ -102,11 +109,21 @@ def plot_fe2(doc: dict, out: str | Path) -> None:
         fig, ax = plt.subplots(figsize=(7, 4))
         ref = np.where(M[0] != 0, np.abs(M[0]), 1.0)
         Nrm = np.clip(M / ref, -1.0, 1.0)  # det Q / |det Q at the start|: 1 elastic start, <= 0 unstable
-        im = ax.imshow(Nrm.T, aspect="auto", origin="lower", cmap="RdBu", vmin=-1.0, vmax=1.0,
-                       extent=(-0.5, len(dq["load"]) - 0.5, -0.5, M.shape[1] - 0.5))
+        im = ax.imshow(
+            Nrm.T,
+            aspect="auto",
+            origin="lower",
+            cmap="RdBu",
+            vmin=-1.0,
+            vmax=1.0,
+            extent=(-0.5, len(dq["load"]) - 0.5, -0.5, M.shape[1] - 0.5),
+        )
         ys, xs = np.nonzero(U.T)
         ax.plot(xs, ys, "kx", ms=6, label="det Q <= noise band")
-        ax.set_xlabel("output point with a tangent (load " + (f"{dq['load'][0]:.3g} .. {dq['load'][-1]:.3g})" if dq["load"] else ")"))
+        ax.set_xlabel(
+            "output point with a tangent (load "
+            + (f"{dq['load'][0]:.3g} .. {dq['load'][-1]:.3g})" if dq["load"] else ")")
+        )
         ax.set_ylabel("Gauss point")
         ax.set_title("min det Q / |min det Q at the start| per Gauss point (clipped to [-1, 1])")
         if xs.size:

@@ -8,6 +8,7 @@ API token is ``RVEFARM_TOKEN`` (docs/design.md section 5). An empty ``RVEFARM_TO
 Size limits are checked on submit (:func:`api.routes.runs.check_limits`), so that no request starts a 10^9-disc RVE or
 a million-element mesh by accident; a refused spec answers 422 naming the field and the bound.
 """
+
 from __future__ import annotations
 
 import ipaddress
@@ -29,12 +30,14 @@ class Settings(BaseModel):
 
     host: str = Field("127.0.0.1", description="address uvicorn binds")
     port: int = Field(8000, ge=0, le=65535, description="port uvicorn binds (0: any free port)")
-    token: SecretStr | None = Field(None, description="bearer token required on mutating requests "
-                                    "(environment variable RVEFARM_TOKEN)")
+    token: SecretStr | None = Field(
+        None, description="bearer token required on mutating requests (environment variable RVEFARM_TOKEN)"
+    )
     store: str = Field("rvefarm-store", description="zarr store URL or directory of the run manager")
     workers: int = Field(2, ge=1, le=1024, description="workers of the embedded local dask cluster")
-    scheduler: str | None = Field(None, description="address of an existing dask scheduler "
-                                  "(replaces the embedded cluster)")
+    scheduler: str | None = Field(
+        None, description="address of an existing dask scheduler (replaces the embedded cluster)"
+    )
     max_concurrent: int = Field(2, ge=1, le=1024, description="runs executing at once; more are queued")
     dask_dashboard: str | None = Field(None, description="URL of dask's own dashboard, linked from ours")
     # Size limits checked on POST /runs.
@@ -43,8 +46,11 @@ class Settings(BaseModel):
     max_steps: int = Field(10000, ge=1, description="bound on loading.steps")
     max_body_bytes: int = Field(65536, ge=1024, description="bound on a request body [bytes]")
     poll_interval_s: float = Field(1.5, gt=0.0, le=60.0, description="dashboard refresh period [s]")
-    allowed_hosts: str = Field("", description="comma-separated Host names the API answers besides the "
-                               "loopback names and --host (RVEFARM_ALLOWED_HOSTS); '*' answers any")
+    allowed_hosts: str = Field(
+        "",
+        description="comma-separated Host names the API answers besides the "
+        "loopback names and --host (RVEFARM_ALLOWED_HOSTS); '*' answers any",
+    )
 
     @property
     def host_allow_list(self) -> frozenset[str] | None:
@@ -66,8 +72,12 @@ class Settings(BaseModel):
 
     @property
     def limits(self) -> dict[str, int]:
-        return {"max_discs": self.max_discs, "max_elements": self.max_elements,
-                "max_steps": self.max_steps, "max_body_bytes": self.max_body_bytes}
+        return {
+            "max_discs": self.max_discs,
+            "max_elements": self.max_elements,
+            "max_steps": self.max_steps,
+            "max_body_bytes": self.max_body_bytes,
+        }
 
     @classmethod
     def from_env(cls, environ: dict[str, str] | None = None, **overrides: Any) -> "Settings":
@@ -98,7 +108,7 @@ class Settings(BaseModel):
 
 def env_keys(env) -> set[str]:
     """Field names given through the environment."""
-    return {k[len(ENV_PREFIX):].lower() for k in env if k.startswith(ENV_PREFIX)}
+    return {k[len(ENV_PREFIX) :].lower() for k in env if k.startswith(ENV_PREFIX)}
 
 
 def is_loopback(host: str) -> bool:
@@ -121,9 +131,13 @@ def check_bind(settings: Settings) -> None:
         token is shorter than ``MIN_TOKEN_LENGTH`` characters.
     """
     if not is_loopback(settings.host) and settings.token_value is None:
-        raise ValueError(f"refusing to bind {settings.host!r} (not a loopback address) without a token: "
-                         "set RVEFARM_TOKEN, or bind 127.0.0.1")
+        raise ValueError(
+            f"refusing to bind {settings.host!r} (not a loopback address) without a token: "
+            "set RVEFARM_TOKEN, or bind 127.0.0.1"
+        )
     token = settings.token_value
     if token is not None and len(token) < MIN_TOKEN_LENGTH:
-        raise ValueError(f"RVEFARM_TOKEN: a token of {len(token)} characters is too short to resist guessing: "
-                         f"give at least {MIN_TOKEN_LENGTH} (e.g. openssl rand -hex 32)")
+        raise ValueError(
+            f"RVEFARM_TOKEN: a token of {len(token)} characters is too short to resist guessing: "
+            f"give at least {MIN_TOKEN_LENGTH} (e.g. openssl rand -hex 32)"
+        )

@@ -12,6 +12,7 @@ A local cluster with one single-threaded worker process. Per repetition, interle
   and the base result's summary), the stresses as numpy arrays or as nested floats, fetched
   through the scheduler or directly from the worker; wall time and driver CPU of one gather.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -32,9 +33,17 @@ def dependant_like(b, F, opts, key):
 
 
 def result_like(i, lists, key):
-    d = {"dem_steps": 1000, "residual": 1e-5, "converged": True, "wall_time_s": 0.1, "contacts_gained": 3,
-         "contacts_lost": 2, "sliding_fraction": 0.1, "task_total_s": 0.1,
-         "span": (os.getpid(), time.time(), time.time())}
+    d = {
+        "dem_steps": 1000,
+        "residual": 1e-5,
+        "converged": True,
+        "wall_time_s": 0.1,
+        "contacts_gained": 3,
+        "contacts_lost": 2,
+        "sliding_fraction": 0.1,
+        "task_total_s": 0.1,
+        "span": (os.getpid(), time.time(), time.time()),
+    }
     P = np.random.default_rng(i).standard_normal((2, 2))
     out = {"P": P, "nsteps": 10, **d, "base": {"P": P.copy(), "sigma": P.copy(), "state_key": "x" * 64, **d}}
     if lists:
@@ -55,8 +64,10 @@ def submission(client, mod, n: int, batched: bool) -> tuple[float, float]:
         for i in range(n):
             b = client.submit(mod.base_like, i, opts, f"b{i}", key=f"b-{tag}-{i}", pure=False, priority=1)
             futs.append(b)
-            futs += [client.submit(mod.dependant_like, b, np.eye(2), opts, f"t{i}{k}", key=f"t-{tag}-{i}-{k}",
-                                   pure=False) for k in range(5)]
+            futs += [
+                client.submit(mod.dependant_like, b, np.eye(2), opts, f"t{i}{k}", key=f"t-{tag}-{i}-{k}", pure=False)
+                for k in range(5)
+            ]
     else:
         g1 = {f"b-{tag}-{i}": Task(f"b-{tag}-{i}", mod.base_like, i, parse_input(opts), f"b{i}") for i in range(n)}
         bf = client.get(LLGExpr(g1, _determ_token=uuid.uuid4().hex), list(g1), sync=False, priority=1, fifo_timeout=0)
@@ -65,8 +76,9 @@ def submission(client, mod, n: int, batched: bool) -> tuple[float, float]:
             for k in range(5):
                 key = f"t-{tag}-{i}-{k}"
                 g2[key] = Task(key, mod.dependant_like, b, np.eye(2), parse_input(opts), f"t{i}{k}")
-        futs = list(bf) + list(client.get(LLGExpr(g2, _determ_token=uuid.uuid4().hex), list(g2), sync=False,
-                                          fifo_timeout=0))
+        futs = list(bf) + list(
+            client.get(LLGExpr(g2, _determ_token=uuid.uuid4().hex), list(g2), sync=False, fifo_timeout=0)
+        )
     wait(futs)
     client.gather(futs)
     per = 1e3 / (6 * n)
@@ -90,11 +102,9 @@ def main() -> None:
     ap.add_argument("--reps", type=int, default=3)
     args = ap.parse_args()
     import dask_costs as mod  # this file as a module: the workers import its functions by name
-
     from distributed import Client, LocalCluster
 
-    cluster = LocalCluster(n_workers=1, threads_per_worker=1, processes=True, host="127.0.0.1",
-                           dashboard_address=None)
+    cluster = LocalCluster(n_workers=1, threads_per_worker=1, processes=True, host="127.0.0.1", dashboard_address=None)
     client = Client(cluster)
     sub = {False: [], True: []}
     gat = {(l, d): [] for l in (False, True) for d in (False, True)}
@@ -110,12 +120,16 @@ def main() -> None:
     med = lambda xs, i: statistics.median(x[i] for x in xs)  # noqa: E731
     print(f"submission, {args.points} points x 6 tasks, medians of {args.reps}:")
     for b, xs in sub.items():
-        print(f"  {'one graph per priority' if b else 'one submit per task':>24}: {med(xs, 0):5.2f} ms wall, "
-              f"{med(xs, 1):5.2f} ms driver CPU per task")
+        print(
+            f"  {'one graph per priority' if b else 'one submit per task':>24}: {med(xs, 0):5.2f} ms wall, "
+            f"{med(xs, 1):5.2f} ms driver CPU per task"
+        )
     print("gather of 80 tangent-like results, medians:")
     for (l, d), xs in gat.items():
-        print(f"  stresses as {'floats' if l else 'arrays':>6}, {'direct' if d else 'through the scheduler':>21}: "
-              f"{med(xs, 0):6.1f} ms wall, {med(xs, 1):6.1f} ms driver CPU")
+        print(
+            f"  stresses as {'floats' if l else 'arrays':>6}, {'direct' if d else 'through the scheduler':>21}: "
+            f"{med(xs, 0):6.1f} ms wall, {med(xs, 1):6.1f} ms driver CPU"
+        )
 
 
 if __name__ == "__main__":

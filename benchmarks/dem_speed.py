@@ -64,6 +64,7 @@ Usage (one heavy process at a time; states and LAMMPS restarts are cached in --w
         [--quick] [--json OUT] [--workdir DIR] [--no-physics] [--no-base-step] [--no-compile] \\
         [--only-physics] [--lammps-physics] [--no-lammps] [--nwarm 4000] [--no-profile]
 """
+
 from __future__ import annotations
 
 import argparse
@@ -92,11 +93,11 @@ from worker import rve  # noqa: E402
 from worker.params import DemParams  # noqa: E402
 from worker.state import RVEState  # noqa: E402
 
-SIGMA0 = 1.0e4                 # the anchor's sigma0 (results are dimensionless at fixed kappa)
+SIGMA0 = 1.0e4  # the anchor's sigma0 (results are dimensionless at fixed kappa)
 LAMMPS_DT_FACTOR = 0.15
 PRE_I, PRE_STRAIN = 1.0e-2, 1.5
 TIME_I = 1.0e-3
-REF = {   # anchor README ranges
+REF = {  # anchor README ranges
     "I=1e-3": {"mu": (0.290, 0.293), "phi": (0.812, 0.817), "z_nr": (3.30, 3.32)},
     "I=1e-2": {"mu": (0.304, 0.307), "phi": (0.807, 0.810)},
     "prep": {"phi": (0.848, 0.850)},
@@ -118,7 +119,7 @@ class CpuMeter:
 
     def __exit__(self, *exc):
         self.wall = time.perf_counter() - self.t0
-        own = time.process_time() - self.p0      # this process only (ns resolution; os.times ticks at 10 ms)
+        own = time.process_time() - self.p0  # this process only (ns resolution; os.times ticks at 10 ms)
         j1 = la._cpu_jiffies()
         self.own_cpu = own
         self.other = None
@@ -188,8 +189,15 @@ def lammps_preshear(prep: dict, N: int, seed: int, wd: str, strain: float):
     s1 = os.path.join(wd, f"s1_{N}_s{seed}_g{strain:g}.restart")
     if not os.path.exists(s1):
         log(f"LAMMPS pre-shear N={N} I={PRE_I:g} strain {strain:g}")
-        r = la.shear_physics(prep["restart"], I=PRE_I, strain=strain, rampI=PRE_I, save=s1,
-                             thermo_strain=max(0.02, strain / 50.0), workdir=wd)
+        r = la.shear_physics(
+            prep["restart"],
+            I=PRE_I,
+            strain=strain,
+            rampI=PRE_I,
+            save=s1,
+            thermo_strain=max(0.02, strain / 50.0),
+            workdir=wd,
+        )
         with open(s1 + ".json", "w") as fh:
             json.dump({k: v for k, v in r.items() if k != "series"}, fh, indent=1, default=float)
     with open(s1 + ".json") as fh:
@@ -227,9 +235,17 @@ def time_ours(st: RVEState, nsteps: int):
     gamma = st.F[0, 1] + nsteps * rve.strain_per_step(st, TIME_I)
     with CpuMeter() as cm:
         st2, info = rve.advance(st, shear_ctrl(gamma), nsteps)
-    return dict(ns_per_particle_step=cm.wall / nsteps / st.n * 1e9, wall_s=cm.wall, other_cores=cm.other,
-                cpu_pct=100.0 * cm.own_cpu / cm.wall, ns_cpu=cm.own_cpu / nsteps / st.n * 1e9, cpu_s=cm.own_cpu,
-                rebuilds=info.rebuilds, flips=info.flips, pairs=int(st2.pi.shape[0]))
+    return dict(
+        ns_per_particle_step=cm.wall / nsteps / st.n * 1e9,
+        wall_s=cm.wall,
+        other_cores=cm.other,
+        cpu_pct=100.0 * cm.own_cpu / cm.wall,
+        ns_cpu=cm.own_cpu / nsteps / st.n * 1e9,
+        cpu_s=cm.own_cpu,
+        rebuilds=info.rebuilds,
+        flips=info.flips,
+        pairs=int(st2.pi.shape[0]),
+    )
 
 
 def profile_ours(st: RVEState, nsteps: int = 5000, reps: int = 3):
@@ -264,12 +280,12 @@ def profile_ours(st: RVEState, nsteps: int = 5000, reps: int = 3):
     # when the kernels offer it (contact_forces_p / pair_damping), else the plain one
     if hasattr(K, "contact_forces_p") and hasattr(K, "pair_damping"):
         peta = K.pair_damping(st.pi, st.pj, st.mass, eta)
-        cf_call = lambda: K.contact_forces_p(*args, st.pi, st.pj, st.pn, pft, pfn, *tail, peta)   # noqa: E731
-        em_call = lambda: K.contact_forces_p(*args, e0, e0, e2, ef, ef, *tail, ef)                # noqa: E731
+        cf_call = lambda: K.contact_forces_p(*args, st.pi, st.pj, st.pn, pft, pfn, *tail, peta)  # noqa: E731
+        em_call = lambda: K.contact_forces_p(*args, e0, e0, e2, ef, ef, *tail, ef)  # noqa: E731
         kernel = "contact_forces_p"
     else:
-        cf_call = lambda: K.contact_forces(*args, st.pi, st.pj, st.pn, pft, pfn, *tail)          # noqa: E731
-        em_call = lambda: K.contact_forces(*args, e0, e0, e2, ef, ef, *tail)                     # noqa: E731
+        cf_call = lambda: K.contact_forces(*args, st.pi, st.pj, st.pn, pft, pfn, *tail)  # noqa: E731
+        em_call = lambda: K.contact_forces(*args, e0, e0, e2, ef, ef, *tail)  # noqa: E731
         kernel = "contact_forces"
     step, cf, em, bp, rb = [], [], [], [], []
     for _ in range(reps):
@@ -282,9 +298,16 @@ def profile_ours(st: RVEState, nsteps: int = 5000, reps: int = 3):
     step_us, cf_us, em_us, bp_us = (statistics.median(x) * 1e6 for x in (step, cf, em, bp))
     rb_per_step = statistics.median(rb)
     _, _, _, _, pfn2, _ = rve.contact_state(st)
-    out = dict(kernel=kernel, step_us=step_us, contact_forces_us=cf_us - em_us, call_overhead_us=em_us, build_pairs_us=bp_us,
-               rebuilds_per_1000_steps=1000 * rb_per_step, pairs_per_disc=st.pi.shape[0] / n,
-               contacts_per_disc=float(np.count_nonzero(pfn2)) / n)
+    out = dict(
+        kernel=kernel,
+        step_us=step_us,
+        contact_forces_us=cf_us - em_us,
+        call_overhead_us=em_us,
+        build_pairs_us=bp_us,
+        rebuilds_per_1000_steps=1000 * rb_per_step,
+        pairs_per_disc=st.pi.shape[0] / n,
+        contacts_per_disc=float(np.count_nonzero(pfn2)) / n,
+    )
     out["share_contact_forces"] = out["contact_forces_us"] / step_us
     out["share_rebuild"] = rb_per_step * bp_us / step_us
     out["share_rest"] = 1.0 - out["share_contact_forces"] - out["share_rebuild"]
@@ -302,10 +325,15 @@ def compile_check():
         "st=rve.make_gas(DemParams(n=64, seed=3, sigma0=1e4)); t2=time.perf_counter()\n"
         "st,_=rve.advance(st,{'xx':0.999,'xy':0.0,'yx':0.0,'yy':0.999},50); t3=time.perf_counter()\n"
         "rve.measure(st); t4=time.perf_counter()\n"
-        "print(json.dumps(dict(import_s=t1-t0, build_pairs_s=t2-t1, advance_s=t3-t2, measure_s=t4-t3, total_s=t4-t0)))\n")
+        "print(json.dumps(dict(import_s=t1-t0, build_pairs_s=t2-t1, advance_s=t3-t2, measure_s=t4-t3, total_s=t4-t0)))\n"
+    )
     out = {}
     with tempfile.TemporaryDirectory() as cold:
-        for label, cache in (("cold", cold), ("cold_again_cached", cold), ("repo_cache", os.environ["NUMBA_CACHE_DIR"])):
+        for label, cache in (
+            ("cold", cold),
+            ("cold_again_cached", cold),
+            ("repo_cache", os.environ["NUMBA_CACHE_DIR"]),
+        ):
             env = dict(os.environ, NUMBA_CACHE_DIR=cache)
             r = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=900)
             if r.returncode != 0:
@@ -319,11 +347,27 @@ def speed_for_n(N, a, wd, have_lammps):
     res = dict(N=N)
     if have_lammps:
         prep, pk = lammps_packing(N, a.seed, wd)
-        res["lammps_prep"] = {k: prep[k] for k in ("phi", "p_over_sigma0", "Z", "dt", "t_I", "steps", "loop_s", "wall_s",
-                                                   "restart", "command", "reused")}
+        res["lammps_prep"] = {
+            k: prep[k]
+            for k in (
+                "phi",
+                "p_over_sigma0",
+                "Z",
+                "dt",
+                "t_I",
+                "steps",
+                "loop_s",
+                "wall_s",
+                "restart",
+                "command",
+                "reused",
+            )
+        }
         s1, s1info = lammps_preshear(prep, N, a.seed, wd, a.pre_strain)
-        res["lammps_s1"] = {k: s1info.get(k) for k in ("mu_ratio_of_means", "phi", "Z_nr", "p_over_sigma0", "steps",
-                                                        "loop_s", "wall_s", "command")}
+        res["lammps_s1"] = {
+            k: s1info.get(k)
+            for k in ("mu_ratio_of_means", "phi", "Z_nr", "p_over_sigma0", "steps", "loop_s", "wall_s", "command")
+        }
         st0 = ours_from_packing(pk)
         tag = f"{N}_s{a.seed}_lmp"
     else:
@@ -346,20 +390,31 @@ def speed_for_n(N, a, wd, have_lammps):
     codes = (["lammps"] if have_lammps else []) + list(a.integrators)
     runs = {c: [] for c in codes}
     for k in range(a.reps):
-        order = codes[k % len(codes):] + codes[:k % len(codes)]
+        order = codes[k % len(codes) :] + codes[: k % len(codes)]
         for c in order:
             if c == "lammps":
                 t = la.time_shear(s1, I=TIME_I, nsteps=a.steps, nwarm=a.nwarm, reps=1, workdir=wd)
                 r0 = t["runs"][0]
                 cpu = r0["cpu_pct"] / 100.0 if r0.get("cpu_pct") else None
-                runs[c].append(dict(ns_per_particle_step=r0["ns_per_particle_step"], other_cores=r0["other_cores"],
-                                    ns_cpu=r0["ns_per_particle_step"] * cpu if cpu else None,
-                                    cpu_pct=r0["cpu_pct"], neigh_builds=r0["neigh_builds"], ave_neighs=r0["ave_neighs"],
-                                    sections_pct=r0["sections_pct"], wall_s=r0["wall_s"], command=r0["command"]))
+                runs[c].append(
+                    dict(
+                        ns_per_particle_step=r0["ns_per_particle_step"],
+                        other_cores=r0["other_cores"],
+                        ns_cpu=r0["ns_per_particle_step"] * cpu if cpu else None,
+                        cpu_pct=r0["cpu_pct"],
+                        neigh_builds=r0["neigh_builds"],
+                        ave_neighs=r0["ave_neighs"],
+                        sections_pct=r0["sections_pct"],
+                        wall_s=r0["wall_s"],
+                        command=r0["command"],
+                    )
+                )
             else:
                 runs[c].append(time_ours(warm[c], a.steps))
-            log(f"N={N} rep {k} {c}: {runs[c][-1]['ns_per_particle_step']:.1f} ns/particle-step "
-                f"(other cores {runs[c][-1]['other_cores'] if runs[c][-1]['other_cores'] is None else round(runs[c][-1]['other_cores'], 2)})")
+            log(
+                f"N={N} rep {k} {c}: {runs[c][-1]['ns_per_particle_step']:.1f} ns/particle-step "
+                f"(other cores {runs[c][-1]['other_cores'] if runs[c][-1]['other_cores'] is None else round(runs[c][-1]['other_cores'], 2)})"
+            )
     res["runs"] = runs
     # a run is clean when it had a core to itself: CPU use >= 95 % of its wall time
     for c in codes:
@@ -378,10 +433,19 @@ def speed_for_n(N, a, wd, have_lammps):
             sps = 1.0 / rve.strain_per_step(warm[c], TIME_I)
             dtf = warm[c].params.dt_frac
         m = statistics.median(ns)
-        summ[c] = dict(ns_median=m, ns_min=min(ns), ns_max=max(ns), dt_factor=dtf, steps_per_strain=sps,
-                       ns_median_clean=med(ns_clean), n_clean=len(ns_clean), n_runs=len(ns),
-                       ns_cpu_median=med([r.get("ns_cpu") for r in runs[c]]),
-                       s_per_strain=m * 1e-9 * N * sps, other_cores_median=med([r["other_cores"] for r in runs[c]]))
+        summ[c] = dict(
+            ns_median=m,
+            ns_min=min(ns),
+            ns_max=max(ns),
+            dt_factor=dtf,
+            steps_per_strain=sps,
+            ns_median_clean=med(ns_clean),
+            n_clean=len(ns_clean),
+            n_runs=len(ns),
+            ns_cpu_median=med([r.get("ns_cpu") for r in runs[c]]),
+            s_per_strain=m * 1e-9 * N * sps,
+            other_cores_median=med([r["other_cores"] for r in runs[c]]),
+        )
         if c != "lammps":
             summ[c]["rebuilds_per_1000_steps"] = 1000.0 * med([r["rebuilds"] for r in runs[c]]) / a.steps
             summ[c]["pairs_per_disc"] = med([r["pairs"] for r in runs[c]]) / N
@@ -396,10 +460,17 @@ def speed_for_n(N, a, wd, have_lammps):
             f_strain = summ[c]["steps_per_strain"] / summ["lammps"]["steps_per_strain"]
             summ[c]["ratio_per_step"] = statistics.median(rat)
             summ[c]["ratio_per_step_min_max"] = [min(rat), max(rat)]
-            rc = [o["ns_per_particle_step"] / l["ns_per_particle_step"] for o, l in zip(runs[c], runs["lammps"])
-                  if o["clean"] and l["clean"]]
+            rc = [
+                o["ns_per_particle_step"] / l["ns_per_particle_step"]
+                for o, l in zip(runs[c], runs["lammps"])
+                if o["clean"] and l["clean"]
+            ]
             summ[c]["ratio_per_step_clean"] = med(rc)
-            rcpu = [o["ns_cpu"] / l["ns_cpu"] for o, l in zip(runs[c], runs["lammps"]) if o.get("ns_cpu") and l.get("ns_cpu")]
+            rcpu = [
+                o["ns_cpu"] / l["ns_cpu"]
+                for o, l in zip(runs[c], runs["lammps"])
+                if o.get("ns_cpu") and l.get("ns_cpu")
+            ]
             summ[c]["ratio_per_step_cpu"] = med(rcpu)
             summ[c]["ratio_per_strain_cpu"] = med(rcpu) * f_strain if rcpu else None
             summ[c]["n_clean_pairs"] = len(rc)
@@ -419,22 +490,39 @@ def base_step(a, wd):
     out = dict(prep=pinfo, rows=[])
     rows = {}
     for k in range(a.base_reps):
-        for integ in (a.integrators if k % 2 == 0 else a.integrators[::-1]):
+        for integ in a.integrators if k % 2 == 0 else a.integrators[::-1]:
             s = with_integrator(st, integ)
             for name, F in incs.items():
                 with CpuMeter() as cm:
                     r = rve.drive(s, F, inertial_number=TIME_I, tol=1e-5)
-                rows.setdefault((integ, name), []).append(dict(
-                    wall_s=r.wall_time_s, other_cores=cm.other, drive_steps=r.extra["nsteps"],
-                    relax_steps=r.extra["relax_steps"], residual=r.residual, converged=r.converged))
+                rows.setdefault((integ, name), []).append(
+                    dict(
+                        wall_s=r.wall_time_s,
+                        other_cores=cm.other,
+                        drive_steps=r.extra["nsteps"],
+                        relax_steps=r.extra["relax_steps"],
+                        residual=r.residual,
+                        converged=r.converged,
+                    )
+                )
     for (integ, name), rs in rows.items():
         w = [x["wall_s"] for x in rs]
         x0 = rs[0]
-        out["rows"].append(dict(integrator=integ, increment=name, wall_median_s=statistics.median(w), wall_min_s=min(w),
-                                wall_max_s=max(w), drive_steps=x0["drive_steps"], relax_steps=x0["relax_steps"],
-                                residual=x0["residual"], converged=x0["converged"],
-                                ns_per_particle_step=statistics.median(w) / (x0["drive_steps"] + x0["relax_steps"]) / 400 * 1e9,
-                                other_cores_median=med([x["other_cores"] for x in rs])))
+        out["rows"].append(
+            dict(
+                integrator=integ,
+                increment=name,
+                wall_median_s=statistics.median(w),
+                wall_min_s=min(w),
+                wall_max_s=max(w),
+                drive_steps=x0["drive_steps"],
+                relax_steps=x0["relax_steps"],
+                residual=x0["residual"],
+                converged=x0["converged"],
+                ns_per_particle_step=statistics.median(w) / (x0["drive_steps"] + x0["relax_steps"]) / 400 * 1e9,
+                other_cores_median=med([x["other_cores"] for x in rs]),
+            )
+        )
     return out
 
 
@@ -448,16 +536,45 @@ def sample(st: RVEState, F_prev: np.ndarray, nsteps: int) -> dict:
     f, t, nc, stress = np.zeros((n, 2)), np.zeros(n), np.zeros(n, np.int64), np.zeros((2, 2))
     pft = st.pft.copy()
     pfn = np.zeros_like(pft)
-    K.contact_forces(st.s, st.v, st.w, st.radius, st.mass, st.h, hdot, st.pi, st.pj, st.pn, pft, pfn,
-                     p.kn, p.kt, 2.0 * p.damping * math.sqrt(p.kn), p.mu, bool(p.attractive), st.dt, False,
-                     f, t, nc, stress)
+    K.contact_forces(
+        st.s,
+        st.v,
+        st.w,
+        st.radius,
+        st.mass,
+        st.h,
+        hdot,
+        st.pi,
+        st.pj,
+        st.pn,
+        pft,
+        pfn,
+        p.kn,
+        p.kt,
+        2.0 * p.damping * math.sqrt(p.kn),
+        p.mu,
+        bool(p.attractive),
+        st.dt,
+        False,
+        f,
+        t,
+        nc,
+        stress,
+    )
     sig = stress / st.area
     nr = nc >= 2
     ms = rve.measure(st)
-    return dict(sxy=0.5 * (sig[0, 1] + sig[1, 0]), p=-0.5 * (sig[0, 0] + sig[1, 1]),
-                sxy_m=0.5 * (ms.sigma[0, 1] + ms.sigma[1, 0]), p_m=ms.p, phi=ms.phi,
-                z_nr=float(nc[nr].sum() / max(nr.sum(), 1)), rattlers=float(1.0 - nr.mean()), z_nr_m=ms.z_nr,
-                skew=0.5 * (sig[0, 1] - sig[1, 0]))
+    return dict(
+        sxy=0.5 * (sig[0, 1] + sig[1, 0]),
+        p=-0.5 * (sig[0, 0] + sig[1, 1]),
+        sxy_m=0.5 * (ms.sigma[0, 1] + ms.sigma[1, 0]),
+        p_m=ms.p,
+        phi=ms.phi,
+        z_nr=float(nc[nr].sum() / max(nr.sum(), 1)),
+        rattlers=float(1.0 - nr.mean()),
+        z_nr_m=ms.z_nr,
+        skew=0.5 * (sig[0, 1] - sig[1, 0]),
+    )
 
 
 def steady(st: RVEState, I: float, strain: float, every: float = 0.005):
@@ -474,13 +591,26 @@ def steady(st: RVEState, I: float, strain: float, every: float = 0.005):
     col = lambda k: np.array([r[k] for r in rows])
     tau, p = np.abs(col("sxy")), col("p")
     tau_m, p_m = np.abs(col("sxy_m")), col("p_m")
-    return st, dict(I=I, strain=strain, samples=len(rows), steps=steps, wall_s=time.perf_counter() - t0,
-                    mu=float(tau.mean() / p.mean()), mu_se=block_se(tau / p), mu_mean_of_ratio=float((tau / p).mean()),
-                    mu_measure=float(tau_m.mean() / p_m.mean()), mu_measure_se=block_se(tau_m / p_m),
-                    p_over_sigma0=float(p.mean() / SIGMA0), p_measure_over_sigma0=float(p_m.mean() / SIGMA0),
-                    phi=float(col("phi").mean()), phi_se=block_se(col("phi")),
-                    z_nr=float(col("z_nr").mean()), z_nr_se=block_se(col("z_nr")),
-                    rattlers=float(col("rattlers").mean()), skew_over_p=float(col("skew").mean() / p.mean()))
+    return st, dict(
+        I=I,
+        strain=strain,
+        samples=len(rows),
+        steps=steps,
+        wall_s=time.perf_counter() - t0,
+        mu=float(tau.mean() / p.mean()),
+        mu_se=block_se(tau / p),
+        mu_mean_of_ratio=float((tau / p).mean()),
+        mu_measure=float(tau_m.mean() / p_m.mean()),
+        mu_measure_se=block_se(tau_m / p_m),
+        p_over_sigma0=float(p.mean() / SIGMA0),
+        p_measure_over_sigma0=float(p_m.mean() / SIGMA0),
+        phi=float(col("phi").mean()),
+        phi_se=block_se(col("phi")),
+        z_nr=float(col("z_nr").mean()),
+        z_nr_se=block_se(col("z_nr")),
+        rattlers=float(col("rattlers").mean()),
+        skew_over_p=float(col("skew").mean() / p.mean()),
+    )
 
 
 def check(value, se, lo_hi, margin):
@@ -515,8 +645,12 @@ def physics(a, wd, have_lammps):
         s2, _ = shear_by(s1, S2, 1e-3)
         log(f"physics {integ}: steady I=1e-3 strain {W3}")
         _, ph3 = steady(s2, 1e-3, W3)
-        out["integrators"][integ] = {"I=1e-2": ph2, "I=1e-3": ph3, "dt_factor": st.params.dt_frac,
-                                     "wall_s": time.perf_counter() - t0}
+        out["integrators"][integ] = {
+            "I=1e-2": ph2,
+            "I=1e-3": ph3,
+            "dt_factor": st.params.dt_frac,
+            "wall_s": time.perf_counter() - t0,
+        }
         for key, ph in (("I=1e-2", ph2), ("I=1e-3", ph3)):
             for qn in REF[key]:
                 c = check(ph[qn], ph[f"{qn}_se"], REF[key][qn], MARGIN[qn])
@@ -542,8 +676,22 @@ def physics(a, wd, have_lammps):
             la.shear_physics(s1, I=1e-3, strain=S2, rampI=-9e-3, save=s2, thermo_strain=0.01, workdir=wd)
         l3 = la.shear_physics(s2, I=1e-3, strain=W3, skip_strain=0.0, workdir=wd)
         l2 = la.shear_physics(s1, I=1e-2, strain=W2, skip_strain=0.0, workdir=wd)
-        keep = ("mu_ratio_of_means", "mu_se_blocks", "mu_mean_of_ratio", "phi", "phi_se_blocks", "Z_nr", "Z_nr_se_blocks",
-                "rattlers", "p_over_sigma0", "samples", "steps", "wall_s", "other_cores", "command")
+        keep = (
+            "mu_ratio_of_means",
+            "mu_se_blocks",
+            "mu_mean_of_ratio",
+            "phi",
+            "phi_se_blocks",
+            "Z_nr",
+            "Z_nr_se_blocks",
+            "rattlers",
+            "p_over_sigma0",
+            "samples",
+            "steps",
+            "wall_s",
+            "other_cores",
+            "command",
+        )
         out["lammps_same_packing"] = {"I=1e-3": {k: l3.get(k) for k in keep}, "I=1e-2": {k: l2.get(k) for k in keep}}
     return out
 
@@ -559,8 +707,11 @@ def print_tables(R):
         print("\n## Speed: sheared packing at I = 1e-3, single thread (median of reps)\n")
         integ = [c for c in sp[0]["summary"] if c != "lammps"]
         hl = "lammps" in sp[0]["summary"]
-        head = ["N"] + (["LAMMPS ns/pstep (0.15 t_c)"] if hl else []) + \
-            [f"{c} ns/pstep ({sp[0]['summary'][c]['dt_factor']:g} t_c)" for c in integ]
+        head = (
+            ["N"]
+            + (["LAMMPS ns/pstep (0.15 t_c)"] if hl else [])
+            + [f"{c} ns/pstep ({sp[0]['summary'][c]['dt_factor']:g} t_c)" for c in integ]
+        )
         if hl:
             for c in integ:
                 head += [f"{c}/LAMMPS per step", f"{c}/LAMMPS per strain"]
@@ -571,61 +722,89 @@ def print_tables(R):
             s = r["summary"]
             row = [str(r["N"])]
             if hl:
-                row.append(f"{fmt(s['lammps']['ns_median'])} ({fmt(s['lammps']['ns_min'])}-{fmt(s['lammps']['ns_max'])})")
+                row.append(
+                    f"{fmt(s['lammps']['ns_median'])} ({fmt(s['lammps']['ns_min'])}-{fmt(s['lammps']['ns_max'])})"
+                )
             for c in integ:
                 row.append(f"{fmt(s[c]['ns_median'])} ({fmt(s[c]['ns_min'])}-{fmt(s[c]['ns_max'])})")
             if hl:
                 for c in integ:
-                    row += [f"{s[c]['ratio_per_step']:.2f} {'ok' if s[c]['goal_per_step'] else 'MISS'}",
-                            f"{s[c]['ratio_per_strain']:.2f} {'ok' if s[c]['goal_per_strain'] else 'MISS'}"]
+                    row += [
+                        f"{s[c]['ratio_per_step']:.2f} {'ok' if s[c]['goal_per_step'] else 'MISS'}",
+                        f"{s[c]['ratio_per_strain']:.2f} {'ok' if s[c]['goal_per_strain'] else 'MISS'}",
+                    ]
                 row.append(fmt(s["lammps"]["s_per_strain"]))
             row += [fmt(s[c]["s_per_strain"]) for c in integ]
             oc = [s[c]["other_cores_median"] for c in (["lammps"] if hl else []) + integ]
             row.append("/".join("-" if x is None else f"{x:.2f}" for x in oc))
             print("| " + " | ".join(row) + " |")
-        print("\nGoal (issue): ours/LAMMPS <= 0.5 per particle-step and per unit strain; ratios are medians of "
-              "per-repetition ratios of adjacent runs.")
+        print(
+            "\nGoal (issue): ours/LAMMPS <= 0.5 per particle-step and per unit strain; ratios are medians of "
+            "per-repetition ratios of adjacent runs."
+        )
         for r in sp:
             s = r["summary"]
             parts = []
             if "lammps" in s:
                 L = s["lammps"]
-                parts.append(f"LAMMPS {fmt(L['neigh_builds_per_1000_steps'], 2)} builds/1000 steps, {fmt(L['ave_neighs'], 2)} "
-                             f"neighbours/atom, Pair {L['sections_pct'].get('Pair')} % Modify {L['sections_pct'].get('Modify')} %, "
-                             f"CPU {L['cpu_pct']} %")
-            cl = ", ".join(f"{c} {s[c]['n_clean']}/{s[c]['n_runs']} clean, median {fmt(s[c]['ns_median_clean'])}"
-                           for c in s)
-            rcl = ", ".join(f"{c}/LAMMPS {fmt(s[c].get('ratio_per_step_clean'), 2)} ({s[c].get('n_clean_pairs')} pairs)"
-                            for c in integ if "ratio_per_step_clean" in s[c])
+                parts.append(
+                    f"LAMMPS {fmt(L['neigh_builds_per_1000_steps'], 2)} builds/1000 steps, {fmt(L['ave_neighs'], 2)} "
+                    f"neighbours/atom, Pair {L['sections_pct'].get('Pair')} % Modify {L['sections_pct'].get('Modify')} %, "
+                    f"CPU {L['cpu_pct']} %"
+                )
+            cl = ", ".join(
+                f"{c} {s[c]['n_clean']}/{s[c]['n_runs']} clean, median {fmt(s[c]['ns_median_clean'])}" for c in s
+            )
+            rcl = ", ".join(
+                f"{c}/LAMMPS {fmt(s[c].get('ratio_per_step_clean'), 2)} ({s[c].get('n_clean_pairs')} pairs)"
+                for c in integ
+                if "ratio_per_step_clean" in s[c]
+            )
             print(f"N={r['N']} clean runs (CPU >= 95 %): {cl}; clean ratios per step: {rcl}")
             cpu = ", ".join(f"{c} {fmt(s[c]['ns_cpu_median'])}" for c in s)
-            rcpu = ", ".join(f"{c}/LAMMPS per step {fmt(s[c].get('ratio_per_step_cpu'), 2)} per strain "
-                             f"{fmt(s[c].get('ratio_per_strain_cpu'), 2)}" for c in integ if "ratio_per_step_cpu" in s[c])
+            rcpu = ", ".join(
+                f"{c}/LAMMPS per step {fmt(s[c].get('ratio_per_step_cpu'), 2)} per strain "
+                f"{fmt(s[c].get('ratio_per_strain_cpu'), 2)}"
+                for c in integ
+                if "ratio_per_step_cpu" in s[c]
+            )
             print(f"N={r['N']} CPU-time ns/particle-step (medians): {cpu}; CPU-time ratios: {rcpu}")
             for c in integ:
-                parts.append(f"{c} {fmt(s[c]['rebuilds_per_1000_steps'], 2)} rebuilds/1000 steps, "
-                             f"{fmt(s[c]['pairs_per_disc'], 2)} pairs/disc")
+                parts.append(
+                    f"{c} {fmt(s[c]['rebuilds_per_1000_steps'], 2)} rebuilds/1000 steps, "
+                    f"{fmt(s[c]['pairs_per_disc'], 2)} pairs/disc"
+                )
             print(f"N={r['N']}: " + "; ".join(parts))
         for r in sp:
             if "profile" in r:
                 for c, pr in r["profile"].items():
-                    print(f"profile N={r['N']} {c}: step {pr['step_us']:.1f} us = contact_forces {pr['contact_forces_us']:.1f} us "
-                          f"({100 * pr['share_contact_forces']:.0f} %, {pr['ns_per_pair_contact_forces']:.1f} ns/pair) "
-                          f"+ rebuilds {100 * pr['share_rebuild']:.0f} % ({pr['rebuilds_per_1000_steps']:.2f}/1000 steps x "
-                          f"build_pairs {pr['build_pairs_us']:.0f} us) + integration/list check/servo {100 * pr['share_rest']:.0f} %; "
-                          f"pairs/disc {pr['pairs_per_disc']:.2f}, contacts/disc {pr['contacts_per_disc']:.2f}, "
-                          f"call overhead {pr['call_overhead_us']:.1f} us")
+                    print(
+                        f"profile N={r['N']} {c}: step {pr['step_us']:.1f} us = contact_forces {pr['contact_forces_us']:.1f} us "
+                        f"({100 * pr['share_contact_forces']:.0f} %, {pr['ns_per_pair_contact_forces']:.1f} ns/pair) "
+                        f"+ rebuilds {100 * pr['share_rebuild']:.0f} % ({pr['rebuilds_per_1000_steps']:.2f}/1000 steps x "
+                        f"build_pairs {pr['build_pairs_us']:.0f} us) + integration/list check/servo {100 * pr['share_rest']:.0f} %; "
+                        f"pairs/disc {pr['pairs_per_disc']:.2f}, contacts/disc {pr['contacts_per_disc']:.2f}, "
+                        f"call overhead {pr['call_overhead_us']:.1f} us"
+                    )
     if R.get("base_step"):
         print("\n## Base RVE step: N = 400, strain increment 1e-3 at I = 1e-3, relaxation to R < 1e-5\n")
         print("| integrator | increment | wall s (median, min-max) | drive steps | relax steps | R | converged |")
         print("| --- | --- | --- | --- | --- | --- | --- |")
         for r in R["base_step"]["rows"]:
-            print(f"| {r['integrator']} | {r['increment']} | {r['wall_median_s']:.3f} ({r['wall_min_s']:.3f}-{r['wall_max_s']:.3f}) | "
-                  f"{r['drive_steps']} | {r['relax_steps']} | {r['residual']:.2g} | {r['converged']} |")
+            print(
+                f"| {r['integrator']} | {r['increment']} | {r['wall_median_s']:.3f} ({r['wall_min_s']:.3f}-{r['wall_max_s']:.3f}) | "
+                f"{r['drive_steps']} | {r['relax_steps']} | {r['residual']:.2g} | {r['converged']} |"
+            )
     if R.get("compile"):
         c = R["compile"]
-        print("\nnumba: " + ", ".join(f"{k}: {v.get('total_s', float('nan')):.2f} s (advance {v.get('advance_s', float('nan')):.2f} s)"
-                                      for k, v in c.items() if isinstance(v, dict)))
+        print(
+            "\nnumba: "
+            + ", ".join(
+                f"{k}: {v.get('total_s', float('nan')):.2f} s (advance {v.get('advance_s', float('nan')):.2f} s)"
+                for k, v in c.items()
+                if isinstance(v, dict)
+            )
+        )
     if R.get("physics"):
         ph = R["physics"]
         print(f"\n## Physics check, N = 400 ({ph['sample']}), mu = 0.5\n")
@@ -635,18 +814,24 @@ def print_tables(R):
             extra = ""
             if c["quantity"] == "mu" and c["integrator"] in ph["integrators"]:
                 extra = f"{ph['integrators'][c['integrator']][c['case']]['mu_measure']:.4f}"
-            print(f"| {c['integrator']} | {c['case']} | {c['quantity']} | {c['value']:.4f} +- {2 * c['se']:.4f} | "
-                  f"{c['ref'][0]:g}-{c['ref'][1]:g} | +-{c['tol']:.4f} | {c['status']} | {extra} |")
+            print(
+                f"| {c['integrator']} | {c['case']} | {c['quantity']} | {c['value']:.4f} +- {2 * c['se']:.4f} | "
+                f"{c['ref'][0]:g}-{c['ref'][1]:g} | +-{c['tol']:.4f} | {c['status']} | {extra} |"
+            )
         for key, x in ph.get("lammps_same_packing", {}).items():
-            print(f"LAMMPS same packing {key}: mu* {x['mu_ratio_of_means']:.4f} +- {2 * x['mu_se_blocks']:.4f}, "
-                  f"phi {x['phi']:.4f} +- {2 * x['phi_se_blocks']:.4f}, z_nr {x['Z_nr']:.3f} +- {2 * x['Z_nr_se_blocks']:.3f}, "
-                  f"rattlers {x['rattlers']:.3f}, p/sigma0 {x['p_over_sigma0']:.4f} (+- = 2 block se)")
+            print(
+                f"LAMMPS same packing {key}: mu* {x['mu_ratio_of_means']:.4f} +- {2 * x['mu_se_blocks']:.4f}, "
+                f"phi {x['phi']:.4f} +- {2 * x['phi_se_blocks']:.4f}, z_nr {x['Z_nr']:.3f} +- {2 * x['Z_nr_se_blocks']:.3f}, "
+                f"rattlers {x['rattlers']:.3f}, p/sigma0 {x['p_over_sigma0']:.4f} (+- = 2 block se)"
+            )
         for integ, d in ph["integrators"].items():
             for key in ("I=1e-2", "I=1e-3"):
                 x = d[key]
-                print(f"{integ} {key}: p/sigma0 {x['p_over_sigma0']:.4f}, rattlers {x['rattlers']:.3f}, z_nr {x['z_nr']:.3f}, "
-                      f"mu* mean of ratios {x['mu_mean_of_ratio']:.4f}, skew/p {x['skew_over_p']:.2g}, "
-                      f"{x['samples']} samples, {x['steps']} steps, {x['wall_s']:.1f} s")
+                print(
+                    f"{integ} {key}: p/sigma0 {x['p_over_sigma0']:.4f}, rattlers {x['rattlers']:.3f}, z_nr {x['z_nr']:.3f}, "
+                    f"mu* mean of ratios {x['mu_mean_of_ratio']:.4f}, skew/p {x['skew_over_p']:.2g}, "
+                    f"{x['samples']} samples, {x['steps']} steps, {x['wall_s']:.1f} s"
+                )
 
 
 def main(argv=None) -> int:
@@ -661,13 +846,18 @@ def main(argv=None) -> int:
     ap.add_argument("--physics-integrators", nargs="+", default=["verlet", "gear"], choices=["gear", "verlet"])
     ap.add_argument("--prep-seeds", type=int, default=6, help="rve.prepare seeds for the compacted phi")
     ap.add_argument("--base-reps", type=int, default=3)
-    ap.add_argument("--workdir", default=os.environ.get("RVEFARM_BENCH_DIR", os.path.join(tempfile.gettempdir(), "rvefarm-bench")))
+    ap.add_argument(
+        "--workdir", default=os.environ.get("RVEFARM_BENCH_DIR", os.path.join(tempfile.gettempdir(), "rvefarm-bench"))
+    )
     ap.add_argument("--no-lammps", action="store_true")
     ap.add_argument("--no-physics", action="store_true")
     ap.add_argument("--only-physics", action="store_true")
     ap.add_argument("--no-base-step", action="store_true")
-    ap.add_argument("--lammps-physics", action="store_true",
-                    help="also run LAMMPS's steady shear on the same N = 400 packing (about 2 min)")
+    ap.add_argument(
+        "--lammps-physics",
+        action="store_true",
+        help="also run LAMMPS's steady shear on the same N = 400 packing (about 2 min)",
+    )
     ap.add_argument("--no-compile", action="store_true", help="skip the cold-compile measurement (subprocess)")
     ap.add_argument("--no-profile", dest="profile", action="store_false")
     ap.add_argument("--quick", action="store_true", help="smoke run: N = 400, 2 reps of 4000 steps, short physics")
@@ -679,9 +869,14 @@ def main(argv=None) -> int:
     wd = os.path.abspath(a.workdir)
     os.makedirs(wd, exist_ok=True)
     have_lammps = (not a.no_lammps) and la.find_lammps() is not None
-    R = dict(argv=sys.argv, workdir=wd, lammps=la.find_lammps() if have_lammps else None,
-             env={k: os.environ.get(k) for k in ("NUMBA_CACHE_DIR", "NUMBA_NUM_THREADS", "OMP_NUM_THREADS")},
-             loadavg_start=os.getloadavg(), started=time.strftime("%Y-%m-%d %H:%M:%S"))
+    R = dict(
+        argv=sys.argv,
+        workdir=wd,
+        lammps=la.find_lammps() if have_lammps else None,
+        env={k: os.environ.get(k) for k in ("NUMBA_CACHE_DIR", "NUMBA_NUM_THREADS", "OMP_NUM_THREADS")},
+        loadavg_start=os.getloadavg(),
+        started=time.strftime("%Y-%m-%d %H:%M:%S"),
+    )
     if not have_lammps:
         log("LAMMPS not used: timing ours alone on our own prepared samples")
     t0 = time.perf_counter()
@@ -704,15 +899,19 @@ def main(argv=None) -> int:
     R["wall_s"] = time.perf_counter() - t0
     R["loadavg_end"] = os.getloadavg()
     print_tables(R)
-    print(f"\ntotal wall {R['wall_s']:.0f} s; first call (kernel load) {R['first_call_s']:.2f} s; "
-          f"loadavg start {R['loadavg_start'][0]:.2f} end {R['loadavg_end'][0]:.2f}")
+    print(
+        f"\ntotal wall {R['wall_s']:.0f} s; first call (kernel load) {R['first_call_s']:.2f} s; "
+        f"loadavg start {R['loadavg_start'][0]:.2f} end {R['loadavg_end'][0]:.2f}"
+    )
     if a.json:
         with open(a.json, "w") as fh:
             json.dump(R, fh, indent=1, default=lambda o: o.tolist() if isinstance(o, np.ndarray) else float(o))
     fails = [c for c in R.get("physics", {}).get("checks", []) if c["status"] != "PASS"]
     if R.get("physics"):
-        print(f"physics: {len(R['physics']['checks']) - len(fails)} PASS, {len(fails)} FAIL"
-              + (" (quick run: windows too short to be steady, status informative only)" if a.quick else ""))
+        print(
+            f"physics: {len(R['physics']['checks']) - len(fails)} PASS, {len(fails)} FAIL"
+            + (" (quick run: windows too short to be steady, status informative only)" if a.quick else "")
+        )
     return 1 if fails and not a.quick else 0
 
 

@@ -44,6 +44,7 @@ Usage::
         python3 benchmarks/dt_stability.py [--systems chain patch packing] [--zetas 0.98 0.5 0] \\
         [--integrators gear verlet] [--steps 40000] [--json out.json] [--quick]
 """
+
 from __future__ import annotations
 
 import argparse
@@ -69,9 +70,9 @@ from worker import rve  # noqa: E402
 from worker.params import DemParams  # noqa: E402
 from worker.state import RVEState  # noqa: E402
 
-SIGMA0 = 1.0e4          # the LAMMPS anchor's; results are dimensionless at fixed kappa
-COMPRESSION = 1.0e-3    # overlap / diameter of the chain and the patch (kappa = 1000 scale)
-PERT = 1.0e-3           # perturbation displacement scale / mean overlap
+SIGMA0 = 1.0e4  # the LAMMPS anchor's; results are dimensionless at fixed kappa
+COMPRESSION = 1.0e-3  # overlap / diameter of the chain and the patch (kappa = 1000 scale)
+PERT = 1.0e-3  # perturbation displacement scale / mean overlap
 
 
 # ----------------------------------------------------------------------------- systems
@@ -88,9 +89,14 @@ def chain_system(m_discs: int = 16):
     ly = 4.0 * (2.0 * r + p.skin) * 1.5
     x = np.stack([(np.arange(m_discs) + 0.5) * a, np.full(m_discs, 0.5 * ly)], axis=1)
     h = np.diag([lx, ly])
-    return dict(x=x, radius=np.full(m_discs, r), h=h, dims=("x",),
-                desc=f"periodic chain of {m_discs} equal discs r = {r * 1e3:g} mm, overlap {COMPRESSION:g} d, "
-                     "perturbation along x only")
+    return dict(
+        x=x,
+        radius=np.full(m_discs, r),
+        h=h,
+        dims=("x",),
+        desc=f"periodic chain of {m_discs} equal discs r = {r * 1e3:g} mm, overlap {COMPRESSION:g} d, "
+        "perturbation along x only",
+    )
 
 
 def patch_system(nx: int = 8, ny: int = 8):
@@ -103,9 +109,14 @@ def patch_system(nx: int = 8, ny: int = 8):
     dy = a * math.sqrt(3.0) / 2.0
     x = np.array([[(i + 0.5 * (j % 2) + 0.25) * a, (j + 0.5) * dy] for j in range(ny) for i in range(nx)])
     h = np.diag([nx * a, ny * dy])
-    return dict(x=x, radius=np.full(nx * ny, r), h=h, dims=("x", "y", "w"),
-                desc=f"periodic hexagonal patch of {nx * ny} discs r = r_min = {r * 1e3:g} mm, overlap {COMPRESSION:g} d, "
-                     "perturbation in x, y and spin")
+    return dict(
+        x=x,
+        radius=np.full(nx * ny, r),
+        h=h,
+        dims=("x", "y", "w"),
+        desc=f"periodic hexagonal patch of {nx * ny} discs r = r_min = {r * 1e3:g} mm, overlap {COMPRESSION:g} d, "
+        "perturbation in x, y and spin",
+    )
 
 
 def packing_system(workdir: str, n: int = 400, seed: int = 1):
@@ -122,11 +133,17 @@ def packing_system(workdir: str, n: int = 400, seed: int = 1):
         wall = time.perf_counter() - t0
         np.savez(path, **st.to_dict())
     ms = rve.measure(st)
-    return dict(x=st.positions, radius=st.radius.copy(), h=st.h.copy(), dims=("x", "y", "w"),
-                desc=f"rve.prepare(n={n}, seed={seed}, sigma0={SIGMA0:g}, mu_prep=0): phi = {ms.phi:.4f}, "
-                     f"z = {ms.z:.3f}, R = {max(ms.residual_force, ms.residual_torque):.2g}; tested with mu = 0.5; "
-                     "perturbation in x, y and spin",
-                prep_wall_s=wall, cache=path)
+    return dict(
+        x=st.positions,
+        radius=st.radius.copy(),
+        h=st.h.copy(),
+        dims=("x", "y", "w"),
+        desc=f"rve.prepare(n={n}, seed={seed}, sigma0={SIGMA0:g}, mu_prep=0): phi = {ms.phi:.4f}, "
+        f"z = {ms.z:.3f}, R = {max(ms.residual_force, ms.residual_torque):.2g}; tested with mu = 0.5; "
+        "perturbation in x, y and spin",
+        prep_wall_s=wall,
+        cache=path,
+    )
 
 
 # ----------------------------------------------------------------------------- one trial
@@ -142,7 +159,7 @@ class Trial:
         n = len(sysd["radius"])
         p = _base_params(n=n)
         self.m_min = float(np.min(p.rho * np.pi * sysd["radius"] ** 2))
-        delta = 2.0 * p.r_min / p.kappa              # mean overlap scale d / kappa
+        delta = 2.0 * p.r_min / p.kappa  # mean overlap scale d / kappa
         w0 = math.sqrt(p.kn / self.m_min)
         v0 = PERT * delta * w0
         rng = np.random.default_rng(seed)
@@ -215,7 +232,7 @@ def _verlet_map(wdt: float, cdt: float) -> np.ndarray:
         x, v, a = np.eye(3)[k]
         vh = v + 0.5 * a
         x1 = x + vh
-        a1 = -wdt ** 2 * x1 - cdt * vh
+        a1 = -(wdt**2) * x1 - cdt * vh
         M[:, k] = (x1, vh + 0.5 * a1, a1)
     return M
 
@@ -228,7 +245,7 @@ def _gear_map(wdt: float, cdt: float) -> np.ndarray:
     for k in range(4):
         r0, r1, r2, r3 = np.eye(4)[k]
         p0, p1, p2, p3 = r0 + r1 + r2 + r3, r1 + 2 * r2 + 3 * r3, r2 + 3 * r3, r3
-        a = -wdt ** 2 * p0 - cdt * p1
+        a = -(wdt**2) * p0 - cdt * p1
         corr = 0.5 * a - p2
         M[:, k] = (p0 + c[0] * corr, p1 + c[1] * corr, p2 + c[2] * corr, p3 + c[3] * corr)
     return M
@@ -262,7 +279,7 @@ def normal_laplacian_eigs(sysd: dict, dims: int) -> np.ndarray:
         nv = (l / d)[:dims]
         B = np.outer(nv, nv)
         for a_, b_, sg in ((i, i, 1), (j, j, 1), (i, j, -1), (j, i, -1)):
-            Kmat[dims * a_:dims * a_ + dims, dims * b_:dims * b_ + dims] += sg * B
+            Kmat[dims * a_ : dims * a_ + dims, dims * b_ : dims * b_ + dims] += sg * B
     lam = np.linalg.eigvalsh(Kmat)
     lam = np.unique(np.round(lam[lam > 1e-9], 9))
     return lam
@@ -286,7 +303,9 @@ def chain_theory_limit(integrator: str, zeta: float, m_discs: int = 16, tol: flo
 # ----------------------------------------------------------------------------- main
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--systems", nargs="+", default=["chain", "patch", "packing"], choices=["chain", "patch", "packing"])
+    ap.add_argument(
+        "--systems", nargs="+", default=["chain", "patch", "packing"], choices=["chain", "patch", "packing"]
+    )
     ap.add_argument("--integrators", nargs="+", default=["gear", "verlet"], choices=["gear", "verlet"])
     ap.add_argument("--zetas", nargs="+", type=float, default=[0.98, 0.5, 0.0])
     ap.add_argument("--steps", type=int, default=40000, help="steps per trial (default 40000)")
@@ -295,31 +314,53 @@ def main(argv=None) -> int:
     ap.add_argument("--resolution", type=float, default=0.002)
     ap.add_argument("--chain-n", type=int, default=16, help="discs in the chain (even: the alternating mode exists)")
     ap.add_argument("--patch-size", type=int, nargs=2, default=[8, 8], metavar=("NX", "NY"))
-    ap.add_argument("--mu", type=float, default=0.5,
-                    help="friction during the trials (0: no tangential springs, normal contacts only)")
+    ap.add_argument(
+        "--mu",
+        type=float,
+        default=0.5,
+        help="friction during the trials (0: no tangential springs, normal contacts only)",
+    )
     ap.add_argument("--packing-n", type=int, default=400)
     ap.add_argument("--packing-seed", type=int, default=1)
-    ap.add_argument("--workdir", default=os.environ.get("RVEFARM_BENCH_DIR", os.path.join(tempfile.gettempdir(), "rvefarm-bench")),
-                    help="cache of the prepared packing")
-    ap.add_argument("--quick", action="store_true", help="smoke run: chain only, zeta 0.98, 5000 steps, resolution 0.01")
+    ap.add_argument(
+        "--workdir",
+        default=os.environ.get("RVEFARM_BENCH_DIR", os.path.join(tempfile.gettempdir(), "rvefarm-bench")),
+        help="cache of the prepared packing",
+    )
+    ap.add_argument(
+        "--quick", action="store_true", help="smoke run: chain only, zeta 0.98, 5000 steps, resolution 0.01"
+    )
     ap.add_argument("--json", help="write all results here")
     a = ap.parse_args(argv)
     if a.quick:
         a.systems, a.zetas, a.steps, a.resolution = ["chain"], [0.98], 5000, 0.01
 
     saved = dict(wparams.DT_LIMIT)
-    wparams.DT_LIMIT.update({k: 10.0 for k in wparams.DT_LIMIT})   # runtime only, restored below
+    wparams.DT_LIMIT.update({k: 10.0 for k in wparams.DT_LIMIT})  # runtime only, restored below
     t_start = time.perf_counter()
-    out = dict(mu=a.mu, dt_limit_in_params=saved, dt_default_in_params=dict(wparams.DT_DEFAULT), steps=a.steps, chunk=a.chunk,
-               growth=a.growth, resolution=a.resolution, results=[], systems={}, theory_chain={})
+    out = dict(
+        mu=a.mu,
+        dt_limit_in_params=saved,
+        dt_default_in_params=dict(wparams.DT_DEFAULT),
+        steps=a.steps,
+        chunk=a.chunk,
+        growth=a.growth,
+        resolution=a.resolution,
+        results=[],
+        systems={},
+        theory_chain={},
+    )
     try:
         # warm-up (numba compile or cache load), reported separately
         t0 = time.perf_counter()
         tr = Trial(chain_system(), 10, 10, a.growth)
         tr.run("gear", 0.98, 0.01)
         out["first_call_s"] = time.perf_counter() - t0
-        builders = dict(chain=lambda: chain_system(a.chain_n), patch=lambda: patch_system(*a.patch_size),
-                        packing=lambda: packing_system(a.workdir, a.packing_n, a.packing_seed))
+        builders = dict(
+            chain=lambda: chain_system(a.chain_n),
+            patch=lambda: patch_system(*a.patch_size),
+            packing=lambda: packing_system(a.workdir, a.packing_n, a.packing_seed),
+        )
         for name in a.systems:
             sysd = builders[name]()
             out["systems"][name] = {k: v for k, v in sysd.items() if k in ("desc", "prep_wall_s", "cache")}
@@ -329,9 +370,16 @@ def main(argv=None) -> int:
                 for zeta in a.zetas:
                     t0 = time.perf_counter()
                     b = bisect(trial, integ, zeta, resolution=a.resolution)
-                    row = dict(system=name, integrator=integ, zeta=zeta, stable=b["stable"], unstable=b["unstable"],
-                               wall_s=time.perf_counter() - t0, n_trials=len(b["trials"]),
-                               trials=[dict(f=f, stable=ok, **inf) for f, ok, inf in b["trials"]])
+                    row = dict(
+                        system=name,
+                        integrator=integ,
+                        zeta=zeta,
+                        stable=b["stable"],
+                        unstable=b["unstable"],
+                        wall_s=time.perf_counter() - t0,
+                        n_trials=len(b["trials"]),
+                        trials=[dict(f=f, stable=ok, **inf) for f, ok, inf in b["trials"]],
+                    )
                     if name == "chain":
                         row["theory"] = chain_theory_limit(integ, zeta, a.chain_n)
                         out["theory_chain"][f"{integ}_{zeta:g}"] = row["theory"]
@@ -343,17 +391,24 @@ def main(argv=None) -> int:
                         out.setdefault("theory_patch", {})[f"{integ}_{zeta:g}"] = row["theory"]
                     out["results"].append(row)
                     th = f"  theory {row['theory']:.4f}" if "theory" in row else ""
-                    print(f"{name:8s} {integ:6s} zeta={zeta:<5g} stable {b['stable']}  unstable {b['unstable']}{th}"
-                          f"  ({row['wall_s']:.2f} s, {row['n_trials']} trials)", flush=True)
+                    print(
+                        f"{name:8s} {integ:6s} zeta={zeta:<5g} stable {b['stable']}  unstable {b['unstable']}{th}"
+                        f"  ({row['wall_s']:.2f} s, {row['n_trials']} trials)",
+                        flush=True,
+                    )
                 # the shipped fractions themselves, at the default damping
                 zdef = DemParams().damping
                 for label, f in (("default", wparams.DT_DEFAULT[integ]), ("limit", saved[integ])):
                     ok, info = trial.run(integ, zdef, f)
-                    out.setdefault("shipped", []).append(dict(system=name, integrator=integ, zeta=zdef, which=label,
-                                                              f=f, stable=ok, **info))
-                    print(f"{name:8s} {integ:6s} zeta={zdef:<5g} DT_{label.upper()} = {f}: "
-                          f"{'stable' if ok else 'UNSTABLE'} ({info['reason']}, {info['steps']} steps, "
-                          f"max energy ratio {info['ratio_max']:.3g})", flush=True)
+                    out.setdefault("shipped", []).append(
+                        dict(system=name, integrator=integ, zeta=zdef, which=label, f=f, stable=ok, **info)
+                    )
+                    print(
+                        f"{name:8s} {integ:6s} zeta={zdef:<5g} DT_{label.upper()} = {f}: "
+                        f"{'stable' if ok else 'UNSTABLE'} ({info['reason']}, {info['steps']} steps, "
+                        f"max energy ratio {info['ratio_max']:.3g})",
+                        flush=True,
+                    )
     finally:
         wparams.DT_LIMIT.clear()
         wparams.DT_LIMIT.update(saved)
@@ -361,8 +416,10 @@ def main(argv=None) -> int:
 
     # summary table
     print()
-    print(f"stable dt fraction of sqrt(m_min/k_n), {a.steps} steps per trial, unstable = NaN or fluctuation energy "
-          f"> {a.growth:g} x initial; largest stable (smallest unstable)")
+    print(
+        f"stable dt fraction of sqrt(m_min/k_n), {a.steps} steps per trial, unstable = NaN or fluctuation energy "
+        f"> {a.growth:g} x initial; largest stable (smallest unstable)"
+    )
     zs = a.zetas
     head = "| system | integrator | " + " | ".join(f"zeta = {z:g}" for z in zs) + " |"
     print(head)
@@ -371,9 +428,14 @@ def main(argv=None) -> int:
         for integ in a.integrators:
             cells = []
             for z in zs:
-                r = next(r for r in out["results"] if r["system"] == name and r["integrator"] == integ and r["zeta"] == z)
-                c = f"{r['stable']:.3f} ({r['unstable']:.3f})" if r["stable"] is not None and r["unstable"] is not None else \
-                    f"{r['stable']} ({r['unstable']})"
+                r = next(
+                    r for r in out["results"] if r["system"] == name and r["integrator"] == integ and r["zeta"] == z
+                )
+                c = (
+                    f"{r['stable']:.3f} ({r['unstable']:.3f})"
+                    if r["stable"] is not None and r["unstable"] is not None
+                    else f"{r['stable']} ({r['unstable']})"
+                )
                 if "theory" in r:
                     c += f", theory {r['theory']:.3f}"
                 cells.append(c)
@@ -384,13 +446,18 @@ def main(argv=None) -> int:
         if rs:
             worst = min(rs)
             verdict = "consistent" if worst >= saved[integ] else "LOWER than"
-            print(f"{integ}: smallest measured limit at zeta = 0.98 is {worst:.3f}; DT_LIMIT = {saved[integ]} "
-                  f"({verdict} DT_LIMIT), default {wparams.DT_DEFAULT[integ]}")
-            out.setdefault("verdict", {})[integ] = dict(min_stable_zeta098=worst, dt_limit=saved[integ],
-                                                         dt_limit_safe=worst >= saved[integ])
+            print(
+                f"{integ}: smallest measured limit at zeta = 0.98 is {worst:.3f}; DT_LIMIT = {saved[integ]} "
+                f"({verdict} DT_LIMIT), default {wparams.DT_DEFAULT[integ]}"
+            )
+            out.setdefault("verdict", {})[integ] = dict(
+                min_stable_zeta098=worst, dt_limit=saved[integ], dt_limit_safe=worst >= saved[integ]
+            )
     for r in out.get("shipped", []):
         if not r["stable"]:
-            print(f"WARNING: {r['system']} {r['integrator']} at DT_{r['which'].upper()} = {r['f']} (zeta {r['zeta']}) is unstable")
+            print(
+                f"WARNING: {r['system']} {r['integrator']} at DT_{r['which'].upper()} = {r['f']} (zeta {r['zeta']}) is unstable"
+            )
     print(f"total wall time {out['wall_s']:.1f} s (first call incl. compile/cache load {out['first_call_s']:.2f} s)")
     if a.json:
         with open(a.json, "w") as fh:

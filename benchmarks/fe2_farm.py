@@ -19,6 +19,7 @@ dask's periodic chores made rarer by ``services.cluster.QUIET_DASK``), ``per-job
 as it was before those two changes). ``--sample-store DIR`` prepares the sample once in DIR and
 copies it into each run's fresh store (a 400-disc preparation is minutes on a slow machine).
 """
+
 from __future__ import annotations
 
 import argparse
@@ -31,12 +32,17 @@ from macro.spec import parse_scene
 
 
 def spec(args) -> dict:
-    return {"name": "bench-biaxial", "scene": "biaxial", "platen": "smooth", "sigma0": 1e5,
-            "mesh": {"width": 0.05, "height": 0.1, "nx": args.nx, "ny": args.ny},
-            "loading": {"strain": 0.001 * args.steps, "steps": args.steps},
-            "material": {"kind": "dem", "dem": {"n": args.n, "seed": 1}},
-            "solver": {"tol": args.tol, "floor_tol": 1e-2, "max_iter": 12},
-            "farm": {"twin": False}}
+    return {
+        "name": "bench-biaxial",
+        "scene": "biaxial",
+        "platen": "smooth",
+        "sigma0": 1e5,
+        "mesh": {"width": 0.05, "height": 0.1, "nx": args.nx, "ny": args.ny},
+        "loading": {"strain": 0.001 * args.steps, "steps": args.steps},
+        "material": {"kind": "dem", "dem": {"n": args.n, "seed": 1}},
+        "solver": {"tol": args.tol, "floor_tol": 1e-2, "max_iter": 12},
+        "farm": {"twin": False},
+    }
 
 
 def _cpu_seconds() -> float:
@@ -53,8 +59,12 @@ def _worker_cpu(client) -> float:
     return float(sum(client.run(_cpu_seconds).values()))
 
 
-VARIANTS = {"shipped": (True, True), "per-job": (False, True), "dask-defaults": (True, False),
-            "before": (False, False)}  # name -> (batched submission, quiet cluster)
+VARIANTS = {
+    "shipped": (True, True),
+    "per-job": (False, True),
+    "dask-defaults": (True, False),
+    "before": (False, False),
+}  # name -> (batched submission, quiet cluster)
 
 
 def _task_cpu(client) -> float:
@@ -124,8 +134,11 @@ def print_calls(batches: list, min_tasks: int = 20) -> None:
             continue
         gaps = [g for iv in _worker_intervals(spans).values() for g in _gaps(iv)[0]]
         last = max(b for _, (_, _, b) in spans)
-        print(f"  call {i}: {len(spans)} results, {1e3 * (t1 - t0):.0f} ms, tail {1e3 * (t1 - last):.1f} ms, "
-              f"median gap {1e3 * st.median(gaps) if gaps else float('nan'):.1f} ms", flush=True)
+        print(
+            f"  call {i}: {len(spans)} results, {1e3 * (t1 - t0):.0f} ms, tail {1e3 * (t1 - last):.1f} ms, "
+            f"median gap {1e3 * st.median(gaps) if gaps else float('nan'):.1f} ms",
+            flush=True,
+        )
 
 
 def task_times(batches: list) -> dict:
@@ -137,8 +150,13 @@ def task_times(batches: list) -> dict:
     kinds: dict = {}
     for _, _, spans in batches:
         for k, (_, a, b) in spans:
-            kind = ("write" if k.endswith("-write") else
-                    "base" if k.endswith(":base") or k.endswith("-summary") else k.split("-")[0])
+            kind = (
+                "write"
+                if k.endswith("-write")
+                else "base"
+                if k.endswith(":base") or k.endswith("-summary")
+                else k.split("-")[0]
+            )
             kinds.setdefault(kind, []).append(b - a)
     med = {k: st.median(v) for k, v in kinds.items()}
     out = {"median_task_s": med}
@@ -201,29 +219,39 @@ def one(args, workers: int | None, variant: str = "shipped") -> dict:
     total = doc["timings"]["task_total_time_s"]
     farm = doc["timings"]["farm_call_time_s"]
     w = workers or 1
-    return {"workers": workers or 0, "variant": variant if workers else "serial", "wall_s": wall, "prep_s": prep, "dem_task_time_s": task,
-            "task_total_time_s": total,
-            "overhead_share": 1.0 - (task + prep) / (w * wall),
-            # split of the overhead: inside the tasks (state load / write, option parsing) and
-            # outside them (scheduling, transfers, the macro solver, idle workers)
-            "in_task_share": (total - task) / (w * wall),
-            "outside_share": 1.0 - (total + prep) / (w * wall),
-            # the outside part split: workers idle while the driver waits for the farm (scheduling
-            # latency, a point's base -> tangent chain, the tail of an iteration), and all workers
-            # idle while the driver works (macro solve, history writes, start and end of the run)
-            "idle_in_farm_share": (w * farm - total) / (w * wall),
-            "driver_share": 1.0 - (w * farm + prep) / (w * wall),
-            "driver_cpu_s": driver_cpu, "worker_cpu_s": worker_cpu, "task_cpu_s": task_cpu,
-            # the cores' time not spent computing in the task threads: the tasks' own wall time
-            # (in dem_task_time_s) also counts the time their thread waited for a core taken by
-            # dask's event loops or the driver, which the overhead_share above does not see
-            "cpu_overhead_share": (1.0 - task_cpu / (w * wall)) if workers else float("nan"),
-            # CPU spent on anything but DEM drives, as a share of the cores' time (W workers on
-            # W cores): on a machine with no spare core it is taken from the DEM work
-            "non_dem_cpu_share": (driver_cpu + worker_cpu - task) / (w * wall),
-            **(idle_breakdown(ex.batches, w, wall) if workers else {}),
-            **(task_times(ex.batches) if workers else {}),
-            "dem_steps": doc["dem_steps"], "tasks": doc["tasks"], "newton": doc["newton"]}
+    return {
+        "workers": workers or 0,
+        "variant": variant if workers else "serial",
+        "wall_s": wall,
+        "prep_s": prep,
+        "dem_task_time_s": task,
+        "task_total_time_s": total,
+        "overhead_share": 1.0 - (task + prep) / (w * wall),
+        # split of the overhead: inside the tasks (state load / write, option parsing) and
+        # outside them (scheduling, transfers, the macro solver, idle workers)
+        "in_task_share": (total - task) / (w * wall),
+        "outside_share": 1.0 - (total + prep) / (w * wall),
+        # the outside part split: workers idle while the driver waits for the farm (scheduling
+        # latency, a point's base -> tangent chain, the tail of an iteration), and all workers
+        # idle while the driver works (macro solve, history writes, start and end of the run)
+        "idle_in_farm_share": (w * farm - total) / (w * wall),
+        "driver_share": 1.0 - (w * farm + prep) / (w * wall),
+        "driver_cpu_s": driver_cpu,
+        "worker_cpu_s": worker_cpu,
+        "task_cpu_s": task_cpu,
+        # the cores' time not spent computing in the task threads: the tasks' own wall time
+        # (in dem_task_time_s) also counts the time their thread waited for a core taken by
+        # dask's event loops or the driver, which the overhead_share above does not see
+        "cpu_overhead_share": (1.0 - task_cpu / (w * wall)) if workers else float("nan"),
+        # CPU spent on anything but DEM drives, as a share of the cores' time (W workers on
+        # W cores): on a machine with no spare core it is taken from the DEM work
+        "non_dem_cpu_share": (driver_cpu + worker_cpu - task) / (w * wall),
+        **(idle_breakdown(ex.batches, w, wall) if workers else {}),
+        **(task_times(ex.batches) if workers else {}),
+        "dem_steps": doc["dem_steps"],
+        "tasks": doc["tasks"],
+        "newton": doc["newton"],
+    }
 
 
 def main() -> None:
@@ -237,12 +265,16 @@ def main() -> None:
     ap.add_argument("--reps", type=int, default=1)
     ap.add_argument("--json", default=None)
     ap.add_argument("--no-serial", action="store_true", help="skip the serial (no dask) variant")
-    ap.add_argument("--calls", action="store_true",
-                    help="print each large farm call's length, tail and median gap between tasks")
+    ap.add_argument(
+        "--calls", action="store_true", help="print each large farm call's length, tail and median gap between tasks"
+    )
     ap.add_argument("--variants", nargs="+", default=["shipped"], choices=sorted(VARIANTS))
     ap.add_argument("--sample-store", default=None, help="prepare the sample once in this store and copy it")
-    ap.add_argument("--with-prep", action="store_true",
-                    help="time the sample preparation too (by default it is done before the timing)")
+    ap.add_argument(
+        "--with-prep",
+        action="store_true",
+        help="time the sample preparation too (by default it is done before the timing)",
+    )
     args = ap.parse_args()
     rows = []
     runs = ([] if args.no_serial else [(None, "serial")]) + [(w, v) for v in args.variants for w in args.workers]
@@ -254,18 +286,35 @@ def main() -> None:
     med = {}
     for w, v in runs:
         rs = [r for r in rows if r["workers"] == (w or 0) and r["variant"] == v]
-        med[f"{v}/{w or 0}"] = {k: statistics.median(r[k] for r in rs) for k in (
-            "wall_s", "dem_task_time_s", "overhead_share", "cpu_overhead_share", "in_task_share",
-            "idle_in_farm_share", "driver_share", "driver_cpu_s", "worker_cpu_s", "task_cpu_s", "non_dem_cpu_share")}
-    print(f"\n{'variant':>14} {'workers':>8} {'wall [s]':>9} {'DEM task [s]':>13} {'overhead':>9} {'CPU ovh':>8} "
-          f"{'in tasks':>9} {'idle':>9} {'driver':>9} {'efficiency':>10} {'driver CPU':>11} {'non-DEM CPU':>12}")
+        med[f"{v}/{w or 0}"] = {
+            k: statistics.median(r[k] for r in rs)
+            for k in (
+                "wall_s",
+                "dem_task_time_s",
+                "overhead_share",
+                "cpu_overhead_share",
+                "in_task_share",
+                "idle_in_farm_share",
+                "driver_share",
+                "driver_cpu_s",
+                "worker_cpu_s",
+                "task_cpu_s",
+                "non_dem_cpu_share",
+            )
+        }
+    print(
+        f"\n{'variant':>14} {'workers':>8} {'wall [s]':>9} {'DEM task [s]':>13} {'overhead':>9} {'CPU ovh':>8} "
+        f"{'in tasks':>9} {'idle':>9} {'driver':>9} {'efficiency':>10} {'driver CPU':>11} {'non-DEM CPU':>12}"
+    )
     for w, v in runs:
         m = med[f"{v}/{w or 0}"]
         t1 = med.get(f"{v}/1", {}).get("wall_s")
         eff = (t1 / (w * m["wall_s"])) if (t1 and w) else float("nan")
-        print(f"{v:>14} {w or 'serial':>8} {m['wall_s']:9.1f} {m['dem_task_time_s']:13.1f} {m['overhead_share']:9.1%} "
-              f"{m['cpu_overhead_share']:8.1%} {m['in_task_share']:9.1%} {m['idle_in_farm_share']:9.1%} "
-              f"{m['driver_share']:9.1%} {eff:10.2f} {m['driver_cpu_s']:10.1f}s {m['non_dem_cpu_share']:12.1%}")
+        print(
+            f"{v:>14} {w or 'serial':>8} {m['wall_s']:9.1f} {m['dem_task_time_s']:13.1f} {m['overhead_share']:9.1%} "
+            f"{m['cpu_overhead_share']:8.1%} {m['in_task_share']:9.1%} {m['idle_in_farm_share']:9.1%} "
+            f"{m['driver_share']:9.1%} {eff:10.2f} {m['driver_cpu_s']:10.1f}s {m['non_dem_cpu_share']:12.1%}"
+        )
     per_step = rows[0]["wall_s"] / max(rows[0]["dem_steps"], 1) / args.n
     print(f"\nserial cost: {per_step * 1e9:.0f} ns per disc-step including overheads")
     if args.json:

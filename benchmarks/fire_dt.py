@@ -13,6 +13,7 @@ steps (deterministic; counted at the 100-step residual checks), the time step FI
 and |P - P_plain| / max|P_plain| (friction makes the equilibrium path dependent: this is how far
 the path moves it, not an error). Wall times are indicative only. Writes a markdown table.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -63,17 +64,36 @@ def main() -> None:
                     wall = time.perf_counter() - t0
                     P = rve.measure(r).P
                     ref = P if ref is None else ref
-                    rows.append((label, integ, I, n, name, info.steps, info.status, info.dt_last / d.dt,
-                                 float(np.max(np.abs(P - ref)) / np.max(np.abs(ref))), wall))
+                    rows.append(
+                        (
+                            label,
+                            integ,
+                            I,
+                            n,
+                            name,
+                            info.steps,
+                            info.status,
+                            info.dt_last / d.dt,
+                            float(np.max(np.abs(P - ref)) / np.max(np.abs(ref))),
+                            wall,
+                        )
+                    )
                     print(rows[-1], flush=True)
-    lines = ["| state | integrator | I | drive steps | relaxation | relaxation steps | converged | last dt / dt | "
-             "dP / max|P| against plain | wall [s] |", "|---|---|---|---|---|---|---|---|---|---|"]
+    lines = [
+        "| state | integrator | I | drive steps | relaxation | relaxation steps | converged | last dt / dt | "
+        "dP / max|P| against plain | wall [s] |",
+        "|---|---|---|---|---|---|---|---|---|---|",
+    ]
     for lab, integ, I, n, name, steps, status, dtr, dp, wall in rows:
-        lines.append(f"| {lab} | {integ} | {I:g} | {n} | {name} | {steps} | {'yes' if status == 0 else 'no'} | "
-                     f"{dtr:.2f} | {dp:.1e} | {wall:.3f} |")
+        lines.append(
+            f"| {lab} | {integ} | {I:g} | {n} | {name} | {steps} | {'yes' if status == 0 else 'no'} | "
+            f"{dtr:.2f} | {dp:.1e} | {wall:.3f} |"
+        )
     text = "\n".join(lines) + "\n"
-    Path(args.out).write_text(f"# FIRE 2.0 step cap\n\nCommand: `python3 benchmarks/fire_dt.py --n {args.n}`"
-                              f" (docstring of the script for the setup).\n\n{text}")
+    Path(args.out).write_text(
+        f"# FIRE 2.0 step cap\n\nCommand: `python3 benchmarks/fire_dt.py --n {args.n}`"
+        f" (docstring of the script for the setup).\n\n{text}"
+    )
     print(text)
 
 

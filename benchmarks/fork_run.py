@@ -19,6 +19,7 @@ over the same load range:
 
 The original run is only read. The fork's direct-DEM twin is switched off.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -40,7 +41,9 @@ def fork(src, run: str, step: int, scratch: Path, sets: list[str]):
 
     rg = src.run_group(run)
     if str(step) not in rg["checkpoints"]:
-        raise SystemExit(f"run {run} has no checkpoint {step}; kept: {sorted(map(int, rg['checkpoints'].group_keys()))}")
+        raise SystemExit(
+            f"run {run} has no checkpoint {step}; kept: {sorted(map(int, rg['checkpoints'].group_keys()))}"
+        )
     cp = json.loads(rg["checkpoints"][str(step)].attrs["attrs"])
     if scratch.exists():
         shutil.rmtree(scratch)
@@ -85,7 +88,6 @@ def plot(path: str, src, run: str, a: dict, b: dict, start: int, sets: list[str]
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-
     from paper_figures import curves_of
 
     twin = src.run_attrs(run).get("twin")
@@ -102,8 +104,14 @@ def plot(path: str, src, run: str, a: dict, b: dict, start: int, sets: list[str]
         ax[0].plot(x, tw["syy"], "C0--", label="direct-DEM twin (same sample)")
         ax[1].plot(x, tw["qp"], "C0--")
         ax[2].plot(x, tw["Ev"], "C0--")
-    for a_, yl in zip(ax, ("-sigma_yy [N/m] (compression > 0)", "q / p'  (q = (s1 - s2)/2, p' = -(s1 + s2)/2)",
-                           "E_v = det F - 1 (dilation > 0)")):
+    for a_, yl in zip(
+        ax,
+        (
+            "-sigma_yy [N/m] (compression > 0)",
+            "q / p'  (q = (s1 - s2)/2, p' = -(s1 + s2)/2)",
+            "E_v = det F - 1 (dilation > 0)",
+        ),
+    ):
         a_.set_xlabel("loading parameter [%] (axial strain -E_yy)")
         a_.set_ylabel(yl)
         a_.grid(alpha=0.3)
@@ -125,13 +133,25 @@ def main() -> None:
     ap.add_argument("--scratch", default="out/fork")
     ap.add_argument("--json", default=None)
     ap.add_argument("--workers", type=int, default=0, help="dask workers (0: serial, in this process)")
-    ap.add_argument("--report-only", action="store_true",
-                    help="no new fork: report (and plot) the fork already in --scratch, e.g. one stopped by hand")
-    ap.add_argument("--max-wall", type=float, default=None, metavar="S",
-                    help="stop the fork after S seconds (between evaluations) and report what it reached")
-    ap.add_argument("--plot", default=None, metavar="PNG",
-                    help="-sigma_yy, q/p' and E_v against the loading parameter: the original run, the fork and "
-                         "the original's direct-DEM twin (biaxial and oedometer scenes)")
+    ap.add_argument(
+        "--report-only",
+        action="store_true",
+        help="no new fork: report (and plot) the fork already in --scratch, e.g. one stopped by hand",
+    )
+    ap.add_argument(
+        "--max-wall",
+        type=float,
+        default=None,
+        metavar="S",
+        help="stop the fork after S seconds (between evaluations) and report what it reached",
+    )
+    ap.add_argument(
+        "--plot",
+        default=None,
+        metavar="PNG",
+        help="-sigma_yy, q/p' and E_v against the loading parameter: the original run, the fork and "
+        "the original's direct-DEM twin (biaxial and oedometer scenes)",
+    )
     args = ap.parse_args()
 
     from services import fe2
@@ -141,7 +161,7 @@ def main() -> None:
     src = RunStore(args.store)
     start_rows = args.from_step + 1
     stop_at = args.from_step + args.steps
-    if args.report_only:                 # an earlier fork in --scratch, stopped by hand: report it
+    if args.report_only:  # an earlier fork in --scratch, stopped by hand: report it
         dst, name = RunStore(args.scratch), "fork"
         report(args, src, dst, name, start_rows, stop_at, None, dst.run_attrs(name).get("error"))
         return
@@ -185,25 +205,42 @@ def report(args, src, dst, name: str, start_rows: int, stop_at: int, wall, messa
     ib = np.arange(start_rows, nb)
     if a["load"][-1] < hi and src.run_attrs(args.run).get("status") == "running":
         raise SystemExit(f"the original run has not reached load {hi:.5g} yet (at {a['load'][-1]:.5g})")
-    top = min(hi, float(a["load"][-1]))     # an original that ended earlier: compared where both are
+    top = min(hi, float(a["load"][-1]))  # an original that ended earlier: compared where both are
     ia = np.nonzero((a["load"] > lo) & (a["load"] <= top + 1e-15))[0]
 
     def cost(h, idx, upto):
-        dl = 1000.0 * (upto - lo)           # per 0.1 % of the loading parameter
-        return {"records": int(idx.size), "reached": upto, "newton_per_0.1%": float(h["newton_iter"][idx].sum() / dl),
-                "dem_steps_per_0.1%": float(h["dem_steps"][idx].sum() / dl),
-                "task_time_s_per_0.1%": float(h["task_time_s"][idx].sum() / dl),
-                "cutbacks": int(h["cutbacks"][idx].sum())}
+        dl = 1000.0 * (upto - lo)  # per 0.1 % of the loading parameter
+        return {
+            "records": int(idx.size),
+            "reached": upto,
+            "newton_per_0.1%": float(h["newton_iter"][idx].sum() / dl),
+            "dem_steps_per_0.1%": float(h["dem_steps"][idx].sum() / dl),
+            "task_time_s_per_0.1%": float(h["task_time_s"][idx].sum() / dl),
+            "cutbacks": int(h["cutbacks"][idx].sum()),
+        }
 
     forced = dst.history(name, "forced")
-    out = {"command": " ".join(sys.argv), "set": args.set, "from_step": args.from_step, "load_range": [lo, hi],
-           "fork": cost(b, ib, hi), "fork_wall_s": wall, "fork_workers": args.workers,
-           "forced_steps": 0 if forced is None else int(np.count_nonzero(forced[ib])),
-           "fork_status": dst.run_attrs(name).get("status"), "fork_message": message,
-           "fork_solver": json.loads(dst.run_attrs(name)["spec"])["solver"],
-           "original_status": src.run_attrs(args.run).get("status"),
-           "fork_curve": {"load": b["load"][ib].tolist(), "qp": b["qp"][ib].tolist(), "syy": b["syy"][ib].tolist(),
-                          "newton": b["newton_iter"][ib].tolist(), "cutbacks": b["cutbacks"][ib].tolist()}}
+    out = {
+        "command": " ".join(sys.argv),
+        "set": args.set,
+        "from_step": args.from_step,
+        "load_range": [lo, hi],
+        "fork": cost(b, ib, hi),
+        "fork_wall_s": wall,
+        "fork_workers": args.workers,
+        "forced_steps": 0 if forced is None else int(np.count_nonzero(forced[ib])),
+        "fork_status": dst.run_attrs(name).get("status"),
+        "fork_message": message,
+        "fork_solver": json.loads(dst.run_attrs(name)["spec"])["solver"],
+        "original_status": src.run_attrs(args.run).get("status"),
+        "fork_curve": {
+            "load": b["load"][ib].tolist(),
+            "qp": b["qp"][ib].tolist(),
+            "syy": b["syy"][ib].tolist(),
+            "newton": b["newton_iter"][ib].tolist(),
+            "cutbacks": b["cutbacks"][ib].tolist(),
+        },
+    }
     if ia.size and top > lo:
         out["original"] = cost(a, ia, top)
         x = a["load"][: ia[-1] + 1]

@@ -21,6 +21,7 @@ the exception / time limit: not finished within --timeout, terminated by the har
 noise) at the last step with a tangent, non-finite values anywhere in the curves (must be 0:
 a NaN is never silent), DEM steps and wall time. Writes a JSON file and a Markdown table.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -54,13 +55,17 @@ def scene(name: str, variant: dict, sets=()) -> dict:
     """The scene of one run: the baseline, the ``--set`` options, then the variant's knob (which wins)."""
     from paper_figures import set_option
 
-    d = {"name": f"hostile-{name}", "scene": name, "sigma0": 1e5,
-         "mesh": {"width": 0.05, "height": 0.05 if name in ("oedometer", "shear") else 0.1, "nx": 1, "ny": 1},
-         "loading": {"strain": 0.003, "steps": 3},
-         "material": {"kind": "dem", "samples": "shared", "dem": {"n": 64, "seed": 1}},
-         "tangent": {"method": "rate", "df": 0.01, "eps": 2e-5},
-         "solver": {"tol": 1e-4, "floor_tol": 1e-2, "max_iter": 20},
-         "farm": {"twin": False}}
+    d = {
+        "name": f"hostile-{name}",
+        "scene": name,
+        "sigma0": 1e5,
+        "mesh": {"width": 0.05, "height": 0.05 if name in ("oedometer", "shear") else 0.1, "nx": 1, "ny": 1},
+        "loading": {"strain": 0.003, "steps": 3},
+        "material": {"kind": "dem", "samples": "shared", "dem": {"n": 64, "seed": 1}},
+        "tangent": {"method": "rate", "df": 0.01, "eps": 2e-5},
+        "solver": {"tol": 1e-4, "floor_tol": 1e-2, "max_iter": 20},
+        "farm": {"twin": False},
+    }
     if name in ("oedometer", "biaxial"):
         d["platen"] = "smooth"
     for s in sets:
@@ -82,17 +87,26 @@ def _child(spec: dict, out: str) -> None:
             store = RunStore(f"{d}/store")
             doc = fe2.run_scene(parse_scene(spec), store, "h", executor=SerialExecutor())
             cut = store.history("h", "cutbacks")
-            rec = {"status": doc["status"], "message": doc.get("message"), "tasks": doc["tasks"],
-                   "newton": doc["newton"], "cutbacks": int(cut.sum()) if cut is not None else 0,
-                   "dem_steps": doc["dem_steps"], "load_reached": doc["curves"]["load"][-1],
-                   "nonfinite": _nonfinite(doc["curves"]) + _nonfinite((doc["detq"] or {}).get("min")),
-                   "unstable_last": (sum(doc["detq"]["unstable"][-1]) if doc["detq"] and doc["detq"]["unstable"]
-                                     else None),
-                   "unstable_any": (sum(any(u) for u in zip(*doc["detq"]["unstable"])) if doc["detq"] and
-                                    doc["detq"]["unstable"] else None)}
+            rec = {
+                "status": doc["status"],
+                "message": doc.get("message"),
+                "tasks": doc["tasks"],
+                "newton": doc["newton"],
+                "cutbacks": int(cut.sum()) if cut is not None else 0,
+                "dem_steps": doc["dem_steps"],
+                "load_reached": doc["curves"]["load"][-1],
+                "nonfinite": _nonfinite(doc["curves"]) + _nonfinite((doc["detq"] or {}).get("min")),
+                "unstable_last": (
+                    sum(doc["detq"]["unstable"][-1]) if doc["detq"] and doc["detq"]["unstable"] else None
+                ),
+                "unstable_any": (
+                    sum(any(u) for u in zip(*doc["detq"]["unstable"]))
+                    if doc["detq"] and doc["detq"]["unstable"]
+                    else None
+                ),
+            }
     except Exception as exc:  # a clear stop is fine; record what it said
-        rec = {"status": "error", "message": f"{type(exc).__name__}: {exc}",
-               "trace": traceback.format_exc(limit=3)}
+        rec = {"status": "error", "message": f"{type(exc).__name__}: {exc}", "trace": traceback.format_exc(limit=3)}
     rec["wall_time_s"] = time.perf_counter() - t0
     with open(out, "w") as fh:
         json.dump(rec, fh)
@@ -119,27 +133,37 @@ def run_one(spec: dict, timeout: float) -> dict:
         if p.is_alive():
             p.terminate()
             p.join(10)
-            return {"status": "time limit", "message": f"no result within {timeout:.0f} s (terminated by the harness)",
-                    "wall_time_s": time.perf_counter() - t0}
+            return {
+                "status": "time limit",
+                "message": f"no result within {timeout:.0f} s (terminated by the harness)",
+                "wall_time_s": time.perf_counter() - t0,
+            }
         if not os.path.exists(out):
-            return {"status": "crashed", "message": f"process exit code {p.exitcode}",
-                    "wall_time_s": time.perf_counter() - t0}
+            return {
+                "status": "crashed",
+                "message": f"process exit code {p.exitcode}",
+                "wall_time_s": time.perf_counter() - t0,
+            }
         with open(out) as fh:
             return json.load(fh)
 
 
 def table(rows: list[dict]) -> str:
-    lines = ["| scene | setting | status | Newton iterations per step | cut-backs | unstable points (last / ever, of 4) "
-             "| non-finite | DEM steps | wall [s] | message |",
-             "|---|---|---|---|---|---|---|---|---|---|"]
+    lines = [
+        "| scene | setting | status | Newton iterations per step | cut-backs | unstable points (last / ever, of 4) "
+        "| non-finite | DEM steps | wall [s] | message |",
+        "|---|---|---|---|---|---|---|---|---|---|",
+    ]
     for r in rows:
         msg = (r.get("message") or "").replace("|", "/")
         if r["status"] == "finished":
             msg = ""
         un = "-" if r.get("unstable_last") is None else f"{r['unstable_last']} / {r['unstable_any']}"
-        lines.append(f"| {r['scene']} | {r['variant']} | {r['status']} | {r.get('newton', '-')} | "
-                     f"{r.get('cutbacks', '-')} | {un} | {r.get('nonfinite', '-')} | {r.get('dem_steps', '-')} | "
-                     f"{r['wall_time_s']:.1f} | {msg[:160]} |")
+        lines.append(
+            f"| {r['scene']} | {r['variant']} | {r['status']} | {r.get('newton', '-')} | "
+            f"{r.get('cutbacks', '-')} | {un} | {r.get('nonfinite', '-')} | {r.get('dem_steps', '-')} | "
+            f"{r['wall_time_s']:.1f} | {msg[:160]} |"
+        )
     return "\n".join(lines)
 
 
@@ -150,16 +174,26 @@ def main() -> None:
     ap.add_argument("--timeout", type=float, default=600.0, help="wall-time limit per run [s]")
     ap.add_argument("--json", default=None)
     ap.add_argument("--table", default=None)
-    ap.add_argument("--jobs", type=int, default=1,
-                    help="runs at once, each in its own process (default 1; at most one per free core, or the "
-                         "wall-time limit measures the contention)")
-    ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
-                    help="a scene option changed in every run (dotted key, TOML value), e.g. tangent.relax_fire=true")
+    ap.add_argument(
+        "--jobs",
+        type=int,
+        default=1,
+        help="runs at once, each in its own process (default 1; at most one per free core, or the "
+        "wall-time limit measures the contention)",
+    )
+    ap.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="a scene option changed in every run (dotted key, TOML value), e.g. tangent.relax_fire=true",
+    )
     args = ap.parse_args()
     if args.jobs < 1:
         raise SystemExit(f"--jobs must be >= 1, got {args.jobs}")
-    todo = [(sc, name, var) for sc in args.scenes for name, var in VARIANTS.items()
-            if not args.only or name in args.only]
+    todo = [
+        (sc, name, var) for sc in args.scenes for name, var in VARIANTS.items() if not args.only or name in args.only
+    ]
 
     def go(item):
         sc, name, var = item
@@ -170,8 +204,8 @@ def main() -> None:
 
     from concurrent.futures import ThreadPoolExecutor
 
-    with ThreadPoolExecutor(args.jobs) as pool:   # threads only wait: every run is its own process
-        rows = list(pool.map(go, todo))            # in the order of the table
+    with ThreadPoolExecutor(args.jobs) as pool:  # threads only wait: every run is its own process
+        rows = list(pool.map(go, todo))  # in the order of the table
     md = table(rows)
     print("\n" + md)
     if args.json:

@@ -25,6 +25,7 @@ Demonstration: ``python3 benchmarks/lammps_anchor.py`` (N = 400: prep, export, s
 ``--protocol readme`` (the anchor README's protocol: prep, pre-shear at I = 1e-2, shear at 1e-3,
 steady physics at both I, timing), ``--protocol timing --n-side 32`` (prep, pre-shear, timing).
 """
+
 from __future__ import annotations
 
 import argparse
@@ -48,13 +49,23 @@ HERE = os.path.dirname(os.path.abspath(__file__))
 INPUTS = os.path.join(HERE, "lammps")
 INPUT_FILES = ("common.lmp", "in.prep.lmp", "in.shear.lmp", "in.export.lmp")
 DEFAULT_VENV = "/work/lammps_venv"
-SKIN = 0.0005                       # m, neighbour skin of the anchor (0.125 d_min)
+SKIN = 0.0005  # m, neighbour skin of the anchor (0.125 d_min)
 LOCK_PATH = os.path.join(tempfile.gettempdir(), "rvefarm-lammps.lock")
 TIMEOUT_S = 1800
 
 # model of common.lmp (for the numpy checks; the .lmp files are the authority)
-MODEL = dict(rho=2600.0, rmin=0.002, rmax=0.005, sigma0=1.0e4, kappa=1000.0, kn=1.0e7,
-             kt_ratio=1.0, zeta=0.98, mu=0.5, dt_factor=0.15)
+MODEL = dict(
+    rho=2600.0,
+    rmin=0.002,
+    rmax=0.005,
+    sigma0=1.0e4,
+    kappa=1000.0,
+    kn=1.0e7,
+    kt_ratio=1.0,
+    zeta=0.98,
+    mu=0.5,
+    dt_factor=0.15,
+)
 
 
 class LammpsError(RuntimeError):
@@ -89,8 +100,10 @@ def find_lammps(root=None):
 def _require_lmp(lmp=None):
     lmp = lmp or find_lammps()
     if not lmp:
-        raise LammpsError("LAMMPS not found: install it with `python3 -m venv /work/lammps_venv && "
-                          "/work/lammps_venv/bin/pip install \"lammps[mpi]\"` or set LAMMPS_VENV")
+        raise LammpsError(
+            "LAMMPS not found: install it with `python3 -m venv /work/lammps_venv && "
+            '/work/lammps_venv/bin/pip install "lammps[mpi]"` or set LAMMPS_VENV'
+        )
     return lmp
 
 
@@ -164,12 +177,14 @@ def _run(args, workdir, log, lmp=None, timeout=TIMEOUT_S):
     txt = open(logpath).read() if os.path.exists(logpath) else ""
     if r.returncode != 0 or re.search(r"^ERROR", txt, re.M):
         tail = "\n".join((txt or r.stdout + r.stderr).splitlines()[-25:])
-        raise LammpsError(f"LAMMPS failed (rc={r.returncode}): {' '.join(cmd)}\n  in {workdir}\n{tail}\n{r.stderr[-2000:]}")
+        raise LammpsError(
+            f"LAMMPS failed (rc={r.returncode}): {' '.join(cmd)}\n  in {workdir}\n{tail}\n{r.stderr[-2000:]}"
+        )
     other = None
     if j0 and j1 and wall > 0:
         hz = os.sysconf("SC_CLK_TCK")
         child = (c1.children_user + c1.children_system) - (c0.children_user + c0.children_system)
-        other = max(0.0, ((j1[0] - j0[0]) / hz - child) / wall)   # CPU cores busy with other work
+        other = max(0.0, ((j1[0] - j0[0]) / hz - child) / wall)  # CPU cores busy with other work
     return dict(wall_s=wall, other_cores=other, log=logpath, cmd=cmd, text=txt)
 
 
@@ -177,8 +192,7 @@ def command_line(res):
     """the shell command of a _run result, for the record"""
     lmp = res["cmd"][0]
     venv = _venv_of(lmp)
-    return (f"cd {os.path.dirname(res['log'])} && LD_LIBRARY_PATH={venv}/lib OMP_NUM_THREADS=1 "
-            + " ".join(res["cmd"]))
+    return f"cd {os.path.dirname(res['log'])} && LD_LIBRARY_PATH={venv}/lib OMP_NUM_THREADS=1 " + " ".join(res["cmd"])
 
 
 _INFO_CACHE = {}
@@ -192,8 +206,14 @@ def restart_info(restart, lmp=None):
         return _INFO_CACHE[key]
     lmp = _require_lmp(lmp)
     with _lammps_lock():
-        r = subprocess.run([lmp, "-nocite", "-log", "none", "-restart2info", _check_path(restart)],
-                           cwd=os.path.dirname(restart), env=_env(lmp), capture_output=True, text=True, timeout=60)
+        r = subprocess.run(
+            [lmp, "-nocite", "-log", "none", "-restart2info", _check_path(restart)],
+            cwd=os.path.dirname(restart),
+            env=_env(lmp),
+            capture_output=True,
+            text=True,
+            timeout=60,
+        )
     out = r.stdout
     m = re.search(r"^Atoms\s*=\s*(\d+)", out, re.M)
     if r.returncode != 0 or not m:
@@ -243,18 +263,28 @@ def loop_timings(text):
     out = []
     ms = list(_LOOP.finditer(text))
     for k, m in enumerate(ms):
-        seg = text[m.start(): ms[k + 1].start() if k + 1 < len(ms) else len(text)]
+        seg = text[m.start() : ms[k + 1].start() if k + 1 < len(ms) else len(text)]
         T, P, S, N = float(m.group(1)), int(m.group(2)), int(m.group(3)), int(m.group(4))
         sec = {}
         for name in ("Pair", "Neigh", "Comm", "Output", "Modify", "Other"):
             mm = re.search(rf"^{name}\s+\|.*\|\s*([0-9.]+)\s*$", seg, re.M)
             sec[name] = float(mm.group(1)) if mm else None
-        g = lambda pat, f=float: (f(re.search(pat, seg).group(1)) if re.search(pat, seg) else None)
-        d = dict(loop_s=T, procs=P, steps=S, N=N, sections_pct=sec,
-                 cpu_pct=g(r"([0-9.]+)% CPU use"),
-                 neigh_builds=g(r"Neighbor list builds = (\d+)", int),
-                 dangerous_builds=g(r"Dangerous builds = (\d+)", int),
-                 ave_neighs=g(r"Ave neighs/atom = ([0-9.eE+-]+)"))
+
+        def g(pat, f=float, seg=seg):
+            m = re.search(pat, seg)
+            return f(m.group(1)) if m else None
+
+        d = dict(
+            loop_s=T,
+            procs=P,
+            steps=S,
+            N=N,
+            sections_pct=sec,
+            cpu_pct=g(r"([0-9.]+)% CPU use"),
+            neigh_builds=g(r"Neighbor list builds = (\d+)", int),
+            dangerous_builds=g(r"Dangerous builds = (\d+)", int),
+            ave_neighs=g(r"Ave neighs/atom = ([0-9.eE+-]+)"),
+        )
         if S > 0:
             d["us_per_step"] = T / S * 1e6
             d["ns_per_particle_step"] = T / S / N * 1e9
@@ -301,11 +331,27 @@ def prepare(n_side, seed, workdir, nB=None, skin=SKIN, lmp=None, force=False):
     done = _kv(_line(txt, "PREP_DONE"))
     p1, p2 = _kv(_line(txt, "PARAM dt=")), _kv(_line(txt, "PARAM mmean="))
     loops = loop_timings(txt)
-    return dict(N=N, n_side=n_side, seed=seed, phi=done["phi"], p_over_sigma0=done["p/sigma0"], Z=done["Z"],
-                ke=done["ke"], dt=p1["dt"], kn=p1["kn"], t_I=p2["tI"], m_mean=p2["mmean"],
-                steps=sum(l["steps"] for l in loops), loop_s=sum(l["loop_s"] for l in loops),
-                wall_s=res["wall_s"], other_cores=res["other_cores"], restart=rpath, log=lpath,
-                command=command_line(res) if res["cmd"] else None, reused=bool(res.get("reused")))
+    return dict(
+        N=N,
+        n_side=n_side,
+        seed=seed,
+        phi=done["phi"],
+        p_over_sigma0=done["p/sigma0"],
+        Z=done["Z"],
+        ke=done["ke"],
+        dt=p1["dt"],
+        kn=p1["kn"],
+        t_I=p2["tI"],
+        m_mean=p2["mmean"],
+        steps=sum(l["steps"] for l in loops),
+        loop_s=sum(l["loop_s"] for l in loops),
+        wall_s=res["wall_s"],
+        other_cores=res["other_cores"],
+        restart=rpath,
+        log=lpath,
+        command=command_line(res) if res["cmd"] else None,
+        reused=bool(res.get("reused")),
+    )
 
 
 # ------------------------------------------------------------------ export
@@ -344,7 +390,9 @@ def read_data(path):
     if A.shape[0] != natoms:
         raise LammpsError(f"{path}: {A.shape[0]} atoms read, header says {natoms}")
     if A.shape[1] not in (7, 10):
-        raise LammpsError(f"{path}: unexpected Atoms columns ({A.shape[1]}), expected id type diameter density x y z [ix iy iz]")
+        raise LammpsError(
+            f"{path}: unexpected Atoms columns ({A.shape[1]}), expected id type diameter density x y z [ix iy iz]"
+        )
     A = A[np.argsort(A[:, 0])]
     ids = A[:, 0].astype(np.int64)
     img = A[:, 7:10].astype(np.int64) if A.shape[1] == 10 else np.zeros((natoms, 3), np.int64)
@@ -356,8 +404,19 @@ def read_data(path):
         v, w = V[:, 1:4], V[:, 4:7]
     else:
         v = w = np.zeros((natoms, 3))
-    return dict(id=ids, type=A[:, 1].astype(np.int64), diameter=A[:, 2], density=A[:, 3], x=A[:, 4:7],
-                image=img, v=v, omega=w, lo=np.array(lo), hi=np.array(hi), tilt=np.array(tilt))
+    return dict(
+        id=ids,
+        type=A[:, 1].astype(np.int64),
+        diameter=A[:, 2],
+        density=A[:, 3],
+        x=A[:, 4:7],
+        image=img,
+        v=v,
+        omega=w,
+        lo=np.array(lo),
+        hi=np.array(hi),
+        tilt=np.array(tilt),
+    )
 
 
 def contact_stress(x, radius, cell, kn=MODEL["kn"]):
@@ -375,7 +434,7 @@ def contact_stress(x, radius, cell, kn=MODEL["kn"]):
     h = np.asarray(cell, float)
     hinv = np.linalg.inv(h)
     S = abs(np.linalg.det(h))
-    widths = S / np.linalg.norm(h, axis=0)      # perpendicular widths
+    widths = S / np.linalg.norm(h, axis=0)  # perpendicular widths
     if widths.min() <= 4.0 * r.max():
         raise ValueError("cell too small for the minimum-image contact search")
     s = x @ hinv.T
@@ -387,23 +446,23 @@ def contact_stress(x, radius, cell, kn=MODEL["kn"]):
     ncont = 0
     B = 256
     for a in range(0, N, B):
-        ds = s[None, :, :] - s[a:a + B, None, :]          # (b, N, 2): s_j - s_i
+        ds = s[None, :, :] - s[a : a + B, None, :]  # (b, N, 2): s_j - s_i
         ds -= np.round(ds)
         l = ds @ h.T
-        d = np.sqrt((l ** 2).sum(-1))
+        d = np.sqrt((l**2).sum(-1))
         ii = np.arange(a, min(a + B, N))
         ov = r[ii, None] + r[None, :] - d
-        mask = (ov > 0) & (np.arange(N)[None, :] > ii[:, None])     # each pair once
+        mask = (ov > 0) & (np.arange(N)[None, :] > ii[:, None])  # each pair once
         bi, j = np.nonzero(mask)
         i = ii[bi]
         if len(i):
             lc = l[bi, j]
             dc = d[bi, j]
-            f = -(kn * ov[bi, j] / dc)[:, None] * lc         # force on i from j (repulsive)
+            f = -(kn * ov[bi, j] / dc)[:, None] * lc  # force on i from j (repulsive)
             sig += np.einsum("ci,cj->ij", f, lc)
             np.add.at(fnet, i, f)
             np.add.at(fnet, j, -f)
-            fsum += np.sqrt((f ** 2).sum(-1)).sum()
+            fsum += np.sqrt((f**2).sum(-1)).sum()
             np.add.at(nc, i, 1)
             np.add.at(nc, j, 1)
             ncont += len(i)
@@ -411,9 +470,17 @@ def contact_stress(x, radius, cell, kn=MODEL["kn"]):
     nr = nc >= 2
     fmean = fsum / max(ncont, 1)
     R = float(np.sqrt((fnet[nr] ** 2).sum(-1).mean()) / fmean) if nr.any() and fmean > 0 else float("nan")
-    return dict(sigma=sig, p=-0.5 * np.trace(sig), contacts=ncont, Z=nc.mean(), residual=R, f_mean=fmean,
-                Z_nr=float(nc[nr].sum() / max(nr.sum(), 1)), rattlers=1.0 - nr.mean(),
-                phi=float(np.pi * (r ** 2).sum() / S))
+    return dict(
+        sigma=sig,
+        p=-0.5 * np.trace(sig),
+        contacts=ncont,
+        Z=nc.mean(),
+        residual=R,
+        f_mean=fmean,
+        Z_nr=float(nc[nr].sum() / max(nr.sum(), 1)),
+        rattlers=1.0 - nr.mean(),
+        phi=float(np.pi * (r**2).sum() / S),
+    )
 
 
 def export_packing(restart, path, gdot=0.0, mu=MODEL["mu"], lmp=None, keep_data=True):
@@ -437,8 +504,12 @@ def export_packing(restart, path, gdot=0.0, mu=MODEL["mu"], lmp=None, keep_data=
     workdir = os.path.dirname(restart)
     base = os.path.splitext(os.path.basename(path))[0]
     data = base + ".data"
-    res = _run(["-in", "in.export.lmp"] + _vars(**{"in": restart}, out=data, mu=mu, gdot=gdot),
-               workdir, f"log.export_{base}", lmp)
+    res = _run(
+        ["-in", "in.export.lmp"] + _vars(**{"in": restart}, out=data, mu=mu, gdot=gdot),
+        workdir,
+        f"log.export_{base}",
+        lmp,
+    )
     e = _kv(_line(res["text"], "EXPORT"))
     raw = read_data(os.path.join(workdir, data))
     lx, ly = raw["hi"][:2] - raw["lo"][:2]
@@ -451,33 +522,64 @@ def export_packing(restart, path, gdot=0.0, mu=MODEL["mu"], lmp=None, keep_data=
     x = s @ h.T
     image = raw["image"][:, :2] + shift.astype(np.int64)
     radius = 0.5 * raw["diameter"]
-    mass = raw["density"] * (4.0 / 3.0) * np.pi * radius ** 3     # write_data's density is mass / (4/3 pi r^3)
+    mass = raw["density"] * (4.0 / 3.0) * np.pi * radius**3  # write_data's density is mass / (4/3 pi r^3)
     P = np.array([[e["pxx"], e["pxy"]], [e["pxy"], e["pyy"]]])
     sigma_l = -P
     st_ = contact_stress(x, radius, h, e["kn"])
-    rho_from_mass = mass / (np.pi * radius ** 2)
+    rho_from_mass = mass / (np.pi * radius**2)
     checks = dict(
         rho_from_mass_minmax=[float(rho_from_mass.min()), float(rho_from_mass.max())],
-        phi_lammps=e["phi"], phi_numpy=st_["phi"],
+        phi_lammps=e["phi"],
+        phi_numpy=st_["phi"],
         p_over_sigma0_lammps=float(-0.5 * np.trace(sigma_l) / e["sigma0"]),
         p_over_sigma0_static=float(st_["p"] / e["sigma0"]),
         sigma_rel_diff=float(np.abs(st_["sigma"] - sigma_l).max() / abs(0.5 * np.trace(sigma_l))),
-        Z_lammps=e["Z"], Z_numpy=st_["Z"], Z_nr_lammps=e["Zs"], Z_nr_numpy=st_["Z_nr"],
-        rattlers_lammps=e["xr"], rattlers_numpy=st_["rattlers"], ke=e["ke"],
+        Z_lammps=e["Z"],
+        Z_numpy=st_["Z"],
+        Z_nr_lammps=e["Zs"],
+        Z_nr_numpy=st_["Z_nr"],
+        rattlers_lammps=e["xr"],
+        rattlers_numpy=st_["rattlers"],
+        ke=e["ke"],
         residual_static=st_["residual"],
         deviator_over_sigma0=float(0.5 * (sigma_l[0, 0] - sigma_l[1, 1]) / e["sigma0"]),
-        shear_over_sigma0=float(sigma_l[0, 1] / e["sigma0"]))
-    meta = dict(source=restart, step=int(e["step"]), natoms=int(len(radius)), lammps_box_lo=raw["lo"].tolist(),
-                lammps_box_hi=raw["hi"].tolist(), tilt_xy=xy, gdot=gdot, mu=mu,
-                units="SI: m, kg (per metre thickness), s; stress N/m; tension positive",
-                cell="columns are cell vectors a=(lx,0), b=(xy,ly); x = h s, s in [0,1)^2, origin at LAMMPS box lo",
-                command=command_line(res))
-    out = dict(x=x, radius=radius, cell=h, lo=raw["lo"][:2].copy(), mass=mass, v=raw["v"][:, :2].copy(),
-               omega=raw["omega"][:, 2].copy(), id=raw["id"], image=image, sigma_lammps=sigma_l,
-               sigma_static=st_["sigma"], phi=np.float64(e["phi"]), Z=np.float64(e["Z"]),
-               Z_nr=np.float64(e["Zs"]), rattlers=np.float64(e["xr"]), kn=np.float64(e["kn"]),
-               sigma0=np.float64(e["sigma0"]), rho=np.float64(e["rho"]), dt=np.float64(e["dt"]),
-               meta=np.array(json.dumps(meta)))
+        shear_over_sigma0=float(sigma_l[0, 1] / e["sigma0"]),
+    )
+    meta = dict(
+        source=restart,
+        step=int(e["step"]),
+        natoms=int(len(radius)),
+        lammps_box_lo=raw["lo"].tolist(),
+        lammps_box_hi=raw["hi"].tolist(),
+        tilt_xy=xy,
+        gdot=gdot,
+        mu=mu,
+        units="SI: m, kg (per metre thickness), s; stress N/m; tension positive",
+        cell="columns are cell vectors a=(lx,0), b=(xy,ly); x = h s, s in [0,1)^2, origin at LAMMPS box lo",
+        command=command_line(res),
+    )
+    out = dict(
+        x=x,
+        radius=radius,
+        cell=h,
+        lo=raw["lo"][:2].copy(),
+        mass=mass,
+        v=raw["v"][:, :2].copy(),
+        omega=raw["omega"][:, 2].copy(),
+        id=raw["id"],
+        image=image,
+        sigma_lammps=sigma_l,
+        sigma_static=st_["sigma"],
+        phi=np.float64(e["phi"]),
+        Z=np.float64(e["Z"]),
+        Z_nr=np.float64(e["Zs"]),
+        rattlers=np.float64(e["xr"]),
+        kn=np.float64(e["kn"]),
+        sigma0=np.float64(e["sigma0"]),
+        rho=np.float64(e["rho"]),
+        dt=np.float64(e["dt"]),
+        meta=np.array(json.dumps(meta)),
+    )
     np.savez(path, **out)
     if not keep_data:
         os.remove(os.path.join(workdir, data))
@@ -507,8 +609,19 @@ def _tag(prefix):
     return f"{prefix}_{time.strftime('%Y%m%d-%H%M%S')}_{os.getpid()}_{int(time.time() * 1e6) % 1000000:06d}"
 
 
-def time_shear(restart, I=1e-3, nsteps=20000, nwarm=1000, reps=1, workdir=None, gainS=None, skin=SKIN,
-               nthermo=5000, lmp=None, tag=None):
+def time_shear(
+    restart,
+    I=1e-3,
+    nsteps=20000,
+    nwarm=1000,
+    reps=1,
+    workdir=None,
+    gainS=None,
+    skin=SKIN,
+    nthermo=5000,
+    lmp=None,
+    tag=None,
+):
     """Sheared-phase timing (in.shear.lmp at inertial number I from restart, 1 rank, 1 thread):
     nwarm untimed steps, then nsteps timed; ns per particle-step = loop time / steps / N from
     LAMMPS's own 'Loop time of' line of the timed run. reps > 1: repeated runs, median reported.
@@ -518,26 +631,61 @@ def time_shear(restart, I=1e-3, nsteps=20000, nwarm=1000, reps=1, workdir=None, 
     runs = []
     for k in range(reps):
         log = f"log.{tag or _tag('time')}_r{k}"
-        res = _run(_shear_args(restart, I, N, gainS, skin, nsteps=nsteps, nwarm=nwarm, nthermo=nthermo),
-                   workdir, log, lmp)
+        res = _run(
+            _shear_args(restart, I, N, gainS, skin, nsteps=nsteps, nwarm=nwarm, nthermo=nthermo), workdir, log, lmp
+        )
         t = loop_timings(res["text"])[-1]
         if t["steps"] != nsteps:
             raise LammpsError(f"timed run has {t['steps']} steps, expected {nsteps} ({res['log']})")
-        t.update(wall_s=res["wall_s"], other_cores=res["other_cores"], loadavg_1min=os.getloadavg()[0],
-                 log=res["log"], command=command_line(res))
+        t.update(
+            wall_s=res["wall_s"],
+            other_cores=res["other_cores"],
+            loadavg_1min=os.getloadavg()[0],
+            log=res["log"],
+            command=command_line(res),
+        )
         runs.append(t)
     ns = [r["ns_per_particle_step"] for r in runs]
     med = sorted(range(reps), key=lambda i: ns[i])[reps // 2]
     m = runs[med]
-    return dict(N=N, I=I, steps=nsteps, nwarm=nwarm, reps=reps, ns_per_particle_step=statistics.median(ns),
-                ns_min=min(ns), ns_max=max(ns), us_per_step=m["us_per_step"], loop_s=m["loop_s"],
-                sections_pct=m["sections_pct"], neigh_builds=m["neigh_builds"], ave_neighs=m["ave_neighs"],
-                cpu_pct=[r["cpu_pct"] for r in runs], other_cores=[r["other_cores"] for r in runs],
-                wall_s=sum(r["wall_s"] for r in runs), runs=runs, command=m["command"])
+    return dict(
+        N=N,
+        I=I,
+        steps=nsteps,
+        nwarm=nwarm,
+        reps=reps,
+        ns_per_particle_step=statistics.median(ns),
+        ns_min=min(ns),
+        ns_max=max(ns),
+        us_per_step=m["us_per_step"],
+        loop_s=m["loop_s"],
+        sections_pct=m["sections_pct"],
+        neigh_builds=m["neigh_builds"],
+        ave_neighs=m["ave_neighs"],
+        cpu_pct=[r["cpu_pct"] for r in runs],
+        other_cores=[r["other_cores"] for r in runs],
+        wall_s=sum(r["wall_s"] for r in runs),
+        runs=runs,
+        command=m["command"],
+    )
 
 
-def shear_physics(restart, I, strain, skip_strain=None, workdir=None, rampI=0.0, save=None, thermo_strain=0.005,
-                  gainS=None, skin=SKIN, mu=MODEL["mu"], lmp=None, tag=None, series=False):
+def shear_physics(
+    restart,
+    I,
+    strain,
+    skip_strain=None,
+    workdir=None,
+    rampI=0.0,
+    save=None,
+    thermo_strain=0.005,
+    gainS=None,
+    skin=SKIN,
+    mu=MODEL["mu"],
+    lmp=None,
+    tag=None,
+    series=False,
+):
     """Simple shear (in.shear.lmp: xy erate at gdot = I / t_I, x length fixed, sigma_yy = sigma0
     by proportional control of ly) over the given strain from restart, then averages over the
     steady part gamma > skip_strain (default: min(0.5, strain/2); pass 0 for a restart that is
@@ -574,28 +722,64 @@ def shear_physics(restart, I, strain, skip_strain=None, workdir=None, rampI=0.0,
     mus = tau / pn
     sh = _kv(_line(txt, "SHEAR I="))
     t = loop_timings(txt)[-1]
-    out = dict(N=N, I=I, strain=strain, skip_strain=skip, samples=int(len(sel)),
-               window=float(col("v_gam")[-1] - col("v_gam")[0]), gdot=sh.get("gdot"), dt=sh.get("dt"),
-               steps=t["steps"], mu_ratio_of_means=float(tau.mean() / pn.mean()), mu_mean_of_ratio=float(mus.mean()),
-               mu_sd=float(mus.std()), mu_se_blocks=block_se(mus), p_over_sigma0=float(pn.mean()), p_sd=float(pn.std()),
-               sxx=float(col("v_sxx").mean()), syy=float(col("v_syy").mean()), sxy=float(col("v_sxy").mean()),
-               phi=float(col("v_phi").mean()), phi_sd=float(col("v_phi").std()), phi_se_blocks=block_se(col("v_phi")),
-               Z=float(col("v_Z").mean()), Z_nr=float(col("v_Zs").mean()), Z_nr_se_blocks=block_se(col("v_Zs")),
-               rattlers=float(col("v_xr").mean()), ns_per_particle_step=t.get("ns_per_particle_step"),
-               loop_s=t["loop_s"], wall_s=res["wall_s"], other_cores=res["other_cores"], log=res["log"],
-               restart_out=os.path.abspath(save) if save else None, command=command_line(res))
+    out = dict(
+        N=N,
+        I=I,
+        strain=strain,
+        skip_strain=skip,
+        samples=int(len(sel)),
+        window=float(col("v_gam")[-1] - col("v_gam")[0]),
+        gdot=sh.get("gdot"),
+        dt=sh.get("dt"),
+        steps=t["steps"],
+        mu_ratio_of_means=float(tau.mean() / pn.mean()),
+        mu_mean_of_ratio=float(mus.mean()),
+        mu_sd=float(mus.std()),
+        mu_se_blocks=block_se(mus),
+        p_over_sigma0=float(pn.mean()),
+        p_sd=float(pn.std()),
+        sxx=float(col("v_sxx").mean()),
+        syy=float(col("v_syy").mean()),
+        sxy=float(col("v_sxy").mean()),
+        phi=float(col("v_phi").mean()),
+        phi_sd=float(col("v_phi").std()),
+        phi_se_blocks=block_se(col("v_phi")),
+        Z=float(col("v_Z").mean()),
+        Z_nr=float(col("v_Zs").mean()),
+        Z_nr_se_blocks=block_se(col("v_Zs")),
+        rattlers=float(col("v_xr").mean()),
+        ns_per_particle_step=t.get("ns_per_particle_step"),
+        loop_s=t["loop_s"],
+        wall_s=res["wall_s"],
+        other_cores=res["other_cores"],
+        log=res["log"],
+        restart_out=os.path.abspath(save) if save else None,
+        command=command_line(res),
+    )
     if series:
-        out["series"] = {k: R[:, ix[c]].tolist() for k, c in
-                         (("gamma", "v_gam"), ("mu", "v_mus"), ("p_over_sigma0", "v_pn"), ("sxy", "v_sxy"),
-                          ("phi", "v_phi"), ("Z_nr", "v_Zs"), ("xy", "xy"))}
+        out["series"] = {
+            k: R[:, ix[c]].tolist()
+            for k, c in (
+                ("gamma", "v_gam"),
+                ("mu", "v_mus"),
+                ("p_over_sigma0", "v_pn"),
+                ("sxy", "v_sxy"),
+                ("phi", "v_phi"),
+                ("Z_nr", "v_Zs"),
+                ("xy", "xy"),
+            )
+        }
     return out
 
 
 # ------------------------------------------------------------------ demonstration
 def _short(d):
     drop = {"runs", "series", "text"}
-    return {k: (_short(v) if isinstance(v, dict) else v) for k, v in d.items()
-            if k not in drop and not isinstance(v, np.ndarray)}
+    return {
+        k: (_short(v) if isinstance(v, dict) else v)
+        for k, v in d.items()
+        if k not in drop and not isinstance(v, np.ndarray)
+    }
 
 
 def _stamp(name, t0, summary, key, value):
@@ -608,7 +792,9 @@ def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--n-side", type=int, default=20, help="N = n_side^2 discs (default 20: N = 400)")
     ap.add_argument("--seed", type=int, default=12345)
-    ap.add_argument("--workdir", default=os.environ.get("ANCHOR_WORK", os.path.join(tempfile.gettempdir(), "rvefarm-lammps")))
+    ap.add_argument(
+        "--workdir", default=os.environ.get("ANCHOR_WORK", os.path.join(tempfile.gettempdir(), "rvefarm-lammps"))
+    )
     ap.add_argument("--protocol", choices=("demo", "readme", "timing"), default="demo")
     ap.add_argument("--reps", type=int, default=3, help="timed runs (median reported)")
     ap.add_argument("--nsteps", type=int, default=20000)
@@ -621,7 +807,7 @@ def main(argv=None):
         print(json.dumps({"skipped": "LAMMPS not installed (see docs/lammps.md)"}))
         return 0
     wd = os.path.abspath(a.workdir)
-    N = a.n_side ** 2
+    N = a.n_side**2
     S = dict(lmp=lmp, workdir=wd, protocol=a.protocol, N=N, seed=a.seed)
     t0 = time.perf_counter()
     prep = prepare(a.n_side, a.seed, wd, force=a.force)
@@ -629,8 +815,13 @@ def main(argv=None):
     if a.protocol in ("demo", "readme"):
         t0 = time.perf_counter()
         pk = export_packing(prep["restart"], os.path.join(wd, f"packing_{N}_s{a.seed}.npz"))
-        _stamp("export", t0, S, "export", dict(path=pk["path"], data_file=pk["data_file"], cell=pk["cell"].tolist(),
-                                               checks=pk["checks"]))
+        _stamp(
+            "export",
+            t0,
+            S,
+            "export",
+            dict(path=pk["path"], data_file=pk["data_file"], cell=pk["cell"].tolist(), checks=pk["checks"]),
+        )
     s1 = os.path.join(wd, f"s1_{N}_s{a.seed}.restart")
     if a.protocol == "demo":
         t0 = time.perf_counter()
@@ -646,7 +837,7 @@ def main(argv=None):
         t0 = time.perf_counter()
         tm = time_shear(s1, I=1e-3, nsteps=a.nsteps, nwarm=a.nwarm, reps=a.reps)
         _stamp("timing", t0, S, "timing_I1e-3_from_s1", _short(tm))
-    else:   # the anchor README's protocol (run_anchor.py: S1 = 1.5 at 1e-2, S2 = 1.0 at 1e-3, physics, bench)
+    else:  # the anchor README's protocol (run_anchor.py: S1 = 1.5 at 1e-2, S2 = 1.0 at 1e-3, physics, bench)
         s2 = os.path.join(wd, f"s2_{N}_s{a.seed}.restart")
         t0 = time.perf_counter()
         sh1 = shear_physics(prep["restart"], I=1e-2, strain=1.5, rampI=1e-2, save=s1, thermo_strain=0.02)

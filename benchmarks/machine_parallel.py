@@ -8,6 +8,7 @@ slow-down the machine itself puts on W concurrent DEM runs (shared caches, memor
 hypervisor). A farm's parallel efficiency on this machine cannot exceed 1 / that ratio.
 Runs are interleaved (alone, together, alone, ...) and medians are printed.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -52,10 +53,12 @@ def main() -> None:
     for _ in range(args.reps):
         alone += run(args.n, args.steps, 1)
         together += run(args.n, args.steps, args.workers)
-        print(json.dumps({"alone_s": alone[-1], "together_s": together[-args.workers:]}), flush=True)
+        print(json.dumps({"alone_s": alone[-1], "together_s": together[-args.workers :]}), flush=True)
     a, t = statistics.median(alone), statistics.median(together)
-    print(f"\nN = {args.n}, {args.steps} steps: alone {a:.2f} s, {args.workers} at once {t:.2f} s each: "
-          f"slow-down {t / a:.2f}, efficiency ceiling {a / t:.2f}")
+    print(
+        f"\nN = {args.n}, {args.steps} steps: alone {a:.2f} s, {args.workers} at once {t:.2f} s each: "
+        f"slow-down {t / a:.2f}, efficiency ceiling {a / t:.2f}"
+    )
 
 
 if __name__ == "__main__":

@@ -25,6 +25,7 @@ compared over the path it reached.
 The twin is interpolated (linearly) at the FE2 loading parameter: the axial strain -E_yy, or
 the shear strain gamma = 2 E_xy of the homogeneous field (F_xy).
 """
+
 from __future__ import annotations
 
 import argparse
@@ -52,7 +53,7 @@ def set_option(spec: dict, dotted: str) -> None:
         if p not in node or not isinstance(node[p], dict):
             raise SystemExit(f"--set {key}: no section {p!r} in the scene")
         node = node[p]
-    node[last] = value     # an option the stored spec predates is added; parse_scene checks the name
+    node[last] = value  # an option the stored spec predates is added; parse_scene checks the name
 
 
 def scene_spec(name: str, sets: list[str]):
@@ -71,22 +72,29 @@ def scene_spec(name: str, sets: list[str]):
 def loading_parameter(test: str, E) -> np.ndarray:
     E = np.asarray(E, dtype=np.float64)
     if test == "shear":
-        return E[:, 0, 1] + E[:, 1, 0]   # F_xy of a simple shear (E = F - I)
+        return E[:, 0, 1] + E[:, 1, 0]  # F_xy of a simple shear (E = F - I)
     return -E[:, 1, 1]
 
 
 def stress_measure(test: str, sigma) -> np.ndarray:
     s = np.asarray(sigma, dtype=np.float64)
-    return s[:, 0, 1] if test == "shear" else -s[:, 1, 1]   # shear: sigma_xy > 0 along +gamma
+    return s[:, 0, 1] if test == "shear" else -s[:, 1, 1]  # shear: sigma_xy > 0 along +gamma
 
 
 def curves_of(test: str, c: dict) -> dict:
     E, sigma = c["E"], c["sigma"]
     p, q = np.asarray(c["p"], dtype=np.float64), np.asarray(c["q"], dtype=np.float64)
     s = np.asarray(sigma, dtype=np.float64)
-    return {"x": loading_parameter(test, E), "s": stress_measure(test, sigma), "qp": q / p,
-            "Ev": np.asarray(c["E_v"], dtype=np.float64), "sxx": -s[:, 0, 0], "syy": -s[:, 1, 1],
-            "p": p, "q": q}
+    return {
+        "x": loading_parameter(test, E),
+        "s": stress_measure(test, sigma),
+        "qp": q / p,
+        "Ev": np.asarray(c["E_v"], dtype=np.float64),
+        "sxx": -s[:, 0, 0],
+        "syy": -s[:, 1, 1],
+        "p": p,
+        "q": q,
+    }
 
 
 def errors(test: str, fe: dict, tw: dict) -> dict:
@@ -101,15 +109,18 @@ def errors(test: str, fe: dict, tw: dict) -> dict:
     out.update(qp_max=float(rq.max()), qp_mean=float(rq.mean()))
     tv = np.interp(x[m], tw["x"], tw["Ev"])
     scale = np.max(np.abs(tw["Ev"]))
-    if test in ("biaxial", "shear") and scale > 0:   # oedometer, isochoric: E_v prescribed
+    if test in ("biaxial", "shear") and scale > 0:  # oedometer, isochoric: E_v prescribed
         rv = np.abs(fe["Ev"][m] - tv) / scale
         out.update(Ev_max=float(rv.max()), Ev_mean=float(rv.mean()))
     return out
 
 
 def indicators(test: str, c: dict) -> dict:
-    out = {"qp_peak": float(np.nanmax(c["qp"])), "qp_residual": float(c["qp"][-1]),
-           "x_peak": float(c["x"][int(np.nanargmax(c["qp"]))])}
+    out = {
+        "qp_peak": float(np.nanmax(c["qp"])),
+        "qp_residual": float(c["qp"][-1]),
+        "x_peak": float(c["x"][int(np.nanargmax(c["qp"]))]),
+    }
     if test == "oedometer":
         out["K0"] = float(c["sxx"][-1] / c["syy"][-1])
     return out
@@ -133,25 +144,28 @@ def plot(name: str, test: str, fe: dict, twins: dict, path: Path, fe_label: str 
         third = ("sxx", "-sigma_xx [N/m] (lateral)")
     else:
         third = ("Ev", "E_v = det F - 1 (dilation > 0)")
-    for a, key, lab in ((ax[0], "s", sl), (ax[1], "qp", "q / p'  (q = (s1 - s2)/2, p' = -(s1 + s2)/2)"),
-                        (ax[2], *third)):
+    for a, key, lab in (
+        (ax[0], "s", sl),
+        (ax[1], "qp", "q / p'  (q = (s1 - s2)/2, p' = -(s1 + s2)/2)"),
+        (ax[2], *third),
+    ):
         a.plot(fe["x"], fe[key], "k-", lw=2, label=fe_label)
         for (lbl, tw), st in zip(twins.items(), styles):
             a.plot(tw["x"], tw[key], st, lw=1.5, label=lbl)
         a.set_xlabel(xl)
         a.set_ylabel(lab)
         a.grid(alpha=0.3)
-    if test == "oedometer":   # the paper's figure 9: both stresses; K0 = sigma_xx / sigma_yy
+    if test == "oedometer":  # the paper's figure 9: both stresses; K0 = sigma_xx / sigma_yy
         a = ax[3]
         a.plot(fe["x"], fe["sxx"], "k-", lw=2, label="FE2 -sigma_xx")
         for (lbl, tw), st in zip(twins.items(), styles):
             a.plot(tw["x"], tw["sxx"], st, lw=1.5, label=f"{lbl.split(',')[0]} {lbl.split(',')[1].strip()}: -sigma_xx")
         a.set_xlabel(xl)
         a.set_ylabel("-sigma_xx [N/m] (lateral)")
-    else:                     # the stress path (the paper's figure 11)
+    else:  # the stress path (the paper's figure 11)
         a = ax[3]
         a.plot(fe["p"], fe["q"], "k-", lw=2)
-        for (lbl, tw), st in zip(twins.items(), styles):
+        for tw, st in zip(twins.values(), styles):
             a.plot(tw["p"], tw["q"], st, lw=1.5)
         a.set_xlabel("p' [N/m]")
         a.set_ylabel("q [N/m]")
@@ -171,16 +185,28 @@ def main() -> None:
     ap.add_argument("--samples", default="out/samples")
     ap.add_argument("--twin-n", type=int, default=4900)
     ap.add_argument("--out", default=str(ROOT / "docs" / "paper_figures"))
-    ap.add_argument("--partial", action="store_true",
-                    help="report an interrupted run as far as it got instead of resuming it")
-    ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
-                    help="change a scene option (dotted scene-file key, TOML value), e.g. solver.accept_tol=0.03; "
-                         "needs --tag")
-    ap.add_argument("--tag", default=None,
-                    help="run, output files and table rows named <scene>-<tag> (a variant beside the scene's own run)")
-    ap.add_argument("--twin-big-from", default=None, metavar="DIR",
-                    help="take the --twin-n disc curves from DIR/<scene>.json of an earlier call (same scene "
-                         "loading, same n) instead of running that test again")
+    ap.add_argument(
+        "--partial", action="store_true", help="report an interrupted run as far as it got instead of resuming it"
+    )
+    ap.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="change a scene option (dotted scene-file key, TOML value), e.g. solver.accept_tol=0.03; needs --tag",
+    )
+    ap.add_argument(
+        "--tag",
+        default=None,
+        help="run, output files and table rows named <scene>-<tag> (a variant beside the scene's own run)",
+    )
+    ap.add_argument(
+        "--twin-big-from",
+        default=None,
+        metavar="DIR",
+        help="take the --twin-n disc curves from DIR/<scene>.json of an earlier call (same scene "
+        "loading, same n) instead of running that test again",
+    )
     args = ap.parse_args()
     if args.set and not args.tag:
         raise SystemExit("--set changes the scene: name the variant with --tag")
@@ -205,21 +231,21 @@ def main() -> None:
     out.mkdir(parents=True, exist_ok=True)
     store = RunStore(args.store)
     cluster, client = start_local_cluster(args.workers, dashboard=False)
-    old = out / "summary.json"      # rows of scenes not run this call are kept
+    old = out / "summary.json"  # rows of scenes not run this call are kept
     summary = json.loads(old.read_text()) if old.exists() else {}
     try:
         docs, walls, specs = {}, {}, {}
-        for scene, name, spec in runs:     # every FE2 run first (the twins' samples meanwhile)
+        for _scene, name, spec in runs:  # every FE2 run first (the twins' samples meanwhile)
             t0 = time.perf_counter()
             known = name in store.run_ids()
             status = store.run_attrs(name).get("status") if known else None
-            if known:       # a stored run is reported with its own spec, whatever the scene file says now
+            if known:  # a stored run is reported with its own spec, whatever the scene file says now
                 spec = parse_scene(store.spec(name))
             specs[name] = spec
             resume = status in ("running", "cancelled")
             doc = None
             if known and status in ("finished", "failed") and store.run_attrs(name).get("result"):
-                doc = json.loads(store.run_attrs(name)["result"])   # ended earlier: its result
+                doc = json.loads(store.run_attrs(name)["result"])  # ended earlier: its result
             elif resume and args.partial:
                 # an interrupted run reported as far as it got: its committed steps, and its twin,
                 # stored by the run once done, else (interrupted before) run again here
@@ -229,16 +255,21 @@ def main() -> None:
                 if "twin" in attrs:
                     twin = json.loads(attrs["twin"])
                 else:
-                    tw = element.run_test(RVEState.from_dict(store.get_state(attrs["samples"][0])),
-                                          fe2.TWIN_TEST[spec.scene], spec.loading.strain,
-                                          points=spec.farm.twin_points)
-                    twin = {"curves": element.columns(tw["curves"]), "dem_steps": tw["dem_steps"],
-                            "wall_time_s": tw["wall_time_s"]}
+                    tw = element.run_test(
+                        RVEState.from_dict(store.get_state(attrs["samples"][0])),
+                        fe2.TWIN_TEST[spec.scene],
+                        spec.loading.strain,
+                        points=spec.farm.twin_points,
+                    )
+                    twin = {
+                        "curves": element.columns(tw["curves"]),
+                        "dem_steps": tw["dem_steps"],
+                        "wall_time_s": tw["wall_time_s"],
+                    }
                 doc = fe2.build_result(store, name, spec, twin)
                 doc["status"] = f"partial: {len(doc['newton']) - 1} of {spec.loading.steps} steps"
             if doc is None:
-                doc = fe2.run_scene(None if resume else spec, store, name, executor=DaskExecutor(client),
-                                    resume=resume)
+                doc = fe2.run_scene(None if resume else spec, store, name, executor=DaskExecutor(client), resume=resume)
             docs[name], walls[name] = doc, time.perf_counter() - t0
             print(f"{name}: {doc['status']} in {walls[name]:.0f} s, Newton {sum(doc['newton'])}", flush=True)
         for scene, name, _ in runs:
@@ -250,8 +281,9 @@ def main() -> None:
             tw400 = curves_of(test, doc["twin"])
             twins[f"DEM twin, {spec.material.dem.get('n', 400)} discs (same sample)"] = tw400
             if args.twin_big_from:
-                twbig, t_prep, wall_big, big_from = earlier_twin_big(Path(args.twin_big_from) / f"{scene}.json",
-                                                                     test, spec, args.twin_n)
+                twbig, t_prep, wall_big, big_from = earlier_twin_big(
+                    Path(args.twin_big_from) / f"{scene}.json", test, spec, args.twin_n
+                )
             else:
                 big = fe2.dem_params(spec).replace(n=args.twin_n)
                 t1 = time.perf_counter()
@@ -262,27 +294,53 @@ def main() -> None:
                 wall_big = time.perf_counter() - t2
                 twbig, big_from = curves_of(test, element.columns(res["curves"])), None
             twins[f"DEM, {args.twin_n} discs"] = twbig
-            row = {"scene": name, "set": args.set, "solver_changes": doc.get("solver_changes") or None,
-                   "twin_big_from": big_from, "test": test, "n": int(spec.material.dem.get("n", 400)), "status": doc["status"], "message": doc.get("message"),
-                   "fe2_wall_s": doc["wall_time_s"], "fe2_wall_this_call_s": wall_fe2,
-                   "newton": doc["newton"], "tasks": doc["tasks"], "dem_steps": doc["dem_steps"],
-                   "twin400_wall_s": (doc.get("twin_info") or {}).get("wall_time_s"),
-                   "twin_big_wall_s": wall_big, "twin_big_prep_s": t_prep,
-                   "vs_twin400": errors(test, fe, tw400), "vs_twin_big": errors(test, fe, twbig),
-                   "fe2": indicators(test, fe), "twin400": indicators(test, tw400),
-                   "twin_big": indicators(test, twbig),
-                   "unstable_points_max": (max(sum(u) for u in doc["detq"]["unstable"])
-                                           if doc.get("detq") and doc["detq"].get("unstable") else None)}
+            row = {
+                "scene": name,
+                "set": args.set,
+                "solver_changes": doc.get("solver_changes") or None,
+                "twin_big_from": big_from,
+                "test": test,
+                "n": int(spec.material.dem.get("n", 400)),
+                "status": doc["status"],
+                "message": doc.get("message"),
+                "fe2_wall_s": doc["wall_time_s"],
+                "fe2_wall_this_call_s": wall_fe2,
+                "newton": doc["newton"],
+                "tasks": doc["tasks"],
+                "dem_steps": doc["dem_steps"],
+                "twin400_wall_s": (doc.get("twin_info") or {}).get("wall_time_s"),
+                "twin_big_wall_s": wall_big,
+                "twin_big_prep_s": t_prep,
+                "vs_twin400": errors(test, fe, tw400),
+                "vs_twin_big": errors(test, fe, twbig),
+                "fe2": indicators(test, fe),
+                "twin400": indicators(test, tw400),
+                "twin_big": indicators(test, twbig),
+                "unstable_points_max": (
+                    max(sum(u) for u in doc["detq"]["unstable"])
+                    if doc.get("detq") and doc["detq"].get("unstable")
+                    else None
+                ),
+            }
             summary[name] = row
-            keep = {"fe2": {k: v.tolist() for k, v in fe.items()},
-                    "twin400": {k: v.tolist() for k, v in tw400.items()},
-                    "twin_big": {k: v.tolist() for k, v in twbig.items()}, "row": row,
-                    "definitions": "x: -E_yy (shear: gamma = F_xy); s: -sigma_yy (shear: -sigma_xy); qp: q/p'; "
-                                   "Ev: det F - 1; sxx, syy: -sigma_xx, -sigma_yy; p' = -(s1+s2)/2, q = (s1-s2)/2 [N/m]",
-                    "detq_min": (doc.get("detq") or {}).get("min")}
+            keep = {
+                "fe2": {k: v.tolist() for k, v in fe.items()},
+                "twin400": {k: v.tolist() for k, v in tw400.items()},
+                "twin_big": {k: v.tolist() for k, v in twbig.items()},
+                "row": row,
+                "definitions": "x: -E_yy (shear: gamma = F_xy); s: -sigma_yy (shear: -sigma_xy); qp: q/p'; "
+                "Ev: det F - 1; sxx, syy: -sigma_xx, -sigma_yy; p' = -(s1+s2)/2, q = (s1-s2)/2 [N/m]",
+                "detq_min": (doc.get("detq") or {}).get("min"),
+            }
             (out / f"{name}.json").write_text(json.dumps(keep))
-            plot(name, test, fe, twins, out / f"{name}.png",
-                 f"FE2 ({spec.mesh.nx * spec.mesh.ny} elements, {row['n']}-disc RVEs)")
+            plot(
+                name,
+                test,
+                fe,
+                twins,
+                out / f"{name}.png",
+                f"FE2 ({spec.mesh.nx * spec.mesh.ny} elements, {row['n']}-disc RVEs)",
+            )
             print(json.dumps(row), flush=True)
             (out / "summary.json").write_text(json.dumps(summary, indent=1))
     finally:
@@ -300,20 +358,26 @@ def earlier_twin_big(path: Path, test: str, spec, n: int):
     old = json.loads(path.read_text())
     row = old["row"]
     if row.get("test") != test or row.get("n") != int(spec.material.dem.get("n", 400)):
-        raise SystemExit(f"--twin-big-from {path}: test {row.get('test')!r} / n {row.get('n')}, "
-                         f"not {test!r} / {spec.material.dem.get('n', 400)}")
+        raise SystemExit(
+            f"--twin-big-from {path}: test {row.get('test')!r} / n {row.get('n')}, "
+            f"not {test!r} / {spec.material.dem.get('n', 400)}"
+        )
     x = np.asarray(old["twin_big"]["x"], dtype=np.float64)
     if abs(float(np.max(np.abs(x))) - spec.loading.strain) > 1e-9 * spec.loading.strain:
-        raise SystemExit(f"--twin-big-from {path}: the {n}-disc curve ends at {np.max(np.abs(x)):.6g}, "
-                         f"the scene's loading at {spec.loading.strain:.6g}")
+        raise SystemExit(
+            f"--twin-big-from {path}: the {n}-disc curve ends at {np.max(np.abs(x)):.6g}, "
+            f"the scene's loading at {spec.loading.strain:.6g}"
+        )
     tw = {k: np.asarray(v, dtype=np.float64) for k, v in old["twin_big"].items()}
     return tw, row.get("twin_big_prep_s"), row.get("twin_big_wall_s"), str(path)
 
 
 def table(summary: dict, nbig: int) -> str:
-    lines = [f"| scene | FE2 wall [s] | Newton its | twin | sigma max / mean | q/p' max / mean (of peak) "
-             f"| E_v max / mean (of max) | FE2 peak q/p' | twin peak | FE2 residual | twin residual | K0 FE2 / twin |",
-             "|---|---|---|---|---|---|---|---|---|---|---|---|"]
+    lines = [
+        "| scene | FE2 wall [s] | Newton its | twin | sigma max / mean | q/p' max / mean (of peak) "
+        "| E_v max / mean (of max) | FE2 peak q/p' | twin peak | FE2 residual | twin residual | K0 FE2 / twin |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|",
+    ]
     for name, r in summary.items():
         for tw, key in ((f"{r.get('n', 400)} (same sample)", "twin400"), (f"{nbig}", "twin_big")):
             e = r["vs_" + ("twin400" if key == "twin400" else "twin_big")]
@@ -323,7 +387,8 @@ def table(summary: dict, nbig: int) -> str:
                 f"| {name} | {r['fe2_wall_s']:.0f} | {sum(r['newton'])} | {tw} "
                 f"| {100 * e['s_max']:.1f} / {100 * e['s_mean']:.1f} % | {100 * e['qp_max']:.1f} / {100 * e['qp_mean']:.1f} % "
                 f"| {ev} | {r['fe2']['qp_peak']:.3f} | {r[key]['qp_peak']:.3f} | {r['fe2']['qp_residual']:.3f} "
-                f"| {r[key]['qp_residual']:.3f} | {k0} |")
+                f"| {r[key]['qp_residual']:.3f} | {k0} |"
+            )
     return "\n".join(lines) + "\n"
 
 

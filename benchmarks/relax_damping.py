@@ -14,6 +14,7 @@ the paper's inertial numbers show the front; the FIRE rows (``relax_fire``, alon
 alpha 0.7; ``--no-fire`` leaves them out) are measured the same way. Writes docs/relax_damping.json and prints a
 markdown table.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -48,27 +49,36 @@ def main() -> None:
             F = F0.copy()
             F[1, 1] -= 1e-3
             variants = [(f"alpha {a:g}", gauss.GaussOptions(relax_damping=a)) for a in args.alphas]
-            variants += [("eps 1e-5 (alpha 0)", gauss.GaussOptions(eps=1e-5)),
-                         ("I x0.8 (alpha 0)", gauss.GaussOptions(inertial_iter=1.2e-3, inertial_tangent=1.2e-4)),
-                         ("I / 3, alpha 0", gauss.GaussOptions(inertial_iter=5e-4, inertial_tangent=5e-5)),
-                         ("I / 3, alpha 0.7", gauss.GaussOptions(inertial_iter=5e-4, inertial_tangent=5e-5,
-                                                                                 relax_damping=0.7)),
-                         ("I / 10, alpha 0", gauss.GaussOptions(inertial_iter=1.5e-4, inertial_tangent=1.5e-5)),
-                         ("I / 10, alpha 0.7 (scene default)", gauss.GaussOptions(inertial_iter=1.5e-4, inertial_tangent=1.5e-5,
-                                                                  relax_damping=0.7)),
-                         ("I / 30, alpha 0", gauss.GaussOptions(inertial_iter=5e-5, inertial_tangent=5e-6))]
-            if not args.no_fire:     # FIRE velocity control (tangent.relax_fire), alone and with damping
-                variants += [("I / 3, FIRE", gauss.GaussOptions(inertial_iter=5e-4, inertial_tangent=5e-5,
-                                                                relax_fire=True)),
-                             ("I / 10, FIRE", gauss.GaussOptions(inertial_iter=1.5e-4, inertial_tangent=1.5e-5,
-                                                                 relax_fire=True)),
-                             ("I / 10, FIRE + alpha 0.7", gauss.GaussOptions(inertial_iter=1.5e-4,
-                                                                             inertial_tangent=1.5e-5,
-                                                                             relax_damping=0.7, relax_fire=True)),
-                             ("I / 30, FIRE", gauss.GaussOptions(inertial_iter=5e-5, inertial_tangent=5e-6,
-                                                                 relax_fire=True))]
-            qs = gauss.evaluate_point("dem", st, F0, F, gauss.GaussOptions(inertial_iter=5e-5, inertial_tangent=5e-6,
-                                                                           relax_damping=0.7))
+            variants += [
+                ("eps 1e-5 (alpha 0)", gauss.GaussOptions(eps=1e-5)),
+                ("I x0.8 (alpha 0)", gauss.GaussOptions(inertial_iter=1.2e-3, inertial_tangent=1.2e-4)),
+                ("I / 3, alpha 0", gauss.GaussOptions(inertial_iter=5e-4, inertial_tangent=5e-5)),
+                ("I / 3, alpha 0.7", gauss.GaussOptions(inertial_iter=5e-4, inertial_tangent=5e-5, relax_damping=0.7)),
+                ("I / 10, alpha 0", gauss.GaussOptions(inertial_iter=1.5e-4, inertial_tangent=1.5e-5)),
+                (
+                    "I / 10, alpha 0.7 (scene default)",
+                    gauss.GaussOptions(inertial_iter=1.5e-4, inertial_tangent=1.5e-5, relax_damping=0.7),
+                ),
+                ("I / 30, alpha 0", gauss.GaussOptions(inertial_iter=5e-5, inertial_tangent=5e-6)),
+            ]
+            if not args.no_fire:  # FIRE velocity control (tangent.relax_fire), alone and with damping
+                variants += [
+                    ("I / 3, FIRE", gauss.GaussOptions(inertial_iter=5e-4, inertial_tangent=5e-5, relax_fire=True)),
+                    (
+                        "I / 10, FIRE",
+                        gauss.GaussOptions(inertial_iter=1.5e-4, inertial_tangent=1.5e-5, relax_fire=True),
+                    ),
+                    (
+                        "I / 10, FIRE + alpha 0.7",
+                        gauss.GaussOptions(
+                            inertial_iter=1.5e-4, inertial_tangent=1.5e-5, relax_damping=0.7, relax_fire=True
+                        ),
+                    ),
+                    ("I / 30, FIRE", gauss.GaussOptions(inertial_iter=5e-5, inertial_tangent=5e-6, relax_fire=True)),
+                ]
+            qs = gauss.evaluate_point(
+                "dem", st, F0, F, gauss.GaussOptions(inertial_iter=5e-5, inertial_tangent=5e-6, relax_damping=0.7)
+            )
             dq_qs = acoustic.min_detq(qs.D, F, qs.base.sigma).min
             ref = None
             for label, opts in variants:
@@ -79,28 +89,39 @@ def main() -> None:
                 if ref is None:
                     ref = (r, dq)
                 r0, dq0 = ref
-                row = {"n": n, "state": name, "variant": label, "base_steps": r.base.dem_steps,
-                       "tangent_steps": sum(x.dem_steps for x in r.runs[1:]), "wall_s": wall,
-                       "dP": float(np.max(np.abs(r.P - r0.P)) / np.max(np.abs(r0.P))),
-                       "dD": float(np.max(np.abs(r.D - r0.D)) / np.max(np.abs(r0.D))),
-                       "detq_ratio": float(dq / dq0), "converged": all(x.converged for x in r.runs),
-                       "dP_qs": float(np.max(np.abs(r.P - qs.P)) / np.max(np.abs(qs.P))),
-                       "dD_qs": float(np.max(np.abs(r.D - qs.D)) / np.max(np.abs(qs.D))),
-                       "detq_ratio_qs": float(dq / dq_qs)}
+                row = {
+                    "n": n,
+                    "state": name,
+                    "variant": label,
+                    "base_steps": r.base.dem_steps,
+                    "tangent_steps": sum(x.dem_steps for x in r.runs[1:]),
+                    "wall_s": wall,
+                    "dP": float(np.max(np.abs(r.P - r0.P)) / np.max(np.abs(r0.P))),
+                    "dD": float(np.max(np.abs(r.D - r0.D)) / np.max(np.abs(r0.D))),
+                    "detq_ratio": float(dq / dq0),
+                    "converged": all(x.converged for x in r.runs),
+                    "dP_qs": float(np.max(np.abs(r.P - qs.P)) / np.max(np.abs(qs.P))),
+                    "dD_qs": float(np.max(np.abs(r.D - qs.D)) / np.max(np.abs(qs.D))),
+                    "detq_ratio_qs": float(dq / dq_qs),
+                }
                 rows.append(row)
                 print(json.dumps(row), flush=True)
     Path(args.json).write_text(json.dumps({"rows": rows}, indent=1))
     ref_steps = {}
-    print("\n| N | state | setting | base steps | tangent steps | x fewer steps | wall [s] | against alpha 0: dP "
-          "| dD | det Q ratio | against quasi-static: dP | dD | det Q ratio |")
+    print(
+        "\n| N | state | setting | base steps | tangent steps | x fewer steps | wall [s] | against alpha 0: dP "
+        "| dD | det Q ratio | against quasi-static: dP | dD | det Q ratio |"
+    )
     print("|---|---|---|---|---|---|---|---|---|---|---|---|---|")
     for r in rows:
         tot = r["base_steps"] + r["tangent_steps"]
         key = (r["n"], r["state"])
         ref_steps.setdefault(key, tot)
-        print(f"| {r['n']} | {r['state']} | {r['variant']} | {r['base_steps']} | {r['tangent_steps']} "
-              f"| {ref_steps[key] / tot:.2f} | {r['wall_s']:.2f} | {r['dP']:.1e} | {r['dD']:.3f} "
-              f"| {r['detq_ratio']:.3f} | {r['dP_qs']:.1e} | {r['dD_qs']:.3f} | {r['detq_ratio_qs']:.3f} |")
+        print(
+            f"| {r['n']} | {r['state']} | {r['variant']} | {r['base_steps']} | {r['tangent_steps']} "
+            f"| {ref_steps[key] / tot:.2f} | {r['wall_s']:.2f} | {r['dP']:.1e} | {r['dD']:.3f} "
+            f"| {r['detq_ratio']:.3f} | {r['dP_qs']:.1e} | {r['dD_qs']:.3f} | {r['detq_ratio_qs']:.3f} |"
+        )
 
 
 if __name__ == "__main__":

@@ -34,10 +34,10 @@ and (b) a fine FE2 reference (inertial numbers 30x below the paper's, damped rel
 tolerances, the most steps). Wall time:
 the whole run_scene minus the preparation and the twin (both reported).
 """
+
 from __future__ import annotations
 
 import argparse
-import copy
 import dataclasses
 import json
 import os
@@ -74,8 +74,10 @@ def curve_errors(e, syy, qp, e_ref, syy_ref, qp_ref) -> dict:
     rq = np.abs(q_i - qp_ref[m]) / peak_ref
     return {
         "n_points": int(m.sum()),
-        "syy_max": float(rs.max()), "syy_mean": float(rs.mean()),
-        "qp_max": float(rq.max()), "qp_mean": float(rq.mean()),
+        "syy_max": float(rs.max()),
+        "syy_mean": float(rs.mean()),
+        "qp_max": float(rq.max()),
+        "qp_mean": float(rq.mean()),
         "qp_peak": float(abs(np.max(q_i) - np.max(qp_ref[m])) / abs(np.max(qp_ref[m]))),
     }
 
@@ -101,6 +103,7 @@ def pareto_mask(t, err) -> np.ndarray:
 
 def plot(rows, metrics, path, title):
     import matplotlib
+
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
@@ -161,9 +164,16 @@ def run_dem(args) -> dict:
         if (n, seed) not in preps:
             t0 = time.perf_counter()
             st, info = cached_prepare(DemParams(n=n, seed=seed), cache)
-            preps[(n, seed)] = (st, {"n": n, "seed": seed, "cached": info is None,
-                                     "prepare_wall_s": None if info is None else info.wall_time_s,
-                                     "load_or_prepare_s": time.perf_counter() - t0})
+            preps[(n, seed)] = (
+                st,
+                {
+                    "n": n,
+                    "seed": seed,
+                    "cached": info is None,
+                    "prepare_wall_s": None if info is None else info.wall_time_s,
+                    "load_or_prepare_s": time.perf_counter() - t0,
+                },
+            )
             print(f"  sample n={n} seed={seed}: {preps[(n, seed)][1]}", flush=True)
         return preps[(n, seed)][0]
 
@@ -171,9 +181,9 @@ def run_dem(args) -> dict:
         base = sample(n, seed)
         walls, res = [], None
         for _ in range(reps):
-            st = dataclasses.replace(base.copy(),
-                                     params=base.params.replace(integrator=integrator, dt_factor=dt,
-                                                                inertial_number=I))
+            st = dataclasses.replace(
+                base.copy(), params=base.params.replace(integrator=integrator, dt_factor=dt, inertial_number=I)
+            )
             res = element.run_test(st, "biaxial", strain, points=points, inertial_number=I)
             walls.append(res["wall_time_s"])
         return res, walls
@@ -190,10 +200,18 @@ def run_dem(args) -> dict:
     print(f"reference: n={args.ref_n} gear 0.05 I={ref_I}", flush=True)
     ref_res, ref_walls = one(args.ref_n, 1, "gear", 0.05, ref_I, args.reps)
     e_ref, s_ref, q_ref = dem_curve(ref_res)
-    reference = {"n": args.ref_n, "seed": 1, "integrator": "gear", "dt_factor": 0.05, "inertial_number": ref_I,
-                 "wall_s": statistics.median(ref_walls), "walls": ref_walls, "dem_steps": ref_res["dem_steps"],
-                 "peak_q_over_p": float(np.max(q_ref)),
-                 "curves": {"e": e_ref.tolist(), "sigma_yy": s_ref.tolist(), "q_over_p": q_ref.tolist()}}
+    reference = {
+        "n": args.ref_n,
+        "seed": 1,
+        "integrator": "gear",
+        "dt_factor": 0.05,
+        "inertial_number": ref_I,
+        "wall_s": statistics.median(ref_walls),
+        "walls": ref_walls,
+        "dem_steps": ref_res["dem_steps"],
+        "peak_q_over_p": float(np.max(q_ref)),
+        "curves": {"e": e_ref.tolist(), "sigma_yy": s_ref.tolist(), "q_over_p": q_ref.tolist()},
+    }
 
     integrators = [("gear", 0.05), ("gear", 0.06), ("verlet", 0.15), ("verlet", 0.2)]
     Is = [1e-3, 3e-3, 1e-2] if args.quick else [3e-4, 1e-3, 3e-3, 1e-2]
@@ -206,8 +224,9 @@ def run_dem(args) -> dict:
         variants.append((f"V0.2 I{ref_I:.0e} N{args.ref_n}", args.ref_n, [1], "verlet", 0.2, ref_I))
     seeds = [1, 2] if args.quick else [1, 2, 3]
     for integ, dt, I in [("gear", 0.05, 1e-3), ("verlet", 0.15, 1e-3), ("verlet", 0.2, 1e-2), ("gear", 0.05, ref_I)]:
-        variants.append((f"{integ[0].upper()}{dt:g} I{I:.0e} N100 (mean s{seeds[0]}-{seeds[-1]})", 100, seeds,
-                         integ, dt, I))
+        variants.append(
+            (f"{integ[0].upper()}{dt:g} I{I:.0e} N100 (mean s{seeds[0]}-{seeds[-1]})", 100, seeds, integ, dt, I)
+        )
     if not args.quick:
         # scatter floor at the reference N: other seeds at the reference settings and at a cheap setting
         variants.append((f"G0.05 I{ref_I:.0e} N{args.ref_n} (mean s2-3)", args.ref_n, [2, 3], "gear", 0.05, ref_I))
@@ -224,27 +243,50 @@ def run_dem(args) -> dict:
             walls_all.append(statistics.median(walls))
             steps.append(res["dem_steps"])
         err = errs[0] if len(errs) == 1 else mean_errors(errs)
-        row = {"label": label, "n": n, "seeds": sds, "integrator": integ, "dt_factor": dt, "inertial_number": I,
-               "wall_s": float(np.mean(walls_all)), "walls": walls_all, "dem_steps": float(np.mean(steps)),
-               "error": err, "scatter": len(sds) > 1 or sds != [1] or n != args.ref_n}
+        row = {
+            "label": label,
+            "n": n,
+            "seeds": sds,
+            "integrator": integ,
+            "dt_factor": dt,
+            "inertial_number": I,
+            "wall_s": float(np.mean(walls_all)),
+            "walls": walls_all,
+            "dem_steps": float(np.mean(steps)),
+            "error": err,
+            "scatter": len(sds) > 1 or sds != [1] or n != args.ref_n,
+        }
         rows.append(row)
-        print(f"{label:40s} wall {row['wall_s']:7.2f} s  syy max {err['syy_max']:.3g}  "
-              f"qp max {err['qp_max']:.3g} mean {err['qp_mean']:.3g} peak {err['qp_peak']:.3g}", flush=True)
-    return {"level": "dem", "quick": args.quick, "strain": strain, "points": points, "reps": args.reps,
-            "reference": reference, "rows": rows,
-            "samples": [v[1] for v in preps.values()]}
+        print(
+            f"{label:40s} wall {row['wall_s']:7.2f} s  syy max {err['syy_max']:.3g}  "
+            f"qp max {err['qp_max']:.3g} mean {err['qp_mean']:.3g} peak {err['qp_peak']:.3g}",
+            flush=True,
+        )
+    return {
+        "level": "dem",
+        "quick": args.quick,
+        "strain": strain,
+        "points": points,
+        "reps": args.reps,
+        "reference": reference,
+        "rows": rows,
+        "samples": [v[1] for v in preps.values()],
+    }
 
 
 def dem_table(doc) -> str:
     ref = doc["reference"]
     pm_q = pareto_mask([r["wall_s"] for r in doc["rows"]], [r["error"]["qp_max"] for r in doc["rows"]])
     pm_s = pareto_mask([r["wall_s"] for r in doc["rows"]], [r["error"]["qp_mean"] for r in doc["rows"]])
-    lines = [f"Reference: N = {ref['n']}, seed 1, Gear dt = 0.05 t_c, I = {ref['inertial_number']:g}: "
-             f"run_test {ref['wall_s']:.2f} s (median of {len(ref['walls'])}), {ref['dem_steps']} DEM steps, "
-             f"peak q/p {ref['peak_q_over_p']:.4f}.", "",
-             "| setting | N | seeds | integrator dt | I | wall [s] | speed-up | DEM steps | sigma_yy err max / mean "
-             "| q/p err max / mean (of peak) | peak q/p err | Pareto (q/p max: Q, q/p mean: M) |",
-             "|---|---|---|---|---|---|---|---|---|---|---|---|"]
+    lines = [
+        f"Reference: N = {ref['n']}, seed 1, Gear dt = 0.05 t_c, I = {ref['inertial_number']:g}: "
+        f"run_test {ref['wall_s']:.2f} s (median of {len(ref['walls'])}), {ref['dem_steps']} DEM steps, "
+        f"peak q/p {ref['peak_q_over_p']:.4f}.",
+        "",
+        "| setting | N | seeds | integrator dt | I | wall [s] | speed-up | DEM steps | sigma_yy err max / mean "
+        "| q/p err max / mean (of peak) | peak q/p err | Pareto (q/p max: Q, q/p mean: M) |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|",
+    ]
     for r, a, b in zip(doc["rows"], pm_q, pm_s):
         e = r["error"]
         lines.append(
@@ -252,20 +294,26 @@ def dem_table(doc) -> str:
             f"| {r['inertial_number']:g} | {r['wall_s']:.3g} | {ref['wall_s'] / r['wall_s']:.3g} "
             f"| {r['dem_steps']:.0f} | {100 * e['syy_max']:.2f} % / {100 * e['syy_mean']:.2f} % "
             f"| {100 * e['qp_max']:.2f} % / {100 * e['qp_mean']:.2f} % | {100 * e['qp_peak']:.2f} % "
-            f"| {'Q' if a else ''}{' M' if b else ''} |")
+            f"| {'Q' if a else ''}{' M' if b else ''} |"
+        )
     return "\n".join(lines) + "\n"
 
 
 # ---------------------------------------------------------------------------- level fe2
 def fe2_spec(n, steps, strain, overrides: dict) -> dict:
-    d = {"name": "tve-biaxial", "scene": "biaxial", "platen": "smooth", "sigma0": 1e5,
-         "mesh": {"width": 0.05, "height": 0.1, "nx": 1, "ny": 1},
-         "loading": {"strain": strain, "steps": steps},
-         "material": {"kind": "dem", "dem": {"n": n, "seed": 1}},
-         # the paper's settings, spelled out: rows do not depend on the scene defaults
-         "tangent": {"inertial_iter": 1.5e-3, "inertial_tangent": 1.5e-4, "tol": 1e-5, "relax_damping": 0.0},
-         "solver": {"tol": 1e-3, "floor_tol": 1e-2, "max_iter": 12},
-         "farm": {"twin": True}}
+    d = {
+        "name": "tve-biaxial",
+        "scene": "biaxial",
+        "platen": "smooth",
+        "sigma0": 1e5,
+        "mesh": {"width": 0.05, "height": 0.1, "nx": 1, "ny": 1},
+        "loading": {"strain": strain, "steps": steps},
+        "material": {"kind": "dem", "dem": {"n": n, "seed": 1}},
+        # the paper's settings, spelled out: rows do not depend on the scene defaults
+        "tangent": {"inertial_iter": 1.5e-3, "inertial_tangent": 1.5e-4, "tol": 1e-5, "relax_damping": 0.0},
+        "solver": {"tol": 1e-3, "floor_tol": 1e-2, "max_iter": 12},
+        "farm": {"twin": True},
+    }
     for path, val in overrides.items():
         *secs, key = path.split(".")
         node = d
@@ -303,24 +351,48 @@ def run_fe2(args) -> dict:
     default = {}
     # quasi-static reference: inertial numbers 30x below the paper's (the relaxation damped: at
     # these numbers it moves P by 3-6e-5; benchmarks/relax_damping.py), tight tolerances
-    fine = {"tangent.inertial_iter": 5e-5, "tangent.inertial_tangent": 5e-6, "tangent.relax_damping": 0.7,
-            "tangent.tol": 1e-6, "solver.tol": 1e-4, "solver.floor_tol": 1e-3}
+    fine = {
+        "tangent.inertial_iter": 5e-5,
+        "tangent.inertial_tangent": 5e-6,
+        "tangent.relax_damping": 0.7,
+        "tangent.tol": 1e-6,
+        "solver.tol": 1e-4,
+        "solver.floor_tol": 1e-3,
+    }
     damped = {"tangent.relax_damping": 0.7}
     variants = [
         ("paper settings (rate, Ii 1.5e-3, It 1.5e-4, ttol 1e-5, stol 1e-3, undamped)", steps, default),
         ("damped 0.7", steps, damped),
-        ("damped 0.7, Ii 5e-4 It 5e-5", steps, {**damped, "tangent.inertial_iter": 5e-4,
-                                                 "tangent.inertial_tangent": 5e-5}),
-        ("damped 0.7, Ii 1.5e-4 It 1.5e-5 (scene default)", steps, {**damped, "tangent.inertial_iter": 1.5e-4,
-                                                                     "tangent.inertial_tangent": 1.5e-5}),
-        ("FIRE, Ii 1.5e-4 It 1.5e-5", steps, {"tangent.relax_fire": True, "tangent.inertial_iter": 1.5e-4,
-                                               "tangent.inertial_tangent": 1.5e-5}),
-        ("FIRE + damped 0.7, Ii 1.5e-4 It 1.5e-5", steps, {**damped, "tangent.relax_fire": True,
-                                                            "tangent.inertial_iter": 1.5e-4,
-                                                            "tangent.inertial_tangent": 1.5e-5}),
-        ("FIRE, Ii 5e-4 It 5e-5", steps, {"tangent.relax_fire": True, "tangent.inertial_iter": 5e-4,
-                                           "tangent.inertial_tangent": 5e-5}),
-        ("Ii 1.5e-4 It 1.5e-5 (undamped)", steps, {"tangent.inertial_iter": 1.5e-4, "tangent.inertial_tangent": 1.5e-5}),
+        (
+            "damped 0.7, Ii 5e-4 It 5e-5",
+            steps,
+            {**damped, "tangent.inertial_iter": 5e-4, "tangent.inertial_tangent": 5e-5},
+        ),
+        (
+            "damped 0.7, Ii 1.5e-4 It 1.5e-5 (scene default)",
+            steps,
+            {**damped, "tangent.inertial_iter": 1.5e-4, "tangent.inertial_tangent": 1.5e-5},
+        ),
+        (
+            "FIRE, Ii 1.5e-4 It 1.5e-5",
+            steps,
+            {"tangent.relax_fire": True, "tangent.inertial_iter": 1.5e-4, "tangent.inertial_tangent": 1.5e-5},
+        ),
+        (
+            "FIRE + damped 0.7, Ii 1.5e-4 It 1.5e-5",
+            steps,
+            {**damped, "tangent.relax_fire": True, "tangent.inertial_iter": 1.5e-4, "tangent.inertial_tangent": 1.5e-5},
+        ),
+        (
+            "FIRE, Ii 5e-4 It 5e-5",
+            steps,
+            {"tangent.relax_fire": True, "tangent.inertial_iter": 5e-4, "tangent.inertial_tangent": 5e-5},
+        ),
+        (
+            "Ii 1.5e-4 It 1.5e-5 (undamped)",
+            steps,
+            {"tangent.inertial_iter": 1.5e-4, "tangent.inertial_tangent": 1.5e-5},
+        ),
         ("Ii 5e-4 It 5e-5 (undamped)", steps, {"tangent.inertial_iter": 5e-4, "tangent.inertial_tangent": 5e-5}),
         ("Ii 5e-3 It 5e-4", steps, {"tangent.inertial_iter": 5e-3, "tangent.inertial_tangent": 5e-4}),
         ("Ii 1.5e-2 It 1.5e-3", steps, {"tangent.inertial_iter": 1.5e-2, "tangent.inertial_tangent": 1.5e-3}),
@@ -332,23 +404,54 @@ def run_fe2(args) -> dict:
     ]
     if not args.quick:
         variants.append((f"steps {2 * steps}", 2 * steps, default))
-        variants.append(("condensed Ii 5e-3", steps, {"tangent.method": "condensed", "tangent.inertial_iter": 5e-3,
-                                                      "tangent.inertial_tangent": 5e-4}))
+        variants.append(
+            (
+                "condensed Ii 5e-3",
+                steps,
+                {"tangent.method": "condensed", "tangent.inertial_iter": 5e-3, "tangent.inertial_tangent": 5e-4},
+            )
+        )
         variants.append(("tangent reuse 2", steps, {"solver.tangent_reuse": 2}))
-        variants.append((f"adaptive: nominal {2 * steps} steps, growth x4, hard > 6", 2 * steps,
-                         {"solver.max_growth": 4.0, "solver.hard_iterations": 6}))
-        variants.append(("verlet 0.15", steps, {"material.dem.integrator": "verlet",
-                                                "material.dem.dt_factor": 0.15}))
+        variants.append(
+            (
+                f"adaptive: nominal {2 * steps} steps, growth x4, hard > 6",
+                2 * steps,
+                {"solver.max_growth": 4.0, "solver.hard_iterations": 6},
+            )
+        )
+        variants.append(("verlet 0.15", steps, {"material.dem.integrator": "verlet", "material.dem.dt_factor": 0.15}))
         variants.append(("N 100 (another sample)", steps, {"material.dem.n": 100}))
-        variants.append(("damped 0.7, Ii 1.5e-4 It 1.5e-5, tangent reuse 2", steps,
-                         {**damped, "tangent.inertial_iter": 1.5e-4, "tangent.inertial_tangent": 1.5e-5,
-                          "solver.tangent_reuse": 2}))
-        variants.append(("damped 0.7, Ii 5e-4 It 5e-5, tangent reuse 2", steps,
-                         {**damped, "tangent.inertial_iter": 5e-4, "tangent.inertial_tangent": 5e-5,
-                          "solver.tangent_reuse": 2}))
-        variants.append(("damped 0.7, Ii 5e-4 It 5e-5, condensed", steps,
-                         {**damped, "tangent.inertial_iter": 5e-4, "tangent.inertial_tangent": 5e-5,
-                          "tangent.method": "condensed"}))
+        variants.append(
+            (
+                "damped 0.7, Ii 1.5e-4 It 1.5e-5, tangent reuse 2",
+                steps,
+                {
+                    **damped,
+                    "tangent.inertial_iter": 1.5e-4,
+                    "tangent.inertial_tangent": 1.5e-5,
+                    "solver.tangent_reuse": 2,
+                },
+            )
+        )
+        variants.append(
+            (
+                "damped 0.7, Ii 5e-4 It 5e-5, tangent reuse 2",
+                steps,
+                {**damped, "tangent.inertial_iter": 5e-4, "tangent.inertial_tangent": 5e-5, "solver.tangent_reuse": 2},
+            )
+        )
+        variants.append(
+            (
+                "damped 0.7, Ii 5e-4 It 5e-5, condensed",
+                steps,
+                {
+                    **damped,
+                    "tangent.inertial_iter": 5e-4,
+                    "tangent.inertial_tangent": 5e-5,
+                    "tangent.method": "condensed",
+                },
+            )
+        )
     ref_steps = steps if args.quick else 2 * steps
     ref_label = f"fine reference (Ii 5e-5 It 5e-6 damped 0.7, ttol 1e-6, stol 1e-4, steps {ref_steps})"
 
@@ -360,11 +463,22 @@ def run_fe2(args) -> dict:
             wall = time.perf_counter() - t0
         prep = sum(v["wall_time_s"] for v in (doc["samples"] or {}).values())
         twin_s = (doc.get("twin_info") or {}).get("wall_time_s", 0.0) or 0.0
-        r = {"label": label, "steps": st, "overrides": ov, "tangent": spec["tangent"],
-             "status": doc["status"], "message": doc.get("message"),
-             "wall_total_s": wall, "prep_s": prep, "twin_s": twin_s, "wall_s": wall - prep - twin_s,
-             "dem_task_time_s": doc["timings"]["dem_task_time_s"], "dem_steps": doc["dem_steps"],
-             "newton": doc["newton"], "tasks": doc["tasks"]}
+        r = {
+            "label": label,
+            "steps": st,
+            "overrides": ov,
+            "tangent": spec["tangent"],
+            "status": doc["status"],
+            "message": doc.get("message"),
+            "wall_total_s": wall,
+            "prep_s": prep,
+            "twin_s": twin_s,
+            "wall_s": wall - prep - twin_s,
+            "dem_task_time_s": doc["timings"]["dem_task_time_s"],
+            "dem_steps": doc["dem_steps"],
+            "newton": doc["newton"],
+            "tasks": doc["tasks"],
+        }
         e, s, q = fe2_curve(doc)
         r["curves"] = {"e": e.tolist(), "sigma_yy": s.tolist(), "q_over_p": q.tolist()}
         if doc["twin"]:
@@ -372,8 +486,11 @@ def run_fe2(args) -> dict:
             r["twin_curves"] = {"e": te.tolist(), "sigma_yy": ts.tolist(), "q_over_p": tq.tolist()}
             # twin interpolated at the FE2 strains (twin is the finer grid)
             r["error_twin"] = curve_errors(te, ts, tq, e, s, q)
-        print(f"{label:60s} {doc['status']} wall {r['wall_s']:.1f} s (total {wall:.1f}, prep {prep:.1f}, "
-              f"twin {twin_s:.1f}) newton {doc['newton']} err_twin {r.get('error_twin')}", flush=True)
+        print(
+            f"{label:60s} {doc['status']} wall {r['wall_s']:.1f} s (total {wall:.1f}, prep {prep:.1f}, "
+            f"twin {twin_s:.1f}) newton {doc['newton']} err_twin {r.get('error_twin')}",
+            flush=True,
+        )
         return r
 
     if args.only:
@@ -386,8 +503,15 @@ def run_fe2(args) -> dict:
         # the reference at the variant's strains (the reference has at least as many steps)
         r["error"] = _errors_at(e, s, q, er, sr, qr)
     ref["error"] = None
-    return {"level": "fe2", "quick": args.quick, "n": n, "strain": strain, "steps": steps, "reference": ref,
-            "rows": rows}
+    return {
+        "level": "fe2",
+        "quick": args.quick,
+        "n": n,
+        "strain": strain,
+        "steps": steps,
+        "reference": ref,
+        "rows": rows,
+    }
 
 
 def _errors_at(e, s, q, er, sr, qr) -> dict:
@@ -398,22 +522,30 @@ def _errors_at(e, s, q, er, sr, qr) -> dict:
     rs = np.abs(s[m] - si) / np.abs(si)
     peak = float(np.max(np.abs(qr)))
     rq = np.abs(q[m] - qi) / peak
-    return {"n_points": int(m.sum()), "syy_max": float(rs.max()), "syy_mean": float(rs.mean()),
-            "qp_max": float(rq.max()), "qp_mean": float(rq.mean()),
-            "qp_final": float(abs(q[m][-1] - qi[-1]) / peak)}
+    return {
+        "n_points": int(m.sum()),
+        "syy_max": float(rs.max()),
+        "syy_mean": float(rs.mean()),
+        "qp_max": float(rq.max()),
+        "qp_mean": float(rq.mean()),
+        "qp_final": float(abs(q[m][-1] - qi[-1]) / peak),
+    }
 
 
 def fe2_table(doc) -> str:
     ref = doc["reference"]
     rows = doc["rows"]
     pm = pareto_mask([r["wall_s"] for r in rows], [r["error"]["qp_max"] for r in rows])
-    lines = [f"Fine FE2 reference: {ref['label']}: status {ref['status']}, {ref['wall_s']:.1f} s "
-             f"(total {ref['wall_total_s']:.1f} s, preparation {ref['prep_s']:.1f} s, twin {ref['twin_s']:.1f} s), "
-             f"Newton iterations {ref['newton']}, twin error sigma_yy max {100 * ref['error_twin']['syy_max']:.2f} %, "
-             f"q/p max {100 * ref['error_twin']['qp_max']:.2f} % (of peak).", "",
-             "| setting | steps | status | wall [s] | speed-up | Newton its | DEM steps | vs fine FE2: sigma_yy max "
-             "| q/p max (of peak) | vs twin: sigma_yy max | q/p max (of peak) | Pareto (q/p vs fine) |",
-             "|---|---|---|---|---|---|---|---|---|---|---|---|"]
+    lines = [
+        f"Fine FE2 reference: {ref['label']}: status {ref['status']}, {ref['wall_s']:.1f} s "
+        f"(total {ref['wall_total_s']:.1f} s, preparation {ref['prep_s']:.1f} s, twin {ref['twin_s']:.1f} s), "
+        f"Newton iterations {ref['newton']}, twin error sigma_yy max {100 * ref['error_twin']['syy_max']:.2f} %, "
+        f"q/p max {100 * ref['error_twin']['qp_max']:.2f} % (of peak).",
+        "",
+        "| setting | steps | status | wall [s] | speed-up | Newton its | DEM steps | vs fine FE2: sigma_yy max "
+        "| q/p max (of peak) | vs twin: sigma_yy max | q/p max (of peak) | Pareto (q/p vs fine) |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|",
+    ]
     for r, p in zip(rows, pm):
         e, t = r["error"], r.get("error_twin") or {}
         lines.append(
@@ -421,7 +553,8 @@ def fe2_table(doc) -> str:
             f"| {sum(r['newton'][1:]) if len(r['newton']) > 1 else r['newton']} | {r['dem_steps']} "
             f"| {100 * e['syy_max']:.3f} % | {100 * e['qp_max']:.3f} % "
             f"| {100 * t.get('syy_max', float('nan')):.3f} % | {100 * t.get('qp_max', float('nan')):.3f} % "
-            f"| {'Q' if p else ''} |")
+            f"| {'Q' if p else ''} |"
+        )
     return "\n".join(lines) + "\n"
 
 
@@ -431,8 +564,11 @@ def main() -> None:
     ap.add_argument("--level", choices=("dem", "fe2"), default="dem")
     ap.add_argument("--quick", action="store_true", help="fewer variants (and one repetition)")
     ap.add_argument("--reps", type=int, default=None, help="timed repetitions per variant (default 2, quick 1)")
-    ap.add_argument("--cache", default="/tmp/rvefarm_time_vs_error_samples",
-                    help="cache of prepared samples (worker.io.cached_prepare)")
+    ap.add_argument(
+        "--cache",
+        default="/tmp/rvefarm_time_vs_error_samples",
+        help="cache of prepared samples (worker.io.cached_prepare)",
+    )
     ap.add_argument("--strain", type=float, default=0.05)
     ap.add_argument("--points", type=int, default=50)
     ap.add_argument("--ref-n", type=int, default=400)
@@ -456,16 +592,23 @@ def main() -> None:
     if args.level == "dem":
         doc = old or run_dem(args)
         table = dem_table(doc)
-        metrics = [("qp_mean", "mean |q/p - ref| / peak ref q/p"), ("qp_max", "max |q/p - ref| / peak ref q/p"),
-                   ("syy_mean", "mean rel. error of sigma_yy")]
-        title = (f"biaxial DEM element test to {args.strain:g}: run_test wall time vs error "
-                 f"(ref N={args.ref_n} Gear 0.05 I={args.ref_inertial:g})")
+        metrics = [
+            ("qp_mean", "mean |q/p - ref| / peak ref q/p"),
+            ("qp_max", "max |q/p - ref| / peak ref q/p"),
+            ("syy_mean", "mean rel. error of sigma_yy"),
+        ]
+        title = (
+            f"biaxial DEM element test to {args.strain:g}: run_test wall time vs error "
+            f"(ref N={args.ref_n} Gear 0.05 I={args.ref_inertial:g})"
+        )
     else:
         doc = old or run_fe2(args)
         table = fe2_table(doc)
         metrics = [("qp_max", "max |q/p - fine FE2| / peak"), ("syy_max", "max rel. error of sigma_yy vs fine FE2")]
-        title = (f"FE2 smooth biaxial, 1 element, n={args.fe2_n}, strain {args.fe2_strain:g}: wall time "
-                 f"(excl. prep, twin) vs error against the fine FE2 run")
+        title = (
+            f"FE2 smooth biaxial, 1 element, n={args.fe2_n}, strain {args.fe2_strain:g}: wall time "
+            f"(excl. prep, twin) vs error against the fine FE2 run"
+        )
     if old is None:
         doc["total_wall_s"] = time.perf_counter() - t0
         doc["command"] = " ".join(sys.argv)

@@ -7,6 +7,7 @@ Gauss), :mod:`~macro.assembly` (F, internal forces, stiffness, F-bar), :mod:`~ma
 :mod:`~macro.material` (protocol and analytic materials), :mod:`~macro.spec` (scene files),
 :mod:`~macro.results` and :mod:`~macro.run`. Nothing here knows the DEM, dask or zarr.
 """
+
 from .material import Material, MaterialResponse, NeoHookean
 from .problem import Problem
 from .results import FEMResult, StepRecord
@@ -15,5 +16,17 @@ from .scenes import build_problem
 from .solver import solve
 from .spec import SceneSpec, SolverSpec, load_scene
 
-__all__ = ["Material", "MaterialResponse", "NeoHookean", "Problem", "FEMResult", "StepRecord", "run_scene",
-           "build_problem", "solve", "SceneSpec", "SolverSpec", "load_scene"]
+__all__ = [
+    "Material",
+    "MaterialResponse",
+    "NeoHookean",
+    "Problem",
+    "FEMResult",
+    "StepRecord",
+    "run_scene",
+    "build_problem",
+    "solve",
+    "SceneSpec",
+    "SolverSpec",
+    "load_scene",
+]

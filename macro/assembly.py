@@ -20,6 +20,7 @@ work int sigma(F_bar) : grad_x du dv gives the work-conjugate stress P_w = P(F_b
 
 with D evaluated at F_bar. The F-bar stiffness is not symmetric. For a homogeneous F, F_bar = F.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass

@@ -15,6 +15,7 @@ refused); every other class is one independent unknown a_c. Hence
 and the reduced Newton system is (T^T K T) da = -T^T R. Reactions (the forces the constraints
 exert) are R = f_int - f_ext on the constrained dofs.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -76,8 +77,13 @@ class Constraints:
         return (self.T.T @ K @ self.T).tocsc()
 
 
-def build_constraints(n_dofs: int, prescribed_dofs: np.ndarray, values: Callable[[float], np.ndarray],
-                      ties: np.ndarray | None = None, tie_coefs: np.ndarray | None = None) -> Constraints:
+def build_constraints(
+    n_dofs: int,
+    prescribed_dofs: np.ndarray,
+    values: Callable[[float], np.ndarray],
+    ties: np.ndarray | None = None,
+    tie_coefs: np.ndarray | None = None,
+) -> Constraints:
     """Resolve prescribed dofs and ties into a transformation.
 
     Parameters
@@ -158,7 +164,8 @@ def build_constraints(n_dofs: int, prescribed_dofs: np.ndarray, values: Callable
                 if not np.isclose(f * v[q], f0 * v[q0], rtol=1e-12, atol=1e-15):
                     raise ValueError(
                         f"dof {d} is prescribed twice (directly or through ties) with different values "
-                        f"at load factor {lam}: {f * v[q]} vs {f0 * v[q0]} [m]")
+                        f"at load factor {lam}: {f * v[q]} vs {f0 * v[q0]} [m]"
+                    )
         else:
             root_src[r] = (q, f)
 
@@ -178,11 +185,14 @@ def build_constraints(n_dofs: int, prescribed_dofs: np.ndarray, values: Callable
             cols.append(c)
             data.append(W[i])
     n_free = len(col_of_root)
-    T = sp.csr_matrix((np.asarray(data, dtype=np.float64), (np.asarray(rows, dtype=np.int64),
-                       np.asarray(cols, dtype=np.int64))), shape=(n_dofs, n_free))
+    T = sp.csr_matrix(
+        (np.asarray(data, dtype=np.float64), (np.asarray(rows, dtype=np.int64), np.asarray(cols, dtype=np.int64))),
+        shape=(n_dofs, n_free),
+    )
     constrained = np.ones(n_dofs, dtype=bool)
     # the independent unknown of a free class is its root's value
-    for r, c in col_of_root.items():
+    for r in col_of_root:
         constrained[r] = False
-    return Constraints(T=T, n_dofs=n_dofs, n_free=n_free, source=source, factor=factor,
-                       constrained=constrained, values=values)
+    return Constraints(
+        T=T, n_dofs=n_dofs, n_free=n_free, source=source, factor=factor, constrained=constrained, values=values
+    )

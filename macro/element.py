@@ -14,6 +14,7 @@ Reference geometry per element and Gauss point (total Lagrangian, computed once)
 
 The element centre (xi = eta = 0) gradients are kept as well for the F-bar option.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass

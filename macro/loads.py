@@ -14,6 +14,7 @@ The load depends on the displacement; its stiffness (the derivative of the exter
 
 which is not symmetric (R is skew). The Newton matrix is K_int - K_load.
 """
+
 from __future__ import annotations
 
 import numpy as np

@@ -36,6 +36,7 @@ about |1 - 1/factor|), :class:`StepLimited` (reports non-convergence when a tria
 from the committed one, like a DEM relaxation hitting its step cap) and :class:`Noisy` (adds a
 deterministic stress noise, which gives the Newton residual a floor).
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass, field
@@ -119,8 +120,14 @@ def _kinematics(F: np.ndarray):
     return Js, ok, Ft, I1
 
 
-def neo_hookean_stress(F: np.ndarray, shear_modulus: float, bulk_modulus: float, sigma0: float = 0.0,
-                       fibre_modulus: float = 0.0, fibre_angle: float = 0.0) -> np.ndarray:
+def neo_hookean_stress(
+    F: np.ndarray,
+    shear_modulus: float,
+    bulk_modulus: float,
+    sigma0: float = 0.0,
+    fibre_modulus: float = 0.0,
+    fibre_angle: float = 0.0,
+) -> np.ndarray:
     """First Piola-Kirchhoff stress of the (fibre-reinforced) neo-Hookean law.
 
     Parameters
@@ -154,8 +161,14 @@ def neo_hookean_stress(F: np.ndarray, shear_modulus: float, bulk_modulus: float,
     return P
 
 
-def neo_hookean_tangent(F: np.ndarray, shear_modulus: float, bulk_modulus: float, sigma0: float = 0.0,
-                        fibre_modulus: float = 0.0, fibre_angle: float = 0.0) -> np.ndarray:
+def neo_hookean_tangent(
+    F: np.ndarray,
+    shear_modulus: float,
+    bulk_modulus: float,
+    sigma0: float = 0.0,
+    fibre_modulus: float = 0.0,
+    fibre_angle: float = 0.0,
+) -> np.ndarray:
     """Exact tangent D_iJkL = dP_iJ/dF_kL of :func:`neo_hookean_stress`.
 
     Parameters are those of :func:`neo_hookean_stress`.
@@ -174,7 +187,8 @@ def neo_hookean_tangent(F: np.ndarray, shear_modulus: float, bulk_modulus: float
         np.einsum("ik,JL->iJkL", eye, eye)[None]
         - np.einsum("piJ,pkL->piJkL", F, Ft)
         - np.einsum("piJ,pkL->piJkL", Ft, F)
-        + 0.5 * I1[:, None, None, None, None]
+        + 0.5
+        * I1[:, None, None, None, None]
         * (np.einsum("piJ,pkL->piJkL", Ft, Ft) + np.einsum("piL,pkJ->piJkL", Ft, Ft))
     )
     D += (K - sigma0 * J)[:, None, None, None, None] * np.einsum("piJ,pkL->piJkL", Ft, Ft)
@@ -184,9 +198,13 @@ def neo_hookean_tangent(F: np.ndarray, shear_modulus: float, bulk_modulus: float
         Fa = F @ a
         I4 = np.einsum("pi,pi->p", Fa, Fa)
         aa = np.outer(a, a)
-        D += 0.5 * fibre_modulus * (
-            (I4 - 1.0)[:, None, None, None, None] * np.einsum("ik,JL->iJkL", eye, aa)[None]
-            + 2.0 * np.einsum("pi,J,pk,L->piJkL", Fa, a, Fa, a)
+        D += (
+            0.5
+            * fibre_modulus
+            * (
+                (I4 - 1.0)[:, None, None, None, None] * np.einsum("ik,JL->iJkL", eye, aa)[None]
+                + 2.0 * np.einsum("pi,J,pk,L->piJkL", Fa, a, Fa, a)
+            )
         )
     D[~ok] = np.nan
     return D
@@ -211,8 +229,15 @@ class NeoHookean:
         Fibre angle to the x axis [rad].
     """
 
-    def __init__(self, n_points: int, shear_modulus: float, bulk_modulus: float, sigma0: float = 0.0,
-                 fibre_modulus: float = 0.0, fibre_angle: float = 0.0):
+    def __init__(
+        self,
+        n_points: int,
+        shear_modulus: float,
+        bulk_modulus: float,
+        sigma0: float = 0.0,
+        fibre_modulus: float = 0.0,
+        fibre_angle: float = 0.0,
+    ):
         if int(n_points) != n_points or n_points < 1:
             raise ValueError(f"n_points must be an integer >= 1, got {n_points!r}")
         if not shear_modulus > 0.0:
@@ -222,9 +247,13 @@ class NeoHookean:
         if not fibre_modulus >= 0.0:
             raise ValueError(f"fibre_modulus must be >= 0 [N/m], got {fibre_modulus!r}")
         self.n_points = int(n_points)
-        self.params = dict(shear_modulus=float(shear_modulus), bulk_modulus=float(bulk_modulus),
-                           sigma0=float(sigma0), fibre_modulus=float(fibre_modulus),
-                           fibre_angle=float(fibre_angle))
+        self.params = dict(
+            shear_modulus=float(shear_modulus),
+            bulk_modulus=float(bulk_modulus),
+            sigma0=float(sigma0),
+            fibre_modulus=float(fibre_modulus),
+            fibre_angle=float(fibre_angle),
+        )
         self.n_evaluations = 0
         self.n_tangents = 0
         self.n_commits = 0

@@ -12,6 +12,7 @@ increasing X), and the corners ``bottom_left``, ``bottom_right``, ``top_left``, 
 around the domain, so that the outward normal of a segment from x_a to x_b is
 n = (dy, -dx) / |dx|; this is what the follower pressure of :mod:`macro.loads` relies on.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass, field
@@ -101,9 +102,7 @@ def rectangle(width: float, height: float, nx: int, ny: int) -> Mesh:
 
     ii, jj = np.meshgrid(np.arange(nx), np.arange(ny))
     ii, jj = ii.ravel(), jj.ravel()
-    elements = np.column_stack(
-        [nid(ii, jj), nid(ii + 1, jj), nid(ii + 1, jj + 1), nid(ii, jj + 1)]
-    ).astype(np.int64)
+    elements = np.column_stack([nid(ii, jj), nid(ii + 1, jj), nid(ii + 1, jj + 1), nid(ii, jj + 1)]).astype(np.int64)
 
     bottom = nid(np.arange(nx + 1), 0).astype(np.int64)
     top = nid(np.arange(nx + 1), ny).astype(np.int64)
@@ -127,8 +126,9 @@ def rectangle(width: float, height: float, nx: int, ny: int) -> Mesh:
         "top": np.column_stack([top[1:], top[:-1]])[::-1].copy(),
         "left": np.column_stack([left[1:], left[:-1]])[::-1].copy(),
     }
-    return Mesh(X=X, elements=elements, node_sets=node_sets, edges=edges,
-                width=float(width), height=float(height), nx=nx, ny=ny)
+    return Mesh(
+        X=X, elements=elements, node_sets=node_sets, edges=edges, width=float(width), height=float(height), nx=nx, ny=ny
+    )
 
 
 def distort(mesh: Mesh, amplitude: float, seed: int = 0) -> Mesh:
@@ -156,5 +156,13 @@ def distort(mesh: Mesh, amplitude: float, seed: int = 0) -> Mesh:
     h = np.array([mesh.width / mesh.nx, mesh.height / mesh.ny])
     X = mesh.X.copy()
     X[interior] += amplitude * h * rng.uniform(-1.0, 1.0, size=(interior.size, 2))
-    return Mesh(X=X, elements=mesh.elements, node_sets=mesh.node_sets, edges=mesh.edges,
-                width=mesh.width, height=mesh.height, nx=mesh.nx, ny=mesh.ny)
+    return Mesh(
+        X=X,
+        elements=mesh.elements,
+        node_sets=mesh.node_sets,
+        edges=mesh.edges,
+        width=mesh.width,
+        height=mesh.height,
+        nx=mesh.nx,
+        ny=mesh.ny,
+    )

@@ -5,6 +5,7 @@ prescribed displacements). The follower pressure is constant along the path (it 
 prestress from step 0 on). The "platen" is the node set whose summed reaction and displacement
 component are reported as the load-displacement curve.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass, field
@@ -64,5 +65,4 @@ class Problem:
     def constraints(self) -> Constraints:
         """The elimination u = T a + g(lambda) of this problem's constraints."""
         coefs = self.tie_coefs if len(self.tie_coefs) == len(self.ties) else np.ones(len(self.ties))
-        return build_constraints(self.mesh.n_dofs, self.prescribed_dofs, self.prescribed_values,
-                                 self.ties, coefs)
+        return build_constraints(self.mesh.n_dofs, self.prescribed_dofs, self.prescribed_values, self.ties, coefs)

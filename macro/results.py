@@ -12,6 +12,7 @@ volume v = sum J dV, J = det F), tension positive (docs/design.md section 1):
 The platen reaction is the summed R = f_int - f_ext over the platen nodes [N/m, per unit
 thickness]; ``platen_stress`` divides it by the current platen length.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass, field
@@ -145,13 +146,26 @@ class StepRecord:
 
     def to_dict(self, include_fields: bool = True) -> dict:
         d = {
-            "index": self.index, "load_factor": self.load_factor, "increment": self.increment,
-            "iterations": self.iterations, "residuals": [float(r) for r in self.residuals],
-            "accepted_by": self.accepted_by, "cutbacks": self.cutbacks, "evaluations": self.evaluations,
-            "tangent_evaluations": self.tangent_evaluations, "E": self.E.tolist(), "sigma": self.sigma.tolist(),
-            "E_v": self.E_v, "p": self.p, "q": self.q, "reaction": self.reaction,
-            "reaction_vector": np.asarray(self.reaction_vector).tolist(), "displacement": self.displacement,
-            "platen_stress": self.platen_stress, "detq": _jsonable(self.detq), "info": _jsonable(self.info),
+            "index": self.index,
+            "load_factor": self.load_factor,
+            "increment": self.increment,
+            "iterations": self.iterations,
+            "residuals": [float(r) for r in self.residuals],
+            "accepted_by": self.accepted_by,
+            "cutbacks": self.cutbacks,
+            "evaluations": self.evaluations,
+            "tangent_evaluations": self.tangent_evaluations,
+            "E": self.E.tolist(),
+            "sigma": self.sigma.tolist(),
+            "E_v": self.E_v,
+            "p": self.p,
+            "q": self.q,
+            "reaction": self.reaction,
+            "reaction_vector": np.asarray(self.reaction_vector).tolist(),
+            "displacement": self.displacement,
+            "platen_stress": self.platen_stress,
+            "detq": _jsonable(self.detq),
+            "info": _jsonable(self.info),
             "noise_residual": float(self.noise_residual),
         }
         if include_fields:
@@ -243,11 +257,18 @@ class FEMResult:
     def to_dict(self, include_fields: bool = True) -> dict:
         """JSON-able summary; ``include_fields`` adds per-Gauss-point F, P, D per step."""
         return {
-            "scene": self.scene, "status": self.status, "message": self.message,
-            "step0_residual": self.step0_residual, "wall_time_s": self.wall_time_s,
-            "n_evaluations": self.n_evaluations, "n_tangents": self.n_tangents, "n_cutbacks": self.n_cutbacks,
-            "dem_steps": self.dem_steps, "options": _jsonable(self.options),
-            "curves": self.curves(), "newton": self.newton(),
+            "scene": self.scene,
+            "status": self.status,
+            "message": self.message,
+            "step0_residual": self.step0_residual,
+            "wall_time_s": self.wall_time_s,
+            "n_evaluations": self.n_evaluations,
+            "n_tangents": self.n_tangents,
+            "n_cutbacks": self.n_cutbacks,
+            "dem_steps": self.dem_steps,
+            "options": _jsonable(self.options),
+            "curves": self.curves(),
+            "newton": self.newton(),
             "forced_steps": [i for i, r in enumerate(self.steps) if r.accepted_by == "forced"],
             "residuals": [[float(x) for x in r.residuals] for r in self.steps],
             "steps": [r.to_dict(include_fields) for r in self.steps],

@@ -4,6 +4,7 @@ The FEM knows no DEM: :func:`run_scene` builds the analytic material itself when
 ``material.kind = "neo-hookean"``; for ``dem`` the caller (the services layer) passes a material
 that implements :class:`macro.material.Material`.
 """
+
 from __future__ import annotations
 
 import math
@@ -30,14 +31,25 @@ def analytic_material(spec: SceneSpec, n_points: int) -> NeoHookean:
         Gauss points of the mesh (4 per element).
     """
     nh = spec.material.neo_hookean
-    return NeoHookean(n_points, nh.shear_modulus, nh.bulk_modulus, sigma0=spec.sigma0,
-                      fibre_modulus=nh.fibre_modulus, fibre_angle=math.radians(nh.fibre_angle))
+    return NeoHookean(
+        n_points,
+        nh.shear_modulus,
+        nh.bulk_modulus,
+        sigma0=spec.sigma0,
+        fibre_modulus=nh.fibre_modulus,
+        fibre_angle=math.radians(nh.fibre_angle),
+    )
 
 
-def run_scene(spec: SceneSpec, material: Material | None = None,
-              detq_fn: Callable[[np.ndarray], dict] | None = None, store_fields: bool = True,
-              callback: Callable[[StepRecord], None] | None = None,
-              checkpoint: Callable[[dict], None] | None = None, resume: dict | None = None) -> FEMResult:
+def run_scene(
+    spec: SceneSpec,
+    material: Material | None = None,
+    detq_fn: Callable[[np.ndarray], dict] | None = None,
+    store_fields: bool = True,
+    callback: Callable[[StepRecord], None] | None = None,
+    checkpoint: Callable[[dict], None] | None = None,
+    resume: dict | None = None,
+) -> FEMResult:
     """Solve a scene.
 
     Parameters
@@ -56,8 +68,18 @@ def run_scene(spec: SceneSpec, material: Material | None = None,
     problem = problem_from_spec(spec)
     if material is None:
         if spec.material.kind != "neo-hookean":
-            raise ValueError(f"material.kind = {spec.material.kind!r} needs a material object from the caller; "
-                             "only 'neo-hookean' is built by macro")
+            raise ValueError(
+                f"material.kind = {spec.material.kind!r} needs a material object from the caller; "
+                "only 'neo-hookean' is built by macro"
+            )
         material = analytic_material(spec, problem.mesh.n_points)
-    return solve(problem, material, spec.solver, detq_fn=detq_fn, store_fields=store_fields, callback=callback,
-                 checkpoint=checkpoint, resume=resume)
+    return solve(
+        problem,
+        material,
+        spec.solver,
+        detq_fn=detq_fn,
+        store_fields=store_fields,
+        callback=callback,
+        checkpoint=checkpoint,
+        resume=resume,
+    )

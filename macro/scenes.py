@@ -14,6 +14,7 @@ Nominal axial strain = platen displacement / H (E_yy = -d / H, shear E_xy = gamm
 (reported load-displacement) is the top edge: its y reaction and u_y, for shear its x reaction
 and u_x. The choice of scene is a table entry (:data:`SCENES`), not a branch in the solver.
 """
+
 from __future__ import annotations
 
 from typing import Callable
@@ -46,8 +47,9 @@ class _Prescriber:
         laws = list(self._laws)
 
         def values(lam: float) -> np.ndarray:
-            return np.concatenate([np.full(n, float(law(lam))) for n, law in zip(sizes, laws)]) \
-                if sizes else np.zeros(0)
+            return (
+                np.concatenate([np.full(n, float(law(lam))) for n, law in zip(sizes, laws)]) if sizes else np.zeros(0)
+            )
 
         return dofs, values
 
@@ -76,8 +78,7 @@ def _oedometer(mesh: Mesh, sigma0: float, strain: float, platen: str) -> dict:
 
 
 def _biaxial(mesh: Mesh, sigma0: float, strain: float, platen: str) -> dict:
-    return dict(_platen_test(mesh, strain, platen, ("right",)), pressure_segments=mesh.edges["left"],
-                pressure=sigma0)
+    return dict(_platen_test(mesh, strain, platen, ("right",)), pressure_segments=mesh.edges["left"], pressure=sigma0)
 
 
 def _isochoric(mesh: Mesh, sigma0: float, strain: float, platen: str) -> dict:
@@ -102,8 +103,16 @@ def _shear(mesh: Mesh, sigma0: float, strain: float, platen: str) -> dict:
     tied_top = np.column_stack([2 * top[1:] + 1, np.full(len(top) - 1, 2 * top[0] + 1)])
     periodic = np.concatenate([np.column_stack([2 * right + i, 2 * left + i]) for i in (0, 1)])
     ties = np.concatenate([tied_top, periodic]).astype(np.int64)
-    return dict(prescribed_dofs=dofs, prescribed_values=values, ties=ties, tie_coefs=np.ones(len(ties)),
-                pressure_segments=mesh.edges["top"], pressure=sigma0, platen_nodes=top, platen_component=0)
+    return dict(
+        prescribed_dofs=dofs,
+        prescribed_values=values,
+        ties=ties,
+        tie_coefs=np.ones(len(ties)),
+        pressure_segments=mesh.edges["top"],
+        pressure=sigma0,
+        platen_nodes=top,
+        platen_component=0,
+    )
 
 
 #: scene name -> builder(mesh, sigma0 [N/m], strain, platen) -> Problem fields
@@ -115,8 +124,9 @@ SCENES: dict[str, Callable[..., dict]] = {
 }
 
 
-def build_problem(scene: str, mesh: Mesh, sigma0: float, strain: float, steps: int,
-                  platen: str | None = None) -> Problem:
+def build_problem(
+    scene: str, mesh: Mesh, sigma0: float, strain: float, steps: int, platen: str | None = None
+) -> Problem:
     """Boundary-value problem of a named scene.
 
     Parameters
@@ -152,13 +162,25 @@ def build_problem(scene: str, mesh: Mesh, sigma0: float, strain: float, steps: i
     if int(steps) != steps or steps < 1:
         raise ValueError(f"loading.steps must be an integer >= 1, got {steps!r}")
     fields = SCENES[scene](mesh, float(sigma0), float(strain), platen)
-    meta = {"scene": scene, "platen": platen if scene in PLATEN_SCENES else None, "sigma0": float(sigma0),
-            "strain": float(strain), "height": mesh.height, "width": mesh.width}
+    meta = {
+        "scene": scene,
+        "platen": platen if scene in PLATEN_SCENES else None,
+        "sigma0": float(sigma0),
+        "strain": float(strain),
+        "height": mesh.height,
+        "width": mesh.width,
+    }
     return Problem(mesh=mesh, steps=int(steps), name=scene, meta=meta, **fields)
 
 
 def problem_from_spec(spec) -> Problem:
     """Problem of a validated :class:`macro.spec.SceneSpec`."""
     mesh = rectangle(spec.mesh.width, spec.mesh.height, spec.mesh.nx, spec.mesh.ny)
-    return build_problem(spec.scene, mesh, spec.sigma0, spec.loading.strain, spec.loading.steps,
-                         spec.platen if spec.scene in PLATEN_SCENES else None)
+    return build_problem(
+        spec.scene,
+        mesh,
+        spec.sigma0,
+        spec.loading.strain,
+        spec.loading.steps,
+        spec.platen if spec.scene in PLATEN_SCENES else None,
+    )

@@ -40,6 +40,7 @@ Step 0 evaluates the material at F = I: its P(I) (about -sigma0 I) against the b
 gives the step-0 residual, reported and logged, and the state at F = I is committed; a reference
 state the material cannot evaluate (a point not converged) is an error.
 """
+
 from __future__ import annotations
 
 import logging
@@ -61,8 +62,23 @@ from .spec import SolverSpec
 
 __all__ = ["solve", "CHECKPOINT_KEYS"]
 
-CHECKPOINT_KEYS = ("lam", "dlam", "easy", "cut_run", "n_cut", "dem_steps", "step0", "n_records",
-                   "n_evaluations", "n_tangents", "D_age", "a", "P", "D", "D_keep")
+CHECKPOINT_KEYS = (
+    "lam",
+    "dlam",
+    "easy",
+    "cut_run",
+    "n_cut",
+    "dem_steps",
+    "step0",
+    "n_records",
+    "n_evaluations",
+    "n_tangents",
+    "D_age",
+    "a",
+    "P",
+    "D",
+    "D_keep",
+)
 
 log = logging.getLogger(__name__)
 
@@ -91,7 +107,7 @@ class _Attempt:
     accepted_by: str = ""
     reason: str = ""
     dem_steps: int = 0
-    best_rho: float = float("inf")   # lowest residual among the attempt's evaluated iterates
+    best_rho: float = float("inf")  # lowest residual among the attempt's evaluated iterates
     best_a: np.ndarray | None = None  # and its free dofs (for solver.accept_tol)
 
 
@@ -235,14 +251,23 @@ class _Newton:
                 if best[1] is not None and best[0] <= o.floor_tol:
                     if st is not None and np.array_equal(best[1], a):
                         return _Attempt(True, st, hist, it, evals, tangents, accepted_by="floor", dem_steps=dem)
-                    sb, _, db = self.evaluate(best[1], lam1, True)   # the same trial F: the same response
+                    sb, _, db = self.evaluate(best[1], lam1, True)  # the same trial F: the same response
                     if sb is not None and sb.rho <= o.floor_tol:
                         if sb.resp.D is not None:
                             self.D_keep, self.D_age = sb.resp.D, 0
-                        return _Attempt(True, sb, hist + [sb.rho], it, evals + 1, tangents + 1,
-                                        accepted_by="floor", dem_steps=dem + db)
-                return _Attempt(False, None, hist, it, evals, tangents, reason=why, dem_steps=dem,
-                                best_rho=best[0], best_a=best[1])
+                        return _Attempt(
+                            True,
+                            sb,
+                            hist + [sb.rho],
+                            it,
+                            evals + 1,
+                            tangents + 1,
+                            accepted_by="floor",
+                            dem_steps=dem + db,
+                        )
+                return _Attempt(
+                    False, None, hist, it, evals, tangents, reason=why, dem_steps=dem, best_rho=best[0], best_a=best[1]
+                )
 
             if st is None:
                 return fail(why)
@@ -300,8 +325,17 @@ def _forced(nw: _Newton, tried: list, accept_tol: float | None):
     return lam1, _Attempt(True, st, [st.rho], 0, 1, 1, accepted_by="forced", dem_steps=ds)
 
 
-def _record(nw: _Newton, st: _State, index: int, lam: float, dlam: float, att: _Attempt | None, cutbacks: int,
-            store_fields: bool, detq_fn) -> StepRecord:
+def _record(
+    nw: _Newton,
+    st: _State,
+    index: int,
+    lam: float,
+    dlam: float,
+    att: _Attempt | None,
+    cutbacks: int,
+    store_fields: bool,
+    detq_fn,
+) -> StepRecord:
     mesh, prob = nw.mesh, nw.problem
     F = st.kin.F.reshape(-1, 2, 2)
     Fm = st.kin.F_mat.reshape(-1, 2, 2)
@@ -320,29 +354,48 @@ def _record(nw: _Newton, st: _State, index: int, lam: float, dlam: float, att: _
         react, disp, pstress = np.zeros(2), 0.0, float("nan")
     D = st.resp.D
     rec_fn = getattr(nw.material, "recorded_tangent", None)
-    if rec_fn is not None:      # the material records its own tangent (det Q), maybe not Newton's
+    if rec_fn is not None:  # the material records its own tangent (det Q), maybe not Newton's
         D = rec_fn(index)
     detq = detq_fn(D) if (detq_fn is not None and D is not None) else None
     return StepRecord(
-        index=index, load_factor=float(lam), increment=float(dlam),
-        iterations=att.iterations if att else 0, residuals=list(att.residuals) if att else [st.rho],
-        accepted_by=att.accepted_by if att else "initial", cutbacks=cutbacks,
-        evaluations=att.evaluations if att else 1, tangent_evaluations=att.tangents if att else int(D is not None),
-        E=m["E"], sigma=m["sigma"], E_v=m["E_v"], p=m["p"], q=m["q"],
-        reaction=float(react[c]), reaction_vector=np.asarray(react, dtype=np.float64), displacement=disp,
+        index=index,
+        load_factor=float(lam),
+        increment=float(dlam),
+        iterations=att.iterations if att else 0,
+        residuals=list(att.residuals) if att else [st.rho],
+        accepted_by=att.accepted_by if att else "initial",
+        cutbacks=cutbacks,
+        evaluations=att.evaluations if att else 1,
+        tangent_evaluations=att.tangents if att else int(D is not None),
+        E=m["E"],
+        sigma=m["sigma"],
+        E_v=m["E_v"],
+        p=m["p"],
+        q=m["q"],
+        reaction=float(react[c]),
+        reaction_vector=np.asarray(react, dtype=np.float64),
+        displacement=disp,
         platen_stress=pstress,
-        F=Fm.copy() if store_fields else None, P=P.copy() if store_fields else None,
+        F=Fm.copy() if store_fields else None,
+        P=P.copy() if store_fields else None,
         D=(None if D is None else D.copy()) if store_fields else None,
-        detq=detq, info=dict(st.resp.info) if isinstance(st.resp.info, dict) else {},
+        detq=detq,
+        info=dict(st.resp.info) if isinstance(st.resp.info, dict) else {},
         P_se=None if getattr(st.resp, "P_se", None) is None else np.array(st.resp.P_se),
         noise_residual=nw.noise_residual(st),
     )
 
 
-def solve(problem: Problem, material: Material, options: SolverSpec | None = None,
-          detq_fn: Callable[[np.ndarray], dict] | None = None, store_fields: bool = True,
-          callback: Callable[[StepRecord], None] | None = None,
-          checkpoint: Callable[[dict], None] | None = None, resume: dict | None = None) -> FEMResult:
+def solve(
+    problem: Problem,
+    material: Material,
+    options: SolverSpec | None = None,
+    detq_fn: Callable[[np.ndarray], dict] | None = None,
+    store_fields: bool = True,
+    callback: Callable[[StepRecord], None] | None = None,
+    checkpoint: Callable[[dict], None] | None = None,
+    resume: dict | None = None,
+) -> FEMResult:
     """Run a displacement-controlled macro problem from lambda = 0 to 1.
 
     Parameters
@@ -378,8 +431,10 @@ def solve(problem: Problem, material: Material, options: SolverSpec | None = Non
     """
     opts = options if options is not None else SolverSpec()
     if material.n_points != problem.mesh.n_points:
-        raise ValueError(f"material.n_points ({material.n_points}) must equal the mesh's Gauss points "
-                         f"({problem.mesh.n_points} = 4 x {problem.mesh.n_elements} elements)")
+        raise ValueError(
+            f"material.n_points ({material.n_points}) must equal the mesh's Gauss points "
+            f"({problem.mesh.n_points} = 4 x {problem.mesh.n_elements} elements)"
+        )
     t0 = time.perf_counter()
     nw = _Newton(problem, material, opts)
     records: list[StepRecord] = []
@@ -390,22 +445,34 @@ def solve(problem: Problem, material: Material, options: SolverSpec | None = Non
             callback(rec)
 
     dlam_nom = 1.0 / problem.steps
-    dlam_max = opts.max_growth * dlam_nom   # adaptive load steps: easy stretches may grow past nominal
+    dlam_max = opts.max_growth * dlam_nom  # adaptive load steps: easy stretches may grow past nominal
 
-    def save(committed: _State, lam: float, dlam: float, easy: int, cut_run: int, n_cut: int,
-             dem_steps: int, step0: float) -> None:
+    def save(
+        committed: _State, lam: float, dlam: float, easy: int, cut_run: int, n_cut: int, dem_steps: int, step0: float
+    ) -> None:
         if checkpoint is None:
             return
         D = committed.resp.D
-        checkpoint({
-            "lam": float(lam), "dlam": float(dlam), "easy": int(easy), "cut_run": int(cut_run),
-            "n_cut": int(n_cut), "dem_steps": int(dem_steps), "step0": float(step0), "n_forced": int(n_forced),
-            "n_records": int(n_records[0]), "n_evaluations": int(nw.n_evaluations),
-            "n_tangents": int(nw.n_tangents), "D_age": int(nw.D_age),
-            "a": np.array(committed.a, dtype=np.float64), "P": np.array(committed.resp.P, dtype=np.float64),
-            "D": None if D is None else np.array(D, dtype=np.float64),
-            "D_keep": None if nw.D_keep is None else np.array(nw.D_keep, dtype=np.float64),
-        })
+        checkpoint(
+            {
+                "lam": float(lam),
+                "dlam": float(dlam),
+                "easy": int(easy),
+                "cut_run": int(cut_run),
+                "n_cut": int(n_cut),
+                "dem_steps": int(dem_steps),
+                "step0": float(step0),
+                "n_forced": int(n_forced),
+                "n_records": int(n_records[0]),
+                "n_evaluations": int(nw.n_evaluations),
+                "n_tangents": int(nw.n_tangents),
+                "D_age": int(nw.D_age),
+                "a": np.array(committed.a, dtype=np.float64),
+                "P": np.array(committed.resp.P, dtype=np.float64),
+                "D": None if D is None else np.array(D, dtype=np.float64),
+                "D_keep": None if nw.D_keep is None else np.array(nw.D_keep, dtype=np.float64),
+            }
+        )
 
     n_records = [0]
     _emit = emit
@@ -435,19 +502,20 @@ def solve(problem: Problem, material: Material, options: SolverSpec | None = Non
             raise ValueError(f"resume: checkpoint lacks {missing}")
         lam, dlam = float(resume["lam"]), float(resume["dlam"])
         easy, cut_run, n_cut = int(resume["easy"]), int(resume["cut_run"]), int(resume["n_cut"])
-        n_forced = int(resume.get("n_forced", 0))     # checkpoints older than solver.accept_tol lack it
+        n_forced = int(resume.get("n_forced", 0))  # checkpoints older than solver.accept_tol lack it
         dem_steps, step0 = int(resume["dem_steps"]), float(resume["step0"])
         n_records[0] = int(resume["n_records"])
         nw.n_evaluations, nw.n_tangents = int(resume["n_evaluations"]), int(resume["n_tangents"])
         nw.D_keep = None if resume["D_keep"] is None else np.asarray(resume["D_keep"], dtype=np.float64)
         nw.D_age = int(resume["D_age"])
         D = None if resume["D"] is None else np.asarray(resume["D"], dtype=np.float64)
-        committed = nw.restore(np.asarray(resume["a"], dtype=np.float64), lam,
-                               np.asarray(resume["P"], dtype=np.float64), D)
+        committed = nw.restore(
+            np.asarray(resume["a"], dtype=np.float64), lam, np.asarray(resume["P"], dtype=np.float64), D
+        )
         log.info("%s: resumed at load factor %.6g (record %d)", problem.name, lam, n_records[0])
 
     status, message = "finished", "reached load factor 1"
-    tried: list[tuple[float, float, np.ndarray]] = []   # (lam1, best residual, its dofs) of this step's failures
+    tried: list[tuple[float, float, np.ndarray]] = []  # (lam1, best residual, its dofs) of this step's failures
     while lam < 1.0:
         dlam = min(dlam, 1.0 - lam)
         lam1 = 1.0 if 1.0 - (lam + dlam) < 1e-9 * dlam_nom else lam + dlam
@@ -458,8 +526,15 @@ def solve(problem: Problem, material: Material, options: SolverSpec | None = Non
             cut_run += 1
             n_cut += 1
             nw.D_keep, nw.D_age = D_start, age_start
-            log.info("%s: step lambda %.6g -> %.6g failed (%s; best iterate %.3e); cut-back %d", problem.name, lam,
-                     lam1, att.reason, att.best_rho, cut_run)
+            log.info(
+                "%s: step lambda %.6g -> %.6g failed (%s; best iterate %.3e); cut-back %d",
+                problem.name,
+                lam,
+                lam1,
+                att.reason,
+                att.best_rho,
+                cut_run,
+            )
             if att.best_a is not None:
                 tried.append((lam1, att.best_rho, att.best_a))
             if cut_run > opts.max_cutbacks:
@@ -468,14 +543,23 @@ def solve(problem: Problem, material: Material, options: SolverSpec | None = Non
                     lam1, att = forced
                     dem_steps += att.dem_steps
                     n_forced += 1
-                    log.warning("%s: step to load factor %.6g accepted at residual %.3e <= accept_tol %g "
-                                "after %d cut-backs (%s)", problem.name, lam1, att.state.rho, opts.accept_tol,
-                                opts.max_cutbacks, "an earlier iterate than the attempt's last, within floor_tol"
-                                if att.state.rho <= opts.floor_tol else "not in equilibrium to floor_tol")
+                    log.warning(
+                        "%s: step to load factor %.6g accepted at residual %.3e <= accept_tol %g "
+                        "after %d cut-backs (%s)",
+                        problem.name,
+                        lam1,
+                        att.state.rho,
+                        opts.accept_tol,
+                        opts.max_cutbacks,
+                        "an earlier iterate than the attempt's last, within floor_tol"
+                        if att.state.rho <= opts.floor_tol
+                        else "not in equilibrium to floor_tol",
+                    )
                 else:
                     status = "failed"
-                    message = (f"step from load factor {lam:.6g} failed after {opts.max_cutbacks} cut-backs: "
-                               f"{att.reason}")
+                    message = (
+                        f"step from load factor {lam:.6g} failed after {opts.max_cutbacks} cut-backs: {att.reason}"
+                    )
                     if opts.accept_tol is not None:
                         best = min((t[1] for t in tried), default=float("inf"))
                         message += f" (best residual {best:.3e} > accept_tol {opts.accept_tol:g})"
@@ -489,13 +573,19 @@ def solve(problem: Problem, material: Material, options: SolverSpec | None = Non
         material.commit()
         committed = att.state
         emit(_record(nw, committed, n_records[0], lam1, lam1 - lam, att, cut_run, store_fields, detq_fn))
-        log.info("%s: lambda=%.6g iterations=%d (%s) residuals=%s", problem.name, lam1, att.iterations,
-                 att.accepted_by, " ".join(f"{r:.2e}" for r in att.residuals))
+        log.info(
+            "%s: lambda=%.6g iterations=%d (%s) residuals=%s",
+            problem.name,
+            lam1,
+            att.iterations,
+            att.accepted_by,
+            " ".join(f"{r:.2e}" for r in att.residuals),
+        )
         lam = lam1
         cut_run = 0
         easy = easy + 1 if att.iterations <= opts.easy_iterations else 0
         if att.accepted_by == "forced":
-            dlam, easy = dlam_nom, 0      # a forced step: start again from the nominal increment
+            dlam, easy = dlam_nom, 0  # a forced step: start again from the nominal increment
         elif opts.hard_iterations is not None and att.iterations > opts.hard_iterations:
             dlam = max(dlam * opts.cutback_factor, min(dlam, opts.min_fraction * dlam_nom))
             easy = 0
@@ -503,7 +593,17 @@ def solve(problem: Problem, material: Material, options: SolverSpec | None = Non
             dlam = min(dlam * opts.growth_factor, dlam_max)
             easy = 0
         save(committed, lam, dlam, easy, cut_run, n_cut, dem_steps, step0)
-    return FEMResult(scene=problem.name, status=status, message=message, steps=records, step0_residual=step0,
-                     wall_time_s=time.perf_counter() - t0, n_evaluations=nw.n_evaluations,
-                     n_tangents=nw.n_tangents, n_cutbacks=n_cut, dem_steps=dem_steps, n_forced=n_forced,
-                     options=opts.model_dump(mode="json"))
+    return FEMResult(
+        scene=problem.name,
+        status=status,
+        message=message,
+        steps=records,
+        step0_residual=step0,
+        wall_time_s=time.perf_counter() - t0,
+        n_evaluations=nw.n_evaluations,
+        n_tangents=nw.n_tangents,
+        n_cutbacks=n_cut,
+        dem_steps=dem_steps,
+        n_forced=n_forced,
+        options=opts.model_dump(mode="json"),
+    )

@@ -3,6 +3,7 @@
 The dask scheduler executes whatever it is sent: the local cluster, its workers and its
 dashboard listen on the loopback interface only.
 """
+
 from __future__ import annotations
 
 import os
@@ -25,13 +26,12 @@ QUIET_DASK = {
     "distributed.worker.profile.enabled": False,
     "distributed.worker.memory.monitor-interval": "1s",
     "distributed.admin.system-monitor.interval": "2s",
-    "distributed.admin.system-monitor.disk": False,   # psutil's disk counters walk every block device
+    "distributed.admin.system-monitor.disk": False,  # psutil's disk counters walk every block device
     "distributed.admin.tick.interval": "200ms",
 }
 
 
-def start_local_cluster(n_workers: int = 2, processes: bool = True, dashboard: bool = True,
-                        quiet: bool = True):
+def start_local_cluster(n_workers: int = 2, processes: bool = True, dashboard: bool = True, quiet: bool = True):
     """A LocalCluster on 127.0.0.1 with one single-threaded worker per process; returns (cluster, client).
 
     ``quiet``: with :data:`QUIET_DASK` (False: dask's own intervals, for the farm benchmark)."""
@@ -45,11 +45,19 @@ def start_local_cluster(n_workers: int = 2, processes: bool = True, dashboard: b
     kw = {"host": "127.0.0.1", "env": worker_env()} if processes else {}  # in-process: inproc://, no network
     # work stealing every 10 ms instead of 100 ms: an iteration's last tangent runs move to an idle
     # worker sooner (measured: idle worker time per Newton iteration 0.37 -> 0.27 s, 16 points)
-    cfg = {"distributed.worker.daemon": False, "distributed.scheduler.work-stealing-interval": "10ms",
-           **(QUIET_DASK if quiet else {})}
+    cfg = {
+        "distributed.worker.daemon": False,
+        "distributed.scheduler.work-stealing-interval": "10ms",
+        **(QUIET_DASK if quiet else {}),
+    }
     with dask.config.set(cfg):
-        cluster = LocalCluster(n_workers=n_workers, threads_per_worker=1, processes=processes,
-                               dashboard_address="127.0.0.1:0" if dashboard else ":0", **kw)
+        cluster = LocalCluster(
+            n_workers=n_workers,
+            threads_per_worker=1,
+            processes=processes,
+            dashboard_address="127.0.0.1:0" if dashboard else ":0",
+            **kw,
+        )
     return cluster, Client(cluster)
 
 

@@ -5,19 +5,22 @@ the same bits. A job is ``Job(key, fn, args)`` where ``args`` may hold ``Dep(key
 for the results of other jobs of the same batch. Keys already known (earlier in the batch or in
 an earlier iteration of the same load step) are not run again: they count as deduplicated.
 """
+
 from __future__ import annotations
 
 import logging
 import time
 import uuid
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Any, Callable
 
 log = logging.getLogger(__name__)
 
 try:  # dask's task spec (dask >= 2024.12): a batch goes to the scheduler as one graph
     from dask._expr import LLGExpr as _LLGExpr
-    from dask._task_spec import Task as _Task, TaskRef as _TaskRef, parse_input as _parse_input
+    from dask._task_spec import Task as _Task
+    from dask._task_spec import TaskRef as _TaskRef
+    from dask._task_spec import parse_input as _parse_input
 except ImportError:  # pragma: no cover - older dask: one submit per job
     _Task = _TaskRef = _LLGExpr = _parse_input = None
 
@@ -32,7 +35,7 @@ class Job:
     key: str
     fn: Callable
     args: tuple
-    priority: int = 0   # higher runs first among ready tasks (dask); the serial order is the batch order
+    priority: int = 0  # higher runs first among ready tasks (dask); the serial order is the batch order
     # ``gather=False``: the result stays where it was computed (a worker's memory), for the
     # dependants of the same batch or of a later batch of the same load step; it is never sent to
     # the caller (a base state). ``counted=False``: bookkeeping jobs (a base result's summary, the
@@ -117,8 +120,9 @@ class DaskExecutor:
     resubmitted under a new key up to ``retries`` times.
     """
 
-    def __init__(self, client, retries: int = 3, timeline: bool = False, batched: bool = True,
-                 direct: bool | None = None):
+    def __init__(
+        self, client, retries: int = 3, timeline: bool = False, batched: bool = True, direct: bool | None = None
+    ):
         self.client = client
         # ``batched``: a batch's jobs go to the scheduler as one graph per priority; False: one
         # ``submit`` per job (the same tasks and results; kept for the farm benchmark's comparison)
@@ -130,7 +134,7 @@ class DaskExecutor:
         self.direct = (getattr(client, "cluster", None) is not None) if direct is None else bool(direct)
         self.retries = int(retries)
         self.futures: dict[str, Any] = {}
-        self.jobs: dict[str, Job] = {}   # job of every held future (a lost chain is resubmitted from it)
+        self.jobs: dict[str, Job] = {}  # job of every held future (a lost chain is resubmitted from it)
         # with ``timeline``: (submitted, gathered, [(key, (pid, start, end))]) per run call, for
         # benchmarks of idle workers (off by default: it grows with the run)
         self.timeline = bool(timeline)
@@ -188,8 +192,10 @@ class DaskExecutor:
         try:
             return self.futures[dep.key]
         except KeyError:
-            raise RuntimeError(f"job depends on {dep.key}, which is neither held nor submitted before it "
-                               "(a dependency of lower priority in the same batch?)") from None
+            raise RuntimeError(
+                f"job depends on {dep.key}, which is neither held nor submitted before it "
+                "(a dependency of lower priority in the same batch?)"
+            ) from None
 
     def _done(self):
         self.counts.done += 1
@@ -234,12 +240,12 @@ class DaskExecutor:
                     continue
                 try:
                     out.update(zip((key_of[f.key] for f in ok), self.client.gather(ok, direct=self.direct or None)))
-                except (KilledWorker, OSError):   # a holder died after its task finished
+                except (KilledWorker, OSError):  # a holder died after its task finished
                     log.warning("results lost during the gather: fetching them again")
             lost = [k for k in want if k not in out]
             for k in lost:
                 try:
-                    self.futures[k].result()   # raises the task's own error
+                    self.futures[k].result()  # raises the task's own error
                 except (KilledWorker, OSError) as exc:
                     attempts[k] = attempts.get(k, 0) + 1
                     if attempts[k] > self.retries:
@@ -259,7 +265,9 @@ class DaskExecutor:
             self.batches.append((t_submit, time.time(), spans))
         # tasks rescheduled by dask after their worker died ("suspicious" on the scheduler)
         try:
-            self.counts.retried += int(self.client.run_on_scheduler(_suspicious, keys=[j.key for j in new if j.counted]))
+            self.counts.retried += int(
+                self.client.run_on_scheduler(_suspicious, keys=[j.key for j in new if j.counted])
+            )
         except Exception:  # counting must never break a run
             log.debug("could not read task retries from the scheduler", exc_info=True)
         return out

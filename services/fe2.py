@@ -15,6 +15,7 @@ single writer of the run's histories. Order of work:
 4. ``result.json`` (docs/design.md section 5, ``kind: "fe2"``), built from the store, so a resumed run
    and an uninterrupted one write the same file (timings aside).
 """
+
 from __future__ import annotations
 
 import json
@@ -88,11 +89,22 @@ def dem_params(spec: SceneSpec):
 
 def gauss_options(spec: SceneSpec) -> gauss.GaussOptions:
     t = spec.tangent
-    return gauss.GaussOptions(method=t.method, df=t.df, eps=t.eps, inertial_iter=t.inertial_iter,
-                              inertial_tangent=t.inertial_tangent, tol=t.tol, max_relax_steps=t.max_relax_steps,
-                              relax_damping=t.relax_damping, relax_fire=t.relax_fire,
-                              fallback_direction=LOADING_DIRECTION[spec.scene], fallback_floor=t.fallback_floor,
-                              eps_relative=t.eps_relative, eps_floor=t.eps_floor, eps_cap=t.eps_cap)
+    return gauss.GaussOptions(
+        method=t.method,
+        df=t.df,
+        eps=t.eps,
+        inertial_iter=t.inertial_iter,
+        inertial_tangent=t.inertial_tangent,
+        tol=t.tol,
+        max_relax_steps=t.max_relax_steps,
+        relax_damping=t.relax_damping,
+        relax_fire=t.relax_fire,
+        fallback_direction=LOADING_DIRECTION[spec.scene],
+        fallback_floor=t.fallback_floor,
+        eps_relative=t.eps_relative,
+        eps_floor=t.eps_floor,
+        eps_cap=t.eps_cap,
+    )
 
 
 def cell_seeds(spec: SceneSpec, seed: int, n_points: int) -> list[int]:
@@ -108,8 +120,19 @@ def cell_seeds(spec: SceneSpec, seed: int, n_points: int) -> list[int]:
 def farm_material(spec: SceneSpec, executor, store_url: str, keys: list[str], **kw) -> FarmMaterial:
     """The scene's farmed DEM material on ``keys`` (one committed state per slot)."""
     t = spec.tangent
-    return FarmMaterial(executor, store_url, "dem", keys, gauss_options(spec), spec.farm.f_grid, spec.farm.merge_tol,
-                        cells=spec.material.cells, newton=t.newton, detq_every=t.detq_every, **kw)
+    return FarmMaterial(
+        executor,
+        store_url,
+        "dem",
+        keys,
+        gauss_options(spec),
+        spec.farm.f_grid,
+        spec.farm.merge_tol,
+        cells=spec.material.cells,
+        newton=t.newton,
+        detq_every=t.detq_every,
+        **kw,
+    )
 
 
 def validate(spec_dict: dict, limits: dict | None = None) -> SceneSpec:
@@ -154,9 +177,16 @@ def prepare_task(store_url: str, params_json: str, task_key: str) -> dict:
     st, info = rve.prepare(params)
     key = store.put_state(rve.with_params(st, rve.prep_params(params)).to_dict())
     ms = rve.measure(st)
-    return {"state_key": key, "dem_steps": info.dem_steps, "wall_time_s": info.wall_time_s,
-            "residual": info.residual, "converged": info.converged, "phi": ms.phi, "z_nr": ms.z_nr,
-            "p_over_sigma0": ms.p / st.params.sigma0}
+    return {
+        "state_key": key,
+        "dem_steps": info.dem_steps,
+        "wall_time_s": info.wall_time_s,
+        "residual": info.residual,
+        "converged": info.converged,
+        "phi": ms.phi,
+        "z_nr": ms.z_nr,
+        "p_over_sigma0": ms.p / st.params.sigma0,
+    }
 
 
 def run_sample(store: RunStore, prepared_key: str, params) -> str:
@@ -180,8 +210,13 @@ def twin_task(store_url: str, state_key: str, test: str, strain: float, points: 
     log.debug("task %s", task_key)
     st = RVEState.from_dict(store.get_state(state_key))
     res = element.run_test(st, test, strain, points=points)
-    return {"curves": element.columns(res["curves"]), "dem_steps": res["dem_steps"],
-            "wall_time_s": res["wall_time_s"], "test": test, "n": st.n}
+    return {
+        "curves": element.columns(res["curves"]),
+        "dem_steps": res["dem_steps"],
+        "wall_time_s": res["wall_time_s"],
+        "test": test,
+        "n": st.n,
+    }
 
 
 # ---------------------------------------------------------------------------- the run
@@ -202,8 +237,9 @@ def detq_rows(F: np.ndarray, P: np.ndarray, D: np.ndarray, ref: np.ndarray | Non
     n = F.shape[0]
     mins, angles, unst, bands = np.zeros(n), np.zeros(n), np.zeros(n, dtype=bool), np.zeros(n)
     for g in range(n):
-        r = acoustic.min_detq(D[g], F=F[g], sigma=_sigma_of(F[g], P[g]),
-                              reference=None if ref is None else float(ref[g]))
+        r = acoustic.min_detq(
+            D[g], F=F[g], sigma=_sigma_of(F[g], P[g]), reference=None if ref is None else float(ref[g])
+        )
         mins[g], angles[g], unst[g], bands[g] = r.min, r.theta, r.unstable, r.noise_band
     return {"detq_min": mins, "detq_angle": angles, "unstable": unst, "noise_band": bands}
 
@@ -232,25 +268,40 @@ def change_solver(store: RunStore, run_id: str, changes: dict) -> SceneSpec:
         if k == "fbar":
             raise ValueError("solver.fbar: the element formulation of the committed steps cannot change on resume")
         if k not in RESUME_SOLVER_KEYS:
-            raise ValueError(f"solver.{k}: not a solver option that can change on resume "
-                             f"(one of {', '.join(RESUME_SOLVER_KEYS)})")
+            raise ValueError(
+                f"solver.{k}: not a solver option that can change on resume (one of {', '.join(RESUME_SOLVER_KEYS)})"
+            )
     attrs = store.run_attrs(run_id)
     d = store.spec(run_id)
     before = {k: d.get("solver", {}).get(k, SolverSpec.model_fields[k].default) for k in changes}
     d["solver"] = {**d.get("solver", {}), **changes}
     spec = parse_scene(d, source=f"run {run_id}: solver changes refused", strict=True)
     cp = attrs.get("checkpoint")
-    entry = {"after_record": -1 if cp is None else int(cp), "solver": dict(changes), "before": before,
-             "time": time.time()}
-    store.update_run(run_id, spec=json.dumps(spec.model_dump(mode="json", by_alias=True)),
-                     solver_changes=list(attrs.get("solver_changes", [])) + [entry])
+    entry = {
+        "after_record": -1 if cp is None else int(cp),
+        "solver": dict(changes),
+        "before": before,
+        "time": time.time(),
+    }
+    store.update_run(
+        run_id,
+        spec=json.dumps(spec.model_dump(mode="json", by_alias=True)),
+        solver_changes=list(attrs.get("solver_changes", [])) + [entry],
+    )
     log.info("run %s: solver options %s from record %d on", run_id, changes, entry["after_record"] + 1)
     return spec
 
 
-def run_scene(spec: SceneSpec | dict, store: RunStore, run_id: str | None = None, *, executor=None,
-              resume: bool = False, progress: Callable[[Progress], None] | None = None,
-              should_stop: Callable[[], bool] | None = None) -> dict:
+def run_scene(
+    spec: SceneSpec | dict,
+    store: RunStore,
+    run_id: str | None = None,
+    *,
+    executor=None,
+    resume: bool = False,
+    progress: Callable[[Progress], None] | None = None,
+    should_stop: Callable[[], bool] | None = None,
+) -> dict:
     """Run (or resume) an FE2 scene; returns the result dict (also stored in the run's attributes).
 
     Parameters
@@ -284,15 +335,20 @@ def run_scene(spec: SceneSpec | dict, store: RunStore, run_id: str | None = None
     prog = Progress(steps=spec.loading.steps)
     attrs = store.run_attrs(run_id)
     wall_before = float(attrs.get("wall_time_s", 0.0)) if resume else 0.0
-    counts0 = attrs.get("tasks", {"submitted": 0, "deduplicated": 0, "retried": 0}) if resume else \
-        {"submitted": 0, "deduplicated": 0, "retried": 0}
+    counts0 = (
+        attrs.get("tasks", {"submitted": 0, "deduplicated": 0, "retried": 0})
+        if resume
+        else {"submitted": 0, "deduplicated": 0, "retried": 0}
+    )
 
     def totals() -> dict:
         """Task counts of this run, those before a resume included."""
         c = executor.counts
-        return {"submitted": c.submitted + counts0["submitted"],
-                "deduplicated": c.deduplicated + counts0["deduplicated"],
-                "retried": c.retried + counts0["retried"]}
+        return {
+            "submitted": c.submitted + counts0["submitted"],
+            "deduplicated": c.deduplicated + counts0["deduplicated"],
+            "retried": c.retried + counts0["retried"],
+        }
 
     def report(**kw):
         for k, v in kw.items():
@@ -341,28 +397,56 @@ def run_scene(spec: SceneSpec | dict, store: RunStore, run_id: str | None = None
             run_keys = {s: run_sample(store, by_seed[s]["state_key"], params.replace(seed=s)) for s in uniq}
             sample_keys = [run_keys[s] for s in seeds]
             prep_steps = sum(r["dem_steps"] for r in by_seed.values())
-            store.update_run(run_id, samples=sample_keys, prep_dem_steps=prep_steps,
-                             preparation={str(s): {k: v for k, v in r.items() if k != "state_key"}
-                                          for s, r in by_seed.items()})
+            store.update_run(
+                run_id,
+                samples=sample_keys,
+                prep_dem_steps=prep_steps,
+                preparation={str(s): {k: v for k, v in r.items() if k != "state_key"} for s, r in by_seed.items()},
+            )
         if spec.farm.twin and "twin" not in attrs:
-            tkey = "twin-" + hash_arrays({"k": np.frombuffer((sample_keys[0] + spec.scene + repr(spec.loading.strain)
-                                                               + str(spec.farm.twin_points)).encode(), dtype=np.uint8)})[:24]
-            twin_handle = executor.background(tkey, twin_task, store.url, sample_keys[0], TWIN_TEST[spec.scene],
-                                              spec.loading.strain, spec.farm.twin_points)
+            tkey = (
+                "twin-"
+                + hash_arrays(
+                    {
+                        "k": np.frombuffer(
+                            (
+                                sample_keys[0] + spec.scene + repr(spec.loading.strain) + str(spec.farm.twin_points)
+                            ).encode(),
+                            dtype=np.uint8,
+                        )
+                    }
+                )[:24]
+            )
+            twin_handle = executor.background(
+                tkey,
+                twin_task,
+                store.url,
+                sample_keys[0],
+                TWIN_TEST[spec.scene],
+                spec.loading.strain,
+                spec.farm.twin_points,
+            )
 
     # ---- material and resume
     cp = usable_checkpoint(store, run_id, dem) if resume else None
     if resume and cp is None and dem:
         lost = store.missing_states(sample_keys)
         if lost:
-            raise ValueError(f"store: run {run_id} has no checkpoint to resume from and its sample state "
-                             f"{lost[0]} is not in the store")
+            raise ValueError(
+                f"store: run {run_id} has no checkpoint to resume from and its sample state "
+                f"{lost[0]} is not in the store"
+            )
     if dem:
-        opts = gauss_options(spec)
         if cp is not None:
             _, arrays, cattrs = cp
-            material: Material = farm_material(spec, executor, store.url, cattrs["committed_keys"],
-                                               F_committed=arrays["mat_F_committed"], F_prev=arrays["mat_F_prev"])
+            material: Material = farm_material(
+                spec,
+                executor,
+                store.url,
+                cattrs["committed_keys"],
+                F_committed=arrays["mat_F_committed"],
+                F_prev=arrays["mat_F_prev"],
+            )
         else:
             material = farm_material(spec, executor, store.url, sample_keys)
     else:
@@ -382,7 +466,7 @@ def run_scene(spec: SceneSpec | dict, store: RunStore, run_id: str | None = None
     ref_detq = None if ref_detq is None or ref_detq.shape[0] == 0 else ref_detq[0]
     ref_holder = {"ref": ref_detq}
     last_index = {"i": -1}
-    kept = store.history(run_id, "accepted_at_noise")      # the rows kept by a resume (truncated above)
+    kept = store.history(run_id, "accepted_at_noise")  # the rows kept by a resume (truncated above)
     at_noise = {"n": 0 if kept is None else int(np.sum(kept))}
     steps_seen = {"n": 0, "t": 0.0, "a": 0.0, "f": 0.0}
 
@@ -390,13 +474,19 @@ def run_scene(spec: SceneSpec | dict, store: RunStore, run_id: str | None = None
         i = rec.index
         last_index["i"] = i
         # one row of every history, written together (one round trip to the store)
-        row = {"load": np.float64(rec.load_factor * spec.loading.strain), "load_factor": np.float64(rec.load_factor),
-               "F": rec.F, "P": rec.P, "E": rec.E, "sigma": rec.sigma}
+        row = {
+            "load": np.float64(rec.load_factor * spec.loading.strain),
+            "load_factor": np.float64(rec.load_factor),
+            "F": rec.F,
+            "P": rec.P,
+            "E": rec.E,
+            "sigma": rec.sigma,
+        }
         for name in ("p", "q", "E_v", "reaction", "displacement", "platen_stress"):
             row[name] = np.float64(getattr(rec, name))
         row["newton_iter"] = np.int64(rec.iterations)
         row["cutbacks"] = np.int64(rec.cutbacks)
-        row["forced"] = np.bool_(rec.accepted_by == "forced")   # solver.accept_tol: not in equilibrium to floor_tol
+        row["forced"] = np.bool_(rec.accepted_by == "forced")  # solver.accept_tol: not in equilibrium to floor_tol
         res = np.full(MAX_RESIDUALS, np.nan)
         rr = np.asarray(rec.residuals, dtype=np.float64)[:MAX_RESIDUALS]
         res[: rr.size] = rr
@@ -420,7 +510,7 @@ def run_scene(spec: SceneSpec | dict, store: RunStore, run_id: str | None = None
                 ref_holder["ref"] = rows["detq_min"]
             row.update(rows)
             tinfo = getattr(material, "last_tangent_info", {}) or {}
-            if "eps" in tinfo:      # the perturbation and its ratio to the variation, per point
+            if "eps" in tinfo:  # the perturbation and its ratio to the variation, per point
                 row["eps"] = np.asarray(tinfo["eps"], dtype=np.float64)
                 row["eps_ratio"] = np.asarray(tinfo["eps_ratio"], dtype=np.float64)
         row["has_D"] = np.bool_(rec.D is not None)
@@ -428,16 +518,32 @@ def run_scene(spec: SceneSpec | dict, store: RunStore, run_id: str | None = None
         row["accepted_at_noise"] = np.bool_(rec.accepted_by == "noise")
         if rec.P_se is not None:
             row["P_se"] = rec.P_se
-        row = {k: np.array(v, copy=True) for k, v in row.items()}   # the writer's own copies
+        row = {k: np.array(v, copy=True) for k, v in row.items()}  # the writer's own copies
         extra = {}
         if rec.P_se is not None:
             at_noise["n"] += int(rec.accepted_by == "noise")
-            extra = {"noise": {"step": int(i), "residual": float(rec.noise_residual),
-                               "P_se": np.max(np.abs(rec.P_se.reshape(rec.P_se.shape[0], -1)), axis=1).tolist()},
-                     "accepted_at_noise": at_noise["n"]}
-        writer.submit(_write_record, store, run_id, i, row,
-                      dict(step=i, load_factor=rec.load_factor, tasks=totals(),
-                           wall_time_s=wall_before + time.perf_counter() - t_start, **extra))
+            extra = {
+                "noise": {
+                    "step": int(i),
+                    "residual": float(rec.noise_residual),
+                    "P_se": np.max(np.abs(rec.P_se.reshape(rec.P_se.shape[0], -1)), axis=1).tolist(),
+                },
+                "accepted_at_noise": at_noise["n"],
+            }
+        writer.submit(
+            _write_record,
+            store,
+            run_id,
+            i,
+            row,
+            dict(
+                step=i,
+                load_factor=rec.load_factor,
+                tasks=totals(),
+                wall_time_s=wall_before + time.perf_counter() - t_start,
+                **extra,
+            ),
+        )
         store_twin_if_done()
         report(step=i, load_factor=rec.load_factor, newton_iteration=0)
         if should_stop and should_stop():
@@ -453,7 +559,7 @@ def run_scene(spec: SceneSpec | dict, store: RunStore, run_id: str | None = None
         if twin_handle is None or twin_stored["done"] or done is None or not done():
             return
         if getattr(twin_handle, "status", "finished") != "finished":
-            return   # an error or a lost worker: raised at the end, where the result is taken
+            return  # an error or a lost worker: raised at the end, where the result is taken
         writer.submit(store.update_run, run_id, twin=json.dumps(twin_handle.result()))
         twin_stored["done"] = True
 
@@ -464,10 +570,9 @@ def run_scene(spec: SceneSpec | dict, store: RunStore, run_id: str | None = None
             return
         arrays = {k: cpd[k] for k in ("a", "P", "D", "D_keep") if cpd[k] is not None}
         present = {k: cpd[k] is not None for k in ("a", "P", "D", "D_keep")}
-        cattrs = {"scalars": {k: v for k, v in cpd.items() if k not in ("a", "P", "D", "D_keep")},
-                  "present": present}
+        cattrs = {"scalars": {k: v for k, v in cpd.items() if k not in ("a", "P", "D", "D_keep")}, "present": present}
         if dem:
-            material.flush()   # the committed states, in the workers' memory until now (before the checkpoint)
+            material.flush()  # the committed states, in the workers' memory until now (before the checkpoint)
             arrays["mat_F_committed"] = material.F_committed
             arrays["mat_F_prev"] = material.F_prev
             cattrs["committed_keys"] = list(material.committed_keys)
@@ -499,12 +604,19 @@ def run_scene(spec: SceneSpec | dict, store: RunStore, run_id: str | None = None
             return None if fn is None else fn(index)
 
     if not hasattr(material, "recorded_tangent"):
-        del _Watch.recorded_tangent        # an analytic material: the solver records Newton's D
+        del _Watch.recorded_tangent  # an analytic material: the solver records Newton's D
     writer = OrderedWriter()
     try:
-        result = solve(problem, _Watch(material), spec.solver, store_fields=True, callback=on_record,
-                       checkpoint=on_checkpoint, resume=resume_dict)
-        writer.close()   # every committed step's rows and checkpoint in the store
+        result = solve(
+            problem,
+            _Watch(material),
+            spec.solver,
+            store_fields=True,
+            callback=on_record,
+            checkpoint=on_checkpoint,
+            resume=resume_dict,
+        )
+        writer.close()  # every committed step's rows and checkpoint in the store
         # the last step's futures (its committed states, stored now) are let go: the workers free
         # them now, not when the garbage collector breaks the executor's cycle with this run
         executor.release()
@@ -516,11 +628,15 @@ def run_scene(spec: SceneSpec | dict, store: RunStore, run_id: str | None = None
     except Exception as exc:
         executor.cancel()
         _close_quietly(writer)
-        store.update_run(run_id, status="failed", error=f"{type(exc).__name__}: {exc}",
-                         wall_time_s=wall_before + time.perf_counter() - t_start)
+        store.update_run(
+            run_id,
+            status="failed",
+            error=f"{type(exc).__name__}: {exc}",
+            wall_time_s=wall_before + time.perf_counter() - t_start,
+        )
         raise
     finally:
-        executor.on_progress = None     # the run's progress callback is not kept by the executor
+        executor.on_progress = None  # the run's progress callback is not kept by the executor
     twin = None
     if twin_handle is not None and not twin_stored["done"]:
         tw = twin_handle.result()
@@ -529,8 +645,7 @@ def run_scene(spec: SceneSpec | dict, store: RunStore, run_id: str | None = None
         twin = json.loads(store.run_attrs(run_id)["twin"])
     wall = wall_before + time.perf_counter() - t_start
     status = "finished" if result.status == "finished" else "failed"
-    store.update_run(run_id, status=status, wall_time_s=wall,
-                     error=None if status == "finished" else result.message)
+    store.update_run(run_id, status=status, wall_time_s=wall, error=None if status == "finished" else result.message)
     doc = build_result(store, run_id, spec, twin)
     store.update_run(run_id, result=json.dumps(doc))
     return doc
@@ -561,10 +676,15 @@ def usable_checkpoint(store: RunStore, run_id: str, dem: bool = True):
         lost = store.missing_states(keys or [])
         if not lost:
             if step != store.run_attrs(run_id).get("checkpoint"):
-                store.update_run(run_id, checkpoint=int(step))   # the later ones are not the run's any more
+                store.update_run(run_id, checkpoint=int(step))  # the later ones are not the run's any more
             return cp
-        log.warning("run %s: checkpoint %d is not usable, its committed state %s is not in the store%s",
-                    run_id, step, lost[0], f" (and {len(lost) - 1} more)" if len(lost) > 1 else "")
+        log.warning(
+            "run %s: checkpoint %d is not usable, its committed state %s is not in the store%s",
+            run_id,
+            step,
+            lost[0],
+            f" (and {len(lost) - 1} more)" if len(lost) > 1 else "",
+        )
     return None
 
 
@@ -589,10 +709,14 @@ def detq_history(store: RunStore, run_id: str, h: dict | None = None) -> dict | 
     has = h.get("has_D")
     angle, unstable, band = (h.get(k) for k in ("detq_angle", "unstable", "noise_band"))
     idx = [i for i in range(min(dm.shape[0], load.shape[0])) if has is None or bool(has[i])]
-    return {"load": [float(load[i]) for i in idx], "steps": idx,
-            "min": [dm[i].tolist() for i in idx], "angle": [angle[i].tolist() for i in idx],
-            "unstable": [unstable[i].astype(bool).tolist() for i in idx],
-            "noise_band": [band[i].tolist() for i in idx]}
+    return {
+        "load": [float(load[i]) for i in idx],
+        "steps": idx,
+        "min": [dm[i].tolist() for i in idx],
+        "angle": [angle[i].tolist() for i in idx],
+        "unstable": [unstable[i].astype(bool).tolist() for i in idx],
+        "noise_band": [band[i].tolist() for i in idx],
+    }
 
 
 def noise_history(h: dict) -> dict | None:
@@ -603,19 +727,25 @@ def noise_history(h: dict) -> dict | None:
     se = np.asarray(h["P_se"], dtype=np.float64)
     mean_se = np.nanmean(np.max(np.abs(se.reshape(se.shape[0], se.shape[1], -1)), axis=2), axis=1)
     res = np.asarray(h["noise_residual"], dtype=np.float64)
-    return {"mean_se": [None if math.isnan(x) else float(x) for x in mean_se],
-            "residual": [float(x) for x in res[: len(mean_se)]]}
+    return {
+        "mean_se": [None if math.isnan(x) else float(x) for x in mean_se],
+        "residual": [float(x) for x in res[: len(mean_se)]],
+    }
 
 
 def build_result(store: RunStore, run_id: str, spec: SceneSpec, twin: dict | None) -> dict:
     """``result.json`` of an FE2 run, from the store (docs/design.md section 5)."""
     attrs = store.run_attrs(run_id)
     h = store.histories(run_id)
-    nrec = h["load"].shape[0]
     curves = {
         "load": h["load"].tolist(),
-        "E": h["E"].tolist(), "sigma": h["sigma"].tolist(), "p": h["p"].tolist(), "q": h["q"].tolist(),
-        "E_v": h["E_v"].tolist(), "reaction": h["reaction"].tolist(), "displacement": h["displacement"].tolist(),
+        "E": h["E"].tolist(),
+        "sigma": h["sigma"].tolist(),
+        "p": h["p"].tolist(),
+        "q": h["q"].tolist(),
+        "E_v": h["E_v"].tolist(),
+        "reaction": h["reaction"].tolist(),
+        "displacement": h["displacement"].tolist(),
         "platen_stress": h["platen_stress"].tolist(),
     }
     detq = detq_history(store, run_id, h)
@@ -630,23 +760,34 @@ def build_result(store: RunStore, run_id: str, spec: SceneSpec, twin: dict | Non
         params["dem"] = dem_params(spec).describe()
         params["gauss"] = {k: v for k, v in gauss_options(spec).__dict__.items()}
     return {
-        "kind": "fe2" if spec.material.kind == "dem" else "fem", "test": spec.scene, "name": spec.name,
-        "run_id": run_id, "status": attrs.get("status"), "message": attrs.get("error"),
-        "params": params, "curves": curves,
-        "dem_steps": dem_steps, "wall_time_s": float(attrs.get("wall_time_s", 0.0)),
-        "detq": detq, "newton": h["newton_iter"].tolist(),
+        "kind": "fe2" if spec.material.kind == "dem" else "fem",
+        "test": spec.scene,
+        "name": spec.name,
+        "run_id": run_id,
+        "status": attrs.get("status"),
+        "message": attrs.get("error"),
+        "params": params,
+        "curves": curves,
+        "dem_steps": dem_steps,
+        "wall_time_s": float(attrs.get("wall_time_s", 0.0)),
+        "detq": detq,
+        "newton": h["newton_iter"].tolist(),
         "forced_steps": np.nonzero(h["forced"])[0].tolist() if "forced" in h else [],
         "accepted_at_noise": int(np.sum(h["accepted_at_noise"])) if "accepted_at_noise" in h else 0,
         "noise": noise_history(h),
         "residuals": [[x for x in row if not math.isnan(x)] for row in h["residual"].tolist()],
-        "tasks": attrs.get("tasks", {}), "twin": None if twin is None else twin["curves"],
+        "tasks": attrs.get("tasks", {}),
+        "twin": None if twin is None else twin["curves"],
         "twin_info": None if twin is None else {k: v for k, v in twin.items() if k != "curves"},
-        "timings": {"wall_time_s": float(attrs.get("wall_time_s", 0.0)),
-                    "dem_task_time_s": float(h["task_time_s"].sum()) if "task_time_s" in h else 0.0,
-                    # nansum: a run begun before these histories existed has NaN rows before its resume
-                    "task_total_time_s": float(np.nansum(h["task_total_s"])) if "task_total_s" in h else 0.0,
-                    "farm_call_time_s": float(np.nansum(h["farm_call_s"])) if "farm_call_s" in h else 0.0},
-        "samples": attrs.get("preparation"), "store_bytes": attrs.get("store_bytes"),
+        "timings": {
+            "wall_time_s": float(attrs.get("wall_time_s", 0.0)),
+            "dem_task_time_s": float(h["task_time_s"].sum()) if "task_time_s" in h else 0.0,
+            # nansum: a run begun before these histories existed has NaN rows before its resume
+            "task_total_time_s": float(np.nansum(h["task_total_s"])) if "task_total_s" in h else 0.0,
+            "farm_call_time_s": float(np.nansum(h["farm_call_s"])) if "farm_call_s" in h else 0.0,
+        },
+        "samples": attrs.get("preparation"),
+        "store_bytes": attrs.get("store_bytes"),
         "solver_changes": attrs.get("solver_changes", []),
         "store_bytes_per_step": h["store_bytes"].tolist() if "store_bytes" in h else None,
     }

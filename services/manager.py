@@ -9,6 +9,7 @@ lock is free or stale (no heartbeat for ``lock_timeout`` seconds): a run that wa
 resumes from its last checkpoint. A manager holds the lock of each run it drives and renews its
 heartbeat, so two services on one store never drive the same run.
 """
+
 from __future__ import annotations
 
 import json
@@ -53,8 +54,16 @@ class RunManager:
         Seconds without heartbeat after which another manager's lock is stale.
     """
 
-    def __init__(self, client, store_url: str, max_concurrent: int = 2, limits: dict | None = None,
-                 resume: bool = True, lock_timeout: float = 15.0, heartbeat: float = 2.0):
+    def __init__(
+        self,
+        client,
+        store_url: str,
+        max_concurrent: int = 2,
+        limits: dict | None = None,
+        resume: bool = True,
+        lock_timeout: float = 15.0,
+        heartbeat: float = 2.0,
+    ):
         if max_concurrent < 1:
             raise ValueError(f"max_concurrent must be >= 1, got {max_concurrent}")
         self.client = client
@@ -79,7 +88,9 @@ class RunManager:
     # ------------------------------------------------------------------ locking
     def _lock_free(self, run_id: str) -> bool:
         lk = self.store.run_attrs(run_id).get("lock")
-        return not lk or lk.get("owner") == self.owner or time.time() - float(lk.get("heartbeat", 0)) > self.lock_timeout
+        return (
+            not lk or lk.get("owner") == self.owner or time.time() - float(lk.get("heartbeat", 0)) > self.lock_timeout
+        )
 
     def _acquire(self, run_id: str) -> bool:
         if not self._lock_free(run_id):
@@ -131,8 +142,11 @@ class RunManager:
             raise RuntimeError("the run manager is shutting down")
         sp = fe2.validate(spec, self.limits)
         run_id = fe2.new_run_id(sp.name)
-        self.store.create_run(run_id, sp.model_dump(mode="json", by_alias=True), {"name": sp.name, "scene": sp.scene,
-                                                                                  "steps": sp.loading.steps})
+        self.store.create_run(
+            run_id,
+            sp.model_dump(mode="json", by_alias=True),
+            {"name": sp.name, "scene": sp.scene, "steps": sp.loading.steps},
+        )
         self._enqueue(run_id, resume=False)
         return run_id
 
@@ -140,8 +154,11 @@ class RunManager:
         a = self.store.run_attrs(run_id)
         with self._lock:
             self._queued.add(run_id)
-            self._progress[run_id] = fe2.Progress(step=max(int(a.get("step", 0)), 0), steps=int(a.get("steps", 0)),
-                                                  load_factor=float(a.get("load_factor", 0.0)))
+            self._progress[run_id] = fe2.Progress(
+                step=max(int(a.get("step", 0)), 0),
+                steps=int(a.get("steps", 0)),
+                load_factor=float(a.get("load_factor", 0.0)),
+            )
         self._pool.submit(self._execute, run_id, resume)
 
     def _execute(self, run_id: str, resume: bool) -> None:
@@ -173,9 +190,15 @@ class RunManager:
 
         try:
             has_cp = self.store.run_attrs(run_id).get("checkpoint") is not None
-            fe2.run_scene(None if (resume and has_cp) else fe2.parse_scene(self.store.spec(run_id)), self.store,
-                          run_id, executor=executor, resume=resume and has_cp, progress=progress,
-                          should_stop=should_stop)
+            fe2.run_scene(
+                None if (resume and has_cp) else fe2.parse_scene(self.store.spec(run_id)),
+                self.store,
+                run_id,
+                executor=executor,
+                resume=resume and has_cp,
+                progress=progress,
+                should_stop=should_stop,
+            )
         except fe2.Cancelled:
             log.info("run %s cancelled", run_id)
         except _Interrupted:
@@ -208,23 +231,37 @@ class RunManager:
         tasks = a.get("tasks", {}) or {}
         live = p is not None and a.get("status") == "running"
         return RunInfo(
-            id=run_id, name=str(a.get("name", "")), scene=str(a.get("scene", "")), status=str(a.get("status", "queued")),
-            step=int(p.step if live else max(int(a.get("step", 0)), 0)), steps=int(a.get("steps", 0)),
+            id=run_id,
+            name=str(a.get("name", "")),
+            scene=str(a.get("scene", "")),
+            status=str(a.get("status", "queued")),
+            step=int(p.step if live else max(int(a.get("step", 0)), 0)),
+            steps=int(a.get("steps", 0)),
             newton_iteration=int(p.newton_iteration if live else 0),
             load_factor=float(p.load_factor if live else a.get("load_factor", 0.0)),
             tasks_done=int(p.tasks.get("done", 0) if live else tasks.get("submitted", 0)),
             tasks_submitted=int(p.tasks.get("submitted", 0) if live else tasks.get("submitted", 0)),
-            tasks_deduplicated=int(tasks.get("deduplicated", 0)), tasks_retried=int(tasks.get("retried", 0)),
-            created=float(a.get("created", 0.0)), updated=float(a.get("updated", 0.0)),
-            wall_time_s=float(a.get("wall_time_s", 0.0)), error=a.get("error"),
+            tasks_deduplicated=int(tasks.get("deduplicated", 0)),
+            tasks_retried=int(tasks.get("retried", 0)),
+            created=float(a.get("created", 0.0)),
+            updated=float(a.get("updated", 0.0)),
+            wall_time_s=float(a.get("wall_time_s", 0.0)),
+            error=a.get("error"),
             timings={"wall_time_s": float(a.get("wall_time_s", 0.0))},
-            noise=a.get("noise"), accepted_at_noise=int(a.get("accepted_at_noise", 0)),
+            noise=a.get("noise"),
+            accepted_at_noise=int(a.get("accepted_at_noise", 0)),
         )
 
     def detq(self, run_id: str) -> dict:
         self.get(run_id)
-        return fe2.detq_history(self.store, run_id) or {"load": [], "steps": [], "min": [], "angle": [],
-                                                         "unstable": [], "noise_band": []}
+        return fe2.detq_history(self.store, run_id) or {
+            "load": [],
+            "steps": [],
+            "min": [],
+            "angle": [],
+            "unstable": [],
+            "noise_band": [],
+        }
 
     def curves(self, run_id: str) -> dict:
         self.get(run_id)

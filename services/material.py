@@ -29,6 +29,7 @@ trial F (and, for the tangent, their previous F) are equal, or, with ``merge_tol
 within it (the later slot then runs at the first one's F: the error this introduces is at most
 the merge tolerance in F, reported in ``info['merge_max_dF']``).
 """
+
 from __future__ import annotations
 
 import dataclasses
@@ -50,8 +51,17 @@ log = logging.getLogger(__name__)
 
 KL = gauss.KL_ORDER
 # options that only the tangent runs use: left out of the base run's key (equal work, equal keys)
-_TANGENT_ONLY = ("method", "df", "eps", "inertial_tangent", "fallback_direction", "fallback_floor",
-                 "eps_relative", "eps_floor", "eps_cap")
+_TANGENT_ONLY = (
+    "method",
+    "df",
+    "eps",
+    "inertial_tangent",
+    "fallback_direction",
+    "fallback_floor",
+    "eps_relative",
+    "eps_floor",
+    "eps_cap",
+)
 
 
 def _summary_key(bkey: str) -> str:
@@ -101,12 +111,26 @@ class FarmMaterial:
         Record the tangent at every k-th committed step (record index % k == 0); 0: never.
     """
 
-    def __init__(self, executor, store_url: str, model: str, committed_keys: list[str], opts: gauss.GaussOptions,
-                 f_grid: float = 1e-12, merge_tol: float = 0.0, F_committed=None, F_prev=None, *, cells: int = 1,
-                 newton: str | None = None, detq_every: int = 1):
+    def __init__(
+        self,
+        executor,
+        store_url: str,
+        model: str,
+        committed_keys: list[str],
+        opts: gauss.GaussOptions,
+        f_grid: float = 1e-12,
+        merge_tol: float = 0.0,
+        F_committed=None,
+        F_prev=None,
+        *,
+        cells: int = 1,
+        newton: str | None = None,
+        detq_every: int = 1,
+    ):
         if not isinstance(cells, int) or cells < 1 or len(committed_keys) % cells:
-            raise ValueError(f"cells: must be an integer >= 1 dividing the {len(committed_keys)} committed keys, "
-                             f"got {cells!r}")
+            raise ValueError(
+                f"cells: must be an integer >= 1 dividing the {len(committed_keys)} committed keys, got {cells!r}"
+            )
         if newton is not None and newton not in gauss.METHODS:
             raise ValueError(f"newton: must be one of {gauss.METHODS}, got {newton!r}")
         if not isinstance(detq_every, int) or detq_every < 0:
@@ -121,8 +145,10 @@ class FarmMaterial:
         self.opts = opts
         self.newton = opts.method if newton is None else newton
         if self.newton != opts.method and opts.method == "algorithmic":
-            raise ValueError("tangent.method: the algorithmic tangent is recorded only when it is also the Newton "
-                             "operator (it starts from the state before the step, which a commit lets go)")
+            raise ValueError(
+                "tangent.method: the algorithmic tangent is recorded only when it is also the Newton "
+                "operator (it starts from the state before the step, which a commit lets go)"
+            )
         self.newton_opts = dataclasses.replace(opts, method=self.newton)
         self.detq_every = detq_every
         self.opts_kw = self._kw(self.newton_opts)
@@ -147,7 +173,7 @@ class FarmMaterial:
         self.dem_steps = 0
         self.task_time_s = 0.0  # wall time spent inside DEM drives by the tasks of this material
         self.task_total_s = 0.0  # whole time of those tasks on the workers (DEM + state load / write)
-        self.farm_call_s = 0.0   # time the driver waited for the farm (submit to last result)
+        self.farm_call_s = 0.0  # time the driver waited for the farm (submit to last result)
         self.last_info: dict = {}
         self.last_tangent_info: dict = {}
 
@@ -171,11 +197,32 @@ class FarmMaterial:
         Fp, Ft = np.array(p.F_prev), np.array(p.F_trial)
         for i, r in enumerate(p.tangent_runs):
             start_key, start = (bkey, base_src) if r.start == "base" else (ck, self._source(s))
-            key = task_key(r.label, self.model, start_key, F_trial=Ft, F_prev=Fp if method != "condensed" else None,
-                           kl=r.label, opts={**kw, "method": method})
-            jobs.append(Job(key, tasks.tangent_run_task,
-                            (self.store_url, self.model, start, Fp, Ft, method, r.label, kw,
-                             base_src if (carry and i == 0) else None)))
+            key = task_key(
+                r.label,
+                self.model,
+                start_key,
+                F_trial=Ft,
+                F_prev=Fp if method != "condensed" else None,
+                kl=r.label,
+                opts={**kw, "method": method},
+            )
+            jobs.append(
+                Job(
+                    key,
+                    tasks.tangent_run_task,
+                    (
+                        self.store_url,
+                        self.model,
+                        start,
+                        Fp,
+                        Ft,
+                        method,
+                        r.label,
+                        kw,
+                        base_src if (carry and i == 0) else None,
+                    ),
+                )
+            )
             keys[r.label] = key
         return jobs, keys
 
@@ -189,8 +236,15 @@ class FarmMaterial:
         bkey = task_key("base", self.model, ck, F_trial=F_use, opts=self.base_kw)
         # base runs first: every point's chain is started before any tangent run, so an
         # iteration does not end waiting for a late base run and its five dependants
-        jobs = [Job(bkey, tasks.base_run_task, (self.store_url, self.model, self._source(s), F_use, self.opts_kw),
-                    priority=1, gather=False)]
+        jobs = [
+            Job(
+                bkey,
+                tasks.base_run_task,
+                (self.store_url, self.model, self._source(s), F_use, self.opts_kw),
+                priority=1,
+                gather=False,
+            )
+        ]
         # the caller gets the base result's small part from the first tangent task that depends on
         # the base run, which carries it; without one, from a summary task (one task per point
         # less: each costs a few ms of scheduling, against 50-250 ms of DEM work per task)
@@ -221,8 +275,10 @@ class FarmMaterial:
         out_P = ensemble_mean(Pc)
         out_D = None if D is None else ensemble_mean(D.reshape(self.n_points, M, 2, 2, 2, 2))
         se = ensemble_se(Pc)
-        tinfo = {"eps": ensemble_mean(eps.reshape(self.n_points, M)),
-                 "eps_ratio": ensemble_mean(ratio.reshape(self.n_points, M))}
+        tinfo = {
+            "eps": ensemble_mean(eps.reshape(self.n_points, M)),
+            "eps_ratio": ensemble_mean(ratio.reshape(self.n_points, M)),
+        }
         return out_P, out_D, se, tinfo
 
     # ------------------------------------------------------------------ Material protocol
@@ -238,9 +294,11 @@ class FarmMaterial:
             reps: list[int] = []
             for s in range(self.n_slots):
                 for r in reps:
-                    if (self.committed_keys[r] == self.committed_keys[s]
-                            and np.array_equal(self.F_committed[self._point(r)], self.F_committed[self._point(s)])
-                            and np.max(np.abs(F_use[s] - F_use[r])) <= self.merge_tol):
+                    if (
+                        self.committed_keys[r] == self.committed_keys[s]
+                        and np.array_equal(self.F_committed[self._point(r)], self.F_committed[self._point(s)])
+                        and np.max(np.abs(F_use[s] - F_use[r])) <= self.merge_tol
+                    ):
                         merge_dF = max(merge_dF, float(np.max(np.abs(F_use[s] - F_use[r]))))
                         F_use[s] = F_use[r]
                         merged += 1
@@ -275,13 +333,18 @@ class FarmMaterial:
         self.task_total_s += sum(float(res[k].get("task_total_s", 0.0)) for k in self.executor.last_new)
         self._trial_keys = [res[b]["state_key"] for b in bkeys]
         self._trial_bkeys = list(bkeys)
-        self._trial_F = F_use[::self.cells].copy()
+        self._trial_F = F_use[:: self.cells].copy()
         self._trial_D = D
         self._trial_tinfo = tinfo if need_tangent else {}
         self.dem_steps += steps
         self.last_info = {
-            "dem_steps": steps, "task_time_s": task_s, "jobs": len(jobs), "distinct_jobs": len(seen), "new_tasks": new_keys,
-            "merged_points": merged, "merge_max_dF": merge_dF,
+            "dem_steps": steps,
+            "task_time_s": task_s,
+            "jobs": len(jobs),
+            "distinct_jobs": len(seen),
+            "new_tasks": new_keys,
+            "merged_points": merged,
+            "merge_max_dF": merge_dF,
             "tangent_converged": bool(tconv),
             "max_residual": float(max(res[b]["residual"] for b in bkeys)),
         }
@@ -333,7 +396,7 @@ class FarmMaterial:
         self.task_time_s += sum(float(res[k].get("wall_time_s", 0.0)) for k in self.executor.last_new if k in res)
         self.task_total_s += sum(float(res[k].get("task_total_s", 0.0)) for k in self.executor.last_new if k in res)
         # the base results are not needed by combine for the tangent: a stand-in "base" entry
-        for s, b in enumerate(bkeys):
+        for b in bkeys:
             res[b] = {"P": np.zeros((2, 2))}
         _, D, _, tinfo = self._combine(plans, bkeys, tkeys, res, True)
         self.last_tangent_info = tinfo
@@ -354,8 +417,12 @@ class FarmMaterial:
         store = open_store(self.store_url)
         for attempt in ("write", "write-again"):
             t_call = time.perf_counter()
-            res = self.executor.run([Job(f"{b}-{attempt}", tasks.write_state_task, (self.store_url, Dep(b)),
-                                         priority=2, counted=False) for b, _ in writes])
+            res = self.executor.run(
+                [
+                    Job(f"{b}-{attempt}", tasks.write_state_task, (self.store_url, Dep(b)), priority=2, counted=False)
+                    for b, _ in writes
+                ]
+            )
             self.farm_call_s += time.perf_counter() - t_call
             for b, k in writes:
                 r = res[f"{b}-{attempt}"]
@@ -369,7 +436,11 @@ class FarmMaterial:
             if not missing:
                 return
             writes = [(b, k) for b, k in writes if k in missing]
-            log.warning("flush: %d committed state(s) written but not in the store (%s...): writing them again",
-                        len(writes), writes[0][1][:12])
-        raise RuntimeError(f"flush: committed state {writes[0][1]} is not in the store {self.store_url} "
-                           "after two writes")
+            log.warning(
+                "flush: %d committed state(s) written but not in the store (%s...): writing them again",
+                len(writes),
+                writes[0][1][:12],
+            )
+        raise RuntimeError(
+            f"flush: committed state {writes[0][1]} is not in the store {self.store_url} after two writes"
+        )

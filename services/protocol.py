@@ -3,6 +3,7 @@
 `services.manager.RunManager` implements it on dask + zarr; tests of the API may use any object
 with these methods (for instance a stub that starts no real runs).
 """
+
 from __future__ import annotations
 
 from dataclasses import asdict, dataclass, field
@@ -18,16 +19,16 @@ class RunInfo:
     id: str
     name: str
     scene: str
-    status: str                      # one of STATUSES
-    step: int = 0                    # committed macro steps
-    steps: int = 0                   # planned macro steps
-    newton_iteration: int = 0        # current Newton iteration of the step in progress
-    load_factor: float = 0.0         # committed load factor in [0, 1] (true progress: cut-backs add records)
+    status: str  # one of STATUSES
+    step: int = 0  # committed macro steps
+    steps: int = 0  # planned macro steps
+    newton_iteration: int = 0  # current Newton iteration of the step in progress
+    load_factor: float = 0.0  # committed load factor in [0, 1] (true progress: cut-backs add records)
     tasks_done: int = 0
     tasks_submitted: int = 0
     tasks_deduplicated: int = 0
     tasks_retried: int = 0
-    created: float = 0.0             # unix time [s]
+    created: float = 0.0  # unix time [s]
     updated: float = 0.0
     wall_time_s: float = 0.0
     error: str | None = None

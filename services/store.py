@@ -19,6 +19,7 @@ Layout (declared once, here)::
 
 Nothing stored is ever unpickled: states are numeric arrays, everything else JSON attributes.
 """
+
 from __future__ import annotations
 
 import asyncio
@@ -104,7 +105,7 @@ class OrderedWriter:
     def drain(self) -> None:
         pending, self._pending = self._pending, []
         for f in pending:
-            f.exception()   # waits
+            f.exception()  # waits
         if self._error is not None:
             raise self._error
 
@@ -166,7 +167,7 @@ class RunStore:
         """
         key = hash_arrays(d)
         path = f"states/{key}"
-        stale = path in self.root        # present but not complete: a killed writer's leftover
+        stale = path in self.root  # present but not complete: a killed writer's leftover
         if stale and self.root[path].attrs.get("complete", False):
             return key
         packs: dict[str, list] = {}
@@ -187,17 +188,26 @@ class RunStore:
             # its packs are rewritten in place with the same bytes
             root = self.root._async_group
             g = await (root.require_group(path) if stale else root.create_group(path))
-            await asyncio.gather(*(g.create_array(
-                _pack_name(dt), data=flat if flat.size else None, shape=None if flat.size else flat.shape,
-                dtype=None if flat.size else flat.dtype, chunks=_chunks(flat.shape),
-                # only floats are worth compressing (about 30 % of a packed state)
-                compressors="auto" if flat.dtype.kind == "f" else None, overwrite=stale)
-                for dt, flat in flats.items()))
+            await asyncio.gather(
+                *(
+                    g.create_array(
+                        _pack_name(dt),
+                        data=flat if flat.size else None,
+                        shape=None if flat.size else flat.shape,
+                        dtype=None if flat.size else flat.dtype,
+                        chunks=_chunks(flat.shape),
+                        # only floats are worth compressing (about 30 % of a packed state)
+                        compressors="auto" if flat.dtype.kind == "f" else None,
+                        overwrite=stale,
+                    )
+                    for dt, flat in flats.items()
+                )
+            )
             await g.update_attributes({"layout": layout, "complete": True})
 
         try:
             zsync(write(stale))
-        except (ContainsGroupError, ContainsArrayError):   # another writer created it meanwhile
+        except (ContainsGroupError, ContainsArrayError):  # another writer created it meanwhile
             if self.has_state(key):
                 return key
             zsync(write(True))
@@ -239,7 +249,7 @@ class RunStore:
                 if np.dtype(z.dtype) != np.dtype(dt):
                     raise ValueError(f"store: state {key} pack {dt} has dtype {z.dtype}")
                 flats[dt] = np.asarray(z[...]) if z.size else np.zeros(0, dtype=dt)
-            out[name] = flats[dt][off:off + size].reshape(shape).copy()
+            out[name] = flats[dt][off : off + size].reshape(shape).copy()
         if hash_arrays(out) != key:
             raise ValueError(f"store: state {key} does not match its content hash (corrupt?)")
         _STATE_CACHE.put(key, {k: v.copy() for k, v in out.items()})
@@ -256,7 +266,7 @@ class RunStore:
 
     def add_prepared(self, key: str, summary: dict) -> None:
         with _ATTRS_LOCK:
-            g = self.root["states"]   # opened inside the lock: its attributes as now stored
+            g = self.root["states"]  # opened inside the lock: its attributes as now stored
             d = dict(g.attrs.get("prepared", {}))
             d[key] = {k: v for k, v in summary.items() if isinstance(v, (int, float, str, bool))}
             g.attrs["prepared"] = d
@@ -272,7 +282,7 @@ class RunStore:
         g = self.root.require_group(f"runs/{run_id}")
         g.require_group("history")
         g.require_group("checkpoints")
-        with _ATTRS_LOCK:   # opened inside the lock, as in update_run
+        with _ATTRS_LOCK:  # opened inside the lock, as in update_run
             g = self.run_group(run_id)
             g.attrs.update({"spec": json.dumps(spec), "created": time.time(), "status": "queued", **(attrs or {})})
         return g
@@ -285,7 +295,7 @@ class RunStore:
 
     def update_run(self, run_id: str, **attrs) -> None:
         attrs["updated"] = time.time()
-        with _ATTRS_LOCK:   # the group is opened inside the lock: merged into the stored attributes
+        with _ATTRS_LOCK:  # the group is opened inside the lock: merged into the stored attributes
             self.run_group(run_id).attrs.update(attrs)
 
     def spec(self, run_id: str) -> dict:
@@ -308,8 +318,13 @@ class RunStore:
             for name in missing:
                 v = vals[name]
                 if name not in have:
-                    z = h.create_array(name, shape=(0, *v.shape), dtype=v.dtype, chunks=(16, *_chunks(v.shape)),
-                                       fill_value=np.nan if v.dtype.kind == "f" else 0)
+                    z = h.create_array(
+                        name,
+                        shape=(0, *v.shape),
+                        dtype=v.dtype,
+                        chunks=(16, *_chunks(v.shape)),
+                        fill_value=np.nan if v.dtype.kind == "f" else 0,
+                    )
                 else:
                     z = h[name]
                 self._hist[(run_id, name)] = z.async_array
@@ -371,9 +386,6 @@ class RunStore:
             return await asyncio.gather(*(one(z) for z in arrays.values()))
 
         return {n: np.asarray(v) for n, v in zip(arrays, zsync(read()))}
-
-    def history_names(self, run_id: str) -> list[str]:
-        return sorted(self.run_group(run_id)["history"].array_keys())
 
     # ------------------------------------------------------------------ checkpoints
     def write_checkpoint(self, run_id: str, step: int, arrays: dict[str, np.ndarray], attrs: dict[str, Any]) -> None:
@@ -454,7 +466,7 @@ class RunStore:
                 continue
             n = self._state_bytes.get(e.name)
             if n is None:
-                done = _complete_on_disk(e.path)   # read before the walk: a complete state is final
+                done = _complete_on_disk(e.path)  # read before the walk: a complete state is final
                 n = _tree_bytes(e)
                 if done:
                     self._state_bytes[e.name] = n
@@ -467,13 +479,13 @@ def _tree_bytes(entry: os.DirEntry) -> int:
     if entry.is_file(follow_symlinks=False):
         try:
             return entry.stat(follow_symlinks=False).st_size
-        except FileNotFoundError:   # a writer's temporary file (zarr's "*.partial"), renamed meanwhile
+        except FileNotFoundError:  # a writer's temporary file (zarr's "*.partial"), renamed meanwhile
             return 0
     if not entry.is_dir(follow_symlinks=False):
         return 0
     try:
         return sum(_tree_bytes(e) for e in os.scandir(entry.path))
-    except FileNotFoundError:       # removed meanwhile
+    except FileNotFoundError:  # removed meanwhile
         return 0
 
 

@@ -13,6 +13,7 @@ iterations that did not converge, and committed states between checkpoints, are 
 perturbation states are thrown away. Whole states never travel through the scheduler or to the
 client. Task keys come from :mod:`services.keys`; every task receives its own key last (for logs).
 """
+
 from __future__ import annotations
 
 import functools
@@ -45,6 +46,7 @@ def task_cpu_seconds() -> float:
 def _timed(fn):
     """Adds ``task_total_s``, the task's whole time on the worker (state load, DEM run, state
     write), to its result, so the farm can tell DEM work (``wall_time_s``) from store I/O."""
+
     @functools.wraps(fn)
     def wrapper(*args, **kw):
         t0, w0, c0 = time.perf_counter(), time.time(), time.thread_time()
@@ -53,6 +55,7 @@ def _timed(fn):
         out["task_total_s"] = time.perf_counter() - t0
         out["span"] = (os.getpid(), w0, time.time())  # worker process, start, end (epoch s): timelines
         return out
+
     return wrapper
 
 
@@ -83,7 +86,9 @@ def load(store_url: str, model: str, key: str):
 
 def _committed_state(store_url: str, model: str, committed):
     """A committed state given by its store key, or as the base result holding it in memory."""
-    return _base_state(store_url, model, committed) if isinstance(committed, dict) else load(store_url, model, committed)
+    return (
+        _base_state(store_url, model, committed) if isinstance(committed, dict) else load(store_url, model, committed)
+    )
 
 
 def _base_state(store_url: str, model: str, base):
@@ -97,9 +102,15 @@ def _base_state(store_url: str, model: str, base):
 
 
 def _diag(r) -> dict:
-    return {"dem_steps": int(r.dem_steps), "residual": float(r.residual), "converged": bool(r.converged),
-            "wall_time_s": float(r.wall_time_s), "contacts_gained": int(r.contacts_gained),
-            "contacts_lost": int(r.contacts_lost), "sliding_fraction": float(r.sliding_fraction)}
+    return {
+        "dem_steps": int(r.dem_steps),
+        "residual": float(r.residual),
+        "converged": bool(r.converged),
+        "wall_time_s": float(r.wall_time_s),
+        "contacts_gained": int(r.contacts_gained),
+        "contacts_lost": int(r.contacts_lost),
+        "sliding_fraction": float(r.sliding_fraction),
+    }
 
 
 @_timed
@@ -114,8 +125,14 @@ def base_run_task(store_url: str, model: str, committed, F_trial, opts_kw: dict,
     Ft = np.asarray(F_trial, dtype=np.float64)
     r = gauss.run(model, gauss.plan(Ft, Ft, opts, need_tangent=False).runs[0], st, opts)
     d = r.state.to_dict()
-    return {"P": _wire(r.P), "sigma": _wire(r.sigma), "state_key": hash_arrays(d), "state": d, **_diag(r),
-            "nsteps": int(r.extra.get("nsteps", 0))}
+    return {
+        "P": _wire(r.P),
+        "sigma": _wire(r.sigma),
+        "state_key": hash_arrays(d),
+        "state": d,
+        **_diag(r),
+        "nsteps": int(r.extra.get("nsteps", 0)),
+    }
 
 
 def summary_task(base: dict, task_key: str) -> dict:
@@ -133,8 +150,9 @@ def write_state_task(store_url: str, base: dict, task_key: str) -> dict:
 
 
 @_timed
-def tangent_run_task(store_url: str, model: str, start, F_prev, F_trial, method: str, label: str, opts_kw: dict,
-                     carry, task_key: str) -> dict:
+def tangent_run_task(
+    store_url: str, model: str, start, F_prev, F_trial, method: str, label: str, opts_kw: dict, carry, task_key: str
+) -> dict:
     """One tangent run of the Gauss-point plan (:func:`worker.gauss.plan` of F_n, F_{n+1} and the
     options, the same plan the caller made): ``label`` ("variation", "perturbation:kl",
     "algorithmic:kl", "condensed") from its start state (B as a base result in memory, or S_n: a
@@ -147,7 +165,10 @@ def tangent_run_task(store_url: str, model: str, start, F_prev, F_trial, method:
     Fp, Ft = np.asarray(F_prev, dtype=np.float64), np.asarray(F_trial, dtype=np.float64)
     spec = gauss.plan(Fp, Ft, opts, method=method).run_spec(label)
     st = _base_state(store_url, model, start) if spec.start == "base" else _committed_state(store_url, model, start)
-    out = {k: (_wire(v) if isinstance(v, np.ndarray) else v) for k, v in gauss.summary(gauss.run(model, spec, st, opts)).items()}
+    out = {
+        k: (_wire(v) if isinstance(v, np.ndarray) else v)
+        for k, v in gauss.summary(gauss.run(model, spec, st, opts)).items()
+    }
     if carry is not None:
         out["base"] = summary_task(carry, task_key)
     return out

@@ -47,6 +47,7 @@ Definitions reported by :func:`min_detq` (see ``docs/gauss.md``):
 - ``unstable``: ``min det Q <= noise_band``. The band is absolute (units of D^2); by default
   ``rel_noise * max|D|^2`` with ``rel_noise = 1e-6``.
 """
+
 from __future__ import annotations
 
 import math
@@ -66,8 +67,8 @@ __all__ = [
 DEFAULT_REL_NOISE = 1.0e-6
 """Default relative noise band: noise_band = DEFAULT_REL_NOISE * max|D|^2."""
 
-_N_CHECK = 64        # coarse sampling that checks the root-based minimum
-_N_DENSE = 4096      # dense sampling of the fallback
+_N_CHECK = 64  # coarse sampling that checks the root-based minimum
+_N_DENSE = 4096  # dense sampling of the fallback
 _NEWTON_ITERS = 4
 
 
@@ -239,13 +240,15 @@ def _newton_polish(a: np.ndarray, t: np.ndarray) -> list[np.ndarray]:
 
 
 def _critical_candidates(a: np.ndarray) -> np.ndarray:
-    b = np.array([
-        a[1],
-        2.0 * a[2] - 4.0 * a[0],
-        3.0 * a[3] - 3.0 * a[1],
-        4.0 * a[4] - 2.0 * a[2],
-        -a[3],
-    ])
+    b = np.array(
+        [
+            a[1],
+            2.0 * a[2] - 4.0 * a[0],
+            3.0 * a[3] - 3.0 * a[1],
+            4.0 * a[4] - 2.0 * a[2],
+            -a[3],
+        ]
+    )
     cands = [np.array([0.0, 0.5 * math.pi])]
     if np.any(b != 0.0):
         roots = np.roots(b[::-1])  # np.roots strips leading zeros (the t = pi/2 root)

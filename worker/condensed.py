@@ -64,6 +64,7 @@ every contact adds equal and opposite force rows). Remaining mechanisms (singula
 A_qq below ``mech_tol`` times its largest) are counted and projected out with a bordered
 system; if the load A_qF excites one, ``diagnostics['loaded_mechanism']`` says how much.
 """
+
 from __future__ import annotations
 
 import logging
@@ -85,7 +86,7 @@ log = logging.getLogger(__name__)
 SLIDING_MODES = ("slide", "stick")
 """Treatment of contacts at the Coulomb limit: continued sliding (loading branch) or sticking."""
 
-_DENSE_LIMIT = 600    # unknowns up to which mechanisms are counted from a dense SVD (exact, O(m^3))
+_DENSE_LIMIT = 600  # unknowns up to which mechanisms are counted from a dense SVD (exact, O(m^3))
 
 
 class ContactNetwork:
@@ -128,8 +129,9 @@ def contact_network(state: RVEState) -> ContactNetwork:
     else:
         sliding = np.abs(ft) >= cap * (1.0 - 1e-12)
     L = u @ state.h_ref.T
-    return ContactNetwork(i=state.pi[act].copy(), j=state.pj[act].copy(), l=l, L=L, dist=dist, n=n, t=t,
-                          fn=fn, ft=ft, sliding=sliding)
+    return ContactNetwork(
+        i=state.pi[act].copy(), j=state.pj[act].copy(), l=l, L=L, dist=dist, n=n, t=t, fn=fn, ft=ft, sliding=sliding
+    )
 
 
 def _contact_matrices(net: ContactNetwork, kn: float, kt: float, mu: float, sliding_mode: str):
@@ -141,7 +143,7 @@ def _contact_matrices(net: ContactNetwork, kn: float, kt: float, mu: float, slid
     geo = -(net.fn / net.dist)[:, None, None] * tt - (net.ft / net.dist)[:, None, None] * nt
     slide = net.sliding if sliding_mode == "slide" else np.zeros_like(net.sliding)
     if mu == 0.0 or kt == 0.0:
-        slide = np.ones_like(net.sliding)      # no tangential force at all
+        slide = np.ones_like(net.sliding)  # no tangential force at all
     sgn = np.sign(net.ft)
     mu_eff = mu if (mu > 0.0 and kt > 0.0) else 0.0
     # sticking: df_t = k_t (t.dl - wsum); sliding: df_t = s mu (-k_n n.dl)
@@ -310,8 +312,11 @@ def assemble(state: RVEState, *, sliding: str = "slide"):
     nd = state.n
     net = contact_network(state)
     kn, kt, mu = p.kn, p.kt, p.mu
-    slide_eff = np.ones(net.size, dtype=bool) if (mu == 0.0 or kt == 0.0) else (
-        net.sliding.copy() if sliding == "slide" else np.zeros(net.size, dtype=bool))
+    slide_eff = (
+        np.ones(net.size, dtype=bool)
+        if (mu == 0.0 or kt == 0.0)
+        else (net.sliding.copy() if sliding == "slide" else np.zeros(net.size, dtype=bool))
+    )
     disc, keep_c, spin = _retained(net, nd, ~slide_eff)
     Finv = np.linalg.inv(state.F)
 
@@ -335,13 +340,32 @@ def assemble(state: RVEState, *, sliding: str = "slide"):
     mu_eff = mu if (mu > 0.0 and kt > 0.0) else 0.0
     ri, rj = state.radius[i], state.radius[j]
     rows, cols, vals, A_qF, A_Fq, A_FF = _assemble_kernel(
-        i, j, np.ascontiguousarray(net.n[c]), np.ascontiguousarray(net.t[c]), np.ascontiguousarray(net.L[c]),
-        net.fn[c], net.ft[c], net.dist[c], ri, rj, slide_eff[c], float(kn), float(kt), float(mu_eff),
-        idx_u, idx_w, np.ascontiguousarray(Finv), int(m))
+        i,
+        j,
+        np.ascontiguousarray(net.n[c]),
+        np.ascontiguousarray(net.t[c]),
+        np.ascontiguousarray(net.L[c]),
+        net.fn[c],
+        net.ft[c],
+        net.dist[c],
+        ri,
+        rj,
+        slide_eff[c],
+        float(kn),
+        float(kt),
+        float(mu_eff),
+        idx_u,
+        idx_w,
+        np.ascontiguousarray(Finv),
+        int(m),
+    )
     A_qq = sp.coo_matrix((vals, (rows, cols)), shape=(m, m)).tocsc()
     info = {
-        "dof_disc": dof_disc, "dof_kind": dof_kind, "network": net,
-        "contacts": int(net.size), "contacts_used": int(c.size),
+        "dof_disc": dof_disc,
+        "dof_kind": dof_kind,
+        "network": net,
+        "contacts": int(net.size),
+        "contacts_used": int(c.size),
         "sliding_contacts": int(np.sum(net.sliding & keep_c)) if (mu > 0.0 and kt > 0.0) else 0,
         "rattlers": int(nd - disc.sum()),
         "free_spins": int(disc.sum() - spinning.size),
@@ -370,7 +394,7 @@ def assemble_reference(state: RVEState, *, sliding: str = "slide"):
     net = contact_network(state)
     kn, kt, mu = p.kn, p.kt, p.mu
     K, R, T, rc = _contact_matrices(net, kn, kt, mu, sliding)
-    slide_eff = (rc == 0.0)
+    slide_eff = rc == 0.0
     disc, keep_c, spin = _retained(net, nd, ~slide_eff)
     Finv = np.linalg.inv(state.F)
 
@@ -391,7 +415,14 @@ def assemble_reference(state: RVEState, *, sliding: str = "slide"):
 
     c = np.flatnonzero(keep_c)
     i, j = net.i[c], net.j[c]
-    Kc, Rc, Tc, rcc, L, f = K[c], R[c], T[c], rc[c], net.L[c], (-net.fn[c, None] * net.n[c] + net.ft[c, None] * net.t[c])
+    Kc, Rc, Tc, rcc, L, f = (
+        K[c],
+        R[c],
+        T[c],
+        rc[c],
+        net.L[c],
+        (-net.fn[c, None] * net.n[c] + net.ft[c, None] * net.t[c]),
+    )
     C = c.size
     # local unknowns per contact: u_i (2), u_j (2), w_i, w_j ; local rows: f_i (2), f_j (2), m_i, m_j
     Bm = np.zeros((2, 6))
@@ -413,24 +444,26 @@ def assemble_reference(state: RVEState, *, sliding: str = "slide"):
     e2[:, 4] = net.ft[c] / (2.0 * ri)
     e2[:, 5] = net.ft[c] / (2.0 * rj)
     nc_ = net.n[c]
-    dfdx = np.einsum("cab,bk->cak", Kc, Bm) + Rc[:, :, None] * bw[:, None, :]          # (C,2,6)
-    dtdx = np.einsum("cb,bk->ck", Tc, Bm) + rcc[:, None] * bw                           # (C,6)
-    ndl_x = np.einsum("ca,ak->ck", nc_, Bm)                                              # (C,6)
-    loc_qq = (np.einsum("ra,cak->crk", Om, dfdx) + e[:, :, None] * dtdx[:, None, :]
-              + e2[:, :, None] * ndl_x[:, None, :])                                      # (C,6,6)
+    dfdx = np.einsum("cab,bk->cak", Kc, Bm) + Rc[:, :, None] * bw[:, None, :]  # (C,2,6)
+    dtdx = np.einsum("cb,bk->ck", Tc, Bm) + rcc[:, None] * bw  # (C,6)
+    ndl_x = np.einsum("ca,ak->ck", nc_, Bm)  # (C,6)
+    loc_qq = (
+        np.einsum("ra,cak->crk", Om, dfdx) + e[:, :, None] * dtdx[:, None, :] + e2[:, :, None] * ndl_x[:, None, :]
+    )  # (C,6,6)
     # G_c: dl = G dF_vec, G[a, 2k+L] = delta_ak L_L
     G = np.zeros((C, 2, 4))
     G[:, 0, 0] = L[:, 0]
     G[:, 0, 1] = L[:, 1]
     G[:, 1, 2] = L[:, 0]
     G[:, 1, 3] = L[:, 1]
-    dfdF = np.einsum("cab,cbk->cak", Kc, G)                                             # (C,2,4)
-    dtdF = np.einsum("cb,cbk->ck", Tc, G)                                               # (C,4)
-    ndl_F = np.einsum("ca,cak->ck", nc_, G)                                              # (C,4)
-    loc_qF = (np.einsum("ra,cak->crk", Om, dfdF) + e[:, :, None] * dtdF[:, None, :]
-              + e2[:, :, None] * ndl_F[:, None, :])                                      # (C,6,4)
+    dfdF = np.einsum("cab,cbk->cak", Kc, G)  # (C,2,4)
+    dtdF = np.einsum("cb,cbk->ck", Tc, G)  # (C,4)
+    ndl_F = np.einsum("ca,cak->ck", nc_, G)  # (C,4)
+    loc_qF = (
+        np.einsum("ra,cak->crk", Om, dfdF) + e[:, :, None] * dtdF[:, None, :] + e2[:, :, None] * ndl_F[:, None, :]
+    )  # (C,6,4)
     # stress rows iJ = 2 i + J: df_i L_J + f_i (F^-1 (u_j - u_i))_J
-    FinvB = Finv @ Bm                                                                    # (2,6)
+    FinvB = Finv @ Bm  # (2,6)
     loc_Fq = (np.einsum("cik,cJ->ciJk", dfdx, L) + np.einsum("ci,Jk->ciJk", f, FinvB)).reshape(C, 4, 6)
     A_FF = np.einsum("cik,cJ->iJk", dfdF, L).reshape(4, 4)
 
@@ -450,8 +483,11 @@ def assemble_reference(state: RVEState, *, sliding: str = "slide"):
     A_Fq = sp.coo_matrix((loc_Fq[mF], (rF[mF], cq[mF])), shape=(4, m)).toarray()
 
     info = {
-        "dof_disc": dof_disc, "dof_kind": dof_kind, "network": net,
-        "contacts": int(net.size), "contacts_used": int(C),
+        "dof_disc": dof_disc,
+        "dof_kind": dof_kind,
+        "network": net,
+        "contacts": int(net.size),
+        "contacts_used": int(C),
         "sliding_contacts": int(np.sum(net.sliding & keep_c)) if (mu > 0.0 and kt > 0.0) else 0,
         "rattlers": int(nd - disc.sum()),
         "free_spins": int(disc.sum() - spinning.size),
@@ -471,8 +507,12 @@ def _mechanisms(A_qq, mech_tol: float, scale: float, dense_limit: int):
         Ad = A_qq.toarray()
         _, s, vt = scipy.linalg.svd(Ad)
         small = s < mech_tol * scale
-        out.update(method="dense-svd", sigma_min=float(s[-1]), sigma_max=float(s[0]),
-                   condition=float(s[0] / s[-1]) if s[-1] > 0 else math.inf)
+        out.update(
+            method="dense-svd",
+            sigma_min=float(s[-1]),
+            sigma_max=float(s[0]),
+            condition=float(s[0] / s[-1]) if s[-1] > 0 else math.inf,
+        )
         # stiffness K = -A (A: d force / d displacement); unstable modes: negative eigenvalues of sym(K)
         ev = scipy.linalg.eigvalsh(-0.5 * (Ad + Ad.T))
         out["negative_modes"] = int(np.sum(ev < -mech_tol * scale))
@@ -499,8 +539,14 @@ def _mechanisms(A_qq, mech_tol: float, scale: float, dense_limit: int):
     try:
         # the k eigenvalues of sym(K) = -sym(A) nearest 0: negative ones are unstable modes (a lower
         # bound of their number; unstable modes of a packing are soft, so they sit near 0)
-        ev = spla.eigsh(-0.5 * (A_qq + A_qq.T).tocsc(), k=k, sigma=shift, which="LM", return_eigenvectors=False,
-                        v0=np.full(m, 1.0 / math.sqrt(m)))
+        ev = spla.eigsh(
+            -0.5 * (A_qq + A_qq.T).tocsc(),
+            k=k,
+            sigma=shift,
+            which="LM",
+            return_eigenvectors=False,
+            v0=np.full(m, 1.0 / math.sqrt(m)),
+        )
         out["negative_modes"] = int(np.sum(ev < -mech_tol * scale))
         out["min_eig_sym"] = float(np.min(ev))
     except Exception as exc:  # noqa: BLE001
@@ -540,8 +586,14 @@ def _fast_schur(A_qq, A_qF, A_Fq, A_FF, S_ref: float, kn: float):
     return D
 
 
-def condensed_tangent(state: RVEState, *, report: bool = False, sliding: str = "slide",
-                      mech_tol: float = 1e-9, dense_limit: int = _DENSE_LIMIT):
+def condensed_tangent(
+    state: RVEState,
+    *,
+    report: bool = False,
+    sliding: str = "slide",
+    mech_tol: float = 1e-9,
+    dense_limit: int = _DENSE_LIMIT,
+):
     """Static tangent D = dP/dF of the linearised contact network, (2, 2, 2, 2) [N/m].
 
     D_iJkL = (A_FF - A_Fq A_qq^-1 A_qF)_{iJ,kL} / S_ref, from S_ref P = sum_c f^c (x) F^-1 l^c
@@ -603,8 +655,9 @@ def condensed_tangent(state: RVEState, *, report: bool = False, sliding: str = "
         solver = "splu"
         if report and mech.get("condition") is None:
             # 1-norm condition estimate with the LU solves
-            inv = spla.LinearOperator((m, m), matvec=lu.solve, rmatvec=lambda b: lu.solve(b, trans="T"),
-                                      dtype=np.float64)
+            inv = spla.LinearOperator(
+                (m, m), matvec=lu.solve, rmatvec=lambda b: lu.solve(b, trans="T"), dtype=np.float64
+            )
             try:
                 mech["condition"] = float(spla.onenormest(inv) * spla.norm(A_qq, 1))
             except Exception:  # noqa: BLE001

@@ -12,6 +12,7 @@ Components not listed are prescribed as zero (no rotation):
 The test is a continuous quasi-static drive at the inertial number I (no relaxation between
 output points); every output point records the full stress and the micro-structure.
 """
+
 from __future__ import annotations
 
 import math
@@ -43,11 +44,19 @@ def curve_point(state: RVEState, info: rve.AdvanceInfo | None = None) -> dict:
     F = ms.F
     E = F - np.eye(2)
     return {
-        "E": E.tolist(), "sigma": ms.sigma.tolist(), "p": ms.p, "q": ms.q,
+        "E": E.tolist(),
+        "sigma": ms.sigma.tolist(),
+        "p": ms.p,
+        "q": ms.q,
         "q_over_p": ms.q / ms.p if ms.p > 0 else float("nan"),
-        "E_v": float(np.linalg.det(F) - 1.0), "phi": ms.phi, "z": ms.z, "z_nr": ms.z_nr,
-        "rattlers": ms.rattlers, "sliding_fraction": ms.sliding_fraction,
-        "skew": ms.skew, "kinetic_energy": ms.kinetic_energy,
+        "E_v": float(np.linalg.det(F) - 1.0),
+        "phi": ms.phi,
+        "z": ms.z,
+        "z_nr": ms.z_nr,
+        "rattlers": ms.rattlers,
+        "sliding_fraction": ms.sliding_fraction,
+        "skew": ms.skew,
+        "kinetic_energy": ms.kinetic_energy,
         "servo_error": None if info is None else info.servo_error,
     }
 
@@ -57,8 +66,9 @@ def columns(points: list[dict]) -> dict[str, list]:
     return {k: [pt[k] for pt in points] for k in points[0]} if points else {}
 
 
-def run_test(state: RVEState, test: str, strain: float, *, points: int = 50,
-             inertial_number: float | None = None, progress=None) -> dict:
+def run_test(
+    state: RVEState, test: str, strain: float, *, points: int = 50, inertial_number: float | None = None, progress=None
+) -> dict:
     """Run a direct element test from a prepared state to ``strain``; returns curves and costs."""
     if test not in TESTS:
         raise ValueError(f"test must be one of {TESTS}, got {test!r}")
@@ -82,5 +92,10 @@ def run_test(state: RVEState, test: str, strain: float, *, points: int = 50,
         curves.append(curve_point(st, info))
         if progress:
             progress(k, points)
-    return {"curves": curves, "dem_steps": steps, "wall_time_s": time.perf_counter() - t0,
-            "steps_per_point": n, "state": st}
+    return {
+        "curves": curves,
+        "dem_steps": steps,
+        "wall_time_s": time.perf_counter() - t0,
+        "steps_per_point": n,
+        "state": st,
+    }

@@ -46,6 +46,7 @@ starts, and the variation and the four perturbation runs are all driven with tha
 ``nsteps`` (so they can run in parallel). A model without ``steps_for`` still works in
 :func:`evaluate_point`: the perturbations then reuse ``extra["nsteps"]`` of the variation run.
 """
+
 from __future__ import annotations
 
 import dataclasses
@@ -56,8 +57,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from worker import models
-from worker.types import DriveResult
 from worker.params import check_relax_damping, check_relax_fire
+from worker.types import DriveResult
 
 __all__ = [
     "KL_ORDER",
@@ -113,8 +114,16 @@ def _positive(name: str, value) -> float:
 # The paper's Gauss-point settings: GaussOptions' own defaults (the API, the stability study).
 # The FE2 scenes' defaults differ where the time / error front moved them (macro.spec.TangentSpec:
 # inertial numbers 1.5e-4 / 1.5e-5, FIRE 2.0 relaxations).
-PAPER_SETTINGS = {"method": "rate", "df": 0.01, "eps": 2.0e-5, "inertial_iter": 1.5e-3, "inertial_tangent": 1.5e-4,
-                  "tol": 1.0e-5, "relax_damping": 0.0, "relax_fire": False}
+PAPER_SETTINGS = {
+    "method": "rate",
+    "df": 0.01,
+    "eps": 2.0e-5,
+    "inertial_iter": 1.5e-3,
+    "inertial_tangent": 1.5e-4,
+    "tol": 1.0e-5,
+    "relax_damping": 0.0,
+    "relax_fire": False,
+}
 
 # options added after runs were first stored, at the value that older runs meant
 ABSENT_AS = {"relax_fire": False, "eps_relative": None, "eps_floor": 2.0e-7, "eps_cap": 2.0e-5}
@@ -178,8 +187,7 @@ class GaussOptions:
     def __post_init__(self):
         if self.method not in METHODS:
             raise ValueError(f"method: must be one of {METHODS}, got {self.method!r}")
-        for name in ("df", "eps", "inertial_iter", "inertial_tangent", "tol", "fallback_floor", "eps_floor",
-                     "eps_cap"):
+        for name in ("df", "eps", "inertial_iter", "inertial_tangent", "tol", "fallback_floor", "eps_floor", "eps_cap"):
             object.__setattr__(self, name, _positive(name, getattr(self, name)))
         if self.eps_relative is not None:
             object.__setattr__(self, "eps_relative", _positive("eps_relative", self.eps_relative))
@@ -233,11 +241,17 @@ class RunDiagnostics:
     def from_summary(cls, label: str, d: dict) -> "RunDiagnostics":
         """From a run's :func:`summary` (or a farm task's result, the same keys)."""
         n = d.get("nsteps")
-        return cls(label=label, dem_steps=int(d.get("dem_steps", 0)), residual=float(d.get("residual", 0.0)),
-                   converged=bool(d.get("converged", True)), contacts_gained=int(d.get("contacts_gained", 0)),
-                   contacts_lost=int(d.get("contacts_lost", 0)),
-                   sliding_fraction=float(d.get("sliding_fraction", 0.0)),
-                   wall_time_s=float(d.get("wall_time_s", 0.0)), nsteps=None if n is None else int(n))
+        return cls(
+            label=label,
+            dem_steps=int(d.get("dem_steps", 0)),
+            residual=float(d.get("residual", 0.0)),
+            converged=bool(d.get("converged", True)),
+            contacts_gained=int(d.get("contacts_gained", 0)),
+            contacts_lost=int(d.get("contacts_lost", 0)),
+            sliding_fraction=float(d.get("sliding_fraction", 0.0)),
+            wall_time_s=float(d.get("wall_time_s", 0.0)),
+            nsteps=None if n is None else int(n),
+        )
 
     @classmethod
     def from_result(cls, label: str, r: DriveResult) -> "RunDiagnostics":
@@ -499,17 +513,22 @@ def plan(F_prev, F_trial, opts: GaussOptions, need_tangent: bool = True, method:
         return Plan(method, _tup(Fp), _tup(Ft), (base, RunSpec("condensed", "base", None)))
     eps = perturbation_size(Fp, Ft, opts)
     if method == "algorithmic":
-        runs = [base] + [RunSpec(f"algorithmic:{kl}", "committed", _tup(Ft + eps * _delta(kl)), opts.inertial_iter,
-                                 _tup(Ft)) for kl in KL_ORDER]
+        runs = [base] + [
+            RunSpec(f"algorithmic:{kl}", "committed", _tup(Ft + eps * _delta(kl)), opts.inertial_iter, _tup(Ft))
+            for kl in KL_ORDER
+        ]
         return Plan(method, _tup(Fp), _tup(Ft), tuple(runs), eps=eps)
     inc, fallback = increment(Fp, Ft, opts)
     F_V = Ft + opts.df * inc
     ratio = None if fallback else eps / (opts.df * float(np.max(np.abs(inc))))
     runs = [base, RunSpec("variation", "base", _tup(F_V), opts.inertial_tangent, _tup(F_V))]
-    runs += [RunSpec(f"perturbation:{kl}", "base", _tup(F_V + eps * _delta(kl)), opts.inertial_tangent, _tup(F_V))
-             for kl in KL_ORDER]
-    return Plan(method, _tup(Fp), _tup(Ft), tuple(runs), eps=eps, eps_ratio=ratio, fallback_used=fallback,
-                F_V=_tup(F_V))
+    runs += [
+        RunSpec(f"perturbation:{kl}", "base", _tup(F_V + eps * _delta(kl)), opts.inertial_tangent, _tup(F_V))
+        for kl in KL_ORDER
+    ]
+    return Plan(
+        method, _tup(Fp), _tup(Ft), tuple(runs), eps=eps, eps_ratio=ratio, fallback_used=fallback, F_V=_tup(F_V)
+    )
 
 
 def run_nsteps(model: str, spec: RunSpec, start_state) -> int | None:
@@ -531,8 +550,16 @@ def run(model: str, spec: RunSpec, start_state, opts: GaussOptions, nsteps: int 
     if nsteps is None:
         nsteps = run_nsteps(model, spec, start_state)
     drive = models.get_drive(model)
-    r = drive(start_state, np.array(spec.target), nsteps=nsteps, inertial_number=spec.inertial, tol=opts.tol,
-              max_relax_steps=opts.max_relax_steps, relax_damping=opts.relax_damping, relax_fire=opts.relax_fire)
+    r = drive(
+        start_state,
+        np.array(spec.target),
+        nsteps=nsteps,
+        inertial_number=spec.inertial,
+        tol=opts.tol,
+        max_relax_steps=opts.max_relax_steps,
+        relax_damping=opts.relax_damping,
+        relax_fire=opts.relax_fire,
+    )
     return _with_nsteps(r, nsteps)
 
 
@@ -540,14 +567,28 @@ def summary(result) -> dict:
     """The small part of a run's result that :func:`combine` needs (and a farm task returns):
     ``P`` (or ``D`` for a condensed tangent) and the run's diagnostics, plain values."""
     if not isinstance(result, DriveResult):
-        return {"D": np.asarray(result, dtype=np.float64), "dem_steps": 0, "residual": 0.0, "converged": True,
-                "wall_time_s": 0.0, "contacts_gained": 0, "contacts_lost": 0, "sliding_fraction": 0.0}
+        return {
+            "D": np.asarray(result, dtype=np.float64),
+            "dem_steps": 0,
+            "residual": 0.0,
+            "converged": True,
+            "wall_time_s": 0.0,
+            "contacts_gained": 0,
+            "contacts_lost": 0,
+            "sliding_fraction": 0.0,
+        }
     n = result.extra.get("nsteps")
-    return {"P": np.asarray(result.P, dtype=np.float64), "dem_steps": int(result.dem_steps),
-            "residual": float(result.residual), "converged": bool(result.converged),
-            "wall_time_s": float(result.wall_time_s), "contacts_gained": int(result.contacts_gained),
-            "contacts_lost": int(result.contacts_lost), "sliding_fraction": float(result.sliding_fraction),
-            "nsteps": None if n is None else int(n)}
+    return {
+        "P": np.asarray(result.P, dtype=np.float64),
+        "dem_steps": int(result.dem_steps),
+        "residual": float(result.residual),
+        "converged": bool(result.converged),
+        "wall_time_s": float(result.wall_time_s),
+        "contacts_gained": int(result.contacts_gained),
+        "contacts_lost": int(result.contacts_lost),
+        "sliding_fraction": float(result.sliding_fraction),
+        "nsteps": None if n is None else int(n),
+    }
 
 
 def combine(p: Plan, results: dict, base: DriveResult | None = None) -> "GaussResult":
@@ -579,10 +620,18 @@ def combine(p: Plan, results: dict, base: DriveResult | None = None) -> "GaussRe
     nsteps = None
     if p.method in ("rate", "algorithmic"):
         nsteps = res[p.tangent_runs[0].label].get("nsteps")
-    return GaussResult(P=P, D=D, base=base, runs=runs, method=p.method,
-                       eps_ratio=p.eps_ratio, fallback_used=p.fallback_used,
-                       F_V=None if p.F_V is None else np.array(p.F_V), nsteps=None if nsteps is None else int(nsteps),
-                       eps=p.eps)
+    return GaussResult(
+        P=P,
+        D=D,
+        base=base,
+        runs=runs,
+        method=p.method,
+        eps_ratio=p.eps_ratio,
+        fallback_used=p.fallback_used,
+        F_V=None if p.F_V is None else np.array(p.F_V),
+        nsteps=None if nsteps is None else int(nsteps),
+        eps=p.eps,
+    )
 
 
 # --------------------------------------------------------------------------- single runs
@@ -610,9 +659,16 @@ def base_step(model: str, committed_state, F_trial, opts: GaussOptions) -> Drive
     F_trial = _check_F("F_trial", F_trial)
     spec = plan(F_trial, F_trial, opts, need_tangent=False).runs[0]
     drive = models.get_drive(model)
-    return drive(committed_state, F_trial, nsteps=None, inertial_number=spec.inertial, tol=opts.tol,
-                 max_relax_steps=opts.max_relax_steps, relax_damping=opts.relax_damping,
-                 relax_fire=opts.relax_fire)
+    return drive(
+        committed_state,
+        F_trial,
+        nsteps=None,
+        inertial_number=spec.inertial,
+        tol=opts.tol,
+        max_relax_steps=opts.max_relax_steps,
+        relax_damping=opts.relax_damping,
+        relax_fire=opts.relax_fire,
+    )
 
 
 def variation_target(F_prev, F_trial, opts: GaussOptions) -> tuple[np.ndarray, bool]:
@@ -651,7 +707,9 @@ def tangent_nsteps(model: str, base_state, F_prev, F_trial, opts: GaussOptions) 
     return n
 
 
-def variation_run(model: str, base_state, F_prev, F_trial, opts: GaussOptions, nsteps: int | None = None) -> DriveResult:
+def variation_run(
+    model: str, base_state, F_prev, F_trial, opts: GaussOptions, nsteps: int | None = None
+) -> DriveResult:
     """Variation run of the plan: drive the base state B to F_V at ``opts.inertial_tangent``."""
     return run(model, plan(F_prev, F_trial, opts, method="rate").run_spec("variation"), base_state, opts, nsteps)
 
@@ -662,8 +720,9 @@ def perturbation_target(F_V, kl, opts: GaussOptions, eps: float | None = None) -
     return _check_F("F_V", F_V) + (opts.eps if eps is None else eps) * _delta(kl)
 
 
-def perturbation_run(model: str, base_state, F_prev, F_trial, kl, opts: GaussOptions,
-                     nsteps: int | None = None) -> DriveResult:
+def perturbation_run(
+    model: str, base_state, F_prev, F_trial, kl, opts: GaussOptions, nsteps: int | None = None
+) -> DriveResult:
     """Perturbation run kL of the plan: drive B to F_V + eps Delta^kL over the variation's steps."""
     label = f"perturbation:{KL_ORDER[_kl_index(kl)]}"
     return run(model, plan(F_prev, F_trial, opts, method="rate").run_spec(label), base_state, opts, nsteps)
@@ -705,8 +764,9 @@ def condensed_tangent(model: str, state) -> np.ndarray:
     return D
 
 
-def evaluate_point(model: str, committed_state, F_prev, F_trial, opts: GaussOptions,
-                   need_tangent: bool = True) -> GaussResult:
+def evaluate_point(
+    model: str, committed_state, F_prev, F_trial, opts: GaussOptions, need_tangent: bool = True
+) -> GaussResult:
     """Base run and, when asked, the tangent of one Gauss point, all in this process: the runs
     of :func:`plan`, executed by :func:`run` in order, then :func:`combine`.
 
@@ -729,14 +789,14 @@ def evaluate_point(model: str, committed_state, F_prev, F_trial, opts: GaussOpti
     GaussResult
     """
     opts = _check_opts(opts)
-    models.get_module(model)               # an unknown model is named before any work
+    models.get_module(model)  # an unknown model is named before any work
     p = plan(F_prev, F_trial, opts, need_tangent)
     if p.fallback_used:
         log.debug("zero increment: variation along fallback_floor * fallback_direction")
     results = {}
     base = run(model, p.runs[0], committed_state, opts)
     results["base"] = base
-    shared = None      # a model without steps_for: the perturbations take the variation's count
+    shared = None  # a model without steps_for: the perturbations take the variation's count
     for r in p.tangent_runs:
         start = committed_state if r.start == "committed" else base.state
         n = shared if r.label.startswith("perturbation") else None

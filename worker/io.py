@@ -1,4 +1,5 @@
 """Saving and loading RVE states as ``.npz`` (numeric arrays only, never pickle)."""
+
 from __future__ import annotations
 
 import os

@@ -49,6 +49,7 @@ component (PI: e = (sigma_target - sigma_c) / sigma0, dF_c/dt = g (e + int e dt/
 capped; the integral ``sint`` is part of the state), mode 2 (xx only)
 isochoric F_xx = 1 / F_yy.
 """
+
 from __future__ import annotations
 
 import numpy as np
@@ -61,6 +62,7 @@ VERLET = 1
 _C0 = 1.0 / 6.0
 _C1 = 5.0 / 6.0
 _C3 = 1.0 / 3.0
+
 
 @njit(cache=True, nogil=True)
 def _perp_widths(h):
@@ -288,16 +290,87 @@ def pair_damping(pi, pj, mass, eta_fac):
 
 
 @njit(cache=True, nogil=True)
-def contact_forces(s, v, w, radius, mass, h, hdot, pi, pj, pn, pft, pfn,
-                   kn, kt, eta_fac, mu, attractive, dt, update_history, f, t, ncont, stress):
+def contact_forces(
+    s,
+    v,
+    w,
+    radius,
+    mass,
+    h,
+    hdot,
+    pi,
+    pj,
+    pn,
+    pft,
+    pfn,
+    kn,
+    kt,
+    eta_fac,
+    mu,
+    attractive,
+    dt,
+    update_history,
+    f,
+    t,
+    ncont,
+    stress,
+):
     """Contact forces, torques, counts and Love stress sum: see :func:`contact_forces_p`."""
-    return contact_forces_p(s, v, w, radius, mass, h, hdot, pi, pj, pn, pft, pfn, kn, kt, eta_fac, mu,
-                            attractive, dt, update_history, f, t, ncont, stress, np.zeros(0))
+    return contact_forces_p(
+        s,
+        v,
+        w,
+        radius,
+        mass,
+        h,
+        hdot,
+        pi,
+        pj,
+        pn,
+        pft,
+        pfn,
+        kn,
+        kt,
+        eta_fac,
+        mu,
+        attractive,
+        dt,
+        update_history,
+        f,
+        t,
+        ncont,
+        stress,
+        np.zeros(0),
+    )
 
 
 @njit(cache=True, nogil=True, error_model="numpy")
-def contact_forces_p(s, v, w, radius, mass, h, hdot, pi, pj, pn, pft, pfn,
-                     kn, kt, eta_fac, mu, attractive, dt, update_history, f, t, ncont, stress, peta):
+def contact_forces_p(
+    s,
+    v,
+    w,
+    radius,
+    mass,
+    h,
+    hdot,
+    pi,
+    pj,
+    pn,
+    pft,
+    pfn,
+    kn,
+    kt,
+    eta_fac,
+    mu,
+    attractive,
+    dt,
+    update_history,
+    f,
+    t,
+    ncont,
+    stress,
+    peta,
+):
     """Contact forces, torques, force-carrying contact counts and Love stress sum (unnormalised).
 
     ``pft`` (tangential force, history) is advanced by k_t v_t dt when ``update_history``;
@@ -440,8 +513,31 @@ def _stored_residuals(s, v, w, radius, mass, h, pi, pj, pn, pft, kn, kt, eta_fac
     stress = np.zeros((2, 2))
     pft2 = pft.copy()
     pfn2 = np.zeros(pft.shape[0])
-    contact_forces(s, v, w, radius, mass, h, np.zeros((2, 2)), pi, pj, pn, pft2, pfn2,
-                   kn, kt, eta_fac, mu, attractive, dt, False, f, tq, nc, stress)
+    contact_forces(
+        s,
+        v,
+        w,
+        radius,
+        mass,
+        h,
+        np.zeros((2, 2)),
+        pi,
+        pj,
+        pn,
+        pft2,
+        pfn2,
+        kn,
+        kt,
+        eta_fac,
+        mu,
+        attractive,
+        dt,
+        False,
+        f,
+        tq,
+        nc,
+        stress,
+    )
     return residuals(f, tq, radius, pi, pj, pfn2, pft2, nc, sigma0)
 
 
@@ -449,24 +545,24 @@ def _stored_residuals(s, v, w, radius, mass, h, pi, pj, pn, pft, kn, kt, eta_fac
 # algorithm 2 with the semi-implicit Euler step, their published parameters. The time step adapts
 # between FIRE_DT_MIN dt0 and the cap dt_max (DemParams.fire_dt_max) and goes back to the state's
 # own dt when the relaxation ends.
-FIRE_N_DELAY = 20          # downhill steps before dt may grow and alpha shrink
-FIRE_F_INC = 1.1           # dt growth factor
-FIRE_F_DEC = 0.5           # dt cut on an uphill step
-FIRE_ALPHA0 = 0.25         # alpha_start
-FIRE_FALPHA = 0.99         # alpha decay
-FIRE_DT_MIN = 0.02         # dt_min as a fraction of the state's dt
-FIRE_N_NEG_MAX = 2000      # uphill steps in a row that end the relaxation (reported as the step cap)
+FIRE_N_DELAY = 20  # downhill steps before dt may grow and alpha shrink
+FIRE_F_INC = 1.1  # dt growth factor
+FIRE_F_DEC = 0.5  # dt cut on an uphill step
+FIRE_ALPHA0 = 0.25  # alpha_start
+FIRE_FALPHA = 0.99  # alpha decay
+FIRE_DT_MIN = 0.02  # dt_min as a fraction of the state's dt
+FIRE_N_NEG_MAX = 2000  # uphill steps in a row that end the relaxation (reported as the step cap)
 
 # indices of the results vector returned by ``advance`` and ``fire_relax``
 RES_STEPS = 0
-RES_STATUS = 1        # 0 ok (drive done or relaxation converged), 1 step cap, 2 NaN, 3 cell too narrow
-RES_RF = 2            # force residual
-RES_RT = 3            # torque residual
-RES_SERVO = 4         # max relative servo error
+RES_STATUS = 1  # 0 ok (drive done or relaxation converged), 1 step cap, 2 NaN, 3 cell too narrow
+RES_RF = 2  # force residual
+RES_RT = 3  # torque residual
+RES_SERVO = 4  # max relative servo error
 RES_REBUILDS = 5
 RES_FLIPS = 6
-RES_DT = 7            # time step of the last step [s] (FIRE: the adapted one)
-RES_TIME = 8          # time integrated [s]
+RES_DT = 7  # time step of the last step [s] (FIRE: the adapted one)
+RES_TIME = 8  # time integrated [s]
 RES_LEN = 9
 
 
@@ -481,8 +577,9 @@ def _current_F(h, h_ref, Fc):
 
 
 @njit(cache=True, nogil=True)
-def _cell_update(Fc, mode, F_start, F_end, target, sig, ctrl, sint, relax, step, nsteps, dt,
-                 h, h_ref, h_new, hdot, hmid, hmid_inv):
+def _cell_update(
+    Fc, mode, F_start, F_end, target, sig, ctrl, sint, relax, step, nsteps, dt, h, h_ref, h_new, hdot, hmid, hmid_inv
+):
     """The cell at t + dt: prescribed components linear in steps (held at F_end when relaxing),
     servo components by the PI law; sets h, hdot (cell rate of the step), hmid and its inverse.
     ``ctrl`` = (sigma0, t_inertial, gain, max_rate, t_integral)."""
@@ -521,8 +618,29 @@ def _cell_update(Fc, mode, F_start, F_end, target, sig, ctrl, sint, relax, step,
 
 
 @njit(cache=True, nogil=True)
-def _list_update(s, radius, mass, eta_fac, h, h_ref, hmid, hmid_inv, hdot, hb_inv, s_build, h_build,
-                 pi, pj, pn, pft, pfn, peta, skin, cut, flip_thresh):
+def _list_update(
+    s,
+    radius,
+    mass,
+    eta_fac,
+    h,
+    h_ref,
+    hmid,
+    hmid_inv,
+    hdot,
+    hb_inv,
+    s_build,
+    h_build,
+    pi,
+    pj,
+    pn,
+    pft,
+    pfn,
+    peta,
+    skin,
+    cut,
+    flip_thresh,
+):
     """Neighbour-list check: 2 max fluctuation displacement + |h h_b^-1 - I| cut < skin, else a
     rebuild (with the cell reduction and the wrap). Returns (pi, pj, pn, pft, pfn, peta, rebuilt,
     flips, narrow): the (possibly new) pair arrays, 0/1, the elementary flips, the cell too narrow."""
@@ -567,8 +685,13 @@ def _list_update(s, radius, mass, eta_fac, h, h_ref, hmid, hmid_inv, hdot, hb_in
 @njit(cache=True, nogil=True)
 def _all_finite(s, v, w):
     for i in range(s.shape[0]):
-        if not (np.isfinite(s[i, 0]) and np.isfinite(s[i, 1]) and np.isfinite(v[i, 0])
-                and np.isfinite(v[i, 1]) and np.isfinite(w[i])):
+        if not (
+            np.isfinite(s[i, 0])
+            and np.isfinite(s[i, 1])
+            and np.isfinite(v[i, 0])
+            and np.isfinite(v[i, 1])
+            and np.isfinite(w[i])
+        ):
             return False
     return True
 
@@ -597,9 +720,41 @@ def _sigma(stress, h, sig):
 
 
 @njit(cache=True, nogil=True, error_model="numpy")
-def advance(s, v, a, b, w, wa, wb, radius, mass, inertia, h, h_ref, pairs, s_build, h_build,
-            law, dt, skin, integrator, mode, F_start, F_end, target, ctrl, sint, hdot_out,
-            nsteps, relax, tol, servo_tol, check_every, flip_thresh, relax_damping):
+def advance(
+    s,
+    v,
+    a,
+    b,
+    w,
+    wa,
+    wb,
+    radius,
+    mass,
+    inertia,
+    h,
+    h_ref,
+    pairs,
+    s_build,
+    h_build,
+    law,
+    dt,
+    skin,
+    integrator,
+    mode,
+    F_start,
+    F_end,
+    target,
+    ctrl,
+    sint,
+    hdot_out,
+    nsteps,
+    relax,
+    tol,
+    servo_tol,
+    check_every,
+    flip_thresh,
+    relax_damping,
+):
     """Integrate the cell for up to ``nsteps`` steps at a fixed time step, in compiled code.
 
     Drive (``relax`` false): prescribed components of F go linearly from F_start to F_end over
@@ -647,8 +802,32 @@ def advance(s, v, a, b, w, wa, wb, radius, mass, inertia, h, h_ref, pairs, s_bui
     # stress at the current state (servo needs it before the first step)
     sig = np.zeros((2, 2))
     peta = pair_damping(pi, pj, mass, eta_fac)
-    contact_forces_p(s, v, w, radius, mass, h, hdot, pi, pj, pn, pft.copy(), pfn,
-                     kn, kt, eta_fac, mu, attractive, dt, False, f, tq, ncont, stress, peta)
+    contact_forces_p(
+        s,
+        v,
+        w,
+        radius,
+        mass,
+        h,
+        hdot,
+        pi,
+        pj,
+        pn,
+        pft.copy(),
+        pfn,
+        kn,
+        kt,
+        eta_fac,
+        mu,
+        attractive,
+        dt,
+        False,
+        f,
+        tq,
+        ncont,
+        stress,
+        peta,
+    )
     _sigma(stress, h, sig)
 
     step = 0
@@ -659,8 +838,26 @@ def advance(s, v, a, b, w, wa, wb, radius, mass, inertia, h, h_ref, pairs, s_bui
     rebuilds = 0
     flips = 0
     while step < nsteps:
-        _cell_update(Fc, mode, F_start, F_end, target, sig, ctrl, sint, relax, step, nsteps, dt,
-                     h, h_ref, h_new, hdot, hmid, hmid_inv)
+        _cell_update(
+            Fc,
+            mode,
+            F_start,
+            F_end,
+            target,
+            sig,
+            ctrl,
+            sint,
+            relax,
+            step,
+            nsteps,
+            dt,
+            h,
+            h_ref,
+            h_new,
+            hdot,
+            hmid,
+            hmid_inv,
+        )
 
         # ---- predict / first half kick, and move
         if integrator == GEAR:
@@ -682,8 +879,28 @@ def advance(s, v, a, b, w, wa, wb, radius, mass, inertia, h, h_ref, pairs, s_bui
             s[i, 1] += hmid_inv[1, 0] * du[i, 0] + hmid_inv[1, 1] * du[i, 1]
 
         pi, pj, pn, pft, pfn, peta, rb, nfl, narrow = _list_update(
-            s, radius, mass, eta_fac, h, h_ref, hmid, hmid_inv, hdot, hb_inv, s_build, h_build,
-            pi, pj, pn, pft, pfn, peta, skin, cut, flip_thresh)
+            s,
+            radius,
+            mass,
+            eta_fac,
+            h,
+            h_ref,
+            hmid,
+            hmid_inv,
+            hdot,
+            hb_inv,
+            s_build,
+            h_build,
+            pi,
+            pj,
+            pn,
+            pft,
+            pfn,
+            peta,
+            skin,
+            cut,
+            flip_thresh,
+        )
         flips += nfl
         rebuilds += rb
         if narrow:
@@ -691,8 +908,32 @@ def advance(s, v, a, b, w, wa, wb, radius, mass, inertia, h, h_ref, pairs, s_bui
             break
 
         # ---- forces at the new (predicted) state
-        contact_forces_p(s, v, w, radius, mass, h, hdot, pi, pj, pn, pft, pfn,
-                         kn, kt, eta_fac, mu, attractive, dt, True, f, tq, ncont, stress, peta)
+        contact_forces_p(
+            s,
+            v,
+            w,
+            radius,
+            mass,
+            h,
+            hdot,
+            pi,
+            pj,
+            pn,
+            pft,
+            pfn,
+            kn,
+            kt,
+            eta_fac,
+            mu,
+            attractive,
+            dt,
+            True,
+            f,
+            tq,
+            ncont,
+            stress,
+            peta,
+        )
         _sigma(stress, h, sig)
         if relax and relax_damping > 0.0:
             _local_damping(f, tq, v, w, relax_damping)
@@ -730,8 +971,9 @@ def advance(s, v, a, b, w, wa, wb, radius, mass, inertia, h, h_ref, pairs, s_bui
                 break
             if relax:
                 # residual of the stored (corrected) state, not of the predicted one
-                rf, rt = _stored_residuals(s, v, w, radius, mass, h, pi, pj, pn, pft, kn, kt, eta_fac, mu,
-                                           attractive, dt, sigma0)
+                rf, rt = _stored_residuals(
+                    s, v, w, radius, mass, h, pi, pj, pn, pft, kn, kt, eta_fac, mu, attractive, dt, sigma0
+                )
                 serr = _servo_error(mode, sig, target, sigma0)
                 if rf < tol and rt < tol and serr < servo_tol:
                     status = 0
@@ -740,8 +982,9 @@ def advance(s, v, a, b, w, wa, wb, radius, mass, inertia, h, h_ref, pairs, s_bui
         status = 0
     # a relaxation checked its last step already; a drive reports the residual it ends with
     if not relax and status != 3 and status != 2:
-        rf, rt = _stored_residuals(s, v, w, radius, mass, h, pi, pj, pn, pft, kn, kt, eta_fac, mu,
-                                   attractive, dt, sigma0)
+        rf, rt = _stored_residuals(
+            s, v, w, radius, mass, h, pi, pj, pn, pft, kn, kt, eta_fac, mu, attractive, dt, sigma0
+        )
         serr = _servo_error(mode, sig, target, sigma0)
     for r in range(2):
         for q in range(2):
@@ -759,9 +1002,39 @@ def advance(s, v, a, b, w, wa, wb, radius, mass, inertia, h, h_ref, pairs, s_bui
 
 
 @njit(cache=True, nogil=True, error_model="numpy")
-def fire_relax(s, v, a, b, w, wa, wb, radius, mass, inertia, h, h_ref, pairs, s_build,
-               h_build, law, dt0, dt_max, skin, mode, F_end, target, ctrl, sint, hdot_out,
-               nsteps, tol, servo_tol, check_every, flip_thresh, relax_damping):
+def fire_relax(
+    s,
+    v,
+    a,
+    b,
+    w,
+    wa,
+    wb,
+    radius,
+    mass,
+    inertia,
+    h,
+    h_ref,
+    pairs,
+    s_build,
+    h_build,
+    law,
+    dt0,
+    dt_max,
+    skin,
+    mode,
+    F_end,
+    target,
+    ctrl,
+    sint,
+    hdot_out,
+    nsteps,
+    tol,
+    servo_tol,
+    check_every,
+    flip_thresh,
+    relax_damping,
+):
     """FIRE 2.0 relaxation (Guenole et al. 2020, algorithm 2, semi-implicit Euler) at fixed
     prescribed F (servo components active), up to ``nsteps`` steps, entirely in compiled code.
 
@@ -811,8 +1084,32 @@ def fire_relax(s, v, a, b, w, wa, wb, radius, mass, inertia, h, h_ref, pairs, s_
     peta = pair_damping(pi, pj, mass, eta_fac)
     # forces at the starting state without a cell rate (as advance: the cell is held or servoed
     # from here), history untouched (the step that led here updated it)
-    contact_forces_p(s, v, w, radius, mass, h, hdot, pi, pj, pn, pft.copy(), pfn,
-                     kn, kt, eta_fac, mu, attractive, dt0, False, f, tq, ncont, stress, peta)
+    contact_forces_p(
+        s,
+        v,
+        w,
+        radius,
+        mass,
+        h,
+        hdot,
+        pi,
+        pj,
+        pn,
+        pft.copy(),
+        pfn,
+        kn,
+        kt,
+        eta_fac,
+        mu,
+        attractive,
+        dt0,
+        False,
+        f,
+        tq,
+        ncont,
+        stress,
+        peta,
+    )
     _sigma(stress, h, sig)
 
     dt = dt0
@@ -858,12 +1155,54 @@ def fire_relax(s, v, a, b, w, wa, wb, radius, mass, inertia, h, h_ref, pairs, s_
                 v[i, 0] = 0.0
                 v[i, 1] = 0.0
                 w[i] = 0.0
-            contact_forces_p(s, v, w, radius, mass, h, hdot, pi, pj, pn, pft.copy(), pfn,
-                             kn, kt, eta_fac, mu, attractive, dt, False, f, tq, ncont, stress, peta)
+            contact_forces_p(
+                s,
+                v,
+                w,
+                radius,
+                mass,
+                h,
+                hdot,
+                pi,
+                pj,
+                pn,
+                pft.copy(),
+                pfn,
+                kn,
+                kt,
+                eta_fac,
+                mu,
+                attractive,
+                dt,
+                False,
+                f,
+                tq,
+                ncont,
+                stress,
+                peta,
+            )
 
         # ---- the cell at t + dt (servo components only move it)
-        _cell_update(Fc, mode, F_end, F_end, target, sig, ctrl, sint, True, step, nsteps, dt,
-                     h, h_ref, h_new, hdot, hmid, hmid_inv)
+        _cell_update(
+            Fc,
+            mode,
+            F_end,
+            F_end,
+            target,
+            sig,
+            ctrl,
+            sint,
+            True,
+            step,
+            nsteps,
+            dt,
+            h,
+            h_ref,
+            h_new,
+            hdot,
+            hmid,
+            hmid_inv,
+        )
         if relax_damping > 0.0:
             _local_damping(f, tq, v, w, relax_damping)
 
@@ -893,15 +1232,59 @@ def fire_relax(s, v, a, b, w, wa, wb, radius, mass, inertia, h, h_ref, pairs, s_
         time_ += dt
 
         pi, pj, pn, pft, pfn, peta, rb, nfl, narrow = _list_update(
-            s, radius, mass, eta_fac, h, h_ref, hmid, hmid_inv, hdot, hb_inv, s_build, h_build,
-            pi, pj, pn, pft, pfn, peta, skin, cut, flip_thresh)
+            s,
+            radius,
+            mass,
+            eta_fac,
+            h,
+            h_ref,
+            hmid,
+            hmid_inv,
+            hdot,
+            hb_inv,
+            s_build,
+            h_build,
+            pi,
+            pj,
+            pn,
+            pft,
+            pfn,
+            peta,
+            skin,
+            cut,
+            flip_thresh,
+        )
         flips += nfl
         rebuilds += rb
         if narrow:
             status = 3
             break
-        contact_forces_p(s, v, w, radius, mass, h, hdot, pi, pj, pn, pft, pfn,
-                         kn, kt, eta_fac, mu, attractive, dt, True, f, tq, ncont, stress, peta)
+        contact_forces_p(
+            s,
+            v,
+            w,
+            radius,
+            mass,
+            h,
+            hdot,
+            pi,
+            pj,
+            pn,
+            pft,
+            pfn,
+            kn,
+            kt,
+            eta_fac,
+            mu,
+            attractive,
+            dt,
+            True,
+            f,
+            tq,
+            ncont,
+            stress,
+            peta,
+        )
         _sigma(stress, h, sig)
 
         step += 1
@@ -909,16 +1292,41 @@ def fire_relax(s, v, a, b, w, wa, wb, radius, mass, inertia, h, h_ref, pairs, s_
             if not _all_finite(s, v, w):
                 status = 2
                 break
-            rf, rt = _stored_residuals(s, v, w, radius, mass, h, pi, pj, pn, pft, kn, kt, eta_fac, mu,
-                                       attractive, dt, sigma0)
+            rf, rt = _stored_residuals(
+                s, v, w, radius, mass, h, pi, pj, pn, pft, kn, kt, eta_fac, mu, attractive, dt, sigma0
+            )
             serr = _servo_error(mode, sig, target, sigma0)
             if rf < tol and rt < tol and serr < servo_tol:
                 status = 0
                 break
     if status == 1 or status == 0:
         # the stored state's accelerations, for the drive that follows
-        contact_forces_p(s, v, w, radius, mass, h, hdot, pi, pj, pn, pft.copy(), pfn,
-                         kn, kt, eta_fac, mu, attractive, dt0, False, f, tq, ncont, stress, peta)
+        contact_forces_p(
+            s,
+            v,
+            w,
+            radius,
+            mass,
+            h,
+            hdot,
+            pi,
+            pj,
+            pn,
+            pft.copy(),
+            pfn,
+            kn,
+            kt,
+            eta_fac,
+            mu,
+            attractive,
+            dt0,
+            False,
+            f,
+            tq,
+            ncont,
+            stress,
+            peta,
+        )
         for i in range(n):
             for d in range(2):
                 a[i, d] = f[i, d] / mass[i]

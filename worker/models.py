@@ -14,6 +14,7 @@ Interface a model module must provide (see ``docs/gauss.md``):
   submitted in parallel with a step count known in advance;
 - optionally ``condensed_tangent(state) -> (2, 2, 2, 2)`` for ``method = "condensed"``.
 """
+
 from __future__ import annotations
 
 import importlib

@@ -4,12 +4,13 @@ Option names follow docs/design.md section 5 (``--n``, ``--seed``, ``--mu``, ``-
 ``--kappa``, ``--kt-ratio``, ``--damping``, ``--rho``, ``--inertial-number``, ``--tol``,
 ``--integrator``, ``--dt-factor``); the dataclass fields are the same names with underscores.
 """
+
 from __future__ import annotations
 
 import dataclasses
 import json
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -114,8 +115,21 @@ class DemParams:
             raise ValueError(f"DEM parameter r_min must be > 0, got {self.r_min}")
         if self.r_max < self.r_min:
             raise ValueError(f"DEM parameter r_max must be >= r_min = {self.r_min}, got {self.r_max}")
-        _positive(self, "rho", "sigma0", "kappa", "kt_ratio", "inertial_number",
-                  "prep_inertial_number", "tol", "servo_tol", "servo_gain", "servo_ti", "servo_max_i", "skin")
+        _positive(
+            self,
+            "rho",
+            "sigma0",
+            "kappa",
+            "kt_ratio",
+            "inertial_number",
+            "prep_inertial_number",
+            "tol",
+            "servo_tol",
+            "servo_gain",
+            "servo_ti",
+            "servo_max_i",
+            "skin",
+        )
         if self.mu < 0.0:
             raise ValueError(f"DEM parameter mu must be >= 0, got {self.mu}")
         if self.mu_prep < 0.0:
@@ -129,13 +143,16 @@ class DemParams:
             if not 0.0 < self.dt_factor <= lim:
                 raise ValueError(
                     f"DEM parameter dt_factor must be in (0, {lim}] for integrator {self.integrator} "
-                    f"(measured stability limit with near-critical damping), got {self.dt_factor}")
+                    f"(measured stability limit with near-critical damping), got {self.dt_factor}"
+                )
         if self.inertial_number > 0.5:
             raise ValueError(f"DEM parameter inertial_number must be <= 0.5 (quasi-static), got {self.inertial_number}")
         check_relax_damping(self.relax_damping, "DEM parameter relax_damping")
         if not 0.0 < self.fire_dt_max <= FIRE_DT_MAX_LIMIT:
-            raise ValueError(f"DEM parameter fire_dt_max must be in (0, {FIRE_DT_MAX_LIMIT}] (units of "
-                             f"sqrt(m/k_n)), got {self.fire_dt_max}")
+            raise ValueError(
+                f"DEM parameter fire_dt_max must be in (0, {FIRE_DT_MAX_LIMIT}] (units of "
+                f"sqrt(m/k_n)), got {self.fire_dt_max}"
+            )
         if not self.flip_tilt > 0.5:
             raise ValueError(f"DEM parameter flip_tilt must be > 0.5, got {self.flip_tilt}")
         for name in ("max_relax_steps", "max_prep_steps", "check_every"):
@@ -195,10 +212,24 @@ class DemParams:
     def describe(self) -> dict:
         """Every setting with its unit (for ``result.json`` ``params``)."""
         units = {
-            "r_min": "m", "r_max": "m", "rho": "kg/m^3", "sigma0": "N/m", "skin": "m",
-            "kappa": "1", "kt_ratio": "1", "mu": "1", "mu_prep": "1", "damping": "1 (zeta)",
-            "dt_factor": "sqrt(m_min/k_n)", "inertial_number": "1", "prep_inertial_number": "1",
-            "tol": "1", "servo_tol": "sigma0", "servo_gain": "1", "servo_ti": "t_I", "servo_max_i": "1",
+            "r_min": "m",
+            "r_max": "m",
+            "rho": "kg/m^3",
+            "sigma0": "N/m",
+            "skin": "m",
+            "kappa": "1",
+            "kt_ratio": "1",
+            "mu": "1",
+            "mu_prep": "1",
+            "damping": "1 (zeta)",
+            "dt_factor": "sqrt(m_min/k_n)",
+            "inertial_number": "1",
+            "prep_inertial_number": "1",
+            "tol": "1",
+            "servo_tol": "sigma0",
+            "servo_gain": "1",
+            "servo_ti": "t_I",
+            "servo_max_i": "1",
             "fire_dt_max": "sqrt(m/k_n)",
         }
         out = {}

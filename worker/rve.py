@@ -10,6 +10,7 @@ Control of a drive: a dict with, per component name in ("xx", "xy", "yx", "yy"),
 The rate of a drive follows from the inertial number: the largest absolute component of the
 prescribed increment of F per unit time equals I / t_I, t_I = sqrt(<m> / sigma0).
 """
+
 from __future__ import annotations
 
 import dataclasses
@@ -31,10 +32,6 @@ COMPONENTS = ("xx", "xy", "yx", "yy")
 _COMP_INDEX = {c: k for k, c in enumerate(COMPONENTS)}
 
 
-class NotConverged(RuntimeError):
-    """Raised only where a caller asked for a hard failure; drives report ``converged`` instead."""
-
-
 # --------------------------------------------------------------------------- sample creation
 def make_gas(params: DemParams) -> RVEState:
     """Random granular gas: discs on a jittered square lattice in a square periodic cell."""
@@ -52,18 +49,37 @@ def make_gas(params: DemParams) -> RVEState:
     s = np.mod(x / length, 1.0)
     cut = 2.0 * p.r_max + p.skin
     # the compacted cell (solid fraction about 0.85) must stay wider than 2 (2 r_max + skin)
-    if math.sqrt(np.sum(np.pi * radius ** 2) / 0.85) < 2.0 * cut:
+    if math.sqrt(np.sum(np.pi * radius**2) / 0.85) < 2.0 * cut:
         raise ValueError(
             f"DEM parameter n = {p.n} gives a cell too narrow for its discs: the perpendicular widths "
-            f"must stay above 2 (2 r_max + skin) = {2 * cut:.4g} m")
+            f"must stay above 2 (2 r_max + skin) = {2 * cut:.4g} m"
+        )
     z2 = np.zeros((p.n, 2))
     z1 = np.zeros(p.n)
     pi, pj, pn = K.build_pairs(s, radius, h, p.skin)
-    st = RVEState(s=s, v=z2.copy(), a=z2.copy(), b=z2.copy(), w=z1.copy(), wa=z1.copy(), wb=z1.copy(),
-                  radius=radius, h=h, h_ref=h.copy(), hdot=np.zeros((2, 2)), pi=pi, pj=pj, pn=pn,
-                  pft=np.zeros(pi.shape[0]), pfn=np.zeros(pi.shape[0]),
-                  s_build=s.copy(), h_build=h.copy(), servo_int=np.zeros(4),
-                  servo_target=np.full(4, np.nan), params=p)
+    st = RVEState(
+        s=s,
+        v=z2.copy(),
+        a=z2.copy(),
+        b=z2.copy(),
+        w=z1.copy(),
+        wa=z1.copy(),
+        wb=z1.copy(),
+        radius=radius,
+        h=h,
+        h_ref=h.copy(),
+        hdot=np.zeros((2, 2)),
+        pi=pi,
+        pj=pj,
+        pn=pn,
+        pft=np.zeros(pi.shape[0]),
+        pfn=np.zeros(pi.shape[0]),
+        s_build=s.copy(),
+        h_build=h.copy(),
+        servo_int=np.zeros(4),
+        servo_target=np.full(4, np.nan),
+        params=p,
+    )
     return st
 
 
@@ -80,31 +96,51 @@ def make_state(x, radius, h, params: DemParams, v=None, w=None) -> RVEState:
     cut = 2.0 * radius.max() + params.skin
     w1, w2 = K._perp_widths(h)
     if min(w1, w2) < 2.0 * cut:
-        raise ValueError(f"cell too narrow for its discs: perpendicular widths {min(w1, w2):.4g} m must stay "
-                         f"above 2 (2 r_max + skin) = {2 * cut:.4g} m")
+        raise ValueError(
+            f"cell too narrow for its discs: perpendicular widths {min(w1, w2):.4g} m must stay "
+            f"above 2 (2 r_max + skin) = {2 * cut:.4g} m"
+        )
     s = np.mod(np.linalg.solve(h, x.T).T, 1.0)
     pi, pj, pn = K.build_pairs(s, radius, h, params.skin)
     z2 = np.zeros((n, 2))
     z1 = np.zeros(n)
-    return RVEState(s=s, v=z2.copy() if v is None else np.array(v, dtype=np.float64), a=z2.copy(), b=z2.copy(),
-                    w=z1.copy() if w is None else np.array(w, dtype=np.float64), wa=z1.copy(), wb=z1.copy(),
-                    radius=radius.copy(), h=h.copy(), h_ref=h.copy(), hdot=np.zeros((2, 2)), pi=pi, pj=pj, pn=pn,
-                    pft=np.zeros(pi.shape[0]), pfn=np.zeros(pi.shape[0]), s_build=s.copy(), h_build=h.copy(),
-                    servo_int=np.zeros(4), servo_target=np.full(4, np.nan), params=params)
+    return RVEState(
+        s=s,
+        v=z2.copy() if v is None else np.array(v, dtype=np.float64),
+        a=z2.copy(),
+        b=z2.copy(),
+        w=z1.copy() if w is None else np.array(w, dtype=np.float64),
+        wa=z1.copy(),
+        wb=z1.copy(),
+        radius=radius.copy(),
+        h=h.copy(),
+        h_ref=h.copy(),
+        hdot=np.zeros((2, 2)),
+        pi=pi,
+        pj=pj,
+        pn=pn,
+        pft=np.zeros(pi.shape[0]),
+        pfn=np.zeros(pi.shape[0]),
+        s_build=s.copy(),
+        h_build=h.copy(),
+        servo_int=np.zeros(4),
+        servo_target=np.full(4, np.nan),
+        params=params,
+    )
 
 
 def energy(state: RVEState) -> dict:
     """Kinetic (fluctuation + spin) and elastic (normal and tangential springs) energies [J/m]."""
     p = state.params
     m = state.mass
-    ke = 0.5 * float(np.sum(m * np.sum(state.v ** 2, axis=1)))
-    kr = 0.5 * float(np.sum(state.inertia * state.w ** 2))
+    ke = 0.5 * float(np.sum(m * np.sum(state.v**2, axis=1)))
+    kr = 0.5 * float(np.sum(state.inertia * state.w**2))
     u = state.s[state.pj] + state.pn - state.s[state.pi]
     l = u @ state.h.T
-    d = np.sqrt(np.sum(l ** 2, axis=1))
+    d = np.sqrt(np.sum(l**2, axis=1))
     ov = np.clip(state.radius[state.pi] + state.radius[state.pj] - d, 0.0, None)
-    en = 0.5 * p.kn * float(np.sum(ov ** 2))
-    et = 0.5 * float(np.sum(state.pft ** 2)) / p.kt if p.kt > 0 else 0.0
+    en = 0.5 * p.kn * float(np.sum(ov**2))
+    et = 0.5 * float(np.sum(state.pft**2)) / p.kt if p.kt > 0 else 0.0
     return {"kinetic": ke, "rotational": kr, "normal": en, "tangential": et, "total": ke + kr + en + et}
 
 
@@ -118,14 +154,14 @@ def _check_state(state: RVEState) -> None:
 @dataclass(frozen=True)
 class AdvanceInfo:
     steps: int
-    status: int            # 0 ok, 1 step cap, 2 NaN, 3 cell too narrow
+    status: int  # 0 ok, 1 step cap, 2 NaN, 3 cell too narrow
     residual_force: float
     residual_torque: float
     servo_error: float
     rebuilds: int
     flips: int
-    dt_last: float = 0.0      # time step of the last step [s] (FIRE: the adapted one)
-    time: float = 0.0         # time integrated [s]
+    dt_last: float = 0.0  # time step of the last step [s] (FIRE: the adapted one)
+    time: float = 0.0  # time integrated [s]
 
     @property
     def residual(self) -> float:
@@ -166,9 +202,17 @@ def _control_arrays(state: RVEState, control: dict):
     return mode, F0, F_end, target
 
 
-def advance(state: RVEState, control: dict, nsteps: int, *, relax: bool = False,
-            tol: float | None = None, mu: float | None = None,
-            relax_damping: float | None = None, relax_fire: bool = False) -> tuple[RVEState, AdvanceInfo]:
+def advance(
+    state: RVEState,
+    control: dict,
+    nsteps: int,
+    *,
+    relax: bool = False,
+    tol: float | None = None,
+    mu: float | None = None,
+    relax_damping: float | None = None,
+    relax_fire: bool = False,
+) -> tuple[RVEState, AdvanceInfo]:
     """Run the compiled time loop on a copy of ``state``; return the new state and diagnostics.
 
     ``relax_damping`` (relaxations only; default ``state.params.relax_damping``) and
@@ -197,48 +241,114 @@ def advance(state: RVEState, control: dict, nsteps: int, *, relax: bool = False,
     if relax and fire:
         dt_max = p.fire_dt_max * float(np.sqrt(m.min() / p.kn))
         pi, pj, pn, pft, pfn, res = K.fire_relax(
-            st.s, st.v, st.a, st.b, st.w, st.wa, st.wb, st.radius, m, st.inertia,
-            st.h, st.h_ref, pairs, st.s_build, st.h_build, law, st.dt, max(dt_max, st.dt), p.skin,
-            mode, F_end, target, ctrl, st.servo_int, st.hdot, int(nsteps), float(tol_), float(p.servo_tol),
-            int(p.check_every), float(p.flip_tilt), ld)
+            st.s,
+            st.v,
+            st.a,
+            st.b,
+            st.w,
+            st.wa,
+            st.wb,
+            st.radius,
+            m,
+            st.inertia,
+            st.h,
+            st.h_ref,
+            pairs,
+            st.s_build,
+            st.h_build,
+            law,
+            st.dt,
+            max(dt_max, st.dt),
+            p.skin,
+            mode,
+            F_end,
+            target,
+            ctrl,
+            st.servo_int,
+            st.hdot,
+            int(nsteps),
+            float(tol_),
+            float(p.servo_tol),
+            int(p.check_every),
+            float(p.flip_tilt),
+            ld,
+        )
     else:
         integ = K.GEAR if p.integrator == "gear" else K.VERLET
         pi, pj, pn, pft, pfn, res = K.advance(
-            st.s, st.v, st.a, st.b, st.w, st.wa, st.wb, st.radius, m, st.inertia, st.h, st.h_ref,
-            pairs, st.s_build, st.h_build, law, st.dt, p.skin, integ, mode, F0, F_end, target, ctrl,
-            st.servo_int, st.hdot, int(nsteps), bool(relax), float(tol_), float(p.servo_tol),
-            int(p.check_every), float(p.flip_tilt), ld)
+            st.s,
+            st.v,
+            st.a,
+            st.b,
+            st.w,
+            st.wa,
+            st.wb,
+            st.radius,
+            m,
+            st.inertia,
+            st.h,
+            st.h_ref,
+            pairs,
+            st.s_build,
+            st.h_build,
+            law,
+            st.dt,
+            p.skin,
+            integ,
+            mode,
+            F0,
+            F_end,
+            target,
+            ctrl,
+            st.servo_int,
+            st.hdot,
+            int(nsteps),
+            bool(relax),
+            float(tol_),
+            float(p.servo_tol),
+            int(p.check_every),
+            float(p.flip_tilt),
+            ld,
+        )
     st.pi, st.pj, st.pn, st.pft, st.pfn = pi, pj, pn, pft, pfn
-    info = AdvanceInfo(steps=int(res[K.RES_STEPS]), status=int(res[K.RES_STATUS]),
-                       residual_force=float(res[K.RES_RF]), residual_torque=float(res[K.RES_RT]),
-                       servo_error=float(res[K.RES_SERVO]), rebuilds=int(res[K.RES_REBUILDS]),
-                       flips=int(res[K.RES_FLIPS]), dt_last=float(res[K.RES_DT]),
-                       time=float(res[K.RES_TIME]))
+    info = AdvanceInfo(
+        steps=int(res[K.RES_STEPS]),
+        status=int(res[K.RES_STATUS]),
+        residual_force=float(res[K.RES_RF]),
+        residual_torque=float(res[K.RES_RT]),
+        servo_error=float(res[K.RES_SERVO]),
+        rebuilds=int(res[K.RES_REBUILDS]),
+        flips=int(res[K.RES_FLIPS]),
+        dt_last=float(res[K.RES_DT]),
+        time=float(res[K.RES_TIME]),
+    )
     st.dem_steps += info.steps
     if info.status == 2:
         raise FloatingPointError("DEM integration produced NaN or inf (time step too large for the contact law?)")
     if info.status == 3:
-        raise ValueError("the cell became too narrow for its discs: perpendicular widths must stay above "
-                         "2 (2 r_max + skin); use more discs or smaller deformations")
+        raise ValueError(
+            "the cell became too narrow for its discs: perpendicular widths must stay above "
+            "2 (2 r_max + skin); use more discs or smaller deformations"
+        )
     return st, info
 
 
 # --------------------------------------------------------------------------- measurements
 @dataclass(frozen=True)
 class Measures:
-    sigma: np.ndarray         # (2,2) Love stress, tension positive [N/m]
-    P: np.ndarray             # (2,2) first Piola-Kirchhoff stress
+    sigma: np.ndarray  # (2,2) Love stress, tension positive [N/m]
+    P: np.ndarray  # (2,2) first Piola-Kirchhoff stress
     F: np.ndarray
-    p: float                  # -(s1+s2)/2
-    q: float                  # (s1-s2)/2 >= 0
-    skew: float               # (sigma_xy - sigma_yx)/2
-    phi: float                # solid fraction
-    z: float                  # mean coordination (force-carrying contacts)
-    z_nr: float               # without rattlers (< 2 contacts), LAMMPS definition
-    rattlers: float           # fraction of rattlers
+    p: float  # -(s1+s2)/2
+    q: float  # (s1-s2)/2 >= 0
+    skew: float  # (sigma_xy - sigma_yx)/2
+    phi: float  # solid fraction
+    z: float  # mean coordination (force-carrying contacts)
+    z_nr: float  # without rattlers (< 2 contacts), LAMMPS definition
+    rattlers: float  # fraction of rattlers
     n_contacts: int
     sliding_fraction: float
-    kinetic_energy: float     # [J/m]
+    kinetic_energy: float  # [J/m]
     residual_force: float
     residual_torque: float
 
@@ -258,10 +368,31 @@ def contact_state(state: RVEState, static: bool = False):
     stress = np.zeros((2, 2))
     pft = state.pft.copy()
     pfn = np.zeros_like(state.pfn)
-    K.contact_forces(state.s, state.v, state.w, state.radius, state.mass, state.h,
-                     np.zeros((2, 2)) if static else state.hdot,
-                     state.pi, state.pj, state.pn, pft, pfn, p.kn, p.kt, 2.0 * p.damping * math.sqrt(p.kn),
-                     p.mu, bool(p.attractive), state.dt, False, f, t, nc, stress)
+    K.contact_forces(
+        state.s,
+        state.v,
+        state.w,
+        state.radius,
+        state.mass,
+        state.h,
+        np.zeros((2, 2)) if static else state.hdot,
+        state.pi,
+        state.pj,
+        state.pn,
+        pft,
+        pfn,
+        p.kn,
+        p.kt,
+        2.0 * p.damping * math.sqrt(p.kn),
+        p.mu,
+        bool(p.attractive),
+        state.dt,
+        False,
+        f,
+        t,
+        nc,
+        stress,
+    )
     return f, t, nc, stress / state.area, pfn, pft
 
 
@@ -282,7 +413,7 @@ def measure(state: RVEState, static: bool = False, forces=None) -> Measures:
     pp, qq = principal(sigma)
     active = (pfn != 0.0) | (pft != 0.0)
     n_act = int(active.sum())
-    cap = state.params.mu * np.maximum(pfn, 0.0)      # the kernel's Coulomb cap: no friction under tension
+    cap = state.params.mu * np.maximum(pfn, 0.0)  # the kernel's Coulomb cap: no friction under tension
     slide = active & (np.abs(pft) >= cap * (1.0 - 1e-12)) & (cap > 0)
     if state.params.mu == 0.0:
         slide = np.zeros_like(active)
@@ -290,12 +421,24 @@ def measure(state: RVEState, static: bool = False, forces=None) -> Measures:
     z_nr = float(nc[nr].sum() / nr.sum()) if nr.any() else 0.0
     rf, rt = K.residuals(f, t, state.radius, state.pi, state.pj, pfn, pft, nc, float(state.params.sigma0))
     m = state.mass
-    ke = 0.5 * float(np.sum(m * np.sum(state.v ** 2, axis=1)) + np.sum(state.inertia * state.w ** 2))
-    return Measures(sigma=sigma, P=P, F=F, p=pp, q=qq, skew=0.5 * (sigma[0, 1] - sigma[1, 0]),
-                    phi=float(np.sum(np.pi * state.radius ** 2) / state.area),
-                    z=2.0 * n_act / state.n, z_nr=z_nr, rattlers=float(1.0 - nr.mean()),
-                    n_contacts=n_act, sliding_fraction=float(slide.sum() / n_act) if n_act else 0.0,
-                    kinetic_energy=ke, residual_force=float(rf), residual_torque=float(rt))
+    ke = 0.5 * float(np.sum(m * np.sum(state.v**2, axis=1)) + np.sum(state.inertia * state.w**2))
+    return Measures(
+        sigma=sigma,
+        P=P,
+        F=F,
+        p=pp,
+        q=qq,
+        skew=0.5 * (sigma[0, 1] - sigma[1, 0]),
+        phi=float(np.sum(np.pi * state.radius**2) / state.area),
+        z=2.0 * n_act / state.n,
+        z_nr=z_nr,
+        rattlers=float(1.0 - nr.mean()),
+        n_contacts=n_act,
+        sliding_fraction=float(slide.sum() / n_act) if n_act else 0.0,
+        kinetic_energy=ke,
+        residual_force=float(rf),
+        residual_torque=float(rt),
+    )
 
 
 def contact_keys(state: RVEState, forces=None) -> set:
@@ -321,8 +464,15 @@ PREP_VERSION = 3
 # The preparation's own dynamics: samples do not depend on how the Gauss-point runs integrate.
 PREP_INTEGRATOR = "verlet"
 # Parameters that set how a prepared sample is later driven, not how it is prepared.
-RUN_ONLY_FIELDS = ("mu", "integrator", "dt_factor", "inertial_number", "max_relax_steps", "relax_damping",
-                   "fire_dt_max")
+RUN_ONLY_FIELDS = (
+    "mu",
+    "integrator",
+    "dt_factor",
+    "inertial_number",
+    "max_relax_steps",
+    "relax_damping",
+    "fire_dt_max",
+)
 
 
 def _code_hash() -> str:
@@ -401,8 +551,9 @@ def prepare(params: DemParams, *, progress=None) -> tuple[RVEState, PrepInfo]:
     while True:
         F = st.F
         shrink = math.exp(-rate * chunk * st.dt)
-        st, info = advance(st, {"xx": F[0, 0] * shrink, "yy": F[1, 1] * shrink, "xy": F[0, 1], "yx": F[1, 0]},
-                           chunk, mu=p.mu_prep)
+        st, info = advance(
+            st, {"xx": F[0, 0] * shrink, "yy": F[1, 1] * shrink, "xy": F[0, 1], "yx": F[1, 0]}, chunk, mu=p.mu_prep
+        )
         steps += info.steps
         ms = measure(st, static=True)  # the network's pressure, not the compaction's viscous part
         if progress:
@@ -411,7 +562,9 @@ def prepare(params: DemParams, *, progress=None) -> tuple[RVEState, PrepInfo]:
             break
         chunk = 2000 if ms.p < 1e-2 * p.sigma0 else 100
         if steps > p.max_prep_steps:
-            raise RuntimeError(f"preparation: compaction did not reach sigma0 within max_prep_steps = {p.max_prep_steps}")
+            raise RuntimeError(
+                f"preparation: compaction did not reach sigma0 within max_prep_steps = {p.max_prep_steps}"
+            )
     # stage B: full stress servo (xy servo on sigma_xy, yx held fixed)
     target = -p.sigma0
     ctrl = {"xx": ("stress", target), "yy": ("stress", target), "xy": ("stress", 0.0), "yx": st.F[1, 0]}
@@ -435,8 +588,9 @@ def prepare(params: DemParams, *, progress=None) -> tuple[RVEState, PrepInfo]:
     serr = float(np.max(np.abs(0.5 * (ms.sigma + ms.sigma.T) + p.sigma0 * np.eye(2))) / p.sigma0)
     if not converged:
         log.warning("preparation ended at the step cap: R = %.3g, servo error = %.3g", res, serr)
-    return st, PrepInfo(dem_steps=steps, wall_time_s=time.perf_counter() - t0, residual=res,
-                        servo_error=serr, converged=converged)
+    return st, PrepInfo(
+        dem_steps=steps, wall_time_s=time.perf_counter() - t0, residual=res, servo_error=serr, converged=converged
+    )
 
 
 # --------------------------------------------------------------------------- drives
@@ -451,20 +605,42 @@ def steps_for(state: RVEState, F_target: np.ndarray, inertial_number: float) -> 
     return max(1, int(math.ceil(dF / strain_per_step(state, inertial_number) - 1e-9)))
 
 
-def relax(state: RVEState, control: dict | None = None, *, tol: float | None = None, relax_damping: float | None = None,
-          max_steps: int | None = None, relax_fire: bool = False) -> tuple[RVEState, AdvanceInfo]:
+def relax(
+    state: RVEState,
+    control: dict | None = None,
+    *,
+    tol: float | None = None,
+    relax_damping: float | None = None,
+    max_steps: int | None = None,
+    relax_fire: bool = False,
+) -> tuple[RVEState, AdvanceInfo]:
     """Relax at fixed prescribed F components (servo components active) until R < tol or the cap."""
     p = state.params
     if control is None:
         F = state.F
         control = {c: F.reshape(4)[k] for c, k in _COMP_INDEX.items()}
-    return advance(state, control, int(max_steps or p.max_relax_steps), relax=True, tol=tol,
-                   relax_damping=relax_damping, relax_fire=relax_fire)
+    return advance(
+        state,
+        control,
+        int(max_steps or p.max_relax_steps),
+        relax=True,
+        tol=tol,
+        relax_damping=relax_damping,
+        relax_fire=relax_fire,
+    )
 
 
-def drive(state: RVEState, F_target, *, nsteps: int | None = None, inertial_number: float | None = None,
-          tol: float | None = None, max_relax_steps: int | None = None,
-          relax_damping: float | None = None, relax_fire: bool = False) -> DriveResult:
+def drive(
+    state: RVEState,
+    F_target,
+    *,
+    nsteps: int | None = None,
+    inertial_number: float | None = None,
+    tol: float | None = None,
+    max_relax_steps: int | None = None,
+    relax_damping: float | None = None,
+    relax_fire: bool = False,
+) -> DriveResult:
     """Drive the cell under full strain control from ``state.F`` to ``F_target``, then relax.
 
     Parameters
@@ -491,7 +667,7 @@ def drive(state: RVEState, F_target, *, nsteps: int | None = None, inertial_numb
     if np.linalg.det(Ft) <= 0.0:
         raise ValueError(f"F_target = {Ft.tolist()} would invert the cell (det F <= 0)")
     _check_state(state)
-    check_relax_fire(relax_fire)                 # before the drive, not after it
+    check_relax_fire(relax_fire)  # before the drive, not after it
     p = state.params
     I = p.inertial_number if inertial_number is None else float(inertial_number)
     if not I > 0.0:
@@ -502,18 +678,38 @@ def drive(state: RVEState, F_target, *, nsteps: int | None = None, inertial_numb
     before = contact_keys(state)
     control = {c: Ft.reshape(4)[k] for c, k in _COMP_INDEX.items()}
     st, info = advance(state, control, n)
-    st, rinfo = advance(st, control, int(max_relax_steps or p.max_relax_steps), relax=True, tol=tol,
-                        relax_damping=relax_damping, relax_fire=relax_fire)
+    st, rinfo = advance(
+        st,
+        control,
+        int(max_relax_steps or p.max_relax_steps),
+        relax=True,
+        tol=tol,
+        relax_damping=relax_damping,
+        relax_fire=relax_fire,
+    )
     forces = contact_state(st)  # one force evaluation serves the contact changes and the measures
     after = contact_keys(st, forces)
     ms = measure(st, forces=forces)
-    return DriveResult(state=st, F=ms.F, P=ms.P, sigma=ms.sigma,
-                       residual=rinfo.residual, converged=rinfo.status == 0,
-                       dem_steps=info.steps + rinfo.steps, wall_time_s=time.perf_counter() - t0,
-                       contacts_gained=len(after - before), contacts_lost=len(before - after),
-                       sliding_fraction=ms.sliding_fraction,
-                       extra={"nsteps": n, "relax_steps": rinfo.steps, "rebuilds": info.rebuilds + rinfo.rebuilds,
-                              "residual_force": rinfo.residual_force, "residual_torque": rinfo.residual_torque})
+    return DriveResult(
+        state=st,
+        F=ms.F,
+        P=ms.P,
+        sigma=ms.sigma,
+        residual=rinfo.residual,
+        converged=rinfo.status == 0,
+        dem_steps=info.steps + rinfo.steps,
+        wall_time_s=time.perf_counter() - t0,
+        contacts_gained=len(after - before),
+        contacts_lost=len(before - after),
+        sliding_fraction=ms.sliding_fraction,
+        extra={
+            "nsteps": n,
+            "relax_steps": rinfo.steps,
+            "rebuilds": info.rebuilds + rinfo.rebuilds,
+            "residual_force": rinfo.residual_force,
+            "residual_torque": rinfo.residual_torque,
+        },
+    )
 
 
 def condensed_tangent(state: RVEState, **kw):

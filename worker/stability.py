@@ -36,6 +36,7 @@ its anisotropy a = 2 (phi_1 - phi_2) (phi = (I + a [[cos 2t, sin 2t], [sin 2t, -
 Rothenburg & Bathurst) and major direction, and the condensed tangent (:mod:`worker.condensed`)
 with its det Q as the elastic reference.
 """
+
 from __future__ import annotations
 
 import dataclasses
@@ -51,12 +52,25 @@ from pathlib import Path
 import numpy as np
 
 from . import acoustic, element, gauss, rve
-from .state import RVEState
 from .params import check_relax_damping, check_relax_fire
+from .state import RVEState
 
-__all__ = ["StudySettings", "LOAD_DIRECTION", "fabric", "point_indices", "element_path", "evaluate_points",
-           "stress_test", "run_study", "setting_label", "classify_points", "count_unstable", "summarise",
-           "estimate_wall_time", "PartCache"]
+__all__ = [
+    "StudySettings",
+    "LOAD_DIRECTION",
+    "fabric",
+    "point_indices",
+    "element_path",
+    "evaluate_points",
+    "stress_test",
+    "run_study",
+    "setting_label",
+    "classify_points",
+    "count_unstable",
+    "summarise",
+    "estimate_wall_time",
+    "PartCache",
+]
 
 log = logging.getLogger(__name__)
 
@@ -133,8 +147,8 @@ class StudySettings:
     inertial_iter: float = 1.5e-3
     inertial_tangent: float = 1.5e-4
     tol: float | None = None
-    relax_damping: float = 0.0   # local damping of the relaxations ending the Gauss-point runs
-    relax_fire: bool = False     # FIRE in those relaxations
+    relax_damping: float = 0.0  # local damping of the relaxations ending the Gauss-point runs
+    relax_fire: bool = False  # FIRE in those relaxations
     condensed: bool = True
     stress: bool = True
     stress_eps: tuple = (2.0e-7, 2.0e-6, 2.0e-5, 2.0e-4)
@@ -142,20 +156,30 @@ class StudySettings:
     stress_tol: tuple = (1.0e-4, 1.0e-5, 1.0e-6, 1.0e-7)
     rel_noise: float = acoustic.DEFAULT_REL_NOISE
     collapse_p: float = 0.1
-    sweeps: bool = True     # False: the size sweep only (no df / eps sweeps: figures 5 and 6 alone)
+    sweeps: bool = True  # False: the size sweep only (no df / eps sweeps: figures 5 and 6 alone)
 
     def __post_init__(self):
         if self.test not in element.TESTS:
             raise ValueError(f"test: must be one of {element.TESTS}, got {self.test!r}")
-        for name in ("strain", "dE", "df", "eps", "df_list_eps", "eps_list_df", "inertial_iter",
-                     "inertial_tangent", "rel_noise", "collapse_p"):
+        for name in (
+            "strain",
+            "dE",
+            "df",
+            "eps",
+            "df_list_eps",
+            "eps_list_df",
+            "inertial_iter",
+            "inertial_tangent",
+            "rel_noise",
+            "collapse_p",
+        ):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or not v > 0:
                 raise ValueError(f"{name}: must be a finite number > 0, got {v!r}")
             object.__setattr__(self, name, float(v))
         if not self.strain < 0.9:
             raise ValueError(f"strain: must be < 0.9, got {self.strain}")
-        if not isinstance(self.relax_damping, (int, float)):   # numbers only, as every field here
+        if not isinstance(self.relax_damping, (int, float)):  # numbers only, as every field here
             raise ValueError(f"relax_damping: must be a number in [0, 1), got {self.relax_damping!r}")
         object.__setattr__(self, "relax_damping", check_relax_damping(self.relax_damping))
         object.__setattr__(self, "relax_fire", check_relax_fire(self.relax_fire))
@@ -224,14 +248,24 @@ def fabric(state: RVEState) -> dict:
     phi = np.einsum("ca,cb->ab", n, n) / n.shape[0]
     w, v = np.linalg.eigh(phi)
     ang = math.atan2(v[1, 1], v[0, 1]) % math.pi
-    return {"tensor": phi.tolist(), "anisotropy": float(2.0 * (w[1] - w[0])), "angle": float(ang),
-            "contacts": int(n.shape[0])}
+    return {
+        "tensor": phi.tolist(),
+        "anisotropy": float(2.0 * (w[1] - w[0])),
+        "angle": float(ang),
+        "contacts": int(n.shape[0]),
+    }
 
 
 def _micro(state: RVEState) -> dict:
     ms = rve.measure(state)
-    return {"z": ms.z, "z_nr": ms.z_nr, "rattlers": ms.rattlers, "sliding_fraction": ms.sliding_fraction,
-            "phi": ms.phi, "fabric": fabric(state)}
+    return {
+        "z": ms.z,
+        "z_nr": ms.z_nr,
+        "rattlers": ms.rattlers,
+        "sliding_fraction": ms.sliding_fraction,
+        "phi": ms.phi,
+        "fabric": fabric(state),
+    }
 
 
 # --------------------------------------------------------------------------- path
@@ -242,8 +276,9 @@ def point_indices(K: int, M: int) -> list[int]:
     return [int(k) for k in np.unique(np.round(np.linspace(0, K - 1, min(M, K))).astype(int))]
 
 
-def element_path(state: RVEState, test: str, strain: float, dE: float, keep, *,
-                 inertial_number: float | None = None, progress=None) -> dict:
+def element_path(
+    state: RVEState, test: str, strain: float, dE: float, keep, *, inertial_number: float | None = None, progress=None
+) -> dict:
     """Run a direct element test sampled every dE (as :func:`worker.element.run_test`), keeping states.
 
     Returns ``{"curves": K + 1 curve points, "states": {k: state}, "F": (K+1, 2, 2),
@@ -269,25 +304,45 @@ def element_path(state: RVEState, test: str, strain: float, dE: float, keep, *,
             states[k] = st
         if progress:
             progress("path", k, K)
-    return {"curves": curves, "states": states, "F": np.array(F), "dem_steps": steps,
-            "wall_time_s": time.perf_counter() - t0, "steps_per_sample": n}
+    return {
+        "curves": curves,
+        "states": states,
+        "F": np.array(F),
+        "dem_steps": steps,
+        "wall_time_s": time.perf_counter() - t0,
+        "steps_per_sample": n,
+    }
 
 
 # --------------------------------------------------------------------------- tangents at points
 def _opts(study: StudySettings, tol: float, df: float, eps: float, **kw) -> gauss.GaussOptions:
-    base = dict(method="rate", df=df, eps=eps, inertial_iter=study.inertial_iter,
-                inertial_tangent=study.inertial_tangent, tol=tol, relax_damping=study.relax_damping,
-                relax_fire=study.relax_fire,
-                fallback_direction=LOAD_DIRECTION[study.test], fallback_floor=0.01 * study.dE)
+    base = dict(
+        method="rate",
+        df=df,
+        eps=eps,
+        inertial_iter=study.inertial_iter,
+        inertial_tangent=study.inertial_tangent,
+        tol=tol,
+        relax_damping=study.relax_damping,
+        relax_fire=study.relax_fire,
+        fallback_direction=LOAD_DIRECTION[study.test],
+        fallback_floor=0.01 * study.dE,
+    )
     base.update(kw)
     return gauss.GaussOptions(**base)
 
 
 def _detq_entry(D, F, sigma, rel_noise) -> dict:
     ac = acoustic.min_detq(D, F, sigma, rel_noise=rel_noise)
-    return {"min": float(ac.min), "theta": float(ac.theta), "angle_to_major": ac.angle_to_major,
-            "n": ac.n.tolist(), "unstable": bool(ac.unstable), "noise_band": float(ac.noise_band),
-            "method": ac.method}
+    return {
+        "min": float(ac.min),
+        "theta": float(ac.theta),
+        "angle_to_major": ac.angle_to_major,
+        "n": ac.n.tolist(),
+        "unstable": bool(ac.unstable),
+        "noise_band": float(ac.noise_band),
+        "method": ac.method,
+    }
 
 
 def _rate_tangent(base: "gauss.DriveResult", F_n, F_n1, opts: gauss.GaussOptions) -> dict:
@@ -301,16 +356,32 @@ def _rate_tangent(base: "gauss.DriveResult", F_n, F_n1, opts: gauss.GaussOptions
     g = gauss.combine(p, results, base=base)
     runs = [results[r.label] for r in p.tangent_runs]
     var = results["variation"]
-    return {"D": g.D, "eps_ratio": g.eps_ratio, "fallback_used": bool(g.fallback_used), "nsteps": int(g.nsteps),
-            "converged": all(r.converged for r in runs), "residual": max(r.residual for r in runs),
-            "contacts_changed": int(sum(r.contacts_gained + r.contacts_lost for r in runs)),
-            "sliding_fraction_variation": float(var.sliding_fraction),
-            "dem_steps": int(sum(r.dem_steps for r in runs)), "wall_time_s": time.perf_counter() - t0}
+    return {
+        "D": g.D,
+        "eps_ratio": g.eps_ratio,
+        "fallback_used": bool(g.fallback_used),
+        "nsteps": int(g.nsteps),
+        "converged": all(r.converged for r in runs),
+        "residual": max(r.residual for r in runs),
+        "contacts_changed": int(sum(r.contacts_gained + r.contacts_lost for r in runs)),
+        "sliding_fraction_variation": float(var.sliding_fraction),
+        "dem_steps": int(sum(r.dem_steps for r in runs)),
+        "wall_time_s": time.perf_counter() - t0,
+    }
 
 
-def evaluate_points(path: dict, indices, settings, study: StudySettings, tol: float, *,
-                    progress=None, cache: "PartCache | None" = None, case=None,
-                    keep_bases: bool = False) -> list[dict]:
+def evaluate_points(
+    path: dict,
+    indices,
+    settings,
+    study: StudySettings,
+    tol: float,
+    *,
+    progress=None,
+    cache: "PartCache | None" = None,
+    case=None,
+    keep_bases: bool = False,
+) -> list[dict]:
     """Base run and the rate tangents of every (df, eps) setting at each sample index k.
 
     Returns one dict per point: ``k``, ``strain`` (E at S_k), ``stress`` (path sigma at S_k),
@@ -336,8 +407,9 @@ def evaluate_points(path: dict, indices, settings, study: StudySettings, tol: fl
         entries = {lab: cache.get(case, k, lab) for lab in labels}
         base_entry = cache.get(case, k, "base")
         cond_entry = cache.get(case, k, "condensed") if study.condensed else None
-        need = any(e is None for e in entries.values()) or base_entry is None or (
-            study.condensed and cond_entry is None)
+        need = (
+            any(e is None for e in entries.values()) or base_entry is None or (study.condensed and cond_entry is None)
+        )
         base = bases.get(k)
         if need and base is None:
             t0 = time.perf_counter()
@@ -345,9 +417,15 @@ def evaluate_points(path: dict, indices, settings, study: StudySettings, tol: fl
             base = gauss.base_step("dem", S, F_n1, opts0)
             t_base = time.perf_counter() - t0
             if base_entry is None:
-                base_entry = {"P": base.P.tolist(), "sigma": base.sigma.tolist(), "residual": float(base.residual),
-                              "converged": bool(base.converged), "dem_steps": int(base.dem_steps),
-                              "wall_time_s": t_base, **_micro(base.state)}
+                base_entry = {
+                    "P": base.P.tolist(),
+                    "sigma": base.sigma.tolist(),
+                    "residual": float(base.residual),
+                    "converged": bool(base.converged),
+                    "dem_steps": int(base.dem_steps),
+                    "wall_time_s": t_base,
+                    **_micro(base.state),
+                }
                 cache.put(case, k, "base", base_entry)
             if keep_bases:
                 bases[k] = base
@@ -356,9 +434,15 @@ def evaluate_points(path: dict, indices, settings, study: StudySettings, tol: fl
             progress("tangents", done, total)
         c = path["curves"][k]
         pt = {
-            "k": int(k), "strain": c["E"], "stress": c["sigma"], "p": c["p"], "q": c["q"],
-            "sliding_fraction_path": c["sliding_fraction"], "z_path": c["z"],
-            "F": F_n.tolist(), "F_next": F_n1.tolist(),
+            "k": int(k),
+            "strain": c["E"],
+            "stress": c["sigma"],
+            "p": c["p"],
+            "q": c["q"],
+            "sliding_fraction_path": c["sliding_fraction"],
+            "z_path": c["z"],
+            "F": F_n.tolist(),
+            "F_next": F_n1.tolist(),
             "base": base_entry,
             "settings": {},
         }
@@ -367,8 +451,13 @@ def evaluate_points(path: dict, indices, settings, study: StudySettings, tol: fl
                 opts = _opts(study, tol, df, eps)
                 r = _rate_tangent(base, F_n, F_n1, opts)
                 D = r.pop("D")
-                entries[lab] = {"df": df, "eps": eps, "D": D.tolist(),
-                                "detq": _detq_entry(D, base.F, base.sigma, study.rel_noise), **r}
+                entries[lab] = {
+                    "df": df,
+                    "eps": eps,
+                    "D": D.tolist(),
+                    "detq": _detq_entry(D, base.F, base.sigma, study.rel_noise),
+                    **r,
+                }
                 cache.put(case, k, lab, entries[lab])
             pt["settings"][lab] = entries[lab]
             done += 1
@@ -380,11 +469,17 @@ def evaluate_points(path: dict, indices, settings, study: StudySettings, tol: fl
 
                 t1 = time.perf_counter()
                 Dc, diag = condensed_tangent(base.state, report=True)
-                cond_entry = {"D": Dc.tolist(), "detq": _detq_entry(Dc, base.F, base.sigma, study.rel_noise),
-                              "wall_time_s": time.perf_counter() - t1,
-                              **{k2: v for k2, v in diag.items() if k2 in (
-                                  "mechanisms", "rattlers", "free_spins", "sliding_contacts", "condition",
-                                  "negative_modes")}}
+                cond_entry = {
+                    "D": Dc.tolist(),
+                    "detq": _detq_entry(Dc, base.F, base.sigma, study.rel_noise),
+                    "wall_time_s": time.perf_counter() - t1,
+                    **{
+                        k2: v
+                        for k2, v in diag.items()
+                        if k2
+                        in ("mechanisms", "rattlers", "free_spins", "sliding_contacts", "condition", "negative_modes")
+                    },
+                }
                 cache.put(case, k, "condensed", cond_entry)
             pt["condensed"] = cond_entry
         out.append(pt)
@@ -415,26 +510,33 @@ class PartCache:
             self.root.mkdir(parents=True, exist_ok=True)
         self._fp = dict(fingerprints or {})
         self._mem: dict = {}
-        self.hits = 0       # entries read from disk (earlier runs)
+        self.hits = 0  # entries read from disk (earlier runs)
         self.writes = 0
 
     @staticmethod
     def fingerprint(params, study: "StudySettings", tol: float) -> str:
-        from .state import STATE_VERSION
-
         from .params import omit_absent
+        from .state import STATE_VERSION
 
         # settings added later enter only when set, so that earlier pieces keep their names
         desc = omit_absent(params.describe())
         from .rve import prep_key
 
         # the sample the pieces are computed on: its preparation's protocol, code and parameters
-        d = {"version": PartCache.VERSION, "state_version": STATE_VERSION, "params": desc,
-             "sample": prep_key(params),
-             "tol": tol, **{k: getattr(study, k) for k in (
-                 "test", "strain", "dE", "inertial_iter", "inertial_tangent", "rel_noise")},
-             **omit_absent({"relax_damping": study.relax_damping, "relax_fire": study.relax_fire},
-                           {"relax_damping": 0.0, **gauss.ABSENT_AS})}
+        d = {
+            "version": PartCache.VERSION,
+            "state_version": STATE_VERSION,
+            "params": desc,
+            "sample": prep_key(params),
+            "tol": tol,
+            **{
+                k: getattr(study, k) for k in ("test", "strain", "dE", "inertial_iter", "inertial_tangent", "rel_noise")
+            },
+            **omit_absent(
+                {"relax_damping": study.relax_damping, "relax_fire": study.relax_fire},
+                {"relax_damping": 0.0, **gauss.ABSENT_AS},
+            ),
+        }
         return hashlib.sha256(json.dumps(d, sort_keys=True, default=str).encode()).hexdigest()[:16]
 
     def bind(self, case, fingerprint: str) -> None:
@@ -455,7 +557,7 @@ class PartCache:
                 txt = f.read_text()
                 try:
                     value = json.loads(txt)
-                except ValueError:      # truncated by a machine crash: computed again
+                except ValueError:  # truncated by a machine crash: computed again
                     log.warning("part cache: %s is unreadable, recomputing it", f)
                     return None
                 self._mem[name] = txt
@@ -550,20 +652,38 @@ def summarise(result: dict) -> dict:
     default = setting_label(st["df"], st["eps"])
 
     def row(c, lab, **kw):
-        return {**kw, "unstable": c["unstable"][lab], "unstable_rigid": c["unstable_rigid"][lab],
-                "collapsed": c["collapsed"]}
+        return {
+            **kw,
+            "unstable": c["unstable"][lab],
+            "unstable_rigid": c["unstable_rigid"][lab],
+            "collapsed": c["collapsed"],
+        }
 
     indices = [pt["k"] for pt in ref["points"]]
     result["summary"] = {
-        "points": len(indices), "indices": indices, "collapse_p": collapse_p,
-        "by_size": [row(c, default, n=c["n"], seed=c["seed"], inv_sqrt_n=1.0 / math.sqrt(c["n"]))
-                    for c in cases if c["n"] in st["sizes"]],
-        "by_df": [row(ref, setting_label(d, st["df_list_eps"]), df=d, eps=st["df_list_eps"])
-                  for d in st["df_list"]] if st.get("sweeps", True) else [],
-        "by_eps": [row(ref, setting_label(st["eps_list_df"], e), df=st["eps_list_df"], eps=e)
-                   for e in st["eps_list"]] if st.get("sweeps", True) else [],
-        "condensed": [{"n": c["n"], "seed": c["seed"], "unstable": c["unstable"].get("condensed"),
-                       "unstable_rigid": c["unstable_rigid"].get("condensed")} for c in cases],
+        "points": len(indices),
+        "indices": indices,
+        "collapse_p": collapse_p,
+        "by_size": [
+            row(c, default, n=c["n"], seed=c["seed"], inv_sqrt_n=1.0 / math.sqrt(c["n"]))
+            for c in cases
+            if c["n"] in st["sizes"]
+        ],
+        "by_df": [row(ref, setting_label(d, st["df_list_eps"]), df=d, eps=st["df_list_eps"]) for d in st["df_list"]]
+        if st.get("sweeps", True)
+        else [],
+        "by_eps": [row(ref, setting_label(st["eps_list_df"], e), df=st["eps_list_df"], eps=e) for e in st["eps_list"]]
+        if st.get("sweeps", True)
+        else [],
+        "condensed": [
+            {
+                "n": c["n"],
+                "seed": c["seed"],
+                "unstable": c["unstable"].get("condensed"),
+                "unstable_rigid": c["unstable_rigid"].get("condensed"),
+            }
+            for c in cases
+        ],
         "unstable_per_setting": {f"N={c['n']},seed={c['seed']}": c["unstable"] for c in cases},
         "unstable_rigid_per_setting": {f"N={c['n']},seed={c['seed']}": c["unstable_rigid"] for c in cases},
         "collapsed_per_case": {f"N={c['n']},seed={c['seed']}": c["collapsed"] for c in cases},
@@ -572,8 +692,17 @@ def summarise(result: dict) -> dict:
 
 
 # --------------------------------------------------------------------------- stress test
-def stress_test(path: dict, k: int, study: StudySettings, tol: float, *, progress=None,
-                cache: "PartCache | None" = None, case=None, reverse: bool = False) -> list[dict]:
+def stress_test(
+    path: dict,
+    k: int,
+    study: StudySettings,
+    tol: float,
+    *,
+    progress=None,
+    cache: "PartCache | None" = None,
+    case=None,
+    reverse: bool = False,
+) -> list[dict]:
     """Scatter of D and min det Q at sample k with eps, the inertial numbers and the tolerance.
 
     Each variant changes one knob from the default setting (df, eps, inertial numbers, tol);
@@ -585,8 +714,11 @@ def stress_test(path: dict, k: int, study: StudySettings, tol: float, *, progres
     """
     S = path["states"][k]
     F_n, F_n1 = path["F"][k], path["F"][k + 1]
-    variants = [("eps", e) for e in study.stress_eps] + [("inertial_tangent", i) for i in study.stress_inertial] \
+    variants = (
+        [("eps", e) for e in study.stress_eps]
+        + [("inertial_tangent", i) for i in study.stress_inertial]
         + [("tol", t) for t in study.stress_tol]
+    )
     cache = cache if cache is not None else PartCache(None)
     found = {}
     base_default = None
@@ -603,7 +735,7 @@ def stress_test(path: dict, k: int, study: StudySettings, tol: float, *, progres
             continue
         t0 = time.perf_counter()
         if knob == "eps":
-            if base_default is None:    # the eps variants share one base run, counted with the first
+            if base_default is None:  # the eps variants share one base run, counted with the first
                 base_default = gauss.base_step("dem", S, F_n1, _opts(study, tol, study.df, study.eps))
             base = base_default
             steps0 = base.dem_steps if idx == 0 else 0
@@ -618,12 +750,19 @@ def stress_test(path: dict, k: int, study: StudySettings, tol: float, *, progres
             steps0 = base.dem_steps
         r = _rate_tangent(base, F_n, F_n1, opts)
         D = r.pop("D")
-        found[idx] = {"knob": knob, "value": float(val), "D": D.tolist(),
-                      "detq": _detq_entry(D, base.F, base.sigma, study.rel_noise),
-                      "base_residual": float(base.residual), "base_converged": bool(base.converged),
-                      "eps_ratio": r["eps_ratio"], "converged": r["converged"] and base.converged,
-                      "contacts_changed": r["contacts_changed"],
-                      "dem_steps": int(r["dem_steps"] + steps0), "wall_time_s": time.perf_counter() - t0}
+        found[idx] = {
+            "knob": knob,
+            "value": float(val),
+            "D": D.tolist(),
+            "detq": _detq_entry(D, base.F, base.sigma, study.rel_noise),
+            "base_residual": float(base.residual),
+            "base_converged": bool(base.converged),
+            "eps_ratio": r["eps_ratio"],
+            "converged": r["converged"] and base.converged,
+            "contacts_changed": r["contacts_changed"],
+            "dem_steps": int(r["dem_steps"] + steps0),
+            "wall_time_s": time.perf_counter() - t0,
+        }
         cache.put(case, k, what, found[idx])
         if progress:
             progress(f"stress test k={k}", done, len(variants))
@@ -643,8 +782,9 @@ def _stress_points(curves, indices) -> list[int]:
     return sorted(set(ks), key=ks.index)
 
 
-def run_study(study: StudySettings, params, *, get_sample, progress=None, cache_dir=None,
-              reverse_points: bool = False) -> dict:
+def run_study(
+    study: StudySettings, params, *, get_sample, progress=None, cache_dir=None, reverse_points: bool = False
+) -> dict:
     """The whole study; ``get_sample(params) -> (state, prep_info or None)`` prepares or loads samples.
 
     Work is done in two passes so that the cheap, most wanted results come first: the default
@@ -662,7 +802,7 @@ def run_study(study: StudySettings, params, *, get_sample, progress=None, cache_
     K = study.increments
     indices = point_indices(K, study.points)
     keep = set(indices)
-    cases_spec = []   # (n, seed, settings)
+    cases_spec = []  # (n, seed, settings)
     for n in study.sizes:
         for seed in study.seeds:
             settings = [study.default_setting()]
@@ -670,8 +810,13 @@ def run_study(study: StudySettings, params, *, get_sample, progress=None, cache_
                 settings += [s for s in study.sweep_settings() if s not in settings]
             cases_spec.append((n, seed, settings))
     if study.sweep_n not in study.sizes:
-        cases_spec.append((study.sweep_n, study.seeds[0],
-                           [study.default_setting()] + [s for s in study.sweep_settings() if s != study.default_setting()]))
+        cases_spec.append(
+            (
+                study.sweep_n,
+                study.seeds[0],
+                [study.default_setting()] + [s for s in study.sweep_settings() if s != study.default_setting()],
+            )
+        )
     cache = PartCache(cache_dir)
     loaded = {}
 
@@ -682,7 +827,11 @@ def run_study(study: StudySettings, params, *, get_sample, progress=None, cache_
             p = params.replace(n=int(n), seed=int(seed))
             cache.bind((n, seed), PartCache.fingerprint(p, study, tol))
             state, info = get_sample(p)
-            cb = (lambda stage, i, tot, _n=n, _s=seed: progress(f"N={_n} seed={_s} {stage}", i, tot)) if progress else None
+            cb = (
+                (lambda stage, i, tot, _n=n, _s=seed: progress(f"N={_n} seed={_s} {stage}", i, tot))
+                if progress
+                else None
+            )
             path = element_path(state, study.test, study.strain, study.dE, keep, progress=cb)
             loaded[(n, seed)] = (path, info, cb, time.perf_counter() - tc)
         return loaded[(n, seed)]
@@ -696,9 +845,18 @@ def run_study(study: StudySettings, params, *, get_sample, progress=None, cache_
     for n, seed, settings in cases_spec:
         path, _, cb, _ = case_path(n, seed)
         t1 = time.perf_counter()
-        for k in order:     # one point at a time, so that pieces another process finished are skipped
-            evaluate_points(path, [k], settings[:1], study, tol, progress=cb, cache=cache, case=(n, seed),
-                            keep_bases=len(settings) > 1)
+        for k in order:  # one point at a time, so that pieces another process finished are skipped
+            evaluate_points(
+                path,
+                [k],
+                settings[:1],
+                study,
+                tol,
+                progress=cb,
+                cache=cache,
+                case=(n, seed),
+                keep_bases=len(settings) > 1,
+            )
         first_pass_s[(n, seed)] = time.perf_counter() - t1
         log.info("stability: N=%d seed=%d default setting done", n, seed)
     # second pass, sweeps and stress test: also one point (one variant) at a time in this
@@ -710,13 +868,13 @@ def run_study(study: StudySettings, params, *, get_sample, progress=None, cache_
         if len(settings) > 1 and cache_dir is not None:
             path, _, cb, _ = case_path(n, seed)
             for k in order:
-                evaluate_points(path, [k], settings, study, tol, progress=cb, cache=cache, case=(n, seed),
-                                keep_bases=True)
+                evaluate_points(
+                    path, [k], settings, study, tol, progress=cb, cache=cache, case=(n, seed), keep_bases=True
+                )
             if is_stress(n, seed):
                 ks = _stress_points(path["curves"], indices)
-                for k in (ks[::-1] if reverse_points else ks):
-                    stress_test(path, k, study, tol, progress=cb, cache=cache, case=(n, seed),
-                                reverse=reverse_points)
+                for k in ks[::-1] if reverse_points else ks:
+                    stress_test(path, k, study, tol, progress=cb, cache=cache, case=(n, seed), reverse=reverse_points)
         sweep_pass_s[(n, seed)] = time.perf_counter() - t1
     cases = []
     dem_steps = 0
@@ -728,46 +886,76 @@ def run_study(study: StudySettings, params, *, get_sample, progress=None, cache_
         pts = evaluate_points(path, indices, settings, study, tol, progress=cb, cache=cache, case=(n, seed))
         path.pop("bases", None)
         case = {
-            "n": int(n), "seed": int(seed), "settings": [setting_label(*s) for s in settings],
-            "curves": path["curves"], "points": pts,
-            "costs": {"prep_dem_steps": prep_steps, "prep_wall_time_s": prep_time,
-                      "path_dem_steps": int(path["dem_steps"]), "path_wall_time_s": float(path["wall_time_s"]),
-                      "steps_per_sample": int(path["steps_per_sample"]),
-                      "base_wall_time_s": [pt["base"]["wall_time_s"] for pt in pts],
-                      "tangent_wall_time_s": {lab: [pt["settings"][lab]["wall_time_s"] for pt in pts]
-                                              for lab in pts[0]["settings"]}},
+            "n": int(n),
+            "seed": int(seed),
+            "settings": [setting_label(*s) for s in settings],
+            "curves": path["curves"],
+            "points": pts,
+            "costs": {
+                "prep_dem_steps": prep_steps,
+                "prep_wall_time_s": prep_time,
+                "path_dem_steps": int(path["dem_steps"]),
+                "path_wall_time_s": float(path["wall_time_s"]),
+                "steps_per_sample": int(path["steps_per_sample"]),
+                "base_wall_time_s": [pt["base"]["wall_time_s"] for pt in pts],
+                "tangent_wall_time_s": {
+                    lab: [pt["settings"][lab]["wall_time_s"] for pt in pts] for lab in pts[0]["settings"]
+                },
+            },
         }
         if is_stress(n, seed):
             ks = _stress_points(path["curves"], indices)
-            case["stress_test"] = {str(k): stress_test(path, k, study, tol, progress=cb, cache=cache, case=(n, seed))
-                                   for k in ks}
-        steps = prep_steps + path["dem_steps"] + sum(
-            pt["base"]["dem_steps"] + sum(s["dem_steps"] for s in pt["settings"].values()) for pt in pts)
+            case["stress_test"] = {
+                str(k): stress_test(path, k, study, tol, progress=cb, cache=cache, case=(n, seed)) for k in ks
+            }
+        steps = (
+            prep_steps
+            + path["dem_steps"]
+            + sum(pt["base"]["dem_steps"] + sum(s["dem_steps"] for s in pt["settings"].values()) for pt in pts)
+        )
         if "stress_test" in case:
             steps += sum(v["dem_steps"] for vs in case["stress_test"].values() for v in vs)
         case["dem_steps"] = int(steps)
         # compute time of this case as measured when each piece was run (pieces read back from the
         # cache keep their original times); this process's own time on it is wall_time_this_run_s
-        case["wall_time_s"] = float(path["wall_time_s"] + sum(
-            pt["base"]["wall_time_s"] + sum(s["wall_time_s"] for s in pt["settings"].values())
-            + pt.get("condensed", {}).get("wall_time_s", 0.0) for pt in pts) + sum(
-            v["wall_time_s"] for vs in case.get("stress_test", {}).values() for v in vs))
-        case["wall_time_this_run_s"] = (time.perf_counter() - tc + t_path + first_pass_s[(n, seed)]
-                                       + sweep_pass_s[(n, seed)])
+        case["wall_time_s"] = float(
+            path["wall_time_s"]
+            + sum(
+                pt["base"]["wall_time_s"]
+                + sum(s["wall_time_s"] for s in pt["settings"].values())
+                + pt.get("condensed", {}).get("wall_time_s", 0.0)
+                for pt in pts
+            )
+            + sum(v["wall_time_s"] for vs in case.get("stress_test", {}).values() for v in vs)
+        )
+        case["wall_time_this_run_s"] = (
+            time.perf_counter() - tc + t_path + first_pass_s[(n, seed)] + sweep_pass_s[(n, seed)]
+        )
         dem_steps += steps
         cases.append(case)
-        log.info("stability: N=%d seed=%d done in %.1f s, unstable %s", n, seed, case["wall_time_s"],
-                 count_unstable(pts))
+        log.info(
+            "stability: N=%d seed=%d done in %.1f s, unstable %s", n, seed, case["wall_time_s"], count_unstable(pts)
+        )
     ref = next(c for c in cases if c["n"] == study.sweep_n and c["seed"] == study.seeds[0])
     result = {
-        "kind": "stability", "test": study.test,
-        "params": {**params.describe(), "study": study.describe(), "tol_used": tol,
-                   "units": {"D": "N/m", "detq": "(N/m)^2", "stress": "N/m", "strain": "1"}},
-        "curves": ref["curves"], "reference_case": {"n": ref["n"], "seed": ref["seed"]},
+        "kind": "stability",
+        "test": study.test,
+        "params": {
+            **params.describe(),
+            "study": study.describe(),
+            "tol_used": tol,
+            "units": {"D": "N/m", "detq": "(N/m)^2", "stress": "N/m", "strain": "1"},
+        },
+        "curves": ref["curves"],
+        "reference_case": {"n": ref["n"], "seed": ref["seed"]},
         "cases": cases,
-        "dem_steps": int(dem_steps), "wall_time_s": time.perf_counter() - t0,
-        "cache": {"dir": None if cache_dir is None else str(cache_dir), "entries_read": cache.hits,
-                  "entries_written": cache.writes},
+        "dem_steps": int(dem_steps),
+        "wall_time_s": time.perf_counter() - t0,
+        "cache": {
+            "dir": None if cache_dir is None else str(cache_dir),
+            "entries_read": cache.hits,
+            "entries_written": cache.writes,
+        },
     }
     return summarise(result)
 
@@ -786,9 +974,15 @@ def estimate_wall_time(result: dict, study: StudySettings) -> dict:
         co = c["costs"]
         tang = [t for ts in co["tangent_wall_time_s"].values() for t in ts]
         st = [v["wall_time_s"] for vs in c.get("stress_test", {}).values() for v in vs]
-        rows.append((c["n"], co["path_wall_time_s"] / max(1, len(c["curves"]) - 1),
-                     float(np.mean(co["base_wall_time_s"])), float(np.mean(tang)),
-                     float(np.mean(st)) if st else None))
+        rows.append(
+            (
+                c["n"],
+                co["path_wall_time_s"] / max(1, len(c["curves"]) - 1),
+                float(np.mean(co["base_wall_time_s"])),
+                float(np.mean(tang)),
+                float(np.mean(st)) if st else None,
+            )
+        )
     ns = np.array([r[0] for r in rows], dtype=float)
 
     def fit(vals):
@@ -809,20 +1003,31 @@ def estimate_wall_time(result: dict, study: StudySettings) -> dict:
     M = len(point_indices(K, study.points))
     per_case = []
     total = 0.0
-    specs = [(n, s, 1 + (len(study.sweep_settings()) if (n == study.sweep_n and s == study.seeds[0]) else 0))
-             for n in study.sizes for s in study.seeds]
+    specs = [
+        (n, s, 1 + (len(study.sweep_settings()) if (n == study.sweep_n and s == study.seeds[0]) else 0))
+        for n in study.sizes
+        for s in study.seeds
+    ]
     if study.sweep_n not in study.sizes:
         specs.append((study.sweep_n, study.seeds[0], 1 + len(study.sweep_settings())))
     nst = len(study.stress_eps) + len(study.stress_inertial) + len(study.stress_tol)
     for n, s, nset in specs:
-        t = (f_path[0] * n ** f_path[1] * K + M * (f_base[0] * n ** f_base[1] + nset * f_tan[0] * n ** f_tan[1]))
+        t = f_path[0] * n ** f_path[1] * K + M * (f_base[0] * n ** f_base[1] + nset * f_tan[0] * n ** f_tan[1])
         if study.stress and n == study.sweep_n and s == study.seeds[0]:
             t += 2 * nst * f_st[0] * n ** f_st[1]
         per_case.append({"n": n, "seed": s, "settings": nset, "wall_time_s": t})
         total += t
-    return {"total_s": total, "per_case": per_case,
-            "fit": {"path_per_sample": f_path, "base_run": f_base, "tangent_setting": f_tan,
-                    "stress_variant": f_st, "form": "a * N**b seconds, (a, b)",
-                    "sizes_measured": sorted(set(int(n) for n in ns))},
-            "excludes": "sample preparation (cached samples assumed) and the condensed tangent (sparse path: "
-                        "about 0.02 s at N = 400, 0.08 s at N = 1024 per point)"}
+    return {
+        "total_s": total,
+        "per_case": per_case,
+        "fit": {
+            "path_per_sample": f_path,
+            "base_run": f_base,
+            "tangent_setting": f_tan,
+            "stress_variant": f_st,
+            "form": "a * N**b seconds, (a, b)",
+            "sizes_measured": sorted(set(int(n) for n in ns)),
+        },
+        "excludes": "sample preparation (cached samples assumed) and the condensed tangent (sparse path: "
+        "about 0.02 s at N = 400, 0.08 s at N = 1024 per point)",
+    }

@@ -46,6 +46,7 @@ nsteps, inertial_number, tol, max_relax_steps) -> DriveResult`` and ``steps_for(
 F_target, inertial_number) -> int``. The model is rate-independent: the inertial number, the
 tolerance and the relaxation cap are validated and ignored; residual = 0, dem_steps = 0.
 """
+
 from __future__ import annotations
 
 import math
@@ -339,8 +340,9 @@ def drive(
         raise ValueError(f"inertial_number: must be finite and > 0, got {inertial_number!r}")
     if not (math.isfinite(tol) and tol > 0.0):
         raise ValueError(f"tol: must be finite and > 0, got {tol!r}")
-    if max_relax_steps is not None and (isinstance(max_relax_steps, bool) or int(max_relax_steps) != max_relax_steps
-                                        or max_relax_steps < 0):
+    if max_relax_steps is not None and (
+        isinstance(max_relax_steps, bool) or int(max_relax_steps) != max_relax_steps or max_relax_steps < 0
+    ):
         raise ValueError(f"max_relax_steps: must be an integer >= 0, got {max_relax_steps!r}")
 
     p = state.params

@@ -4,6 +4,7 @@ No pickle anywhere: :meth:`RVEState.to_dict` gives only numeric numpy arrays (th
 travel as UTF-8 JSON bytes in a uint8 array), and :meth:`RVEState.from_dict` checks names,
 dtypes and shapes before building a state.
 """
+
 from __future__ import annotations
 
 import dataclasses
@@ -17,26 +18,26 @@ STATE_VERSION = 2
 
 # name -> (dtype, shape with "n" for discs and "m" for pairs)
 _ARRAYS = {
-    "s": ("f8", ("n", 2)),       # reduced coordinates
-    "v": ("f8", ("n", 2)),       # fluctuating velocity [m/s]
-    "a": ("f8", ("n", 2)),       # acceleration [m/s^2]
-    "b": ("f8", ("n", 2)),       # time derivative of the acceleration (Gear) [m/s^3]
-    "w": ("f8", ("n",)),         # spin [rad/s]
-    "wa": ("f8", ("n",)),        # angular acceleration
-    "wb": ("f8", ("n",)),        # its time derivative (Gear)
-    "radius": ("f8", ("n",)),    # [m]
-    "h": ("f8", (2, 2)),         # cell, columns = cell vectors [m]
-    "h_ref": ("f8", (2, 2)),     # reference cell (F = I)
-    "hdot": ("f8", (2, 2)),      # cell rate of the last step [m/s] (0 after a relaxation at fixed F)
-    "pi": ("i8", ("m",)),        # pair list: i < j, image n, tangential force history [N/m]
+    "s": ("f8", ("n", 2)),  # reduced coordinates
+    "v": ("f8", ("n", 2)),  # fluctuating velocity [m/s]
+    "a": ("f8", ("n", 2)),  # acceleration [m/s^2]
+    "b": ("f8", ("n", 2)),  # time derivative of the acceleration (Gear) [m/s^3]
+    "w": ("f8", ("n",)),  # spin [rad/s]
+    "wa": ("f8", ("n",)),  # angular acceleration
+    "wb": ("f8", ("n",)),  # its time derivative (Gear)
+    "radius": ("f8", ("n",)),  # [m]
+    "h": ("f8", (2, 2)),  # cell, columns = cell vectors [m]
+    "h_ref": ("f8", (2, 2)),  # reference cell (F = I)
+    "hdot": ("f8", (2, 2)),  # cell rate of the last step [m/s] (0 after a relaxation at fixed F)
+    "pi": ("i8", ("m",)),  # pair list: i < j, image n, tangential force history [N/m]
     "pj": ("i8", ("m",)),
     "pn": ("i8", ("m", 2)),
     "pft": ("f8", ("m",)),
     "pfn": ("f8", ("m",)),
     "s_build": ("f8", ("n", 2)),  # positions and cell at the last list build
     "h_build": ("f8", (2, 2)),
-    "servo_int": ("f8", (4,)),      # PI servo integral per F component (xx, xy, yx, yy)
-    "servo_target": ("f8", (4,)),   # its target stress, NaN when the component is not servoed
+    "servo_int": ("f8", (4,)),  # PI servo integral per F component (xx, xy, yx, yy)
+    "servo_target": ("f8", (4,)),  # its target stress, NaN when the component is not servoed
 }
 
 
@@ -74,11 +75,11 @@ class RVEState:
 
     @property
     def mass(self) -> np.ndarray:
-        return self.params.rho * np.pi * self.radius ** 2
+        return self.params.rho * np.pi * self.radius**2
 
     @property
     def inertia(self) -> np.ndarray:
-        return 0.5 * self.mass * self.radius ** 2
+        return 0.5 * self.mass * self.radius**2
 
     @property
     def F(self) -> np.ndarray:

@@ -1,4 +1,5 @@
 """Small result types shared by the RVE models and the Gauss-point layer."""
+
 from __future__ import annotations
 
 from dataclasses import dataclass, field

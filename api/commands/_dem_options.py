@@ -1,4 +1,5 @@
 """DEM options shared by the subcommands (names: docs/design.md section 5)."""
+
 from __future__ import annotations
 
 import argparse
@@ -25,8 +26,13 @@ def add_dem_options(parser: argparse.ArgumentParser) -> None:
     g = parser.add_argument_group("DEM parameters")
     for flag, dest, typ, hlp in DEM_OPTIONS:
         g.add_argument(flag, dest=dest, type=typ, default=None, help=hlp)
-    g.add_argument("--no-attractive", dest="attractive", action="store_false", default=None,
-                   help="clip the total normal force at 0 (default: the viscous term may pull, as LAMMPS)")
+    g.add_argument(
+        "--no-attractive",
+        dest="attractive",
+        action="store_false",
+        default=None,
+        help="clip the total normal force at 0 (default: the viscous term may pull, as LAMMPS)",
+    )
 
 
 def params_from_args(args: argparse.Namespace):

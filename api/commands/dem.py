@@ -1,4 +1,5 @@
 """``rvefarm dem TEST``: a direct DEM element test of one periodic cell (mixed control)."""
+
 from __future__ import annotations
 
 import json
@@ -14,8 +15,12 @@ def register(sub) -> None:
     p = sub.add_parser("dem", help="direct DEM element test: oedometer | biaxial | isochoric | shear")
     p.add_argument("test", choices=TESTS)
     add_dem_options(p)
-    p.add_argument("--strain", type=float, default=0.1,
-                   help="final nominal axial strain (shear strain for shear), magnitude (default 0.1)")
+    p.add_argument(
+        "--strain",
+        type=float,
+        default=0.1,
+        help="final nominal axial strain (shear strain for shear), magnitude (default 0.1)",
+    )
     p.add_argument("--points", type=int, default=50, help="output points along the path (default 50)")
     p.add_argument("--sample", default=None, help="start from this prepared state (.npz) instead of preparing")
     p.add_argument("--out", default="out/dem", help="output directory (result.json, curves.png)")
@@ -44,15 +49,22 @@ def run(args) -> int:
         if not info.converged:
             print(f"warning: preparation did not reach R < tol (R = {info.residual:.3g})")
     bar = None if args.no_progress else tqdm(total=args.points, desc=f"dem {args.test}", unit="pt")
-    res = element.run_test(state, args.test, args.strain, points=args.points,
-                           progress=(lambda k, n: bar.update(1)) if bar else None)
+    res = element.run_test(
+        state, args.test, args.strain, points=args.points, progress=(lambda k, n: bar.update(1)) if bar else None
+    )
     if bar:
         bar.close()
     p = state.params
     result = {
-        "kind": "dem", "test": args.test,
-        "params": {**p.describe(), "strain": args.strain, "points": args.points,
-                   "steps_per_point": res["steps_per_point"], "sample": args.sample},
+        "kind": "dem",
+        "test": args.test,
+        "params": {
+            **p.describe(),
+            "strain": args.strain,
+            "points": args.points,
+            "steps_per_point": res["steps_per_point"],
+            "sample": args.sample,
+        },
         "curves": element.columns(res["curves"]),
         "dem_steps": res["dem_steps"] + prep_steps,
         "wall_time_s": time.perf_counter() - t0,
@@ -62,7 +74,14 @@ def run(args) -> int:
 
     plot_element_curves(result, out / "curves.png")
     last = res["curves"][-1]  # list of points
-    print(json.dumps({"out": str(out), "dem_steps": result["dem_steps"], "wall_time_s": result["wall_time_s"],
-                      "final": {"q_over_p": last["q_over_p"], "E_v": last["E_v"], "phi": last["phi"],
-                                "z_nr": last["z_nr"]}}))
+    print(
+        json.dumps(
+            {
+                "out": str(out),
+                "dem_steps": result["dem_steps"],
+                "wall_time_s": result["wall_time_s"],
+                "final": {"q_over_p": last["q_over_p"], "E_v": last["E_v"], "phi": last["phi"], "z_nr": last["z_nr"]},
+            }
+        )
+    )
     return 0

@@ -5,6 +5,7 @@ units, ``curves``, ``newton``, ``dem_steps = 0``, ``wall_time_s``, plus ``status
 ``step0_residual``, ``residuals`` and, unless ``--no-fields``, per-step Gauss-point F, P, D) and
 ``OUT/curves.png``, and prints a one-line JSON summary.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -20,11 +21,15 @@ def register(subparsers) -> None:
         "fem",
         help="run a scene with the analytic material (FEM only, no DEM)",
         description="Run a macro element test (oedometer, biaxial, isochoric, shear) with the analytic "
-                    "neo-Hookean stand-in for the DEM; the scene's material kind is overridden.",
+        "neo-Hookean stand-in for the DEM; the scene's material kind is overridden.",
     )
     p.add_argument("scene", help="scene file (TOML, see scenes/)")
-    p.add_argument("--material", choices=MATERIALS, default="neo-hookean",
-                   help="analytic material replacing the scene's (default: neo-hookean)")
+    p.add_argument(
+        "--material",
+        choices=MATERIALS,
+        default="neo-hookean",
+        help="analytic material replacing the scene's (default: neo-hookean)",
+    )
     p.add_argument("--out", required=True, help="output directory (created)")
     p.add_argument("--strain", type=float, default=None, help="override loading.strain (magnitude)")
     p.add_argument("--steps", type=int, default=None, help="override loading.steps")
@@ -53,8 +58,11 @@ def _plot(result, scene: str, path: Path) -> None:
     ax[1].plot(x, c["E_v"], ".-")
     ax[1].set(xlabel=xlabel, ylabel="E_v = det F - 1 (dilation +)", title="volumetric strain")
     ax[2].plot(c["p"], c["q"], ".-")
-    ax[2].set(xlabel="p = -(s1 + s2)/2 [N/m] (compression +)", ylabel="q = (s1 - s2)/2 [N/m]",
-              title="stress path (q is half the geotechnical q)")
+    ax[2].set(
+        xlabel="p = -(s1 + s2)/2 [N/m] (compression +)",
+        ylabel="q = (s1 - s2)/2 [N/m]",
+        title="stress path (q is half the geotechnical q)",
+    )
     for a in ax:
         a.grid(True, alpha=0.3)
     fig.suptitle(f"rvefarm fem: {scene} ({result.status}); continuum sign convention, tension positive")
@@ -99,12 +107,24 @@ def run(args: argparse.Namespace) -> int:
         "gauss_points": 4 * spec.mesh.nx * spec.mesh.ny,
     }
     if not args.no_fields:
-        doc["fields"] = [{"F": s.F.tolist(), "P": s.P.tolist(), "D": None if s.D is None else s.D.tolist()}
-                         for s in result.steps]
+        doc["fields"] = [
+            {"F": s.F.tolist(), "P": s.P.tolist(), "D": None if s.D is None else s.D.tolist()} for s in result.steps
+        ]
     (out / "result.json").write_text(json.dumps(doc, indent=1))
     _plot(result, spec.scene, out / "curves.png")
     final = result.final
-    print(json.dumps({"out": str(out), "test": spec.scene, "status": result.status,
-                      "steps": len(result.steps) - 1, "newton_total": int(sum(result.newton())),
-                      "sigma": final.sigma.tolist(), "E": final.E.tolist(), "wall_time_s": round(wall, 3)}))
+    print(
+        json.dumps(
+            {
+                "out": str(out),
+                "test": spec.scene,
+                "status": result.status,
+                "steps": len(result.steps) - 1,
+                "newton_total": int(sum(result.newton())),
+                "sigma": final.sigma.tolist(),
+                "E": final.E.tolist(),
+                "wall_time_s": round(wall, 3),
+            }
+        )
+    )
     return 0 if result.finished else 1

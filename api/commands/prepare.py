@@ -1,4 +1,5 @@
 """``rvefarm prepare``: an isotropic sample at sigma0, printed as one JSON object."""
+
 from __future__ import annotations
 
 import json
@@ -28,8 +29,12 @@ def progress_printer(sigma0: float, every_s: float = 2.0, stream=None):
         t = time.perf_counter() - t0
         if t - last[0] >= every_s:
             last[0] = t
-            print(f"prepare: {stage:10s} {steps:>10d} DEM steps  p/sigma0 {ms.p / sigma0:8.4f}  "
-                  f"R {max(ms.residual_force, ms.residual_torque):.2e}  {t:6.1f} s", file=stream, flush=True)
+            print(
+                f"prepare: {stage:10s} {steps:>10d} DEM steps  p/sigma0 {ms.p / sigma0:8.4f}  "
+                f"R {max(ms.residual_force, ms.residual_torque):.2e}  {t:6.1f} s",
+                file=stream,
+                flush=True,
+            )
 
     return progress
 
@@ -43,10 +48,22 @@ def run(args) -> int:
     ms = rve.measure(state)
     if args.out:
         save_state(args.out, state)
-    print(json.dumps({
-        "n": state.n, "phi": ms.phi, "z": ms.z, "z_nr": ms.z_nr, "rattlers": ms.rattlers,
-        "p_over_sigma0": ms.p / params.sigma0, "sigma": ms.sigma.tolist(),
-        "residual": info.residual, "servo_error": info.servo_error, "converged": info.converged,
-        "dem_steps": info.dem_steps, "wall_time_s": info.wall_time_s,
-    }))
+    print(
+        json.dumps(
+            {
+                "n": state.n,
+                "phi": ms.phi,
+                "z": ms.z,
+                "z_nr": ms.z_nr,
+                "rattlers": ms.rattlers,
+                "p_over_sigma0": ms.p / params.sigma0,
+                "sigma": ms.sigma.tolist(),
+                "residual": info.residual,
+                "servo_error": info.servo_error,
+                "converged": info.converged,
+                "dem_steps": info.dem_steps,
+                "wall_time_s": info.wall_time_s,
+            }
+        )
+    )
     return 0 if info.converged else 1

@@ -1,4 +1,5 @@
 """``rvefarm run SCENE.toml``: an FE2 run of a scene on a dask cluster (or serially)."""
+
 from __future__ import annotations
 
 import json
@@ -17,9 +18,15 @@ def register(sub) -> None:
     g.add_argument("--serial", action="store_true", help="no dask: run every task in this process")
     p.add_argument("--store", default="rvefarm-store", help="run store: a directory or an fsspec URL")
     p.add_argument("--resume", default=None, metavar="RUN_ID", help="continue a run from its last checkpoint")
-    p.add_argument("--set", action="append", default=[], metavar="solver.KEY=VALUE", dest="sets",
-                   help="with --resume: change a solver option (TOML value) for the steps after the checkpoint, "
-                        "e.g. solver.max_cutbacks=4 (repeatable; recorded in the run's solver_changes)")
+    p.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="solver.KEY=VALUE",
+        dest="sets",
+        help="with --resume: change a solver option (TOML value) for the steps after the checkpoint, "
+        "e.g. solver.max_cutbacks=4 (repeatable; recorded in the run's solver_changes)",
+    )
     p.add_argument("--no-progress", action="store_true")
     p.set_defaults(func=run)
 
@@ -32,8 +39,10 @@ def run(args) -> int:
     if not args.resume and not args.scene:
         raise ValueError("give a scene file or --resume RUN_ID")
     if args.sets and not args.resume:
-        raise ValueError("--set changes a stored run's solver options: use it with --resume RUN_ID "
-                         "(a new run takes its options from the scene file)")
+        raise ValueError(
+            "--set changes a stored run's solver options: use it with --resume RUN_ID "
+            "(a new run takes its options from the scene file)"
+        )
     changes = parse_solver_sets(args.sets)
     store = RunStore(args.store)  # refuses a store that is not writable, before any task
     if args.resume:
@@ -66,8 +75,10 @@ def run(args) -> int:
         if bar is not None:
             bar.total = p.steps
             bar.n = p.step
-            bar.set_postfix_str(f"newton {p.newton_iteration} tasks {p.tasks.get('done', 0)}/"
-                                f"{p.tasks.get('submitted', 0)}", refresh=True)
+            bar.set_postfix_str(
+                f"newton {p.newton_iteration} tasks {p.tasks.get('done', 0)}/{p.tasks.get('submitted', 0)}",
+                refresh=True,
+            )
 
     print(json.dumps({"run_id": run_id, "store": args.store}), flush=True)
     t0 = time.perf_counter()
@@ -85,8 +96,18 @@ def run(args) -> int:
     from api.plots import plot_fe2
 
     plot_fe2(doc, out)
-    print(json.dumps({"run_id": run_id, "out": str(out), "status": doc["status"], "dem_steps": doc["dem_steps"],
-                      "tasks": doc["tasks"], "wall_time_s": time.perf_counter() - t0}))
+    print(
+        json.dumps(
+            {
+                "run_id": run_id,
+                "out": str(out),
+                "status": doc["status"],
+                "dem_steps": doc["dem_steps"],
+                "tasks": doc["tasks"],
+                "wall_time_s": time.perf_counter() - t0,
+            }
+        )
+    )
     return 0 if doc["status"] == "finished" else 1
 
 

@@ -10,6 +10,7 @@ without one, ``serve`` refuses to bind a non-loopback address. The token guards 
 only: whoever reaches the dask scheduler can run any code on the workers, so keep it on
 127.0.0.1 or a private network (or use TLS, docs/service.md).
 """
+
 from __future__ import annotations
 
 import argparse
@@ -28,22 +29,36 @@ def register(subparsers) -> None:
         "serve",
         help="start the REST service and dashboard (with a local dask cluster by default)",
         description="Start a local dask cluster (or connect to --scheduler), the run manager on --store "
-                    "and the REST API + dashboard under uvicorn. Prints the API, dashboard and dask "
-                    "dashboard addresses. Environment: RVEFARM_TOKEN (bearer token for mutating "
-                    "requests; required to bind a non-loopback address), RVEFARM_MAX_DISCS, "
-                    "RVEFARM_MAX_ELEMENTS, RVEFARM_MAX_STEPS, RVEFARM_MAX_BODY_BYTES (size limits).",
+        "and the REST API + dashboard under uvicorn. Prints the API, dashboard and dask "
+        "dashboard addresses. Environment: RVEFARM_TOKEN (bearer token for mutating "
+        "requests; required to bind a non-loopback address), RVEFARM_MAX_DISCS, "
+        "RVEFARM_MAX_ELEMENTS, RVEFARM_MAX_STEPS, RVEFARM_MAX_BODY_BYTES (size limits).",
     )
     p.add_argument("--host", default=None, help="address to bind (default 127.0.0.1)")
     p.add_argument("--port", type=int, default=None, help="port to bind (default 8000; 0: any free port)")
     where = p.add_mutually_exclusive_group()
-    where.add_argument("--workers", type=int, default=None, metavar="N",
-                       help="workers of the embedded local dask cluster (default 2)")
-    where.add_argument("--scheduler", default=None, metavar="ADDRESS",
-                       help="connect to this dask scheduler (e.g. tcp://scheduler:8786) instead")
-    p.add_argument("--store", default=None, metavar="URL",
-                   help="zarr store of the runs: a directory or fsspec URL (default ./rvefarm-store)")
-    p.add_argument("--max-concurrent", type=int, default=None, metavar="N",
-                   help="runs executing at once, the others queued (default 2)")
+    where.add_argument(
+        "--workers", type=int, default=None, metavar="N", help="workers of the embedded local dask cluster (default 2)"
+    )
+    where.add_argument(
+        "--scheduler",
+        default=None,
+        metavar="ADDRESS",
+        help="connect to this dask scheduler (e.g. tcp://scheduler:8786) instead",
+    )
+    p.add_argument(
+        "--store",
+        default=None,
+        metavar="URL",
+        help="zarr store of the runs: a directory or fsspec URL (default ./rvefarm-store)",
+    )
+    p.add_argument(
+        "--max-concurrent",
+        type=int,
+        default=None,
+        metavar="N",
+        help="runs executing at once, the others queued (default 2)",
+    )
     p.set_defaults(func=run)
 
 
@@ -96,18 +111,21 @@ def connect(settings):
     """(cluster or None, client) for the settings: an existing scheduler or a local cluster."""
     if settings.scheduler:
         from distributed import Client
+
         try:
             client = Client(settings.scheduler, timeout="20s")
         except OSError as exc:
             raise ValueError(f"cannot reach the dask scheduler at {settings.scheduler}: {exc}") from None
         return None, client
     from services.cluster import start_local_cluster
+
     return start_local_cluster(settings.workers)
 
 
 def make_manager(client, settings):
     """The run manager on the settings' store (it resumes the runs it finds there)."""
     from services.manager import RunManager
+
     limits = {k: v for k, v in settings.limits.items() if k != "max_body_bytes"}
     return RunManager(client, settings.store, max_concurrent=settings.max_concurrent, limits=limits)
 
@@ -116,9 +134,14 @@ def run(args: argparse.Namespace) -> int:
     from ..app import create_app
     from ..settings import Settings, check_bind
 
-    settings = Settings.from_env(host=args.host, port=args.port, workers=args.workers,
-                                 scheduler=args.scheduler, store=args.store,
-                                 max_concurrent=args.max_concurrent)
+    settings = Settings.from_env(
+        host=args.host,
+        port=args.port,
+        workers=args.workers,
+        scheduler=args.scheduler,
+        store=args.store,
+        max_concurrent=args.max_concurrent,
+    )
     check_bind(settings)  # before anything starts: no token, no public address
     sock = _bind(settings.host, settings.port)
     port = sock.getsockname()[1]
@@ -131,12 +154,13 @@ def run(args: argparse.Namespace) -> int:
         manager = make_manager(client, settings)
         app = create_app(manager, settings, close_manager=False)  # closed below, once
         api = _url(settings.host, port)
-        lines = [f"rvefarm serve: API        {api}  (OpenAPI {api}/openapi.json, docs {api}/docs)",
-                 f"rvefarm serve: dashboard  {api}/",
-                 f"rvefarm serve: dask       {dask_dashboard or '(no dashboard)'}  "
-                 f"(scheduler {client.scheduler.address})",
-                 f"rvefarm serve: store      {settings.store}",
-                 f"rvefarm serve: token      {'required on mutating requests' if settings.token_value else 'none (loopback only)'}"]
+        lines = [
+            f"rvefarm serve: API        {api}  (OpenAPI {api}/openapi.json, docs {api}/docs)",
+            f"rvefarm serve: dashboard  {api}/",
+            f"rvefarm serve: dask       {dask_dashboard or '(no dashboard)'}  (scheduler {client.scheduler.address})",
+            f"rvefarm serve: store      {settings.store}",
+            f"rvefarm serve: token      {'required on mutating requests' if settings.token_value else 'none (loopback only)'}",
+        ]
         print("\n".join(lines), flush=True)
         _server(app).run(sockets=[sock])
     finally:

@@ -4,6 +4,7 @@ Writes ``DIR/result.json`` (``kind: "stability"``, see ``docs/stability.md``) an
 ``stress_strain.png`` (paper fig. 5), ``size.png`` (fig. 6), ``df.png`` (fig. 7), ``eps.png``
 (fig. 8), ``detq.png`` and ``stress_test.png``; prints one JSON line with the unstable counts.
 """
+
 from __future__ import annotations
 
 import json
@@ -23,57 +24,118 @@ def register(sub) -> None:
     add_dem_options(p)
     g = p.add_argument_group("study")
     g.add_argument("--strain", type=float, default=0.1, help="final axial (shear) strain, magnitude (default 0.1)")
-    g.add_argument("--de", "--dE", dest="dE", type=float, default=1e-3,
-                   help="reference increment dE between samples; df is relative to it (default 1e-3)")
+    g.add_argument(
+        "--de",
+        "--dE",
+        dest="dE",
+        type=float,
+        default=1e-3,
+        help="reference increment dE between samples; df is relative to it (default 1e-3)",
+    )
     g.add_argument("--points", type=int, default=20, help="M, sample points with a tangent (default 20)")
-    g.add_argument("--sizes", type=int, nargs="+", default=None,
-                   help="specimen sizes N (default 400 1024 3025 4900; --n N alone means --sizes N)")
+    g.add_argument(
+        "--sizes",
+        type=int,
+        nargs="+",
+        default=None,
+        help="specimen sizes N (default 400 1024 3025 4900; --n N alone means --sizes N)",
+    )
     g.add_argument("--seeds", type=int, nargs="+", default=None, help="sample seeds (default: --seed, else 1)")
     g.add_argument("--df", type=float, default=0.01, help="variation factor of the size sweep (default 0.01)")
     g.add_argument("--eps", type=float, default=2e-5, help="perturbation of the size sweep (default 2e-5)")
-    g.add_argument("--df-list", type=float, nargs="+", default=[0.05, 0.1, 0.2, 0.5, 1.0],
-                   help="variation sweep (paper fig. 7; default 0.05 0.1 0.2 0.5 1)")
+    g.add_argument(
+        "--df-list",
+        type=float,
+        nargs="+",
+        default=[0.05, 0.1, 0.2, 0.5, 1.0],
+        help="variation sweep (paper fig. 7; default 0.05 0.1 0.2 0.5 1)",
+    )
     g.add_argument("--df-list-eps", type=float, default=2e-6, help="eps of the variation sweep (default 2e-6)")
-    g.add_argument("--eps-list", type=float, nargs="+", default=[2e-6, 2e-5, 2e-4, 2e-3],
-                   help="perturbation sweep (paper fig. 8; default 2e-6 2e-5 2e-4 2e-3)")
+    g.add_argument(
+        "--eps-list",
+        type=float,
+        nargs="+",
+        default=[2e-6, 2e-5, 2e-4, 2e-3],
+        help="perturbation sweep (paper fig. 8; default 2e-6 2e-5 2e-4 2e-3)",
+    )
     g.add_argument("--eps-list-df", type=float, default=0.01, help="df of the perturbation sweep (default 0.01)")
-    g.add_argument("--sweep-n", type=int, default=None,
-                   help="size of the df / eps sweeps and the stress test (default 3025 if among the sizes, "
-                        "else the largest size)")
+    g.add_argument(
+        "--sweep-n",
+        type=int,
+        default=None,
+        help="size of the df / eps sweeps and the stress test (default 3025 if among the sizes, else the largest size)",
+    )
     g.add_argument("--inertial-iter", type=float, default=1.5e-3, help="inertial number of base runs (default 1.5e-3)")
-    g.add_argument("--inertial-tangent", type=float, default=1.5e-4,
-                   help="inertial number of variation / perturbation runs (default 1.5e-4)")
-    g.add_argument("--relax-damping", type=float, default=0.0,
-                   help="local (Cundall) damping alpha of the relaxations ending base and tangent runs (default 0: none)")
-    g.add_argument("--relax-fire", action="store_true",
-                   help="FIRE relaxation (velocities turned along the forces, stopped when the power turns "
-                        "negative) in those relaxations (default: plain dynamics)")
+    g.add_argument(
+        "--inertial-tangent",
+        type=float,
+        default=1.5e-4,
+        help="inertial number of variation / perturbation runs (default 1.5e-4)",
+    )
+    g.add_argument(
+        "--relax-damping",
+        type=float,
+        default=0.0,
+        help="local (Cundall) damping alpha of the relaxations ending base and tangent runs (default 0: none)",
+    )
+    g.add_argument(
+        "--relax-fire",
+        action="store_true",
+        help="FIRE relaxation (velocities turned along the forces, stopped when the power turns "
+        "negative) in those relaxations (default: plain dynamics)",
+    )
     g.add_argument("--rel-noise", type=float, default=1e-6, help="det Q noise band / max|D|^2 (default 1e-6)")
-    g.add_argument("--collapse-p", type=float, default=0.1,
-                   help="base states with p < collapse_p sigma0 after relaxation count as collapsed (default 0.1)")
+    g.add_argument(
+        "--collapse-p",
+        type=float,
+        default=0.1,
+        help="base states with p < collapse_p sigma0 after relaxation count as collapsed (default 0.1)",
+    )
     g.add_argument("--no-condensed", action="store_true", help="skip the condensed tangent at the base states")
     g.add_argument("--no-stress-test", action="store_true", help="skip the stress test of the tangent")
-    g.add_argument("--no-sweeps", action="store_true",
-                   help="skip the df / eps sweeps (figures 7, 8); with --no-stress-test the size sweep alone "
-                        "(figures 5, 6)")
+    g.add_argument(
+        "--no-sweeps",
+        action="store_true",
+        help="skip the df / eps sweeps (figures 7, 8); with --no-stress-test the size sweep alone (figures 5, 6)",
+    )
     g.add_argument("--stress-eps", type=float, nargs="+", default=[2e-7, 2e-6, 2e-5, 2e-4])
-    g.add_argument("--stress-inertial", type=float, nargs="+", default=[5e-5, 1.2e-4, 1.5e-4, 2.1e-4, 5e-4],
-                   help="tangent inertial numbers of the stress test (iteration: 10x)")
+    g.add_argument(
+        "--stress-inertial",
+        type=float,
+        nargs="+",
+        default=[5e-5, 1.2e-4, 1.5e-4, 2.1e-4, 5e-4],
+        help="tangent inertial numbers of the stress test (iteration: 10x)",
+    )
     g.add_argument("--stress-tol", type=float, nargs="+", default=[1e-4, 1e-5, 1e-6, 1e-7])
-    p.add_argument("--sample-cache", default=None,
-                   help="directory of cached prepared samples (prepared once per parameter set)")
-    p.add_argument("--part-cache", default=None, metavar="DIR",
-                   help="directory of finished pieces (base runs, tangents, stress-test variants) so that an "
-                        "interrupted study resumes where it stopped (default OUT/parts)")
+    p.add_argument(
+        "--sample-cache", default=None, help="directory of cached prepared samples (prepared once per parameter set)"
+    )
+    p.add_argument(
+        "--part-cache",
+        default=None,
+        metavar="DIR",
+        help="directory of finished pieces (base runs, tangents, stress-test variants) so that an "
+        "interrupted study resumes where it stopped (default OUT/parts)",
+    )
     p.add_argument("--no-part-cache", action="store_true", help="keep finished pieces in memory only")
-    p.add_argument("--reverse-points", action="store_true",
-                   help="take the size sweep's points from the last one back: a second process on the same "
-                        "--part-cache (with its own --out) then shares that work with the first (each skips "
-                        "what the other finished; the sweeps and the stress test are not split)")
-    p.add_argument("--replot", default=None, metavar="RESULT",
-                   help="re-summarise an earlier result.json (classification, counts) and redraw its plots next to it")
-    p.add_argument("--estimate-from", default=None,
-                   help="print the expected wall time of this study from the costs in an earlier result.json and exit")
+    p.add_argument(
+        "--reverse-points",
+        action="store_true",
+        help="take the size sweep's points from the last one back: a second process on the same "
+        "--part-cache (with its own --out) then shares that work with the first (each skips "
+        "what the other finished; the sweeps and the stress test are not split)",
+    )
+    p.add_argument(
+        "--replot",
+        default=None,
+        metavar="RESULT",
+        help="re-summarise an earlier result.json (classification, counts) and redraw its plots next to it",
+    )
+    p.add_argument(
+        "--estimate-from",
+        default=None,
+        help="print the expected wall time of this study from the costs in an earlier result.json and exit",
+    )
     p.add_argument("--out", default="out/stability", help="output directory (result.json, PNG plots)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(func=run)
@@ -86,13 +148,33 @@ def study_from_args(args):
     seeds = args.seeds or ([args.seed] if args.seed is not None else [1])
     sweep_n = args.sweep_n if args.sweep_n is not None else (3025 if 3025 in sizes else max(sizes))
     return StudySettings(
-        test=args.test, strain=args.strain, dE=args.dE, points=args.points, sizes=tuple(sizes), seeds=tuple(seeds),
-        df=args.df, eps=args.eps, df_list=tuple(args.df_list), df_list_eps=args.df_list_eps,
-        eps_list=tuple(args.eps_list), eps_list_df=args.eps_list_df, sweep_n=sweep_n,
-        inertial_iter=args.inertial_iter, inertial_tangent=args.inertial_tangent, tol=None,
-        relax_damping=args.relax_damping, relax_fire=args.relax_fire, condensed=not args.no_condensed, stress=not args.no_stress_test, stress_eps=tuple(args.stress_eps),
-        stress_inertial=tuple(args.stress_inertial), stress_tol=tuple(args.stress_tol), rel_noise=args.rel_noise,
-        collapse_p=args.collapse_p, sweeps=not args.no_sweeps)
+        test=args.test,
+        strain=args.strain,
+        dE=args.dE,
+        points=args.points,
+        sizes=tuple(sizes),
+        seeds=tuple(seeds),
+        df=args.df,
+        eps=args.eps,
+        df_list=tuple(args.df_list),
+        df_list_eps=args.df_list_eps,
+        eps_list=tuple(args.eps_list),
+        eps_list_df=args.eps_list_df,
+        sweep_n=sweep_n,
+        inertial_iter=args.inertial_iter,
+        inertial_tangent=args.inertial_tangent,
+        tol=None,
+        relax_damping=args.relax_damping,
+        relax_fire=args.relax_fire,
+        condensed=not args.no_condensed,
+        stress=not args.no_stress_test,
+        stress_eps=tuple(args.stress_eps),
+        stress_inertial=tuple(args.stress_inertial),
+        stress_tol=tuple(args.stress_tol),
+        rel_noise=args.rel_noise,
+        collapse_p=args.collapse_p,
+        sweeps=not args.no_sweeps,
+    )
 
 
 def run(args) -> int:
@@ -110,7 +192,7 @@ def run(args) -> int:
         plot_all(res, path.parent)
         print(json.dumps({"out": str(path.parent), "summary": res["summary"]}))
         return 0
-    params = params_from_args(args)    # n and seed are set per case
+    params = params_from_args(args)  # n and seed are set per case
     study = study_from_args(args)
     if args.estimate_from:
         prev = json.loads(Path(args.estimate_from).read_text())
@@ -145,17 +227,26 @@ def run(args) -> int:
         progress = _progress
 
     cache_dir = None if args.no_part_cache else Path(args.part_cache or (out / "parts"))
-    result = run_study(study, params, get_sample=get_sample, progress=progress, cache_dir=cache_dir,
-                       reverse_points=args.reverse_points)
+    result = run_study(
+        study, params, get_sample=get_sample, progress=progress, cache_dir=cache_dir, reverse_points=args.reverse_points
+    )
     if bar:
         bar.close()
     result["wall_time_s"] = time.perf_counter() - t0
     (out / "result.json").write_text(json.dumps(result, indent=1))
     plot_all(result, out)
-    print(json.dumps({"out": str(out), "unstable": result["summary"]["unstable_per_setting"],
-                      "unstable_rigid": result["summary"]["unstable_rigid_per_setting"],
-                      "collapsed": result["summary"]["collapsed_per_case"],
-                      "dem_steps": result["dem_steps"], "wall_time_s": result["wall_time_s"]}))
+    print(
+        json.dumps(
+            {
+                "out": str(out),
+                "unstable": result["summary"]["unstable_per_setting"],
+                "unstable_rigid": result["summary"]["unstable_rigid_per_setting"],
+                "collapsed": result["summary"]["collapsed_per_case"],
+                "dem_steps": result["dem_steps"],
+                "wall_time_s": result["wall_time_s"],
+            }
+        )
+    )
     return 0
 
 
@@ -178,7 +269,7 @@ def _axis(result):
 
     def stress(S, p):
         S = np.asarray(S)
-        return (-S[..., 0, 1] if shear else -S[..., 1, 1])
+        return -S[..., 0, 1] if shear else -S[..., 1, 1]
 
     xl = "shear strain E_xy [-]" if shear else "axial strain -E_yy [-]"
     yl = "-sigma_xy [N/m]" if shear else "-sigma_yy [N/m] (compression positive)"
@@ -238,8 +329,9 @@ def plot_size(result, path):
     xs = sorted(set(x.tolist()))
     ax.plot(xs, [y[x == v].mean() for v in xs], "k-", label="mean over seeds (rigid)")
     for r in rows:
-        ax.annotate(str(r["n"]), (r["inv_sqrt_n"], r["unstable"]), fontsize=7, xytext=(3, 3),
-                    textcoords="offset points")
+        ax.annotate(
+            str(r["n"]), (r["inv_sqrt_n"], r["unstable"]), fontsize=7, xytext=(3, 3), textcoords="offset points"
+        )
     ax.set_xlabel("1 / sqrt(N)")
     ax.set_ylabel(f"unstable points (of M = {M})")
     ax.set_ylim(bottom=-0.5)
@@ -256,7 +348,7 @@ def _sweep_plot(result, path, key, rows_key, title):
     plt = _plt()
     strain, stress, xl, yl = _axis(result)
     rows = result["summary"][rows_key]
-    if not rows:     # study run without the sweeps
+    if not rows:  # study run without the sweeps
         return
     ref = result["reference_case"]
     case = next(c for c in result["cases"] if c["n"] == ref["n"] and c["seed"] == ref["seed"])
@@ -295,8 +387,14 @@ def plot_detq(result, path):
     fig, ax = plt.subplots(figsize=(6, 4))
     for i, c in enumerate(result["cases"]):
         xs = [strain(pt["strain"]) for pt in c["points"]]
-        ax.plot(xs, [pt["settings"][lab]["detq"]["relative"] for pt in c["points"]], "o-", ms=3, color=f"C{i}",
-                label=f"N={c['n']} seed={c['seed']}")
+        ax.plot(
+            xs,
+            [pt["settings"][lab]["detq"]["relative"] for pt in c["points"]],
+            "o-",
+            ms=3,
+            color=f"C{i}",
+            label=f"N={c['n']} seed={c['seed']}",
+        )
         if "condensed" in c["points"][0]:
             ax.plot(xs, [pt["condensed"]["detq"]["relative"] for pt in c["points"]], "--", color=f"C{i}", lw=0.8)
     ax.axhline(0.0, color="r", lw=0.8)
@@ -310,8 +408,12 @@ def plot_detq(result, path):
     plt.close(fig)
 
 
-_COMPONENTS = (("xx", "xx", (0, 0, 0, 0)), ("yy", "yy", (1, 1, 1, 1)), ("xy", "xy", (0, 1, 0, 1)),
-               ("xx", "yy", (0, 0, 1, 1)))
+_COMPONENTS = (
+    ("xx", "xx", (0, 0, 0, 0)),
+    ("yy", "yy", (1, 1, 1, 1)),
+    ("xy", "xy", (0, 1, 0, 1)),
+    ("xx", "yy", (0, 0, 1, 1)),
+)
 
 
 def plot_stress_test(result, path):
@@ -371,9 +473,19 @@ def plot_all(result, out) -> None:
     out = Path(out)
     plot_stress_strain(result, out / "stress_strain.png")
     plot_size(result, out / "size.png")
-    _sweep_plot(result, out / "df.png", "df", "by_df",
-                f"variation step df at eps = {result['params']['study']['df_list_eps']:g} (paper fig. 7)")
-    _sweep_plot(result, out / "eps.png", "eps", "by_eps",
-                f"perturbation eps at df = {result['params']['study']['eps_list_df']:g} (paper fig. 8)")
+    _sweep_plot(
+        result,
+        out / "df.png",
+        "df",
+        "by_df",
+        f"variation step df at eps = {result['params']['study']['df_list_eps']:g} (paper fig. 7)",
+    )
+    _sweep_plot(
+        result,
+        out / "eps.png",
+        "eps",
+        "by_eps",
+        f"perturbation eps at df = {result['params']['study']['eps_list_df']:g} (paper fig. 8)",
+    )
     plot_detq(result, out / "detq.png")
     plot_stress_test(result, out / "stress_test.png")

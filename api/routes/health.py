@@ -1,5 +1,6 @@
 """``/health`` (liveness, for load balancers and compose healthchecks) and ``/info`` (what the
 dashboard needs: the dask dashboard link, whether a token is required, limits; never the token)."""
+
 from __future__ import annotations
 
 from importlib.metadata import PackageNotFoundError, version
@@ -26,6 +27,11 @@ def health() -> Health:
 
 @router.get("/info", response_model=ServiceInfo, summary="Service information for the dashboard")
 def info(settings: SettingsDep) -> ServiceInfo:
-    return ServiceInfo(version=__version__, token_required=settings.token_value is not None,
-                       dask_dashboard=settings.dask_dashboard, poll_interval_s=settings.poll_interval_s,
-                       limits=settings.limits, statuses=list(STATUSES))
+    return ServiceInfo(
+        version=__version__,
+        token_required=settings.token_value is not None,
+        dask_dashboard=settings.dask_dashboard,
+        poll_interval_s=settings.poll_interval_s,
+        limits=settings.limits,
+        statuses=list(STATUSES),
+    )

@@ -11,6 +11,7 @@ as a FastAPI body parameter: FastAPI parses declared bodies leniently (pydantic'
 before any dependency runs. The OpenAPI schema still documents it as ``SceneSpec``
 (:data:`SCENE_BODY_OPENAPI`, completed by :func:`api.app.create_app`).
 """
+
 from __future__ import annotations
 
 import logging
@@ -26,8 +27,18 @@ from services.fe2 import RUN_ID_PATTERN
 from services.protocol import RunConflict
 
 from ..deps import ManagerDep, SettingsDep, TokenDep
-from ..models import (CurvesOut, DetQOut, ErrorOut, RunCreated, RunList, RunOut, ValidationErrorOut, columns,
-                      finite, run_out)
+from ..models import (
+    CurvesOut,
+    DetQOut,
+    ErrorOut,
+    RunCreated,
+    RunList,
+    RunOut,
+    ValidationErrorOut,
+    columns,
+    finite,
+    run_out,
+)
 from ..settings import Settings
 
 __all__ = ["router", "check_limits", "scene_body", "SCENE_BODY_OPENAPI", "ResumeIn", "RESUME_BODY_OPENAPI"]
@@ -39,9 +50,13 @@ router = APIRouter(prefix="/runs", tags=["runs"])
 # Run ids are made by the manager; this pattern only keeps path tricks and junk out.
 RunId = Annotated[str, Path(description="run id, as answered by POST /runs", pattern=RUN_ID_PATTERN)]
 
-SCENE_BODY_OPENAPI = {"requestBody": {
-    "required": True, "description": "a scene spec: the same typed spec as the scene files (scenes/*.toml), as JSON",
-    "content": {"application/json": {"schema": {"$ref": "#/components/schemas/SceneSpec"}}}}}
+SCENE_BODY_OPENAPI = {
+    "requestBody": {
+        "required": True,
+        "description": "a scene spec: the same typed spec as the scene files (scenes/*.toml), as JSON",
+        "content": {"application/json": {"schema": {"$ref": "#/components/schemas/SceneSpec"}}},
+    }
+}
 
 _INVALID = {422: {"model": ValidationErrorOut, "description": "invalid spec, or a size limit exceeded"}}
 _NOT_FOUND = {404: {"model": ErrorOut, "description": "no run with this id"}}
@@ -77,6 +92,7 @@ SceneBody = Annotated[SceneSpec, Depends(scene_body)]
 def _default_discs() -> int:
     try:
         from worker.params import DemParams
+
         return int(DemParams.n)
     except Exception:  # pragma: no cover - worker absent or changed: the manager still validates
         return 0
@@ -95,9 +111,15 @@ def check_limits(spec: SceneSpec, settings: Settings) -> None:
 
     def refuse(loc: tuple, value: Any, bound_name: str, what: str) -> None:
         bound = getattr(settings, bound_name)
-        errors.append({"type": "limit_exceeded", "loc": ("body", *loc), "input": value,
-                       "msg": f"{what} = {value} exceeds the bound {bound_name} = {bound}",
-                       "ctx": {"bound": bound_name, "limit": bound}})
+        errors.append(
+            {
+                "type": "limit_exceeded",
+                "loc": ("body", *loc),
+                "input": value,
+                "msg": f"{what} = {value} exceeds the bound {bound_name} = {bound}",
+                "ctx": {"bound": bound_name, "limit": bound},
+            }
+        )
 
     n = spec.material.dem.get("n")
     if n is None and spec.material.kind == "dem":
@@ -113,12 +135,22 @@ def check_limits(spec: SceneSpec, settings: Settings) -> None:
         raise RequestValidationError(errors)
 
 
-@router.post("", status_code=status.HTTP_202_ACCEPTED, response_model=RunCreated, summary="Submit a run",
-             openapi_extra=SCENE_BODY_OPENAPI,
-             responses={**_UNAUTHORIZED, **_INVALID, 413: {"model": ErrorOut, "description": "body too large"},
-                        503: {"model": ErrorOut, "description": "the service is shutting down"}})
-def submit_run(_auth: TokenDep, spec: SceneBody, manager: ManagerDep, settings: SettingsDep,
-               response: Response) -> RunCreated:
+@router.post(
+    "",
+    status_code=status.HTTP_202_ACCEPTED,
+    response_model=RunCreated,
+    summary="Submit a run",
+    openapi_extra=SCENE_BODY_OPENAPI,
+    responses={
+        **_UNAUTHORIZED,
+        **_INVALID,
+        413: {"model": ErrorOut, "description": "body too large"},
+        503: {"model": ErrorOut, "description": "the service is shutting down"},
+    },
+)
+def submit_run(
+    _auth: TokenDep, spec: SceneBody, manager: ManagerDep, settings: SettingsDep, response: Response
+) -> RunCreated:
     """Queue a run of a scene spec (the same typed spec as the scene files, as JSON).
 
     Answers 202 with the run's id at once; the run manager executes it when a slot is free.
@@ -128,8 +160,9 @@ def submit_run(_auth: TokenDep, spec: SceneBody, manager: ManagerDep, settings: 
         run_id = manager.submit(spec.model_dump(mode="json", by_alias=True))
     except ValueError as exc:
         # The manager validates what the spec leaves free (the DEM parameters, ...).
-        raise RequestValidationError([{"type": "value_error", "loc": ("body",), "msg": str(exc),
-                                       "input": None}]) from None
+        raise RequestValidationError(
+            [{"type": "value_error", "loc": ("body",), "msg": str(exc), "input": None}]
+        ) from None
     except RuntimeError as exc:  # the manager is shutting down
         raise HTTPException(status_code=status.HTTP_503_SERVICE_UNAVAILABLE, detail=str(exc)) from None
     response.headers["Location"] = f"/runs/{quote(str(run_id), safe='')}"
@@ -158,8 +191,7 @@ def get_detq(run_id: RunId, manager: ManagerDep) -> DetQOut:
     return DetQOut(id=run_id, **data)
 
 
-@router.get("/{run_id}/curves", response_model=CurvesOut, summary="Macro curves and the DEM twin",
-            responses=_NOT_FOUND)
+@router.get("/{run_id}/curves", response_model=CurvesOut, summary="Macro curves and the DEM twin", responses=_NOT_FOUND)
 def get_curves(run_id: RunId, manager: ManagerDep) -> CurvesOut:
     """Macro curves (one entry per output point) and the direct-DEM twin's curves, if it was run."""
     data = dict(manager.curves(run_id) or {})
@@ -168,13 +200,17 @@ def get_curves(run_id: RunId, manager: ManagerDep) -> CurvesOut:
         twin = twin["curves"]
     data.pop("id", None)
     extra = finite({k: v for k, v in data.items() if k != "curves"})
-    return CurvesOut(id=run_id, curves=columns(data.get("curves")),
-                     twin=None if twin is None else columns(twin), **extra)
+    return CurvesOut(
+        id=run_id, curves=columns(data.get("curves")), twin=None if twin is None else columns(twin), **extra
+    )
 
 
-@router.delete("/{run_id}", response_model=RunOut, summary="Cancel a run",
-               responses={**_NOT_FOUND, **_UNAUTHORIZED,
-                          409: {"model": ErrorOut, "description": "the run has already ended"}})
+@router.delete(
+    "/{run_id}",
+    response_model=RunOut,
+    summary="Cancel a run",
+    responses={**_NOT_FOUND, **_UNAUTHORIZED, 409: {"model": ErrorOut, "description": "the run has already ended"}},
+)
 def cancel_run(run_id: RunId, manager: ManagerDep, _auth: TokenDep) -> RunOut:
     """Cancel a queued or running run: its tasks are cancelled, its store is kept.
 
@@ -182,8 +218,10 @@ def cancel_run(run_id: RunId, manager: ManagerDep, _auth: TokenDep) -> RunOut:
     """
     info = manager.get(run_id)
     if info.status in ("finished", "failed"):
-        raise HTTPException(status_code=status.HTTP_409_CONFLICT,
-                            detail=f"run {run_id!r} has already ended ({info.status}): nothing to cancel")
+        raise HTTPException(
+            status_code=status.HTTP_409_CONFLICT,
+            detail=f"run {run_id!r} has already ended ({info.status}): nothing to cancel",
+        )
     if info.status == "cancelled":
         return run_out(info)
     return run_out(manager.cancel(run_id))
@@ -196,8 +234,10 @@ class ResumeIn(BaseModel):
     model_config = ConfigDict(extra="forbid")
 
     solver: dict[str, StrictBool | StrictInt | StrictFloat | StrictStr | None] = Field(
-        default_factory=dict, description="solver options and their new values, e.g. "
-        '{"max_cutbacks": 4, "accept_tol": 0.05}; not solver.fbar')
+        default_factory=dict,
+        description="solver options and their new values, e.g. "
+        '{"max_cutbacks": 4, "accept_tol": 0.05}; not solver.fbar',
+    )
 
 
 async def resume_body(request: Request) -> ResumeIn:
@@ -208,23 +248,45 @@ async def resume_body(request: Request) -> ResumeIn:
     try:
         return ResumeIn.model_validate_json(raw, strict=True)
     except ValidationError as exc:
-        raise RequestValidationError([{"type": e["type"], "loc": ("body", *e["loc"]), "msg": e["msg"],
-                                       "input": None if e["type"] == "json_invalid" else e.get("input")}
-                                      for e in exc.errors(include_url=False)]) from None
+        raise RequestValidationError(
+            [
+                {
+                    "type": e["type"],
+                    "loc": ("body", *e["loc"]),
+                    "msg": e["msg"],
+                    "input": None if e["type"] == "json_invalid" else e.get("input"),
+                }
+                for e in exc.errors(include_url=False)
+            ]
+        ) from None
 
 
-RESUME_BODY_OPENAPI = {"requestBody": {
-    "required": False, "description": "optional: solver options to change for the steps after the checkpoint",
-    "content": {"application/json": {"schema": {"$ref": "#/components/schemas/ResumeIn"}}}}}
+RESUME_BODY_OPENAPI = {
+    "requestBody": {
+        "required": False,
+        "description": "optional: solver options to change for the steps after the checkpoint",
+        "content": {"application/json": {"schema": {"$ref": "#/components/schemas/ResumeIn"}}},
+    }
+}
 
 
-@router.post("/{run_id}/resume", status_code=status.HTTP_202_ACCEPTED, response_model=RunOut,
-             summary="Resume a failed or cancelled run", openapi_extra=RESUME_BODY_OPENAPI,
-             responses={**_NOT_FOUND, **_UNAUTHORIZED, **_INVALID,
-                        409: {"model": ErrorOut, "description": "the run is queued, running or finished"},
-                        503: {"model": ErrorOut, "description": "the service is shutting down"}})
-def resume_run(run_id: RunId, manager: ManagerDep, _auth: TokenDep,
-               body: Annotated[ResumeIn, Depends(resume_body)]) -> RunOut:
+@router.post(
+    "/{run_id}/resume",
+    status_code=status.HTTP_202_ACCEPTED,
+    response_model=RunOut,
+    summary="Resume a failed or cancelled run",
+    openapi_extra=RESUME_BODY_OPENAPI,
+    responses={
+        **_NOT_FOUND,
+        **_UNAUTHORIZED,
+        **_INVALID,
+        409: {"model": ErrorOut, "description": "the run is queued, running or finished"},
+        503: {"model": ErrorOut, "description": "the service is shutting down"},
+    },
+)
+def resume_run(
+    run_id: RunId, manager: ManagerDep, _auth: TokenDep, body: Annotated[ResumeIn, Depends(resume_body)]
+) -> RunOut:
     """Queue a failed or cancelled run again from its last checkpoint (its committed steps are
     kept), optionally with solver options changed for the steps after it (recorded in the run's
     ``solver_changes``). A run failed at a step that would not converge may go on with, say, more
@@ -236,8 +298,9 @@ def resume_run(run_id: RunId, manager: ManagerDep, _auth: TokenDep,
     except RunConflict as exc:
         raise HTTPException(status_code=status.HTTP_409_CONFLICT, detail=str(exc)) from None
     except ValueError as exc:
-        raise RequestValidationError([{"type": "value_error", "loc": ("body", "solver"), "msg": str(exc),
-                                       "input": solver}]) from None
+        raise RequestValidationError(
+            [{"type": "value_error", "loc": ("body", "solver"), "msg": str(exc), "input": solver}]
+        ) from None
     except RuntimeError as exc:
         raise HTTPException(status_code=status.HTTP_503_SERVICE_UNAVAILABLE, detail=str(exc)) from None
     log.info("resumed run %s%s", run_id, f" with solver {solver}" if solver else "")

@@ -1,5 +1,6 @@
 """Fixtures of the API tests: scene specs, apps on the stub manager, a live uvicorn server, and
 helpers to start and stop subprocesses by PID (for the deployment and restart tests)."""
+
 from __future__ import annotations
 
 import copy
@@ -46,6 +47,7 @@ def make_app():
 
     def make(manager=None, **settings):
         return create_app(manager if manager is not None else StubManager(step_s=0.02), Settings(**settings))
+
     return make
 
 
@@ -53,6 +55,7 @@ def make_app():
 def client(make_app):
     """A TestClient on the stub manager, token configured."""
     from fastapi.testclient import TestClient
+
     with TestClient(make_app(token=TOKEN), base_url="http://127.0.0.1") as c:
         yield c
 
@@ -68,6 +71,7 @@ class LiveServer:
 
     def __init__(self, app):
         import uvicorn
+
         self.port = free_port()
         self.url = f"http://127.0.0.1:{self.port}"
         self.server = uvicorn.Server(uvicorn.Config(app, host="127.0.0.1", port=self.port, log_level="warning"))
@@ -104,8 +108,9 @@ def wait_for(predicate, timeout: float, what: str, interval: float = 0.1):
         except Exception as exc:  # a server still starting: keep polling
             last_exc = exc
         time.sleep(interval)
-    raise AssertionError(f"timed out after {timeout} s waiting for {what}" + (f" (last error: {last_exc!r})"
-                                                                              if last_exc else ""))
+    raise AssertionError(
+        f"timed out after {timeout} s waiting for {what}" + (f" (last error: {last_exc!r})" if last_exc else "")
+    )
 
 
 class Processes:
@@ -118,8 +123,15 @@ class Processes:
         full_env = dict(os.environ, **(env or {}))
         full_env.setdefault("PYTHONUNBUFFERED", "1")
         log = open(self.tmp / f"{name}.log", "wb")
-        proc = subprocess.Popen(argv, stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
-                                env=full_env, cwd=self.tmp, start_new_session=True)
+        proc = subprocess.Popen(
+            argv,
+            stdout=log,
+            stderr=subprocess.STDOUT,
+            stdin=subprocess.DEVNULL,
+            env=full_env,
+            cwd=self.tmp,
+            start_new_session=True,
+        )
         proc.name, proc.logfile = name, self.tmp / f"{name}.log"
         self.procs.append(proc)
         return proc
@@ -128,7 +140,9 @@ class Processes:
         return proc.logfile.read_text(errors="replace")
 
     def logs(self) -> str:
-        return "\n".join(f"----- {p.name} (pid {p.pid}, rc {p.poll()}) -----\n{self.log(p)[-4000:]}" for p in self.procs)
+        return "\n".join(
+            f"----- {p.name} (pid {p.pid}, rc {p.poll()}) -----\n{self.log(p)[-4000:]}" for p in self.procs
+        )
 
     def stop(self, proc, timeout: float = 15.0, sig=signal.SIGTERM) -> None:
         """SIGTERM (or ``sig``) to the process group we created, SIGKILL after ``timeout``."""
@@ -169,6 +183,7 @@ def rvefarm_argv(*args: str) -> list[str]:
 def http_json(method: str, url: str, **kw):
     """One HTTP request with a bounded timeout; returns (status, json or text)."""
     import httpx
+
     r = httpx.request(method, url, timeout=kw.pop("timeout", 10.0), **kw)
     try:
         return r.status_code, r.json()
@@ -187,6 +202,7 @@ def wait_http_ok(url: str, timeout: float, what: str, procs: Processes | None = 
             return httpx.get(url, timeout=2.0).status_code == 200
         except httpx.HTTPError:
             return False
+
     try:
         wait_for(ok, timeout, what, 0.2)
     except AssertionError as exc:
@@ -197,18 +213,22 @@ def wait_http_ok(url: str, timeout: float, what: str, procs: Processes | None = 
 
 def wait_run(base: str, run_id: str, timeout: float, until=("finished", "failed", "cancelled")) -> dict:
     """Poll GET /runs/{id} until its status is in ``until``; returns the run."""
+
     def done():
         code, body = http_json("GET", f"{base}/runs/{run_id}")
         assert code == 200, body
         return body if body["status"] in until else None
+
     return wait_for(done, timeout, f"run {run_id} to reach {until}", 0.2)
 
 
 def progressed(base: str, run_id: str, steps: int, timeout: float = 60) -> dict:
     """The run (GET /runs/{id}) once it has committed ``steps`` steps, or ended."""
+
     def check():
         body = http_json("GET", f"{base}/runs/{run_id}")[1]
         return body if body["step"] >= steps or body["status"] in ("finished", "failed", "cancelled") else None
+
     return wait_for(check, timeout, f"run {run_id} to commit {steps} steps", 0.05)
 
 
@@ -218,4 +238,5 @@ def uninterrupted_curves(spec: dict) -> dict:
 
     from macro.run import run_scene
     from macro.spec import parse_scene
+
     return json.loads(json.dumps(run_scene(parse_scene(spec), store_fields=False).curves()))

@@ -7,6 +7,7 @@ submission, then commits one macro step every ``step_s`` seconds and ends ``fini
 with the load and crosses 0 for the upper half of the points, so a dashboard has unstable points to
 mark. ``clock`` may be replaced for deterministic tests.
 """
+
 from __future__ import annotations
 
 import math
@@ -38,8 +39,13 @@ class StubManager:
                 raise ValueError(f"request: material.dem: unknown DEM parameter {key!r}")
         run_id = uuid.uuid4().hex[:12]
         with self._lock:
-            self._runs[run_id] = {"spec": parsed, "t0": self.clock(), "wall0": time.time(),
-                                  "cancelled_at": None, "resumed": False}
+            self._runs[run_id] = {
+                "spec": parsed,
+                "t0": self.clock(),
+                "wall0": time.time(),
+                "cancelled_at": None,
+                "resumed": False,
+            }
             self.submitted.append(spec)
         return run_id
 
@@ -55,12 +61,22 @@ class StubManager:
         step, status = self._state(r)
         now = time.time()
         fail = status == "failed"
-        return RunInfo(id=run_id, name=spec.name, scene=spec.scene, status=status, step=step, steps=steps,
-                       newton_iteration=0 if status in _TERMINAL else 2, tasks_done=4 * step,
-                       tasks_submitted=4 * step + (0 if status in _TERMINAL else 4),
-                       created=r["wall0"], updated=now, wall_time_s=step * self.step_s,
-                       error="stub: Newton diverged at step 2 (residual 1e3 r0)" if fail else None,
-                       timings={"assembly_s": 0.001 * step, "tasks_s": self.step_s * step})
+        return RunInfo(
+            id=run_id,
+            name=spec.name,
+            scene=spec.scene,
+            status=status,
+            step=step,
+            steps=steps,
+            newton_iteration=0 if status in _TERMINAL else 2,
+            tasks_done=4 * step,
+            tasks_submitted=4 * step + (0 if status in _TERMINAL else 4),
+            created=r["wall0"],
+            updated=now,
+            wall_time_s=step * self.step_s,
+            error="stub: Newton diverged at step 2 (residual 1e3 r0)" if fail else None,
+            timings={"assembly_s": 0.001 * step, "tasks_s": self.step_s * step},
+        )
 
     def detq(self, run_id: str) -> dict:
         r = self._run(run_id)
@@ -117,7 +133,7 @@ class StubManager:
             SolverSpec.model_validate({**r["spec"].solver.model_dump(), **(solver or {})}, strict=True)
         except ValidationError as exc:
             raise ValueError(f"solver changes refused: {exc.errors()[0]['msg']}") from None
-        with self._lock:   # on from the step it reached
+        with self._lock:  # on from the step it reached
             r.update(t0=self.clock() - step * self.step_s - self.queue_s, cancelled_at=None, resumed=True)
         return self.get(run_id)
 

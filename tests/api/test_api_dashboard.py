@@ -7,6 +7,7 @@ to dask's dashboard.
 
 Skips, with the reason, when the browser is not installed (CI installs it: .ci/run).
 """
+
 from __future__ import annotations
 
 import os
@@ -15,7 +16,6 @@ import time
 
 import httpx
 import pytest
-
 from conftest import AUTH, TOKEN, load_spec, wait_for
 from stub_manager import StubManager
 
@@ -51,13 +51,24 @@ def browser(tmp_path):
     os.environ.setdefault("SE_OFFLINE", "true")  # never let Selenium Manager look for a browser online
     opts = webdriver.ChromeOptions()
     opts.binary_location = CHROMIUM
-    for arg in ("--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
-                "--disable-background-networking", "--disable-component-update", "--disable-sync",
-                "--disable-dev-shm-usage", "--window-size=1400,1100", f"--user-data-dir={tmp_path / 'profile'}"):
+    for arg in (
+        "--headless",
+        "--no-sandbox",
+        "--disable-gpu",
+        "--disable-quic",
+        "--no-first-run",
+        "--disable-background-networking",
+        "--disable-component-update",
+        "--disable-sync",
+        "--disable-dev-shm-usage",
+        "--window-size=1400,1100",
+        f"--user-data-dir={tmp_path / 'profile'}",
+    ):
         opts.add_argument(arg)
     opts.set_capability("goog:loggingPrefs", {"browser": "ALL"})
-    driver = webdriver.Chrome(service=Service(CHROMEDRIVER, log_output=str(tmp_path / "chromedriver.log")),
-                              options=opts)
+    driver = webdriver.Chrome(
+        service=Service(CHROMEDRIVER, log_output=str(tmp_path / "chromedriver.log")), options=opts
+    )
     driver.set_page_load_timeout(30)
     try:
         yield driver
@@ -68,6 +79,7 @@ def browser(tmp_path):
 
 def _attr(driver, css, name):
     from selenium.webdriver.common.by import By
+
     els = driver.find_elements(By.CSS_SELECTOR, css)
     return els[0].get_attribute(name) if els else None
 
@@ -90,10 +102,16 @@ def test_dashboard_shows_live_progress_and_detq(browser, make_app, live_server, 
 
         # live progress: the bar moves while the page stays the same page
         first = int(_attr(browser, f"{row} [role=progressbar]", "aria-valuenow"))
-        wait_for(lambda: int(_attr(browser, f"{row} [role=progressbar]", "aria-valuenow") or 0) > first, 15,
-                 "the progress bar to advance")
-        wait_for(lambda: browser.find_element(By.CSS_SELECTOR, f"{row} .status").text == "finished", 20,
-                 "the run to show as finished")
+        wait_for(
+            lambda: int(_attr(browser, f"{row} [role=progressbar]", "aria-valuenow") or 0) > first,
+            15,
+            "the progress bar to advance",
+        )
+        wait_for(
+            lambda: browser.find_element(By.CSS_SELECTOR, f"{row} .status").text == "finished",
+            20,
+            "the run to show as finished",
+        )
         assert browser.execute_script("return window.__noReload") == 1, "the page reloaded"
         assert _attr(browser, f"{row} [role=progressbar]", "aria-valuenow") == "12"
 
@@ -101,8 +119,11 @@ def test_dashboard_shows_live_progress_and_detq(browser, make_app, live_server, 
         assert browser.find_element(By.ID, "run-detail").is_displayed()
         assert run_id in browser.find_element(By.ID, "detail-id").text
         n_gp = 4 * spec["mesh"]["nx"] * spec["mesh"]["ny"]
-        wait_for(lambda: _attr(browser, "#plot-detq", "data-points") == str(n_gp * 13), 10,
-                 "the det Q plot of every step and Gauss point")
+        wait_for(
+            lambda: _attr(browser, "#plot-detq", "data-points") == str(n_gp * 13),
+            10,
+            "the det Q plot of every step and Gauss point",
+        )
         assert _attr(browser, "#plot-detq", "data-series") == str(n_gp)
         assert int(_attr(browser, "#plot-detq", "data-marked")) > 0, "no unstable point marked"
         assert int(_attr(browser, "#plot-stress", "data-points")) > 0
@@ -142,9 +163,10 @@ def test_dashboard_resumes_a_failed_run_with_solver_changes(browser, make_app, l
         run_id = httpx.post(f"{server.url}/runs", json=spec, timeout=10).json()["id"]
         browser.get(server.url + "/")
         row = f'tr[data-run="{run_id}"]'
-        wait_for(lambda: browser.find_elements(By.CSS_SELECTOR, f"{row} button.resume"), 15,
-                 "the failed run's resume button")
-        status = f'return document.querySelector(\'{row} .status\').textContent'
+        wait_for(
+            lambda: browser.find_elements(By.CSS_SELECTOR, f"{row} button.resume"), 15, "the failed run's resume button"
+        )
+        status = f"return document.querySelector('{row} .status').textContent"
         assert browser.execute_script(status) == "failed"
         # the table is redrawn at every poll: click the button that is there now, after this call returns
         browser.execute_script(f"setTimeout(() => document.querySelector('{row} button.resume').click(), 0)")

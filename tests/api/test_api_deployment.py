@@ -6,6 +6,7 @@ the REST API and finishes; the healthcheck URLs of docker-compose.yml answer; th
 killed (SIGKILL, a crash) mid-run and started again against the same scheduler and store (once the
 dead service's lock on the run is stale), and the run resumes and finishes. Every process is stopped by PID (its process group) in a finally block.
 """
+
 from __future__ import annotations
 
 import shutil
@@ -16,14 +17,26 @@ from pathlib import Path
 
 import pytest
 import yaml
-
-from conftest import (AUTH, ROOT, TOKEN, free_port, http_json, load_spec, progressed,
-                      rvefarm_argv, uninterrupted_curves, wait_http_ok, wait_run)
+from conftest import (
+    AUTH,
+    ROOT,
+    TOKEN,
+    free_port,
+    http_json,
+    load_spec,
+    progressed,
+    rvefarm_argv,
+    uninterrupted_curves,
+    wait_http_ok,
+    wait_run,
+)
 
 
 def _lock_timeout() -> float:
     import inspect
+
     from services.manager import RunManager
+
     return float(inspect.signature(RunManager).parameters["lock_timeout"].default)
 
 
@@ -37,8 +50,16 @@ def test_compose_file_runs_the_projects_commands():
     svc = compose["services"]
     assert svc["scheduler"]["command"][:2] == ["dask", "scheduler"]
     assert svc["worker"]["command"][:3] == ["dask", "worker", "tcp://scheduler:8786"]
-    assert svc["api"]["command"] == ["rvefarm", "serve", "--host", "0.0.0.0", "--scheduler",
-                                     "tcp://scheduler:8786", "--store", "/data/store"]
+    assert svc["api"]["command"] == [
+        "rvefarm",
+        "serve",
+        "--host",
+        "0.0.0.0",
+        "--scheduler",
+        "tcp://scheduler:8786",
+        "--store",
+        "/data/store",
+    ]
     assert "RVEFARM_TOKEN" in svc["api"]["environment"] and ":?" in svc["api"]["environment"]["RVEFARM_TOKEN"]
     for name in ("scheduler", "worker", "api"):
         assert "healthcheck" in svc[name], name
@@ -68,8 +89,9 @@ def test_compose_dask_settings_are_the_local_clusters():
 
 
 def test_serve_refuses_a_public_address_without_a_token(processes):
-    proc = processes.start("serve-public", rvefarm_argv("serve", "--host", "0.0.0.0", "--port", "0"),
-                           env={"RVEFARM_TOKEN": ""})  # empty: no token
+    proc = processes.start(
+        "serve-public", rvefarm_argv("serve", "--host", "0.0.0.0", "--port", "0"), env={"RVEFARM_TOKEN": ""}
+    )  # empty: no token
     assert proc.wait(timeout=60) == 2
     assert "refusing to bind '0.0.0.0'" in processes.log(proc) and "RVEFARM_TOKEN" in processes.log(proc)
 
@@ -82,16 +104,40 @@ def test_scheduler_worker_and_serve_as_separate_processes(processes, tmp_path):
     scheduler = f"tcp://127.0.0.1:{s_port}"
     base = f"http://127.0.0.1:{api_port}"
 
-    sched = processes.start("scheduler", [dask, "scheduler", "--host", "127.0.0.1", "--port", str(s_port),
-                                          "--dashboard-address", f"127.0.0.1:{s_dash}"])
+    sched = processes.start(
+        "scheduler",
+        [dask, "scheduler", "--host", "127.0.0.1", "--port", str(s_port), "--dashboard-address", f"127.0.0.1:{s_dash}"],
+    )
     wait_http_ok(f"http://127.0.0.1:{s_dash}/health", 60, "the scheduler's /health", processes, sched)
-    worker = processes.start("worker", [dask, "worker", scheduler, "--nthreads", "1", "--host", "127.0.0.1",
-                                        "--dashboard-address", f"127.0.0.1:{w_dash}",
-                                        "--local-directory", str(tmp_path / "dask-worker")])
+    worker = processes.start(
+        "worker",
+        [
+            dask,
+            "worker",
+            scheduler,
+            "--nthreads",
+            "1",
+            "--host",
+            "127.0.0.1",
+            "--dashboard-address",
+            f"127.0.0.1:{w_dash}",
+            "--local-directory",
+            str(tmp_path / "dask-worker"),
+        ],
+    )
     wait_http_ok(f"http://127.0.0.1:{w_dash}/health", 60, "the worker's /health", processes, worker)
 
-    argv = rvefarm_argv("serve", "--host", "127.0.0.1", "--port", str(api_port), "--scheduler", scheduler,
-                        "--store", str(tmp_path / "store"))
+    argv = rvefarm_argv(
+        "serve",
+        "--host",
+        "127.0.0.1",
+        "--port",
+        str(api_port),
+        "--scheduler",
+        scheduler,
+        "--store",
+        str(tmp_path / "store"),
+    )
     env = {"RVEFARM_TOKEN": TOKEN}
     api = processes.start("api-1", argv, env=env)
     wait_http_ok(f"{base}/health", 60, "rvefarm serve's /health", processes, api)

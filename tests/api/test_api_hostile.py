@@ -1,14 +1,14 @@
 """Hostile clients (issue of the service under faults): bodies that cannot be echoed, names that
 cannot be ids, ids that cannot be paths. Each case answered 500 before its fix."""
+
 from __future__ import annotations
 
 import json
 import re
 
 import pytest
-from fastapi.testclient import TestClient
-
 from conftest import AUTH, TOKEN, load_spec, wait_for
+from fastapi.testclient import TestClient
 
 
 @pytest.mark.parametrize("literal", ["NaN", "Infinity", "-Infinity", "1e400"])
@@ -19,15 +19,18 @@ def test_non_finite_numbers_in_a_body_are_a_422_naming_the_field(client, literal
     assert r.status_code == 422, r.text
     detail = r.json()["detail"]
     assert any(e["loc"][-1] == "sigma0" for e in detail)
-    json.dumps(r.json(), allow_nan=False)                       # the answer itself is JSON
+    json.dumps(r.json(), allow_nan=False)  # the answer itself is JSON
 
 
 def test_non_finite_solver_changes_on_resume_are_a_422(client):
     r = client.post("/runs", json=load_spec(), headers=AUTH)
     run_id = r.json()["id"]
-    assert client.delete(f"/runs/{run_id}", headers=AUTH).status_code == 200     # cancelled: resumable
-    r = client.post(f"/runs/{run_id}/resume", content='{"solver": {"max_cutbacks": NaN}}',
-                    headers={**AUTH, "Content-Type": "application/json"})
+    assert client.delete(f"/runs/{run_id}", headers=AUTH).status_code == 200  # cancelled: resumable
+    r = client.post(
+        f"/runs/{run_id}/resume",
+        content='{"solver": {"max_cutbacks": NaN}}',
+        headers={**AUTH, "Content-Type": "application/json"},
+    )
     assert r.status_code == 422, r.text
     json.dumps(r.json(), allow_nan=False)
 
@@ -62,16 +65,24 @@ def test_any_name_gives_an_addressable_run_on_the_real_manager(tmp_path):
 
     manager = RunManager(None, str(tmp_path / "store"), max_concurrent=1)
     try:
-        with TestClient(create_app(manager, Settings(token=TOKEN, store=str(tmp_path / "store"))), base_url="http://127.0.0.1") as c:
+        with TestClient(
+            create_app(manager, Settings(token=TOKEN, store=str(tmp_path / "store"))), base_url="http://127.0.0.1"
+        ) as c:
             for name in ("тест", "中" * 60, "/abs/path", "(my run)"):
-                spec = {"name": name, "scene": "biaxial", "platen": "smooth", "sigma0": 1e5,
-                        "mesh": {"nx": 1, "ny": 1}, "loading": {"strain": 0.01, "steps": 2},
-                        "material": {"kind": "neo-hookean"}}
+                spec = {
+                    "name": name,
+                    "scene": "biaxial",
+                    "platen": "smooth",
+                    "sigma0": 1e5,
+                    "mesh": {"nx": 1, "ny": 1},
+                    "loading": {"strain": 0.01, "steps": 2},
+                    "material": {"kind": "neo-hookean"},
+                }
                 r = c.post("/runs", json=spec, headers=AUTH)
                 assert r.status_code == 202, r.text
                 rid = r.json()["id"]
                 assert r.headers["location"] == f"/runs/{rid}" and rid.isascii()
-                wait_for(lambda: c.get(f"/runs/{rid}").json()["status"] == "finished", 60, f"run {rid}")
+                wait_for(lambda rid=rid: c.get(f"/runs/{rid}").json()["status"] == "finished", 60, f"run {rid}")
                 assert c.get(f"/runs/{rid}/curves").status_code == 200
     finally:
         manager.close()
@@ -81,7 +92,7 @@ def test_cross_site_requests_are_refused_in_the_no_token_mode(make_app):
     """Without a token, a browser page elsewhere could POST to a loopback service: a text/plain
     body (no preflight) is a 415, an Origin other than the service's a 403, a Host name the
     service does not serve (DNS rebinding) a 400. Reads stay open."""
-    app = make_app()                                   # no token
+    app = make_app()  # no token
     with TestClient(app, base_url="http://127.0.0.1") as c:
         body = json.dumps(load_spec())
         r = c.post("/runs", content=body, headers={"Content-Type": "text/plain", "Origin": "http://evil.example"})
@@ -93,7 +104,7 @@ def test_cross_site_requests_are_refused_in_the_no_token_mode(make_app):
         r = c.post("/runs", content=body, headers={"Content-Type": "application/json", "Origin": "null"})
         assert r.status_code == 403, r.text
         r = c.post("/runs", content=body, headers={"Content-Type": "application/json", "Origin": "http://127.0.0.1"})
-        assert r.status_code == 202, r.text                                          # same origin
+        assert r.status_code == 202, r.text  # same origin
         assert c.get("/runs").status_code == 200
         assert c.get("/runs", headers={"Host": "attacker.example"}).status_code == 400
         assert c.get("/health", headers={"Host": "localhost:8000"}).status_code == 200

@@ -7,15 +7,26 @@
 
 Scenes use the neo-hookean stand-in (no DEM: seconds per run).
 """
+
 from __future__ import annotations
 
 import copy
 
 import pytest
+from conftest import (
+    AUTH,
+    TOKEN,
+    free_port,
+    http_json,
+    load_spec,
+    progressed,
+    rvefarm_argv,
+    uninterrupted_curves,
+    wait_for,
+    wait_http_ok,
+    wait_run,
+)
 from fastapi.testclient import TestClient
-
-from conftest import (AUTH, TOKEN, free_port, http_json, load_spec, progressed,
-                      rvefarm_argv, uninterrupted_curves, wait_for, wait_http_ok, wait_run)
 
 import services.manager  # noqa: E402,F401 - the project's own module: a missing one fails, never skips
 
@@ -27,6 +38,7 @@ TERMINAL = ("finished", "failed", "cancelled")
 @pytest.fixture(scope="module")
 def dask_client():
     from services.cluster import start_local_cluster
+
     cluster, client = start_local_cluster(1, processes=False, dashboard=False)
     try:
         yield client
@@ -50,6 +62,7 @@ def _poll(c: TestClient, run_id: str, timeout: float, until=TERMINAL) -> dict:
         r = c.get(f"/runs/{run_id}")
         assert r.status_code == 200, r.text
         return r.json() if r.json()["status"] in until else None
+
     return wait_for(done, timeout, f"run {run_id} to reach {until}", 0.1)
 
 
@@ -116,16 +129,22 @@ def test_resume_a_failed_run_with_more_iterations_on_the_real_manager(real_app):
     """A neo-Hookean biaxial whose last step needs 5 Newton iterations (the others 4) fails there
     with max_iter = 4; resumed over REST with max_iter = 20 it finishes, and its curves equal
     those of a run with max_iter = 20 from the start (tests/services/test_resume_solver.py)."""
-    spec = {"name": "fail-at-the-last-step", "scene": "biaxial", "sigma0": 1.0e5, "mesh": {"nx": 2, "ny": 2},
-            "loading": {"strain": 0.6, "steps": 6}, "material": {"kind": "neo-hookean"},
-            "solver": {"tol": 1e-9, "floor_tol": 1e-9, "max_cutbacks": 0, "predictor": "none", "max_iter": 4}}
+    spec = {
+        "name": "fail-at-the-last-step",
+        "scene": "biaxial",
+        "sigma0": 1.0e5,
+        "mesh": {"nx": 2, "ny": 2},
+        "loading": {"strain": 0.6, "steps": 6},
+        "material": {"kind": "neo-hookean"},
+        "solver": {"tol": 1e-9, "floor_tol": 1e-9, "max_cutbacks": 0, "predictor": "none", "max_iter": 4},
+    }
     with TestClient(real_app, base_url="http://127.0.0.1") as c:
         run_id = c.post("/runs", json=spec, headers=AUTH).json()["id"]
         info = _poll(c, run_id, 60)
         assert info["status"] == "failed" and "no convergence in 4 iterations" in info["error"], info
         assert info["step"] == 5
         r = c.post(f"/runs/{run_id}/resume", json={"solver": {"max_iter": "20"}}, headers=AUTH)
-        assert r.status_code == 422 and "solver.max_iter" in r.text, r.text        # strict: no string
+        assert r.status_code == 422 and "solver.max_iter" in r.text, r.text  # strict: no string
         r = c.post(f"/runs/{run_id}/resume", json={"solver": {"fbar": True}}, headers=AUTH)
         assert r.status_code == 422 and "solver.fbar" in r.text, r.text
         r = c.post(f"/runs/{run_id}/resume", json={"solver": {"max_iter": 20}}, headers=AUTH)
@@ -136,7 +155,7 @@ def test_resume_a_failed_run_with_more_iterations_on_the_real_manager(real_app):
         ref = uninterrupted_curves({**spec, "solver": {**spec["solver"], "max_iter": 20}})
         for key in ("E", "sigma", "p", "q", "E_v"):
             assert curves[key] == ref[key], key
-        assert c.post(f"/runs/{run_id}/resume", headers=AUTH).status_code == 409     # finished
+        assert c.post(f"/runs/{run_id}/resume", headers=AUTH).status_code == 409  # finished
 
 
 @pytest.mark.slow
@@ -175,8 +194,10 @@ def test_restart_of_serve_mid_run_resumes_and_loses_nothing(processes, tmp_path)
     run_id = body["id"]
 
     before = progressed(base, run_id, 3)
-    assert before["status"] == "running", (f"the run ended ({before['status']}) before the restart: raise "
-                                           f"RESTART_STEPS", before)
+    assert before["status"] == "running", (
+        f"the run ended ({before['status']}) before the restart: raise RESTART_STEPS",
+        before,
+    )
     processes.stop(serve)  # SIGTERM, as Ctrl-C: the service goes away mid-run
 
     serve = processes.start("serve-2", argv, env=NO_TOKEN)

@@ -1,15 +1,16 @@
 """The REST API on the stub run manager: the whole flow, errors, auth, limits, settings."""
+
 from __future__ import annotations
 
 import copy
 
 import pytest
+from conftest import AUTH, TOKEN, wait_for
 from fastapi.testclient import TestClient
+from stub_manager import StubManager
 
 from api.deps import get_manager, get_settings
 from api.settings import Settings, check_bind, is_loopback
-from conftest import AUTH, TOKEN, wait_for
-from stub_manager import StubManager
 
 
 def finished(client, run_id):
@@ -52,8 +53,7 @@ def test_curves_twin_and_record_lists_are_columns(make_app, spec):
         def curves(self, run_id):
             cols = super().curves(run_id)["curves"]
             n = len(cols["E"])
-            return {"curves": [{k: v[i] for k, v in cols.items()} for i in range(n)],
-                    "twin": {"curves": cols}}
+            return {"curves": [{k: v[i] for k, v in cols.items()} for i in range(n)], "twin": {"curves": cols}}
 
     with TestClient(make_app(Records(step_s=0.0)), base_url="http://127.0.0.1") as c:
         run_id = c.post("/runs", json=spec).json()["id"]
@@ -128,21 +128,24 @@ def test_resume_without_a_body_and_of_a_running_run(make_app, spec):
         assert r.status_code == 202 and r.json()["status"] == "running"
 
 
-@pytest.mark.parametrize("body, loc", [
-    ({"solver": {"max_cutbacks": "4"}}, ["body", "solver"]),      # the manager's refusals: strict types,
-    ({"solver": {"frobnicate": 1}}, ["body", "solver"]),          # resumable options only
-    ({"solver": {"max_cutbacks": [4]}}, ["body", "solver", "max_cutbacks"]),   # no JSON scalar
-    ({"tangent": {}}, ["body", "tangent"]),
-    ([1], ["body"]),
-])
+@pytest.mark.parametrize(
+    "body, loc",
+    [
+        ({"solver": {"max_cutbacks": "4"}}, ["body", "solver"]),  # the manager's refusals: strict types,
+        ({"solver": {"frobnicate": 1}}, ["body", "solver"]),  # resumable options only
+        ({"solver": {"max_cutbacks": [4]}}, ["body", "solver", "max_cutbacks"]),  # no JSON scalar
+        ({"tangent": {}}, ["body", "tangent"]),
+        ([1], ["body"]),
+    ],
+)
 def test_resume_bad_body_is_422_naming_the_field(make_app, spec, body, loc):
     spec["name"] = "fail-then-resume"
     with TestClient(make_app(StubManager(step_s=0.0), token=TOKEN), base_url="http://127.0.0.1") as c:
         run_id = c.post("/runs", json=spec, headers=AUTH).json()["id"]
         r = c.post(f"/runs/{run_id}/resume", json=body, headers=AUTH)
         assert r.status_code == 422, r.text
-        assert r.json()["detail"][0]["loc"][:len(loc)] == loc, r.json()
-        assert c.get(f"/runs/{run_id}").json()["status"] == "failed"    # nothing resumed
+        assert r.json()["detail"][0]["loc"][: len(loc)] == loc, r.json()
+        assert c.get(f"/runs/{run_id}").json()["status"] == "failed"  # nothing resumed
 
 
 @pytest.mark.parametrize("path", ["/runs/nope", "/runs/nope/detq", "/runs/nope/curves"])
@@ -157,8 +160,9 @@ def test_unknown_run_delete_is_404_with_token_401_without(client):
     assert client.delete("/runs/nope").status_code == 401
 
 
-@pytest.mark.parametrize("headers", [{}, {"Authorization": "Bearer wrong"}, {"Authorization": TOKEN},
-                                     {"Authorization": f"Basic {TOKEN}"}])
+@pytest.mark.parametrize(
+    "headers", [{}, {"Authorization": "Bearer wrong"}, {"Authorization": TOKEN}, {"Authorization": f"Basic {TOKEN}"}]
+)
 def test_mutating_requests_need_the_token(client, spec, headers):
     r = client.post("/runs", json=spec, headers=headers)
     assert r.status_code == 401
@@ -167,9 +171,12 @@ def test_mutating_requests_need_the_token(client, spec, headers):
 
 def test_no_validation_detail_without_the_token(client):
     for body in ({"name": "x"}, "not json"):
-        r = client.post("/runs", content=body if isinstance(body, str) else None,
-                        json=None if isinstance(body, str) else body,
-                        headers={"Content-Type": "application/json"})
+        r = client.post(
+            "/runs",
+            content=body if isinstance(body, str) else None,
+            json=None if isinstance(body, str) else body,
+            headers={"Content-Type": "application/json"},
+        )
         assert r.status_code == 401, r.text
 
 
@@ -200,16 +207,19 @@ def test_manager_swapped_through_dependency_overrides(make_app, spec):
     assert len(other.submitted) == 1
 
 
-@pytest.mark.parametrize("path,value,field,words", [
-    (("mesh", "width"), -1.0, ["body", "mesh", "width"], "greater than 0"),
-    (("scene",), "triaxial", ["body", "scene"], "oedometer"),
-    (("loading", "steps"), "ten", ["body", "loading", "steps"], "integer"),
-    (("loading", "steps"), "10", ["body", "loading", "steps"], "integer"),   # strict: no coercion
-    (("loading", "steps"), True, ["body", "loading", "steps"], "integer"),
-    (("sigma0",), "1e5", ["body", "sigma0"], "number"),
-    (("loading", "bogus"), 1, ["body", "loading", "bogus"], "Extra inputs"),
-    (("tangent", "method"), "secant", ["body", "tangent", "method"], "rate"),
-])
+@pytest.mark.parametrize(
+    "path,value,field,words",
+    [
+        (("mesh", "width"), -1.0, ["body", "mesh", "width"], "greater than 0"),
+        (("scene",), "triaxial", ["body", "scene"], "oedometer"),
+        (("loading", "steps"), "ten", ["body", "loading", "steps"], "integer"),
+        (("loading", "steps"), "10", ["body", "loading", "steps"], "integer"),  # strict: no coercion
+        (("loading", "steps"), True, ["body", "loading", "steps"], "integer"),
+        (("sigma0",), "1e5", ["body", "sigma0"], "number"),
+        (("loading", "bogus"), 1, ["body", "loading", "bogus"], "Extra inputs"),
+        (("tangent", "method"), "secant", ["body", "tangent", "method"], "rate"),
+    ],
+)
 def test_bad_spec_is_422_naming_the_field(client, spec, path, value, field, words):
     bad = copy.deepcopy(spec)
     node = bad
@@ -244,11 +254,14 @@ def test_manager_validation_error_is_422(client, spec):
     assert r.status_code == 422 and "frobnicate" in r.json()["detail"][0]["msg"]
 
 
-@pytest.mark.parametrize("edit,field,bound", [
-    (lambda s: s["material"]["dem"].update(n=10**9), ["body", "material", "dem", "n"], "max_discs"),
-    (lambda s: s["mesh"].update(nx=500, ny=500), ["body", "mesh", "nx"], "max_elements"),
-    (lambda s: s["loading"].update(steps=99999), ["body", "loading", "steps"], "max_steps"),
-])
+@pytest.mark.parametrize(
+    "edit,field,bound",
+    [
+        (lambda s: s["material"]["dem"].update(n=10**9), ["body", "material", "dem", "n"], "max_discs"),
+        (lambda s: s["mesh"].update(nx=500, ny=500), ["body", "mesh", "nx"], "max_elements"),
+        (lambda s: s["loading"].update(steps=99999), ["body", "loading", "steps"], "max_steps"),
+    ],
+)
 def test_size_limits_are_422_naming_field_and_bound(client, spec, edit, field, bound):
     edit(spec)
     r = client.post("/runs", json=spec, headers=AUTH)

@@ -9,19 +9,17 @@ size limits from the settings, so a schema-valid body may rightly get 422.
 
 Bounded: a fixed number of examples per operation, derandomized, so it runs in well under a minute.
 """
+
 from __future__ import annotations
 
-import pytest
-
 import schemathesis  # noqa: E402 - a test dependency (pip install -e ".[test]"): missing, it fails
-
+from conftest import AUTH, TOKEN  # noqa: E402
 from hypothesis import HealthCheck, settings  # noqa: E402
 from schemathesis.checks import not_a_server_error, positive_data_acceptance  # noqa: E402
+from stub_manager import StubManager  # noqa: E402
 
 from api.app import create_app  # noqa: E402
 from api.settings import Settings  # noqa: E402
-from conftest import AUTH, TOKEN  # noqa: E402
-from stub_manager import StubManager  # noqa: E402
 
 MAX_EXAMPLES = 30
 

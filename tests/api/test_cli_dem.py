@@ -1,4 +1,5 @@
 """`rvefarm prepare` and `rvefarm dem`: the JSON and files docs/design.md section 5 promises."""
+
 import json
 
 import numpy as np

@@ -8,6 +8,7 @@ The Cauchy stress of the neo-Hookean stand-in is written here from its closed fo
 and each scene's homogeneous solution is the material point under the scene's mixed control
 (docs/design.md section 1), solved with scipy.optimize.brentq.
 """
+
 from __future__ import annotations
 
 import numpy as np
@@ -40,8 +41,7 @@ def point_solution(scene, e, **law):
         F = np.diag([x, 1.0 - e])
     elif scene == "shear":
         s0 = law.get("s0", S0)
-        y = brentq(lambda y: cauchy(np.array([[1.0, e], [0.0, y]]), **law)[1, 1] + s0, 0.5, 2.0,
-                   xtol=1e-15, rtol=1e-15)
+        y = brentq(lambda y: cauchy(np.array([[1.0, e], [0.0, y]]), **law)[1, 1] + s0, 0.5, 2.0, xtol=1e-15, rtol=1e-15)
         F = np.array([[1.0, e], [0.0, y]])
     else:
         raise KeyError(scene)
@@ -49,11 +49,15 @@ def point_solution(scene, e, **law):
 
 
 def scene_dict(scene, platen=None, nx=2, ny=2, strain=0.1, steps=4, **solver):
-    d = {"name": f"test-{scene}", "scene": scene, "sigma0": S0,
-         "mesh": {"width": 0.05, "height": 0.10, "nx": nx, "ny": ny},
-         "loading": {"strain": strain, "steps": steps},
-         "material": {"kind": "neo-hookean", "neo-hookean": {"shear_modulus": G, "bulk_modulus": K}},
-         "solver": {"tol": 1e-11, "floor_tol": 1e-6, **solver}}
+    d = {
+        "name": f"test-{scene}",
+        "scene": scene,
+        "sigma0": S0,
+        "mesh": {"width": 0.05, "height": 0.10, "nx": nx, "ny": ny},
+        "loading": {"strain": strain, "steps": steps},
+        "material": {"kind": "neo-hookean", "neo-hookean": {"shear_modulus": G, "bulk_modulus": K}},
+        "solver": {"tol": 1e-11, "floor_tol": 1e-6, **solver},
+    }
     if platen:
         d["platen"] = platen
     return d

@@ -1,4 +1,5 @@
 """``rvefarm fem``: registered on its own parser, so this test does not depend on other commands."""
+
 import argparse
 import json
 from pathlib import Path
@@ -23,8 +24,7 @@ def test_fem_command_writes_result_and_plot(tmp_path, capsys):
     assert text.count("\nmax_iter = 20") == 1
     scene = tmp_path / "biaxial-smooth-small.toml"
     scene.write_text(text.replace("\nmax_iter = 20", "\ntol = 2.5e-4\nmax_iter = 20"))
-    args = _parser().parse_args(["fem", str(scene), "--material", "neo-hookean",
-                                 "--out", str(out), "--steps", "4"])
+    args = _parser().parse_args(["fem", str(scene), "--material", "neo-hookean", "--out", str(out), "--steps", "4"])
     assert args.func(args) == 0
     doc = json.loads((out / "result.json").read_text())
     assert doc["kind"] == "fem" and doc["test"] == "biaxial" and doc["dem_steps"] == 0

@@ -1,4 +1,5 @@
 """Prescribed dofs and ties eliminated by u = T a + g(lambda)."""
+
 import numpy as np
 import pytest
 
@@ -9,8 +10,13 @@ from macro.scenes import build_problem
 
 def test_ties_chain_and_prescribed_class():
     # u1 = u0, u2 = 2 u1, u3 prescribed, u4 = u3 -> u4 prescribed too; u5 free
-    c = build_constraints(6, np.array([3]), lambda lam: np.array([0.5 * lam]),
-                          ties=np.array([[1, 0], [2, 1], [4, 3]]), tie_coefs=np.array([1.0, 2.0, 1.0]))
+    c = build_constraints(
+        6,
+        np.array([3]),
+        lambda lam: np.array([0.5 * lam]),
+        ties=np.array([[1, 0], [2, 1], [4, 3]]),
+        tie_coefs=np.array([1.0, 2.0, 1.0]),
+    )
     assert c.n_free == 2
     u = c.expand(np.array([1.0, 7.0]), 1.0)
     assert u[1] == u[0] and u[2] == 2 * u[0]
@@ -25,8 +31,13 @@ def test_redundant_consistent_constraints_accepted_conflicts_refused():
     with pytest.raises(ValueError, match="prescribed twice"):
         build_constraints(4, np.array([0, 1]), lambda lam: np.array([lam, 2 * lam]), ties=np.array([[1, 0]]))
     with pytest.raises(ValueError, match="contradicts"):
-        build_constraints(3, np.array([], dtype=int), lambda lam: np.zeros(0),
-                          ties=np.array([[1, 0], [1, 0]]), tie_coefs=np.array([1.0, 2.0]))
+        build_constraints(
+            3,
+            np.array([], dtype=int),
+            lambda lam: np.zeros(0),
+            ties=np.array([[1, 0], [1, 0]]),
+            tie_coefs=np.array([1.0, 2.0]),
+        )
     with pytest.raises(ValueError, match="lie in"):
         build_constraints(3, np.array([5]), lambda lam: np.zeros(1))
 

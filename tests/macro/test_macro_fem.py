@@ -1,6 +1,8 @@
 """Element, assembly and loads: patch test, follower-pressure stiffness, consistent tangent."""
+
 import numpy as np
 import pytest
+from macro_reference import S0, G, K
 
 from macro.assembly import internal_force, kinematics, stiffness
 from macro.element import GAUSS_XI, geometry, shape, shape_grad
@@ -10,7 +12,6 @@ from macro.mesh import distort, rectangle
 from macro.problem import Problem
 from macro.solver import solve
 from macro.spec import SolverSpec
-from macro_reference import G, K, S0
 
 
 def test_shape_functions_and_geometry():
@@ -54,8 +55,9 @@ def test_patch_test_distorted_mesh(fbar):
     assert res.finished
     rec = res.final
     np.testing.assert_allclose(rec.F, np.broadcast_to(Fh, rec.F.shape), atol=1e-11)
-    np.testing.assert_allclose(rec.P, np.broadcast_to(mat.stress(Fh[None])[0], rec.P.shape),
-                               atol=1e-11 * np.abs(rec.P).max())
+    np.testing.assert_allclose(
+        rec.P, np.broadcast_to(mat.stress(Fh[None])[0], rec.P.shape), atol=1e-11 * np.abs(rec.P).max()
+    )
     np.testing.assert_allclose(rec.E, Fh - np.eye(2), atol=1e-12)
 
 
@@ -85,8 +87,9 @@ def test_follower_pressure_stiffness_against_finite_differences():
     for j in range(2 * n_nodes):
         dx = np.zeros(2 * n_nodes)
         dx[j] = h
-        Kfd[:, j] = (pressure_force(x + dx.reshape(-1, 2), segments, p)
-                     - pressure_force(x - dx.reshape(-1, 2), segments, p)) / (2 * h)
+        Kfd[:, j] = (
+            pressure_force(x + dx.reshape(-1, 2), segments, p) - pressure_force(x - dx.reshape(-1, 2), segments, p)
+        ) / (2 * h)
     np.testing.assert_allclose(K, Kfd, atol=1e-9 * p)
     assert np.abs(K - K.T).max() > 0.1 * p  # a follower load stiffness is not symmetric
     # a segment's force is -p n l in the current configuration
@@ -112,8 +115,12 @@ def test_assembled_tangent_against_finite_differences(fbar):
 
     kin = kinematics(geom, u, fbar)
     Fm = kin.F_mat.reshape(-1, 2, 2)
-    Kt = (stiffness(geom, kin, mat.stress(Fm).reshape(-1, 4, 2, 2), mat.tangent(Fm).reshape(-1, 4, 2, 2, 2, 2),
-                    mesh.n_dofs) - pressure_stiffness(mesh.n_nodes, segs, p)).toarray()
+    Kt = (
+        stiffness(
+            geom, kin, mat.stress(Fm).reshape(-1, 4, 2, 2), mat.tangent(Fm).reshape(-1, 4, 2, 2, 2, 2), mesh.n_dofs
+        )
+        - pressure_stiffness(mesh.n_nodes, segs, p)
+    ).toarray()
     h = 1e-7
     Kfd = np.empty_like(Kt)
     for j in range(mesh.n_dofs):

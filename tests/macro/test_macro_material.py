@@ -1,10 +1,18 @@
 """Analytic materials: tangent against finite differences, closed-form stress, wrappers."""
+
 import numpy as np
 import pytest
+from macro_reference import S0, G, K, cauchy
 
-from macro.material import (Material, MaterialResponse, NeoHookean, Noisy, PerturbedTangent, StepLimited,
-                            neo_hookean_stress)
-from macro_reference import G, K, S0, cauchy
+from macro.material import (
+    Material,
+    MaterialResponse,
+    NeoHookean,
+    Noisy,
+    PerturbedTangent,
+    StepLimited,
+    neo_hookean_stress,
+)
 
 LAWS = [dict(), dict(fibre_modulus=3.0e7, fibre_angle=0.6)]
 

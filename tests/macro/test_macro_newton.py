@@ -1,13 +1,14 @@
 """Newton-Raphson: convergence rates, tangent reuse, noise floor, cut-back and regrowth."""
+
 import numpy as np
 import pytest
+from macro_reference import point_solution, scene_dict
 
 from macro.material import Noisy, PerturbedTangent, StepLimited
 from macro.run import analytic_material
 from macro.scenes import problem_from_spec
 from macro.solver import solve
 from macro.spec import parse_scene
-from macro_reference import point_solution, scene_dict
 
 
 def _setup(scene="biaxial", platen="rough", n=4, strain=0.05, steps=1, **solver):
@@ -117,7 +118,9 @@ def test_steps_within_the_measured_noise_are_accepted_at_the_noise():
         assert rec.accepted_by == "noise"
         assert rec.noise_residual > 0 and rec.residuals[-1] <= 2.0 * rec.noise_residual
         assert rec.P_se is not None
-    exact = solve(problem, analytic_material(spec, problem.mesh.n_points), spec.solver.model_copy(update={"tol": 1e-10}))
+    exact = solve(
+        problem, analytic_material(spec, problem.mesh.n_points), spec.solver.model_copy(update={"tol": 1e-10})
+    )
     np.testing.assert_allclose(on.final.sigma, exact.final.sigma, rtol=1e-5)
 
 
@@ -139,7 +142,7 @@ def test_a_failed_step_is_accepted_at_its_best_iterate_within_floor_tol():
                 self.new += 1
                 r = self.inner.evaluate(F, True)
                 P = r.P.copy()
-                if self.new >= 4:        # one point's stress jumps by 60 %, either way
+                if self.new >= 4:  # one point's stress jumps by 60 %, either way
                     P[0] *= 1.0 + 0.6 * (-1.0) ** self.new
                 self.memo[key] = MaterialResponse(P=P, D=r.D, converged=r.converged)
             return self.memo[key]
@@ -154,8 +157,8 @@ def test_a_failed_step_is_accepted_at_its_best_iterate_within_floor_tol():
     rec = res.final
     assert rec.accepted_by == "floor"
     r = rec.residuals
-    assert min(r[:-1]) <= 3e-2 and r[-2] > 3e-2           # the last iterate had risen above the floor
-    assert r[-1] == min(r[:-1])                           # accepted at the best one, the same answer
+    assert min(r[:-1]) <= 3e-2 and r[-2] > 3e-2  # the last iterate had risen above the floor
+    assert r[-1] == min(r[:-1])  # accepted at the best one, the same answer
     # without the rule (the material jumps from the start) the same step has no such iterate: it fails
     spec, problem, mat = _setup(steps=1, tol=1e-12, floor_tol=1e-4, max_cutbacks=0, predictor="none")
     assert solve(problem, Jumpy(mat), spec.solver).status == "failed"
@@ -257,8 +260,10 @@ def test_detq_hook_and_callback_receive_every_output_point():
 def test_prestress_imbalance_is_reported_and_corrected():
     # the material's P(I) = -1.02 sigma0 I (a DEM sample is never exactly at sigma0)
     spec, problem, _ = _setup("biaxial", "smooth", n=2, steps=2)
+    from macro_reference import S0, G, K
+
     from macro.material import NeoHookean
-    from macro_reference import G, K, S0
+
     mat = NeoHookean(problem.mesh.n_points, G, K, sigma0=1.02 * S0)
     res = solve(problem, mat, spec.solver)
     assert res.finished
@@ -287,8 +292,9 @@ def test_adaptive_steps_grow_past_nominal_where_easy_same_answer():
 def test_hard_steps_shrink_the_next_increment_down_to_min_fraction():
     """hard_iterations: a step that needs many corrections (here a tangent 1.5x too stiff: linear
     convergence, about 20 corrections at tol 1e-10) halves the next one, not below min_fraction."""
-    spec, problem, mat = _setup("biaxial", "rough", n=2, strain=0.05, steps=4, tol=1e-10, max_iter=60,
-                                hard_iterations=10, min_fraction=0.25)
+    spec, problem, mat = _setup(
+        "biaxial", "rough", n=2, strain=0.05, steps=4, tol=1e-10, max_iter=60, hard_iterations=10, min_fraction=0.25
+    )
     res = solve(problem, PerturbedTangent(mat, 1.5), spec.solver)
     assert res.finished and res.n_cutbacks == 0
     incs = [r.increment for r in res.steps[1:]]
@@ -299,8 +305,14 @@ def test_hard_steps_shrink_the_next_increment_down_to_min_fraction():
     np.testing.assert_allclose(res.final.sigma, exact.final.sigma, rtol=1e-7)
 
 
-@pytest.mark.parametrize("field,value,msg", [("max_growth", 0.5, "max_growth"), ("min_fraction", 0.0, "min_fraction"),
-                                             ("hard_iterations", 0, "hard_iterations")])
+@pytest.mark.parametrize(
+    "field,value,msg",
+    [
+        ("max_growth", 0.5, "max_growth"),
+        ("min_fraction", 0.0, "min_fraction"),
+        ("hard_iterations", 0, "hard_iterations"),
+    ],
+)
 def test_adaptive_step_options_checked(field, value, msg):
     with pytest.raises(Exception, match=msg):
         parse_scene(scene_dict("oedometer", "smooth", nx=1, ny=1, strain=0.01, steps=2, **{field: value}))
@@ -335,15 +347,17 @@ def test_accept_tol_carries_a_jumpy_material_past_its_floor():
     accept_tol, recorded as forced), the path reaches the end, and the answer is off the exact
     homogeneous solution by about the jump, not more."""
     strain, steps = 0.02, 4
-    spec, problem, mat = _setup("oedometer", "smooth", n=2, strain=strain, steps=steps, tol=1e-12,
-                                floor_tol=1e-6, max_cutbacks=2)
+    spec, problem, mat = _setup(
+        "oedometer", "smooth", n=2, strain=strain, steps=steps, tol=1e-12, floor_tol=1e-6, max_cutbacks=2
+    )
     stop = solve(problem, Jumpy(mat, 1e-4), spec.solver)
     assert stop.status == "failed" and "stagnated" in stop.message and stop.n_forced == 0
     assert len(stop.steps) == 1
 
     opts = spec.solver.model_copy(update={"accept_tol": 1e-2})
-    _, problem2, mat2 = _setup("oedometer", "smooth", n=2, strain=strain, steps=steps, tol=1e-12,
-                                   floor_tol=1e-6, max_cutbacks=2)
+    _, problem2, mat2 = _setup(
+        "oedometer", "smooth", n=2, strain=strain, steps=steps, tol=1e-12, floor_tol=1e-6, max_cutbacks=2
+    )
     res = solve(problem2, Jumpy(mat2, 1e-4), opts)
     assert res.finished and res.final.load_factor == 1.0
     forced = [r for r in res.steps if r.accepted_by == "forced"]
@@ -351,15 +365,16 @@ def test_accept_tol_carries_a_jumpy_material_past_its_floor():
     assert res.to_dict(False)["forced_steps"] == [i for i, r in enumerate(res.steps) if r.accepted_by == "forced"]
     for r in forced:
         assert 1e-6 < r.residuals[-1] <= 1e-2
-        assert r.increment == pytest.approx(1.0 / steps)    # the furthest attempt, the nominal step
+        assert r.increment == pytest.approx(1.0 / steps)  # the furthest attempt, the nominal step
     _, s_ref = point_solution("oedometer", strain)
     err = np.max(np.abs(res.final.sigma - s_ref)) / np.max(np.abs(s_ref))
     assert 1e-6 < err < 2e-3
 
 
 def test_accept_tol_below_the_jump_still_stops_with_the_best_residual():
-    spec, problem, mat = _setup("oedometer", "smooth", n=2, strain=0.02, steps=2, tol=1e-12,
-                                floor_tol=1e-7, max_cutbacks=1, accept_tol=1e-6)
+    spec, problem, mat = _setup(
+        "oedometer", "smooth", n=2, strain=0.02, steps=2, tol=1e-12, floor_tol=1e-7, max_cutbacks=1, accept_tol=1e-6
+    )
     res = solve(problem, Jumpy(mat, 1e-3), spec.solver)
     assert res.status == "failed" and res.n_forced == 0
     assert "best residual" in res.message and "accept_tol 1e-06" in res.message
@@ -367,8 +382,9 @@ def test_accept_tol_below_the_jump_still_stops_with_the_best_residual():
 
 def test_accept_tol_below_floor_tol_refused_by_name():
     with pytest.raises(Exception, match=r"solver.accept_tol \(0.0001\) must be >= solver.floor_tol"):
-        parse_scene(scene_dict("oedometer", "smooth", nx=1, ny=1, strain=0.01, steps=2, floor_tol=1e-3,
-                               accept_tol=1e-4))
+        parse_scene(
+            scene_dict("oedometer", "smooth", nx=1, ny=1, strain=0.01, steps=2, floor_tol=1e-3, accept_tol=1e-4)
+        )
 
 
 def test_forced_steps_resume_from_a_checkpoint_with_the_same_bits():
@@ -382,10 +398,10 @@ def test_forced_steps_resume_from_a_checkpoint_with_the_same_bits():
     k = next(i for i, d in enumerate(cps) if d["n_forced"] >= 1 and d["lam"] < 1.0)
     old = {key: v for key, v in cps[k].items() if key != "n_forced"}
     for cp, counted_before in ((cps[k], cps[k]["n_forced"]), (old, 0)):
-        _, problem_r, mat_r = _setup("oedometer", "smooth", n=2, **kw)   # neo-Hookean: no history
+        _, problem_r, mat_r = _setup("oedometer", "smooth", n=2, **kw)  # neo-Hookean: no history
         rest = solve(problem_r, Jumpy(mat_r, 1e-4), spec.solver, resume=dict(cp))
         assert rest.finished
-        tail = full.steps[cp["n_records"]:]
+        tail = full.steps[cp["n_records"] :]
         assert len(rest.steps) == len(tail) >= 1
         assert [r.accepted_by for r in rest.steps] == [r.accepted_by for r in tail]
         for a, b in zip(tail, rest.steps):

@@ -1,4 +1,5 @@
 """Checkpoint and resume of the Newton driver: an interrupted run continues to the same bits."""
+
 import numpy as np
 import pytest
 
@@ -16,9 +17,12 @@ class Stop(Exception):
 def nh(spec, steps, strain=None):
     """The scene with the analytic material and a given number of steps."""
     load = {"steps": steps} if strain is None else {"steps": steps, "strain": strain}
-    return spec.model_copy(update={
-        "loading": spec.loading.model_copy(update=load),
-        "material": spec.material.model_copy(update={"kind": "neo-hookean"})})
+    return spec.model_copy(
+        update={
+            "loading": spec.loading.model_copy(update=load),
+            "material": spec.material.model_copy(update={"kind": "neo-hookean"}),
+        }
+    )
 
 
 @pytest.mark.parametrize("scene", ["biaxial-rough", "shear-small"])

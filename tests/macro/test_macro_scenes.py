@@ -1,18 +1,24 @@
 """Scenes against the material-point closed forms; heterogeneous cases; mesh refinement."""
+
 import logging
 import time
 
 import numpy as np
 import pytest
+from macro_reference import S0, point_solution, scene_dict
 
 from macro.run import run_scene
 from macro.spec import parse_scene
-from macro_reference import S0, cauchy, point_solution, scene_dict
 
 log = logging.getLogger(__name__)
 
-HOMOGENEOUS = [("oedometer", "smooth"), ("oedometer", "rough"), ("biaxial", "smooth"),
-               ("isochoric", None), ("shear", None)]
+HOMOGENEOUS = [
+    ("oedometer", "smooth"),
+    ("oedometer", "rough"),
+    ("biaxial", "smooth"),
+    ("isochoric", None),
+    ("shear", None),
+]
 
 
 @pytest.mark.parametrize("scene,platen", HOMOGENEOUS)
@@ -64,8 +70,10 @@ def test_anisotropic_biaxial_not_uniform_error_reported(record_property):
     record_property("rel_error_sigma_yy", err_syy)
     record_property("rel_error_E_xx", err_exx)
     log.info("anisotropic biaxial: spread of F %.3e, error sigma_yy %.3e, E_xx %.3e", spread, err_syy, err_exx)
-    print(f"\nanisotropic biaxial vs material point: F spread {spread:.3e}, rel. error sigma_yy "
-          f"{err_syy:.3e}, E_xx {err_exx:.3e}")
+    print(
+        f"\nanisotropic biaxial vs material point: F spread {spread:.3e}, rel. error sigma_yy "
+        f"{err_syy:.3e}, E_xx {err_exx:.3e}"
+    )
     # the lateral pressure still holds on average and the error is an O(1e-2) effect, not a bug
     assert 1e-4 < err_syy < 0.2
     assert rec.sigma[0, 0] == pytest.approx(-S0, rel=0.05)
@@ -74,8 +82,9 @@ def test_anisotropic_biaxial_not_uniform_error_reported(record_property):
 def test_rough_biaxial_heterogeneous_and_converges_under_refinement(record_property):
     reactions = []
     for n in (2, 4, 8, 16):
-        res = run_scene(parse_scene(scene_dict("biaxial", "rough", nx=n, ny=n, strain=0.05, steps=2)),
-                        store_fields=(n == 4))
+        res = run_scene(
+            parse_scene(scene_dict("biaxial", "rough", nx=n, ny=n, strain=0.05, steps=2)), store_fields=(n == 4)
+        )
         assert res.finished
         reactions.append(res.final.reaction)
         if n == 4:
@@ -106,6 +115,7 @@ def test_mesh_32x32_solves_in_seconds(record_property):
 
 def test_fbar_cures_volumetric_locking():
     """Nearly incompressible (K/G = 1000) rough biaxial: plain Q4 locks on coarse meshes, F-bar does not."""
+
     def reaction(n, fbar):
         d = scene_dict("biaxial", "rough", nx=n, ny=n, strain=0.05, steps=2, fbar=fbar, tol=1e-9)
         d["material"]["neo-hookean"]["bulk_modulus"] = 2.0e10

@@ -1,13 +1,15 @@
 """The scene spec: example files validate and run, invalid scenes are refused clearly."""
+
 import copy
 from pathlib import Path
 
 import numpy as np
+import pydantic
 import pytest
+from macro_reference import point_solution, scene_dict
 
 from macro.run import run_scene
 from macro.spec import SceneSpec, load_scene, parse_scene, units
-from macro_reference import point_solution, scene_dict
 
 SCENES = Path(__file__).resolve().parents[2] / "scenes"
 CONTRACT = """
@@ -48,10 +50,13 @@ def test_contract_example_and_defaults(tmp_path):
     d = SceneSpec.model_validate({"name": "x", "scene": "shear", "sigma0": 1e5})
     assert (d.mesh.nx, d.mesh.ny, d.mesh.width, d.mesh.height) == (2, 2, 0.05, 0.10)  # the paper's mesh
     assert d.platen_used is None and d.solver.tangent_reuse == 0
-    with pytest.raises(Exception):
+    with pytest.raises(pydantic.ValidationError, match="frozen"):
         d.sigma0 = 2.0  # frozen
     u = units()
     assert u["sigma0"] == "N/m" and u["mesh.width"] == "m" and u["material.neo-hookean.bulk_modulus"] == "N/m"
+
+
+PAPER_SCENES = ("oedometer", "biaxial-smooth", "biaxial-rough", "isochoric", "shear")
 
 
 def test_example_scene_files_validate():
@@ -63,8 +68,10 @@ def test_example_scene_files_validate():
     for f in files:
         s = load_scene(f)
         assert s.name == f.stem
-        if not f.stem.endswith("-small"):
+        if f.stem in PAPER_SCENES:  # the paper's size: 2 x 2 elements, 400-disc cells
             assert (s.mesh.nx, s.mesh.ny) == (2, 2) and s.material.dem["n"] == 400
+        if f.stem.endswith("-small"):
+            assert (s.mesh.nx, s.mesh.ny) == (1, 1) and s.material.dem["n"] == 64
 
 
 @pytest.mark.parametrize("stem", ["oedometer-small", "biaxial-smooth-small", "isochoric-small", "shear-small"])

@@ -1,6 +1,7 @@
 """The executors on hand-made jobs: batched submission (one graph per priority) against one submit
 per job and the serial executor, dependencies inside a batch and on earlier batches, dedup,
 priorities, and the error for a dependency the batch cannot satisfy."""
+
 import time
 
 import pytest
@@ -23,9 +24,13 @@ def batches(p=""):
     take them (priority 0), a job given twice in a batch, and a second batch that depends on
     a held result of the first and repeats one of its keys."""
     a, b, c, d, e = (p + x for x in "abcde")
-    first = [Job(a, leaf, (1.0,), priority=1, gather=False), Job(b, leaf, (2.0,), priority=1),
-             Job(c, add, (Dep(a), Dep(b), 10.0)), Job(d, add, (Dep(a), Dep(a), 0.5)),
-             Job(c, add, (Dep(a), Dep(b), 10.0))]
+    first = [
+        Job(a, leaf, (1.0,), priority=1, gather=False),
+        Job(b, leaf, (2.0,), priority=1),
+        Job(c, add, (Dep(a), Dep(b), 10.0)),
+        Job(d, add, (Dep(a), Dep(a), 0.5)),
+        Job(c, add, (Dep(a), Dep(b), 10.0)),
+    ]
     second = [Job(e, add, (Dep(c), Dep(a), 100.0)), Job(b, leaf, (2.0,), priority=1)]
     return first, second
 
@@ -82,7 +87,7 @@ def test_dependency_on_a_later_priority_is_refused_by_name(one_worker_client):
     ex.cancel()
 
 
-STARTED = []   # keys of slow_leaf calls (the in-process workers share this module)
+STARTED = []  # keys of slow_leaf calls (the in-process workers share this module)
 
 
 def slow_leaf(x, key):
@@ -100,11 +105,11 @@ def test_cancelling_one_run_leaves_another_run_of_the_same_keys_running(one_work
     first = DaskExecutor(one_worker_client)
     second = DaskExecutor(one_worker_client)
     jobs = [Job(f"shared-{i}", slow_leaf, (float(i),)) for i in range(4)]
-    first._submit_batch(jobs)           # the first run's tasks are queued / running
-    first.cancel()                      # the first run is cancelled while the second starts
+    first._submit_batch(jobs)  # the first run's tasks are queued / running
+    first.cancel()  # the first run is cancelled while the second starts
     res = second.run(jobs)
     assert {k: v["v"] for k, v in res.items()} == {f"shared-{i}": float(i) for i in range(4)}
-    again = DaskExecutor(one_worker_client)   # cancelled, then submitted again at once
+    again = DaskExecutor(one_worker_client)  # cancelled, then submitted again at once
     res2 = again.run(jobs)
     assert {k: v["v"] for k, v in res2.items()} == {f"shared-{i}": float(i) for i in range(4)}
     second.cancel()

@@ -1,4 +1,5 @@
 """The task farm: farmed equals serial, dedup, store round trips, resume, worker loss, early errors."""
+
 import json
 import os
 import signal
@@ -18,7 +19,10 @@ HIST = ("F", "P", "D", "detq_min", "detq_angle", "sigma", "E")
 
 def scene(**over):
     d = {
-        "name": "oedo-rough-tiny", "scene": "oedometer", "platen": "rough", "sigma0": 1.0e5,
+        "name": "oedo-rough-tiny",
+        "scene": "oedometer",
+        "platen": "rough",
+        "sigma0": 1.0e5,
         "mesh": {"width": 0.05, "height": 0.05, "nx": 1, "ny": 1},
         "loading": {"strain": 0.002, "steps": 2},
         "material": {"kind": "dem", "samples": "shared", "dem": {"n": 40, "seed": 1}},
@@ -88,8 +92,12 @@ def test_rough_oedometer_one_job_per_distinct_state(serial_oedo):
 
 def test_per_point_samples_never_merge(tmp_path):
     store = RunStore(tmp_path / "store")
-    doc = fe2.run_scene(parse_scene(scene(material={"samples": "per-point"}, loading={"steps": 1},
-                                          farm={"twin": False})), store, "pp", executor=SerialExecutor())
+    doc = fe2.run_scene(
+        parse_scene(scene(material={"samples": "per-point"}, loading={"steps": 1}, farm={"twin": False})),
+        store,
+        "pp",
+        executor=SerialExecutor(),
+    )
     assert doc["tasks"]["submitted"] == 4 + 4 * 6 * 2
     assert doc["tasks"]["deduplicated"] == 0
     P = store.history("pp", "P")[-1]
@@ -104,8 +112,8 @@ def test_merge_tolerance_merges_only_within_its_bound(tmp_path):
     key = store.put_state(standin.initial_state().to_dict())
     F = np.tile(np.eye(2), (4, 1, 1))
     F[:, 1, 1] = 1 - 1e-3
-    F[1, 1, 1] += 5e-8      # within 1e-7 of point 0
-    F[2, 1, 1] += 5e-6      # beyond it
+    F[1, 1, 1] += 5e-8  # within 1e-7 of point 0
+    F[2, 1, 1] += 5e-6  # beyond it
     opts = gauss.GaussOptions()
     for tol, distinct in ((0.0, 3), (1e-7, 2), (1e-4, 1)):
         ex = SerialExecutor()
@@ -121,20 +129,22 @@ def test_merge_tolerance_merges_only_within_its_bound(tmp_path):
     assert not np.array_equal(r.P[2], r.P[0])
 
 
-@pytest.mark.parametrize("method, with_d, fns", [
-    ("rate", True, ["base_run_task"] + ["tangent_run_task"] * 5),
-    ("rate", False, ["base_run_task", "summary_task"]),
-    ("condensed", True, ["base_run_task", "tangent_run_task"]),
-    ("algorithmic", True, ["base_run_task", "summary_task"] + ["tangent_run_task"] * 4)])
+@pytest.mark.parametrize(
+    "method, with_d, fns",
+    [
+        ("rate", True, ["base_run_task"] + ["tangent_run_task"] * 5),
+        ("rate", False, ["base_run_task", "summary_task"]),
+        ("condensed", True, ["base_run_task", "tangent_run_task"]),
+        ("algorithmic", True, ["base_run_task", "summary_task"] + ["tangent_run_task"] * 4),
+    ],
+)
 def test_summary_task_only_where_no_tangent_task_carries_the_base_result(method, with_d, fns, tmp_path):
     """A point's jobs are its plan's runs: the caller gets the base result's small part from the
     first tangent task that depends on the base run (the variation, the condensed tangent), else
     from a summary task; the evaluation reads the same P and state key either way (the standin
     model, serial)."""
     from services.material import FarmMaterial
-    from worker import gauss
-
-    from worker import standin
+    from worker import gauss, standin
 
     store = RunStore(tmp_path / "store")
     key = store.put_state(standin.initial_state().to_dict())
@@ -188,7 +198,7 @@ def test_half_written_state_is_never_read_and_is_rewritten(tmp_path, prepared):
     store = RunStore(tmp_path / "store")
     d = prepared(40).to_dict()
     key = hash_arrays(d)
-    g = store.root.create_group(f"states/{key}")        # the leftover: one pack, garbage, no "complete"
+    g = store.root.create_group(f"states/{key}")  # the leftover: one pack, garbage, no "complete"
     g.create_array("pack_float64", data=np.zeros(3))
     assert not store.has_state(key)
     _STATE_CACHE.data.clear()
@@ -196,10 +206,10 @@ def test_half_written_state_is_never_read_and_is_rewritten(tmp_path, prepared):
         store.get_state(key)
     assert store.put_state(d) == key and store.has_state(key)
     _STATE_CACHE.data.clear()
-    back = store.get_state(key)                          # hash checked against the key
+    back = store.get_state(key)  # hash checked against the key
     for k in d:
         np.testing.assert_array_equal(back[k], d[k])
-    assert store.put_state(d) == key                     # a complete state is not written again
+    assert store.put_state(d) == key  # a complete state is not written again
 
 
 def test_a_state_on_disk_is_read_through_a_group_that_does_not_see_it(tmp_path, prepared, caplog):
@@ -212,7 +222,7 @@ def test_a_state_on_disk_is_read_through_a_group_that_does_not_see_it(tmp_path, 
     store = RunStore(tmp_path / "store")
     d = prepared(40).to_dict()
     key = store.put_state(d)
-    store.root = zarr.open_group(store=str(tmp_path / "elsewhere"), mode="a")   # a group blind to it
+    store.root = zarr.open_group(store=str(tmp_path / "elsewhere"), mode="a")  # a group blind to it
     _STATE_CACHE.data.clear()
     with caplog.at_level("WARNING", logger="services.store"):
         back = store.get_state(key)
@@ -239,19 +249,19 @@ def test_store_size_matches_a_full_walk_as_the_store_grows(tmp_path, prepared):
     base = prepared(40).to_dict()
     store.create_run("r", {"x": 1})
     for i in range(3):
-        d = dict(base, dem_steps=np.array(i + 1, dtype=np.int64))   # another content
+        d = dict(base, dem_steps=np.array(i + 1, dtype=np.int64))  # another content
         store.put_state(d)
         store.set_history_row("r", "a", i, np.float64(i))
         assert store.size_bytes() == walk(root)
     d = dict(base, dem_steps=np.array(99, dtype=np.int64))
     key = hash_arrays(d)
-    g = store.root.create_group(f"states/{key}")         # a killed writer's leftover
+    g = store.root.create_group(f"states/{key}")  # a killed writer's leftover
     g.create_array("pack_float64", data=np.zeros(3))
     assert store.size_bytes() == walk(root)
-    other = RunStore(root)                               # another writer completes it
+    other = RunStore(root)  # another writer completes it
     other.put_state(d)
     assert store.size_bytes() == walk(root) == other.size_bytes()
-    assert store.size_bytes() > store.state_nbytes(key) // 4   # states are compressed, not absent
+    assert store.size_bytes() > store.state_nbytes(key) // 4  # states are compressed, not absent
 
 
 def test_store_size_skips_a_file_renamed_during_the_walk(tmp_path):
@@ -286,7 +296,7 @@ def test_history_rows_written_together_read_back_row_by_row(tmp_path):
     store.create_run("r", {"x": 1})
     rng = np.random.default_rng(3)
     want = {"a": [], "F": [], "n": []}
-    for step in range(40):        # past the first chunk (16 rows) and two resizes
+    for step in range(40):  # past the first chunk (16 rows) and two resizes
         row = {"a": np.float64(rng.normal()), "F": rng.normal(size=(4, 2, 2)), "n": np.int64(step * 7)}
         store.set_history_rows("r", step, row)
         store.set_history_row("r", "single", step, np.float64(-step))
@@ -317,14 +327,24 @@ def test_history_rows_written_together_read_back_row_by_row(tmp_path):
 
 def biaxial_tiny(**over):
     over["farm"] = {"twin": False, **over.get("farm", {})}
-    return scene(name="biax-tiny", scene="biaxial", platen="smooth", loading={"strain": 0.002, "steps": 3},
-                 solver={"tol": 1e-3, "floor_tol": 1e-2}, **over)
+    return scene(
+        name="biax-tiny",
+        scene="biaxial",
+        platen="smooth",
+        loading={"strain": 0.002, "steps": 3},
+        solver={"tol": 1e-3, "floor_tol": 1e-2},
+        **over,
+    )
 
 
-@pytest.mark.parametrize("over", [
-    {},
-    {"material": {"cells": 2}, "tangent": {"newton": "condensed", "detq_every": 2}},
-], ids=["default", "ensemble-condensed-newton"])
+@pytest.mark.parametrize(
+    "over",
+    [
+        {},
+        {"material": {"cells": 2}, "tangent": {"newton": "condensed", "detq_every": 2}},
+    ],
+    ids=["default", "ensemble-condensed-newton"],
+)
 def test_resume_after_interruption_gives_the_same_history(tmp_path, over):
     spec = parse_scene(biaxial_tiny(**over))
     ref_store = RunStore(tmp_path / "ref")
@@ -345,7 +365,7 @@ def test_resume_after_interruption_gives_the_same_history(tmp_path, over):
     assert doc["curves"] == ref["curves"] and doc["newton"] == ref["newton"]
     assert doc["dem_steps"] == ref["dem_steps"]
     assert doc["noise"] == ref["noise"] and doc["accepted_at_noise"] == ref["accepted_at_noise"]
-    if over:    # two cells per point: a noise per step, det Q at records 0 and 2 only
+    if over:  # two cells per point: a noise per step, det Q at records 0 and 2 only
         assert doc["noise"] is not None and len(doc["noise"]["residual"]) == 4
         assert doc["detq"]["steps"] == [0, 2]
         for k in ("P_se", "eps", "eps_ratio"):
@@ -357,8 +377,14 @@ def _interrupted_after(spec, store, record):
     checkpoint): the latest checkpoint is ``record - 1``."""
     seen = []
     with pytest.raises(fe2.Cancelled):
-        fe2.run_scene(spec, store, "r", executor=SerialExecutor(), progress=lambda p: seen.append(p.step),
-                      should_stop=lambda: bool(seen) and seen[-1] >= record)
+        fe2.run_scene(
+            spec,
+            store,
+            "r",
+            executor=SerialExecutor(),
+            progress=lambda p: seen.append(p.step),
+            should_stop=lambda: bool(seen) and seen[-1] >= record,
+        )
     return store.read_checkpoint("r")
 
 
@@ -418,7 +444,7 @@ def test_a_flushed_state_that_did_not_land_is_written_again(tmp_path, monkeypatc
     def losing_first(store_url, base, task_key):
         calls.append(task_key)
         if len(calls) == 1:
-            return {"state_key": base["state_key"]}   # claims the write, writes nothing
+            return {"state_key": base["state_key"]}  # claims the write, writes nothing
         return real(store_url, base, task_key)
 
     monkeypatch.setattr(tasks, "write_state_task", losing_first)
@@ -488,7 +514,7 @@ def test_a_failed_store_write_fails_the_run_with_its_error(tmp_path, monkeypatch
         fe2.run_scene(parse_scene(biaxial_tiny()), store, "r", executor=SerialExecutor())
     attrs = store.run_attrs("r")
     assert attrs["status"] == "failed" and "disk full (test)" in attrs["error"]
-    assert store.history("r", "load").shape[0] == 2   # steps 0 and 1, written before the failure
+    assert store.history("r", "load").shape[0] == 2  # steps 0 and 1, written before the failure
 
 
 def test_ordered_writer_runs_in_order_and_stops_at_a_failure():
@@ -506,7 +532,7 @@ def test_ordered_writer_runs_in_order_and_stops_at_a_failure():
     w.drain()
     assert done == [0, 1, 2, 3, 4]
     w.submit(slow_fail)
-    w.submit(done.append, 99)   # queued before the failure shows: must not run after it
+    w.submit(done.append, 99)  # queued before the failure shows: must not run after it
     with pytest.raises(OSError, match="write failed"):
         w.drain()
     with pytest.raises(OSError, match="write failed"):  # nor anything submitted later
@@ -541,8 +567,10 @@ def test_concurrent_attribute_updates_of_one_run_are_all_kept(tmp_path, monkeypa
         for i in range(n):
             st.update_run("r", **{f"{prefix}{i}": i})
 
-    threads = [threading.Thread(target=updates, args=(manager_side, "lock")),
-               threading.Thread(target=updates, args=(driver_side, "step"))]
+    threads = [
+        threading.Thread(target=updates, args=(manager_side, "lock")),
+        threading.Thread(target=updates, args=(driver_side, "step")),
+    ]
     for t in threads:
         t.start()
     for t in threads:
@@ -581,8 +609,9 @@ def test_only_checkpointed_committed_states_are_written(tmp_path, monkeypatch, e
     run's results do not depend on where they were kept."""
     runs, written = _recording(monkeypatch)
     store = RunStore(tmp_path / "store")
-    doc = fe2.run_scene(parse_scene(biaxial_tiny(farm={"checkpoint_every": every})), store, "w",
-                        executor=SerialExecutor())
+    doc = fe2.run_scene(
+        parse_scene(biaxial_tiny(farm={"checkpoint_every": every})), store, "w", executor=SerialExecutor()
+    )
     assert doc["status"] == "finished" and sum(doc["newton"]) > 0
     # the prepared sample and the run's copy of it (the run's DEM parameters, same arrays)
     sample = {v["state_key"] for v in store.prepared().values()} | set(store.run_attrs("w")["samples"])
@@ -596,13 +625,13 @@ def test_only_checkpointed_committed_states_are_written(tmp_path, monkeypatch, e
         assert len(written) >= len(doc["newton"])
     else:
         ref_store = RunStore(tmp_path / "ref")
-        ref = fe2.run_scene(parse_scene(biaxial_tiny()), ref_store, "w", executor=SerialExecutor())
+        fe2.run_scene(parse_scene(biaxial_tiny()), ref_store, "w", executor=SerialExecutor())
         assert_same_histories(ref_store, store, "w")
         n_ref = len(set(ref_store.root["states"].group_keys()))
-        assert len(stored) < n_ref, (len(stored), n_ref)   # record 1 was never written
+        assert len(stored) < n_ref, (len(stored), n_ref)  # record 1 was never written
 
 
-TWIN_CALLS = []   # twin tasks run (the in-process workers share this module)
+TWIN_CALLS = []  # twin tasks run (the in-process workers share this module)
 _TWIN_TASK = fe2.twin_task
 
 
@@ -622,8 +651,9 @@ def test_the_twin_is_stored_once_done_and_kept_by_an_interrupted_run(tmp_path, i
     store = RunStore(tmp_path / "store")
     spec = parse_scene(scene(loading={"strain": 0.01, "steps": 10}))
     with pytest.raises(fe2.Cancelled):
-        fe2.run_scene(spec, store, "r", executor=DaskExecutor(inproc_client),
-                      should_stop=lambda: "twin" in store.run_attrs("r"))
+        fe2.run_scene(
+            spec, store, "r", executor=DaskExecutor(inproc_client), should_stop=lambda: "twin" in store.run_attrs("r")
+        )
     attrs = store.run_attrs("r")
     assert attrs["status"] == "cancelled" and attrs["step"] < 10
     stored = json.loads(attrs["twin"])
@@ -652,8 +682,9 @@ def test_a_run_that_ends_lets_the_cluster_forget_its_tasks(tmp_path, inproc_clie
     2026-12-17 they stayed until the garbage collector broke the executor's cycle with the run."""
     store = RunStore(tmp_path / "store")
     ex = _KeyLog(inproc_client)
-    spec = parse_scene(scene(material={"kind": "dem", "samples": "shared", "dem": {"n": 40, "seed": 3}},
-                             farm={"twin": False}))
+    spec = parse_scene(
+        scene(material={"kind": "dem", "samples": "shared", "dem": {"n": 40, "seed": 3}}, farm={"twin": False})
+    )
     doc = fe2.run_scene(spec, store, "r", executor=ex)
     assert doc["status"] == "finished" and ex.submitted_keys
     assert ex.futures == {} and ex.jobs == {} and ex.on_progress is None
@@ -741,13 +772,16 @@ def test_killing_the_worker_holding_an_unstored_committed_state(tmp_path, serial
         cluster.close()
 
 
-@pytest.mark.parametrize("over,msg", [
-    ({"material": {"dem": {"n": 1}}}, "material.dem"),
-    ({"material": {"dem": {"bogus": 1}}}, "material.dem"),
-    ({"mesh": {"nx": 0}}, "mesh.nx"),
-    ({"loading": {"steps": 0}}, "loading.steps"),
-    ({"tangent": {"eps": -1.0}}, "tangent.eps"),
-])
+@pytest.mark.parametrize(
+    "over,msg",
+    [
+        ({"material": {"dem": {"n": 1}}}, "material.dem"),
+        ({"material": {"dem": {"bogus": 1}}}, "material.dem"),
+        ({"mesh": {"nx": 0}}, "mesh.nx"),
+        ({"loading": {"steps": 0}}, "loading.steps"),
+        ({"tangent": {"eps": -1.0}}, "tangent.eps"),
+    ],
+)
 def test_bad_scene_refused_before_any_task(over, msg, tmp_path):
     with pytest.raises(ValueError, match=msg):
         fe2.validate(scene(**over))
@@ -783,8 +817,13 @@ def _standin_problem(steps=3):
     """A 1-element neo-Hookean-shaped biaxial problem (4 points) for the stand-in farm material."""
     from macro.scenes import problem_from_spec
 
-    d = scene(name="sb", scene="biaxial", platen="smooth", loading={"strain": 0.004, "steps": steps},
-              solver={"tol": 1e-8, "floor_tol": 1e-6})
+    d = scene(
+        name="sb",
+        scene="biaxial",
+        platen="smooth",
+        loading={"strain": 0.004, "steps": steps},
+        solver={"tol": 1e-8, "floor_tol": 1e-6},
+    )
     return problem_from_spec(parse_scene(d)), parse_scene(d).solver
 
 
@@ -825,15 +864,18 @@ def test_an_ensemble_of_different_cells_averages_and_measures_its_noise(tmp_path
     from worker import gauss, standin
 
     store = RunStore(tmp_path / "store")
-    keys = [store.put_state(standin.initial_state(standin.StandinParams(friction=f)).to_dict())
-            for f in (0.4, 0.5, 0.6, 0.7)]
+    keys = [
+        store.put_state(standin.initial_state(standin.StandinParams(friction=f)).to_dict())
+        for f in (0.4, 0.5, 0.6, 0.7)
+    ]
     F = np.tile(np.eye(2), (1, 1, 1))
     F[0, 1, 1] = 0.99
     F[0, 0, 0] = 1.004
     mat = FarmMaterial(SerialExecutor(), store.url, "standin", keys, gauss.GaussOptions(), cells=4)
     r = mat.evaluate(F, need_tangent=True)
-    singles = [FarmMaterial(SerialExecutor(), store.url, "standin", [k], gauss.GaussOptions()).evaluate(F, True)
-               for k in keys]
+    singles = [
+        FarmMaterial(SerialExecutor(), store.url, "standin", [k], gauss.GaussOptions()).evaluate(F, True) for k in keys
+    ]
     Ps = np.array([x.P[0] for x in singles])
     Ds = np.array([x.D[0] for x in singles])
     np.testing.assert_allclose(r.P[0], Ps.mean(axis=0), rtol=1e-14, atol=1e-9)
@@ -861,8 +903,9 @@ def test_condensed_newton_records_the_rate_tangent_at_every_kth_committed_step(t
     # the recorded tangent at record 2: evaluate_point from record 1's committed state
     from services.keys import grid_F
 
-    F1, F2 = (grid_F(cond.steps[k].F[0], 1e-12) for k in (1, 2))     # the material runs at the gridded F
-    r1 = gauss.evaluate_point("standin", standin.initial_state(), np.eye(2), F1, gauss.GaussOptions(),
-                              need_tangent=False)
+    F1, F2 = (grid_F(cond.steps[k].F[0], 1e-12) for k in (1, 2))  # the material runs at the gridded F
+    r1 = gauss.evaluate_point(
+        "standin", standin.initial_state(), np.eye(2), F1, gauss.GaussOptions(), need_tangent=False
+    )
     r2 = gauss.evaluate_point("standin", r1.state, F1, F2, gauss.GaussOptions())
     assert r2.D.tobytes() == cond.steps[2].D[0].tobytes()

@@ -1,4 +1,5 @@
 """The run manager: queue, status, cancel, restart with resume, locking."""
+
 import time
 
 import numpy as np
@@ -12,9 +13,15 @@ from .test_farm import biaxial_tiny
 
 
 def nh_scene(steps=4):
-    return {"name": "nh", "scene": "biaxial", "platen": "smooth", "sigma0": 1e5,
-            "mesh": {"nx": 2, "ny": 2}, "loading": {"strain": 0.01, "steps": steps},
-            "material": {"kind": "neo-hookean"}}
+    return {
+        "name": "nh",
+        "scene": "biaxial",
+        "platen": "smooth",
+        "sigma0": 1e5,
+        "mesh": {"nx": 2, "ny": 2},
+        "loading": {"strain": 0.01, "steps": steps},
+        "material": {"kind": "neo-hookean"},
+    }
 
 
 def test_submit_status_detq_curves_cancel(tmp_path):
@@ -48,9 +55,9 @@ def test_submit_status_detq_curves_cancel(tmp_path):
 
 
 def test_restart_mid_run_resumes_and_finishes(tmp_path):
+    from macro.spec import parse_scene
     from services import fe2
     from services.executor import SerialExecutor
-    from macro.spec import parse_scene
 
     spec = biaxial_tiny()
     ref_store = RunStore(tmp_path / "ref")
@@ -130,7 +137,9 @@ def test_resume_of_a_cancelled_run_is_not_cancelled_again(tmp_path):
     m = RunManager(None, str(tmp_path / "store"), resume=False)
     try:
         sp = parse_scene(nh_scene(steps=3))
-        m.store.create_run("q", sp.model_dump(mode="json", by_alias=True), {"name": sp.name, "scene": sp.scene, "steps": 3})
+        m.store.create_run(
+            "q", sp.model_dump(mode="json", by_alias=True), {"name": sp.name, "scene": sp.scene, "steps": 3}
+        )
         with pytest.raises(RunConflict, match="queued"):
             m.resume("q")
         assert m.cancel("q").status == "cancelled"
@@ -161,7 +170,7 @@ def test_a_run_that_fails_while_its_sample_is_prepared_is_failed_and_not_retried
         info = m.wait(rid, 60)
         assert info.status == "failed", info
         assert "max_prep_steps" in (info.error or ""), info.error
-        time.sleep(2.5)                               # several take-over scans
+        time.sleep(2.5)  # several take-over scans
         assert m.get(rid).status == "failed"
         assert m.store.run_attrs(rid).get("lock") is None
     finally:

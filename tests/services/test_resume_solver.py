@@ -7,6 +7,7 @@ and no cut-back it fails at that step; resumed with max_iter = 20 it must finish
 history equal, bit for bit, to a run with max_iter = 20 from the start: the options change only
 the failed step, and the committed steps before it are kept as they were.
 """
+
 import json
 import logging
 
@@ -22,9 +23,15 @@ HIST = ("F", "P", "sigma", "E", "load", "newton_iter", "residual", "cutbacks")
 
 
 def scene(**solver):
-    return {"name": "nh-resume", "scene": "biaxial", "sigma0": 1.0e5, "mesh": {"nx": 2, "ny": 2},
-            "loading": {"strain": 0.6, "steps": 6}, "material": {"kind": "neo-hookean"},
-            "solver": {"tol": 1e-9, "floor_tol": 1e-9, "max_cutbacks": 0, "predictor": "none", **solver}}
+    return {
+        "name": "nh-resume",
+        "scene": "biaxial",
+        "sigma0": 1.0e5,
+        "mesh": {"nx": 2, "ny": 2},
+        "loading": {"strain": 0.6, "steps": 6},
+        "material": {"kind": "neo-hookean"},
+        "solver": {"tol": 1e-9, "floor_tol": 1e-9, "max_cutbacks": 0, "predictor": "none", **solver},
+    }
 
 
 def run(tmp_path, name, **solver):
@@ -80,7 +87,7 @@ def test_more_cut_backs_take_the_failed_step_in_halves(failed):
     doc = fe2.run_scene(None, store, "r", executor=SerialExecutor(), resume=True)
     assert doc["status"] == "finished"
     load = store.history("r", "load_factor")
-    assert load[-1] == 1.0 and len(load) > 7                 # the last nominal step was split
+    assert load[-1] == 1.0 and len(load) > 7  # the last nominal step was split
     assert store.history("r", "cutbacks")[6] >= 1 and max(doc["newton"]) <= 4
     assert [c["solver"] for c in doc["solver_changes"]] == [{"max_cutbacks": 2}]
 
@@ -90,22 +97,25 @@ def test_changes_accumulate_in_order(stored):
     fe2.change_solver(store, "r", {"max_cutbacks": 1})
     fe2.change_solver(store, "r", {"max_iter": 6, "accept_tol": 0.05})
     ch = store.run_attrs("r")["solver_changes"]
-    assert [c["after_record"] for c in ch] == [-1, -1]      # no checkpoint yet: from the start
+    assert [c["after_record"] for c in ch] == [-1, -1]  # no checkpoint yet: from the start
     assert [c["solver"] for c in ch] == [{"max_cutbacks": 1}, {"max_iter": 6, "accept_tol": 0.05}]
     assert ch[1]["before"] == {"max_iter": 4, "accept_tol": None}
     s = store.spec("r")["solver"]
     assert (s["max_cutbacks"], s["max_iter"], s["accept_tol"]) == (1, 6, 0.05)
 
 
-@pytest.mark.parametrize("changes, words", [
-    ({"fbar": True}, "solver.fbar: the element formulation"),
-    ({"frobnicate": 1}, "solver.frobnicate: not a solver option"),
-    ({"max_cutbacks": 100}, "solver.max_cutbacks"),
-    ({"max_cutbacks": "4"}, "solver.max_cutbacks"),          # strict: a string is no integer
-    ({"tol": True}, "solver.tol"),
-    ({"accept_tol": 1e-12}, "accept_tol"),                   # below floor_tol: the cross-field rule
-    ({}, "at least one solver option"),
-])
+@pytest.mark.parametrize(
+    "changes, words",
+    [
+        ({"fbar": True}, "solver.fbar: the element formulation"),
+        ({"frobnicate": 1}, "solver.frobnicate: not a solver option"),
+        ({"max_cutbacks": 100}, "solver.max_cutbacks"),
+        ({"max_cutbacks": "4"}, "solver.max_cutbacks"),  # strict: a string is no integer
+        ({"tol": True}, "solver.tol"),
+        ({"accept_tol": 1e-12}, "accept_tol"),  # below floor_tol: the cross-field rule
+        ({}, "at least one solver option"),
+    ],
+)
 def test_bad_changes_are_refused_naming_the_field_and_change_nothing(stored, changes, words):
     store = stored
     spec_before = store.run_attrs("r")["spec"]
@@ -117,6 +127,7 @@ def test_bad_changes_are_refused_naming_the_field_and_change_nothing(stored, cha
 
 def test_every_solver_option_but_fbar_may_change():
     from macro.spec import SolverSpec
+
     assert set(RESUME_SOLVER_KEYS) == set(SolverSpec.model_fields) - {"fbar"}
 
 
@@ -125,21 +136,37 @@ def test_cli_resume_with_set(tmp_path, failed, capsys):
 
     store, _ = failed
     url = store.url
-    rc = main(["run", "--resume", "r", "--store", str(url), "--serial", "--no-progress",
-               "--set", "solver.max_iter=20", "--out", str(tmp_path / "out")])
+    rc = main(
+        [
+            "run",
+            "--resume",
+            "r",
+            "--store",
+            str(url),
+            "--serial",
+            "--no-progress",
+            "--set",
+            "solver.max_iter=20",
+            "--out",
+            str(tmp_path / "out"),
+        ]
+    )
     assert rc == 0
     doc = json.loads((tmp_path / "out" / "result.json").read_text())
     assert doc["status"] == "finished" and doc["newton"][-1] == 5
     assert doc["solver_changes"][0]["solver"] == {"max_iter": 20}
 
 
-@pytest.mark.parametrize("argv, words", [
-    (["--set", "solver.max_iter=20"], "use it with --resume"),
-    (["--resume", "r", "--set", "tangent.method=1"], "only solver options"),
-    (["--resume", "r", "--set", "solver.max_iter"], "expected solver.KEY=VALUE"),
-    (["--resume", "r", "--set", "solver.max_iter=twenty"], "not a TOML value"),
-    (["--resume", "r", "--set", "solver.fbar=true"], "solver.fbar"),
-])
+@pytest.mark.parametrize(
+    "argv, words",
+    [
+        (["--set", "solver.max_iter=20"], "use it with --resume"),
+        (["--resume", "r", "--set", "tangent.method=1"], "only solver options"),
+        (["--resume", "r", "--set", "solver.max_iter"], "expected solver.KEY=VALUE"),
+        (["--resume", "r", "--set", "solver.max_iter=twenty"], "not a TOML value"),
+        (["--resume", "r", "--set", "solver.fbar=true"], "solver.fbar"),
+    ],
+)
 def test_cli_bad_set_is_a_clear_error(stored, argv, words, capsys):
     from api.cli import main
 

@@ -1,4 +1,5 @@
 """Acoustic tensor of a dP/dF tangent: closed forms, brute-force references, validation."""
+
 import math
 
 import numpy as np
@@ -7,15 +8,16 @@ import pytest
 from worker import acoustic
 from worker.acoustic import acoustic_tensor, detq, detq_coefficients, min_detq
 
-LAM, MU = 3.0e7, 2.0e7          # Lame constants [N/m]
+LAM, MU = 3.0e7, 2.0e7  # Lame constants [N/m]
 D2 = np.eye(2)
 THETAS = np.linspace(0.0, math.pi, 2001)
 
 
 def isotropic(lam=LAM, mu=MU):
     """D_iJkL = lam d_iJ d_kL + mu (d_ik d_JL + d_iL d_Jk)."""
-    return (lam * np.einsum("ij,kl->ijkl", D2, D2)
-            + mu * (np.einsum("ik,jl->ijkl", D2, D2) + np.einsum("il,jk->ijkl", D2, D2)))
+    return lam * np.einsum("ij,kl->ijkl", D2, D2) + mu * (
+        np.einsum("ik,jl->ijkl", D2, D2) + np.einsum("il,jk->ijkl", D2, D2)
+    )
 
 
 def normal(t):
@@ -108,14 +110,16 @@ def test_min_matches_dense_sampling_for_random_nonsymmetric_D(seed):
     # the coefficient form reproduces det Q exactly (up to rounding) everywhere
     a = detq_coefficients(D)
     c, s = np.cos(THETAS), np.sin(THETAS)
-    quartic = sum(a[m] * c ** (4 - m) * s ** m for m in range(5))
+    quartic = sum(a[m] * c ** (4 - m) * s**m for m in range(5))
     np.testing.assert_allclose(quartic, detq(D, THETAS), rtol=0, atol=1e-13 * scale)
 
 
 def test_initial_stress_term_shifts_detq():
     S = np.array([[-3.0e6, 1.0e6], [1.0e6, -1.0e6]])  # symmetric stress-like term [N/m]
     D = isotropic() + np.einsum("ik,jl->ijkl", D2, S)
-    sN = np.einsum("tj,jl,tl->t", np.stack([np.cos(THETAS), np.sin(THETAS)], 1), S, np.stack([np.cos(THETAS), np.sin(THETAS)], 1))
+    sN = np.einsum(
+        "tj,jl,tl->t", np.stack([np.cos(THETAS), np.sin(THETAS)], 1), S, np.stack([np.cos(THETAS), np.sin(THETAS)], 1)
+    )
     # Q = Q_iso + (N.S.N) I
     np.testing.assert_allclose(detq(D, THETAS), (MU + sN) * (LAM + 2 * MU + sN), rtol=1e-12)
     w, v = np.linalg.eigh(S)

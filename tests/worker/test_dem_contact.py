@@ -1,4 +1,5 @@
 """Contact law and integrators on hand-made configurations (closed forms, conservation laws)."""
+
 import math
 
 import numpy as np
@@ -33,7 +34,7 @@ def test_restitution_matches_damped_oscillator(integrator, dtf):
     st, _ = hold(st, 8000)
     v_out = st.v[1, 0] - st.v[0, 0]
     e = abs(v_out / v_in)
-    e_exact = math.exp(-zeta * math.pi / math.sqrt(1 - zeta ** 2))
+    e_exact = math.exp(-zeta * math.pi / math.sqrt(1 - zeta**2))
     assert v_out > 0  # separating
     # measured: gear -0.11 %, verlet +0.13 % at dt = 0.01 t_c (the force jumps at separation)
     assert e == pytest.approx(e_exact, rel=2e-3)
@@ -47,7 +48,7 @@ def test_no_attraction_option_clips_pull():
     v_in = st.v[1, 0] - st.v[0, 0]
     st, _ = hold(st, 4000)
     e = abs((st.v[1, 0] - st.v[0, 0]) / v_in)
-    assert e > math.exp(-zeta * math.pi / math.sqrt(1 - zeta ** 2)) * 1.01
+    assert e > math.exp(-zeta * math.pi / math.sqrt(1 - zeta**2)) * 1.01
 
 
 @pytest.mark.parametrize("integrator", ["gear", "verlet"])
@@ -83,15 +84,41 @@ def test_coulomb_limit_exact():
     st = rve.make_state(x, np.array([r, r]), np.eye(2) * L, p)
     vt = 0.01
     v = np.array([[0.0, 0.0], [0.0, vt]])  # j moves along t = (0, 1)
-    f = np.zeros((2, 2)); t = np.zeros(2); nc = np.zeros(2, dtype=np.int64); stress = np.zeros((2, 2))
-    pft = np.zeros(st.pi.shape[0]); pfn = np.zeros_like(pft)
+    f = np.zeros((2, 2))
+    t = np.zeros(2)
+    nc = np.zeros(2, dtype=np.int64)
+    stress = np.zeros((2, 2))
+    pft = np.zeros(st.pi.shape[0])
+    pfn = np.zeros_like(pft)
     dt = st.dt
     ft_hist = []
     fn = p.kn * d  # no normal relative velocity: no dashpot
     for _ in range(int(p.mu * fn / (p.kt * vt * dt)) + 20):
-        K.contact_forces(st.s, v, st.w, st.radius, st.mass, st.h, np.zeros((2, 2)), st.pi, st.pj, st.pn,
-                         pft, pfn, p.kn, p.kt, 2 * p.damping * math.sqrt(p.kn), p.mu, True, dt, True,
-                         f, t, nc, stress)
+        K.contact_forces(
+            st.s,
+            v,
+            st.w,
+            st.radius,
+            st.mass,
+            st.h,
+            np.zeros((2, 2)),
+            st.pi,
+            st.pj,
+            st.pn,
+            pft,
+            pfn,
+            p.kn,
+            p.kt,
+            2 * p.damping * math.sqrt(p.kn),
+            p.mu,
+            True,
+            dt,
+            True,
+            f,
+            t,
+            nc,
+            stress,
+        )
         ft_hist.append(pft[0])
     assert pfn[0] == pytest.approx(fn, rel=1e-12)
     assert ft_hist[0] == pytest.approx(p.kt * vt * dt, rel=1e-12)
@@ -148,7 +175,7 @@ def test_no_friction_under_net_tension_hand_case():
     assert fn < 0
     assert pfn[0] == pytest.approx(fn, rel=1e-12)
     assert pft[0] == 0.0 and t[0] == 0.0 and t[1] == 0.0
-    assert f[0, 1] == 0.0 and f[0, 0] == pytest.approx(-fn, rel=1e-12)   # f on i = -f_n n: pulled towards j (+x)
+    assert f[0, 1] == 0.0 and f[0, 0] == pytest.approx(-fn, rel=1e-12)  # f on i = -f_n n: pulled towards j (+x)
     # the same pair approaching: compressive, friction capped at mu f_n = 0.5 (k_n delta + eta)
     st.v[:] = -st.v
     _, _, _, _, pfn, pft = rve.contact_state(st)
@@ -172,11 +199,11 @@ def test_love_stress_hand_computed():
         st.pft[c] = ft.get(k, 0.0)
     _, _, _, sigma, _, _ = rve.contact_state(st)
     expect = np.zeros((2, 2))
-    for (j, dd, a) in ((1, d01, 0.0), (2, d02, ang)):
+    for j, dd, a in ((1, d01, 0.0), (2, d02, ang)):
         n = np.array([math.cos(a), math.sin(a)])
         t = np.array([-n[1], n[0]])
         l = (r[0] + r[j] - dd) * n
-        fc = -p.kn * dd * n + ft[(0, j)] * t   # force on disc 0 from disc j
+        fc = -p.kn * dd * n + ft[(0, j)] * t  # force on disc 0 from disc j
         expect += np.outer(fc, l)
     expect /= L * L
     np.testing.assert_allclose(sigma, expect, rtol=1e-12, atol=0)
@@ -207,12 +234,21 @@ def test_affine_drive_gives_no_kick():
     np.testing.assert_allclose(d_s, ds, rtol=1e-9, atol=1e-15)
 
 
-@pytest.mark.parametrize("kw,field", [
-    (dict(n=1), "n"), (dict(r_min=-1e-3), "r_min"), (dict(r_min=3e-3, r_max=2e-3), "r_max"),
-    (dict(mu=-0.1), "mu"), (dict(kappa=0.0), "kappa"), (dict(integrator="gear", dt_factor=0.1), "dt_factor"),
-    (dict(integrator="verlet", dt_factor=0.3), "dt_factor"), (dict(kappa=float("nan")), "kappa"),
-    (dict(integrator="euler"), "integrator"), (dict(damping=1.0), "damping"),
-])
+@pytest.mark.parametrize(
+    "kw,field",
+    [
+        (dict(n=1), "n"),
+        (dict(r_min=-1e-3), "r_min"),
+        (dict(r_min=3e-3, r_max=2e-3), "r_max"),
+        (dict(mu=-0.1), "mu"),
+        (dict(kappa=0.0), "kappa"),
+        (dict(integrator="gear", dt_factor=0.1), "dt_factor"),
+        (dict(integrator="verlet", dt_factor=0.3), "dt_factor"),
+        (dict(kappa=float("nan")), "kappa"),
+        (dict(integrator="euler"), "integrator"),
+        (dict(damping=1.0), "damping"),
+    ],
+)
 def test_bad_parameters_are_refused(kw, field):
     with pytest.raises(ValueError, match=field):
         DemParams(**kw)

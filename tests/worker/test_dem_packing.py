@@ -1,4 +1,5 @@
 """Dense packings: preparation, symmetry of the periodic cell, determinism, state round trips."""
+
 import numpy as np
 import pytest
 
@@ -64,7 +65,7 @@ def test_shift_by_cell_vector_and_relabel_change_no_force(prepared):
     sw = pi > pj
     pn = st.pn.copy()
     pn[sw] = -pn[sw]
-    pft = st.pft.copy()   # f_t acts on i along t(i->j); swapping i and j keeps the sign (t flips with n)
+    pft = st.pft.copy()  # f_t acts on i along t(i->j); swapping i and j keeps the sign (t flips with n)
     a, b = np.where(sw, pj, pi), np.where(sw, pi, pj)
     order = np.lexsort((pn[:, 1], pn[:, 0], b, a))
     rl.pi, rl.pj, rl.pn, rl.pft, rl.pfn = a[order], b[order], pn[order], pft[order], st.pfn[order]

@@ -9,7 +9,7 @@ of max-abs length h the flow direction m turns by O(G h / q), so the finite diff
 from the tangent at the start by a relative O(G h / q); the tests allow G h / q with
 h = (variation or base increment) + eps.
 """
-import math
+
 import sys
 import types
 
@@ -24,7 +24,7 @@ G0 = np.diag([1.0, -1.0])  # isochoric loading direction, coaxial with the devia
 I2 = np.eye(2)
 PARAMS = standin.StandinParams(bulk_modulus=5.0e6, shear_modulus=3.0e6, friction=0.5, hardening=2.0e5)
 A_YIELD = 0.5 * 1.0e5 / (2 * 3.0e6)  # q = 2 G a reaches M p0 = 0.5e5
-DF_INC = 1.0e-3                        # macro increment |F_{n+1} - F_n|
+DF_INC = 1.0e-3  # macro increment |F_{n+1} - F_n|
 
 
 def committed(params=PARAMS):
@@ -95,16 +95,19 @@ def test_state_is_immutable(plastic):
         plastic.eps_p[0, 0] = 1.0
 
 
-@pytest.mark.parametrize("field,value,match", [
-    ("bulk_modulus", -1.0, "bulk_modulus"),
-    ("shear_modulus", 0.0, "shear_modulus"),
-    ("friction", 1.0, "friction"),
-    ("dilatancy", -0.1, "dilatancy"),
-    ("cohesion", -1.0, "cohesion"),
-    ("hardening", -1.0e9, "hardening"),
-    ("substep", 0.0, "substep"),
-    ("sigma_init", np.array([[1e5, 0.0], [0.0, 1e5]]), "sigma_init"),
-])
+@pytest.mark.parametrize(
+    "field,value,match",
+    [
+        ("bulk_modulus", -1.0, "bulk_modulus"),
+        ("shear_modulus", 0.0, "shear_modulus"),
+        ("friction", 1.0, "friction"),
+        ("dilatancy", -0.1, "dilatancy"),
+        ("cohesion", -1.0, "cohesion"),
+        ("hardening", -1.0e9, "hardening"),
+        ("substep", 0.0, "substep"),
+        ("sigma_init", np.array([[1e5, 0.0], [0.0, 1e5]]), "sigma_init"),
+    ],
+)
 def test_params_validation(field, value, match):
     with pytest.raises(ValueError, match=match):
         standin.StandinParams(**{field: value})
@@ -131,8 +134,9 @@ def test_registry():
 
 @pytest.mark.parametrize("dilatancy", [None, 0.1])
 def test_rate_tangent_is_elastoplastic_under_plastic_loading(dilatancy):
-    params = standin.StandinParams(bulk_modulus=5.0e6, shear_modulus=3.0e6, friction=0.5,
-                                   dilatancy=dilatancy, hardening=2.0e5)
+    params = standin.StandinParams(
+        bulk_modulus=5.0e6, shear_modulus=3.0e6, friction=0.5, dilatancy=dilatancy, hardening=2.0e5
+    )
     Sn = committed(params)
     opts = GaussOptions()
     res = evaluate_point("standin", Sn, Sn.F, Sn.F + DF_INC * G0, opts)
@@ -152,8 +156,7 @@ def test_rate_tangent_is_elastoplastic_under_plastic_loading(dilatancy):
 def test_rate_tangent_is_elastic_on_unloading(plastic):
     res = evaluate_point("standin", plastic, plastic.F, plastic.F - DF_INC * G0, GaussOptions())
     assert standin.yield_function(res.state) < 0
-    np.testing.assert_allclose(res.D, standin.elastic_tangent(PARAMS), rtol=0,
-                               atol=1e-9 * PARAMS.bulk_modulus)
+    np.testing.assert_allclose(res.D, standin.elastic_tangent(PARAMS), rtol=0, atol=1e-9 * PARAMS.bulk_modulus)
 
 
 def test_eps_ratio():
@@ -196,7 +199,7 @@ def test_fallback_direction_on_zero_increment(plastic, sign):
     if sign > 0:  # the scene's loading direction continues plastic loading
         h = opts.df * opts.fallback_floor + opts.eps
         check_tangent(res.D, standin.elastoplastic_tangent(res.state), PARAMS.shear_modulus * h / q_of(res.state))
-    else:         # a reversed scene direction unloads
+    else:  # a reversed scene direction unloads
         np.testing.assert_allclose(res.D, standin.elastic_tangent(PARAMS), rtol=0, atol=1e-9 * PARAMS.bulk_modulus)
     assert not evaluate_point("standin", plastic, plastic.F, plastic.F + DF_INC * G0, opts).fallback_used
 
@@ -268,7 +271,9 @@ def test_farm_decomposition_matches_evaluate_point(plastic):
     opts = GaussOptions()
     base = gauss.base_step("standin", plastic, F_trial, opts)
     nsteps = gauss.tangent_nsteps("standin", base.state, F_n, F_trial, opts)
-    perts = {kl: gauss.perturbation_run("standin", base.state, F_n, F_trial, kl, opts) for kl in reversed(gauss.KL_ORDER)}
+    perts = {
+        kl: gauss.perturbation_run("standin", base.state, F_n, F_trial, kl, opts) for kl in reversed(gauss.KL_ORDER)
+    }
     var = gauss.variation_run("standin", base.state, F_n, F_trial, opts)
     assert var.extra["nsteps"] == nsteps and all(r.extra["nsteps"] == nsteps for r in perts.values())
     D = gauss.assemble_rate_tangent(var.P, [perts[kl].P for kl in gauss.KL_ORDER], opts.eps)
@@ -289,8 +294,10 @@ def test_relative_eps_follows_the_increment(plastic):
         assert err[:, :, 0, 0].max() < 1e-7 and err[:, :, 1, 1].max() < 1e-7
         shear = PARAMS.shear_modulus * 1.1 * opts.df * inc / q_of(res.state)
         assert err[:, :, 0, 1].max() < shear and err[:, :, 1, 0].max() < shear
-        absolute = evaluate_point("standin", plastic, plastic.F, plastic.F + inc * G0, GaussOptions(fallback_floor=1e-8))
-        assert absolute.eps_ratio == pytest.approx(2e-5 / (opts.df * inc))       # 2 at DF_INC, 128 at 1/64
+        absolute = evaluate_point(
+            "standin", plastic, plastic.F, plastic.F + inc * G0, GaussOptions(fallback_floor=1e-8)
+        )
+        assert absolute.eps_ratio == pytest.approx(2e-5 / (opts.df * inc))  # 2 at DF_INC, 128 at 1/64
     # floor and cap
     lo = GaussOptions(eps_relative=1e-3, eps_floor=1e-7)
     assert gauss.perturbation_size(I2, I2 + 1e-4 * G0, lo) == 1e-7
@@ -306,23 +313,28 @@ def test_relative_eps_follows_the_increment(plastic):
 
 
 def test_no_tangent():
-    res = evaluate_point("standin", standin.initial_state(PARAMS), I2, I2 + 1e-4 * G0, GaussOptions(), need_tangent=False)
+    res = evaluate_point(
+        "standin", standin.initial_state(PARAMS), I2, I2 + 1e-4 * G0, GaussOptions(), need_tangent=False
+    )
     assert res.D is None and len(res.runs) == 1 and res.eps_ratio is None
 
 
-@pytest.mark.parametrize("field,value", [
-    ("method", "secant"),
-    ("df", 0.0),
-    ("eps", -1e-5),
-    ("inertial_iter", float("nan")),
-    ("inertial_tangent", 0.0),
-    ("tol", -1.0),
-    ("max_relax_steps", -1),
-    ("max_relax_steps", 2.5),
-    ("fallback_direction", np.zeros((2, 2))),
-    ("fallback_direction", np.ones(3)),
-    ("fallback_floor", 0.0),
-])
+@pytest.mark.parametrize(
+    "field,value",
+    [
+        ("method", "secant"),
+        ("df", 0.0),
+        ("eps", -1e-5),
+        ("inertial_iter", float("nan")),
+        ("inertial_tangent", 0.0),
+        ("tol", -1.0),
+        ("max_relax_steps", -1),
+        ("max_relax_steps", 2.5),
+        ("fallback_direction", np.zeros((2, 2))),
+        ("fallback_direction", np.ones(3)),
+        ("fallback_floor", 0.0),
+    ],
+)
 def test_bad_options_raise_naming_the_field(field, value):
     with pytest.raises(ValueError, match=field):
         GaussOptions(**{field: value})

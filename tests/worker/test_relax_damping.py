@@ -1,4 +1,5 @@
 """Local (Cundall) damping of relaxations: same equilibrium, fewer steps, never part of a state."""
+
 import json
 
 import numpy as np
@@ -55,12 +56,15 @@ def test_gauss_options_pass_it_to_every_run(compressed):
     np.testing.assert_allclose(damped.P, plain.P, rtol=0, atol=1e-2 * np.max(np.abs(plain.P)))
 
 
-@pytest.mark.parametrize("make", [
-    lambda: DemParams(relax_damping=1.0),
-    lambda: DemParams(relax_damping=-0.1),
-    lambda: gauss.GaussOptions(relax_damping=1.0),
-    lambda: gauss.GaussOptions(relax_damping="x"),
-])
+@pytest.mark.parametrize(
+    "make",
+    [
+        lambda: DemParams(relax_damping=1.0),
+        lambda: DemParams(relax_damping=-0.1),
+        lambda: gauss.GaussOptions(relax_damping=1.0),
+        lambda: gauss.GaussOptions(relax_damping="x"),
+    ],
+)
 def test_bad_values_are_refused_naming_the_field(make):
     with pytest.raises(ValueError, match="relax_damping"):
         make()
@@ -68,7 +72,7 @@ def test_bad_values_are_refused_naming_the_field(make):
 
 def test_json_without_the_field_means_no_damping_and_keeps_old_hashes():
     p = DemParams()
-    assert "relax_damping" not in json.loads(p.to_json())   # states stored before it existed
+    assert "relax_damping" not in json.loads(p.to_json())  # states stored before it existed
     assert DemParams.from_json(p.to_json()).relax_damping == 0.0
     q = DemParams(relax_damping=0.5)
     assert DemParams.from_json(q.to_json()) == q

@@ -1,4 +1,5 @@
 """FIRE velocity control of relaxations: same equilibrium, fewer steps, a run option only."""
+
 import numpy as np
 import pytest
 
@@ -18,7 +19,7 @@ def test_frictionless_relaxation_reaches_the_same_equilibrium_in_fewer_steps(com
     assert rf.residual < tol
     np.testing.assert_allclose(rf.P, r0.P, rtol=0, atol=1e-4 * np.max(np.abs(r0.P)))
     assert rf.extra["relax_steps"] < r0.extra["relax_steps"]
-    assert rf.extra["nsteps"] == r0.extra["nsteps"]   # the drive itself is untouched
+    assert rf.extra["nsteps"] == r0.extra["nsteps"]  # the drive itself is untouched
 
 
 def test_fire_stops_the_discs_when_they_run_uphill(compressed):
@@ -28,19 +29,19 @@ def test_fire_stops_the_discs_when_they_run_uphill(compressed):
     st, _ = compressed(mu=0.0)
     f, t, *_ = rve.contact_state(st, static=True)
     kick = st.copy()
-    scale = 1e-5 * np.mean(st.radius) / st.dt            # 1e-5 of a radius per step
-    kick.v[:] = -scale * f / np.max(np.abs(f))         # uphill everywhere: P < 0 at the first step
+    scale = 1e-5 * np.mean(st.radius) / st.dt  # 1e-5 of a radius per step
+    kick.v[:] = -scale * f / np.max(np.abs(f))  # uphill everywhere: P < 0 at the first step
     kick.w[:] = 0.0
     kick.a[:] = 0.0
     kick.b[:] = 0.0
     one = {"max_steps": 1}
     plain, _ = rve.relax(kick, **one)
     fire, info = rve.relax(kick, relax_fire=True, **one)
-    assert info.dt_last == st.dt                        # no growth within the first N_delay steps
+    assert info.dt_last == st.dt  # no growth within the first N_delay steps
     # restarted from rest half a step back: what is left is one step's dt f / m, mixed (measured:
     # 3e-5 of the kick's kinetic energy with Verlet's step)
-    assert np.sum(fire.v ** 2) < 1e-4 * np.sum(kick.v ** 2)
-    assert np.sum(plain.v ** 2) > 0.5 * np.sum(kick.v ** 2)
+    assert np.sum(fire.v**2) < 1e-4 * np.sum(kick.v**2)
+    assert np.sum(plain.v**2) > 0.5 * np.sum(kick.v**2)
 
 
 def test_fire_time_step_adapts_and_returns_to_the_drives(compressed):
@@ -55,14 +56,14 @@ def test_fire_time_step_adapts_and_returns_to_the_drives(compressed):
     r, info = rve.relax(driven, relax_fire=True, tol=1e-7)
     assert info.status == 0
     cap = st.params.fire_dt_max * np.sqrt(st.mass.min() / st.params.kn)
-    assert st.dt < info.dt_last <= cap * (1 + 1e-12)   # gear's dt is 0.05, the cap 0.2 sqrt(m_min / k_n)
-    assert info.time > info.steps * st.dt               # it integrated further than the fixed step would
+    assert st.dt < info.dt_last <= cap * (1 + 1e-12)  # gear's dt is 0.05, the cap 0.2 sqrt(m_min / k_n)
+    assert info.time > info.steps * st.dt  # it integrated further than the fixed step would
     assert r.dt == st.dt and np.all(r.b == 0.0)
     plain, pinfo = rve.relax(driven, tol=1e-7)
-    assert info.steps < pinfo.steps / 5                  # measured: 2 400 against 75 500 at this tol
+    assert info.steps < pinfo.steps / 5  # measured: 2 400 against 75 500 at this tol
     Pr, Pp = rve.measure(r).P, rve.measure(plain).P
     assert np.max(np.abs(Pr - Pp)) < 1e-5 * np.max(np.abs(Pp))
-    assert K.FIRE_N_DELAY == 20 and K.FIRE_F_INC == 1.1 and K.FIRE_F_DEC == 0.5   # the published values
+    assert K.FIRE_N_DELAY == 20 and K.FIRE_F_INC == 1.1 and K.FIRE_F_DEC == 0.5  # the published values
 
 
 def test_with_friction_the_end_state_is_close_and_false_is_the_plain_run(compressed):
@@ -75,9 +76,9 @@ def test_with_friction_the_end_state_is_close_and_false_is_the_plain_run(compres
     off = rve.drive(st, F, inertial_number=1.5e-3, relax_fire=False)
     np.testing.assert_array_equal(off.P, r0.P)
     np.testing.assert_array_equal(off.state.s, r0.state.s)
-    again = rve.drive(st, F, inertial_number=1.5e-3, relax_fire=True)   # deterministic
+    again = rve.drive(st, F, inertial_number=1.5e-3, relax_fire=True)  # deterministic
     np.testing.assert_array_equal(again.state.s, rf.state.s)
-    assert rf.state.params == st.params                                 # not part of the state
+    assert rf.state.params == st.params  # not part of the state
 
 
 def test_gauss_options_pass_it_to_every_run(compressed):
@@ -85,7 +86,7 @@ def test_gauss_options_pass_it_to_every_run(compressed):
     kw = dict(inertial_iter=1.5e-4, inertial_tangent=1.5e-5)
     damped = gauss.evaluate_point("dem", st, np.eye(2), F, gauss.GaussOptions(relax_damping=0.7, **kw))
     fire = gauss.evaluate_point("dem", st, np.eye(2), F, gauss.GaussOptions(relax_fire=True, **kw))
-    relax = lambda r: [d.dem_steps - d.nsteps for d in r.runs]   # noqa: E731
+    relax = lambda r: [d.dem_steps - d.nsteps for d in r.runs]  # noqa: E731
     assert [d.nsteps for d in fire.runs] == [d.nsteps for d in damped.runs]
     assert sum(relax(fire)) < sum(relax(damped))
     assert all(d.converged for d in fire.runs)
@@ -93,10 +94,13 @@ def test_gauss_options_pass_it_to_every_run(compressed):
     assert np.max(np.abs(fire.D - damped.D)) < 0.15 * np.max(np.abs(damped.D))
 
 
-@pytest.mark.parametrize("make", [
-    lambda: gauss.GaussOptions(relax_fire=1),
-    lambda: gauss.GaussOptions(relax_fire="yes"),
-])
+@pytest.mark.parametrize(
+    "make",
+    [
+        lambda: gauss.GaussOptions(relax_fire=1),
+        lambda: gauss.GaussOptions(relax_fire="yes"),
+    ],
+)
 def test_bad_values_are_refused_naming_the_field(make):
     with pytest.raises(ValueError, match="relax_fire"):
         make()
@@ -117,7 +121,7 @@ def test_scene_key_is_strict_and_old_task_keys_are_kept():
     from services.material import FarmMaterial
 
     d = tomllib.loads((Path(__file__).resolve().parents[2] / "scenes" / "biaxial-smooth.toml").read_text())
-    assert parse_scene(d).tangent.relax_fire is True          # the spec's default (docs/fe2_front.md)
+    assert parse_scene(d).tangent.relax_fire is True  # the spec's default (docs/fe2_front.md)
     d["tangent"]["relax_fire"] = "yes"
     with pytest.raises(ValueError, match="tangent.relax_fire"):
         parse_scene(d)
@@ -129,5 +133,5 @@ def test_scene_key_is_strict_and_old_task_keys_are_kept():
     on = FarmMaterial(None, "memory://", "dem", ["k"], opts)
     off = FarmMaterial(None, "memory://", "dem", ["k"], gauss.GaussOptions())
     assert on.opts_kw["relax_fire"] is True
-    assert "relax_fire" not in off.opts_kw       # a run without FIRE keeps the task keys it had
+    assert "relax_fire" not in off.opts_kw  # a run without FIRE keeps the task keys it had
     assert gauss.GaussOptions(**off.opts_kw) == gauss.GaussOptions()

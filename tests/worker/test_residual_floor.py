@@ -1,5 +1,6 @@
 """The relaxation residual of an unjammed cell: relative to a force floor set by sigma0, not to
 contact forces at the round-off of the positions (worker.kernels.RESIDUAL_FORCE_FLOOR)."""
+
 from pathlib import Path
 
 import numpy as np
@@ -16,7 +17,7 @@ def _arrays(scale):
     radius = np.array([1.0e-3, 1.5e-3, 2.0e-3])
     pi = np.array([0, 1, 2])
     pj = np.array([1, 2, 0])
-    pfn = scale * np.array([30.0, 40.0, 0.0])          # contact 2-0 carries only a tangential force
+    pfn = scale * np.array([30.0, 40.0, 0.0])  # contact 2-0 carries only a tangential force
     pft = scale * np.array([0.0, 0.0, -50.0])
     f = scale * np.array([[3.0, -4.0], [0.0, 12.0], [5.0, 0.0]])
     t = scale * np.array([1e-3, -2e-3, 2e-3])
@@ -29,9 +30,9 @@ def test_residuals_closed_form_above_and_below_the_floor():
     f, t, radius, pi, pj, pfn, pft, nc = _arrays(1.0)
     rms_f = np.sqrt((25.0 + 144.0 + 25.0) / 3.0)
     rms_t = np.sqrt((1e-6 + 4e-6 + 4e-6) / 3.0)
-    fm = (30.0 + 40.0 + 50.0) / 3.0                      # 40 N, far above 1e-6 sigma0 <r> = 1.5e-4 N
+    fm = (30.0 + 40.0 + 50.0) / 3.0  # 40 N, far above 1e-6 sigma0 <r> = 1.5e-4 N
     rf, rt = K.residuals(f, t, radius, pi, pj, pfn, pft, nc, sigma0)
-    assert rf == rms_f / fm                               # the design's definition, exactly
+    assert rf == rms_f / fm  # the design's definition, exactly
     np.testing.assert_allclose(rt, rms_t / (fm * radius.mean()), rtol=1e-14)
     # every force 1e-12 times smaller: the relative measure would not change; below the floor the
     # residual is the net force against the floor
@@ -70,4 +71,4 @@ def test_an_unjammed_cell_is_in_equilibrium_and_its_relaxation_ends_at_once():
     assert fm < 1e-3 * floor
     nr = nc >= 2
     relative = np.sqrt(np.mean(np.sum(f[nr] ** 2, axis=1))) / fm
-    assert relative > 1e-3                       # the measure without the floor: far above tol
+    assert relative > 1e-3  # the measure without the floor: far above tol

@@ -1,15 +1,38 @@
 """The micro-scale stability study (paper section 4) on a tiny cell: structure, bookkeeping, bits."""
+
 import json
 
 import numpy as np
 import pytest
 
 from worker import acoustic, gauss
-from worker.stability import (StudySettings, classify_points, count_unstable, element_path, estimate_wall_time,
-                              fabric, point_indices, run_study, setting_label, summarise)
+from worker.stability import (
+    StudySettings,
+    classify_points,
+    count_unstable,
+    element_path,
+    estimate_wall_time,
+    fabric,
+    point_indices,
+    run_study,
+    setting_label,
+    summarise,
+)
 
-TINY = dict(strain=0.01, dE=2e-3, points=3, sizes=(100,), sweep_n=100, df_list=(1.0,), df_list_eps=2e-6,
-            eps_list=(2e-3,), eps_list_df=0.01, stress_eps=(2e-6,), stress_inertial=(5e-4,), stress_tol=(1e-6,))
+TINY = dict(
+    strain=0.01,
+    dE=2e-3,
+    points=3,
+    sizes=(100,),
+    sweep_n=100,
+    df_list=(1.0,),
+    df_list_eps=2e-6,
+    eps_list=(2e-3,),
+    eps_list_df=0.01,
+    stress_eps=(2e-6,),
+    stress_inertial=(5e-4,),
+    stress_tol=(1e-6,),
+)
 
 
 @pytest.fixture(scope="module")
@@ -23,7 +46,7 @@ def tiny(prepared):
 
 def test_result_structure_and_counts(tiny):
     study, res = tiny
-    json.dumps(res)          # plain JSON
+    json.dumps(res)  # plain JSON
     assert res["kind"] == "stability" and res["test"] == "biaxial"
     assert res["params"]["study"]["dE"] == 2e-3 and res["params"]["kappa"]["value"] == 1000.0
     assert {"E", "sigma", "p", "q", "E_v", "phi", "z"} <= set(res["curves"][0])
@@ -39,16 +62,24 @@ def test_result_structure_and_counts(tiny):
         for lab in labels:
             s = pt["settings"][lab]
             assert np.array(s["D"]).shape == (2, 2, 2, 2)
-            assert {"min", "theta", "angle_to_major", "unstable", "unstable_rigid", "normalised",
-                    "relative"} <= set(s["detq"])
+            assert {"min", "theta", "angle_to_major", "unstable", "unstable_rigid", "normalised", "relative"} <= set(
+                s["detq"]
+            )
     for lab in labels:
         assert case["unstable"][lab] == sum(pt["settings"][lab]["detq"]["unstable"] for pt in case["points"])
     assert case["collapsed"] == sum(pt["base"]["collapsed"] for pt in case["points"])
     assert res["summary"]["by_df"][0]["unstable"] == case["unstable"][labels[1]]
     assert res["summary"]["by_eps"][0]["unstable_rigid"] == case["unstable_rigid"][labels[2]]
-    assert res["summary"]["by_size"] == [{"n": 100, "seed": 1, "inv_sqrt_n": 0.1, "unstable": case["unstable"][labels[0]],
-                                          "unstable_rigid": case["unstable_rigid"][labels[0]],
-                                          "collapsed": case["collapsed"]}]
+    assert res["summary"]["by_size"] == [
+        {
+            "n": 100,
+            "seed": 1,
+            "inv_sqrt_n": 0.1,
+            "unstable": case["unstable"][labels[0]],
+            "unstable_rigid": case["unstable_rigid"][labels[0]],
+            "collapsed": case["collapsed"],
+        }
+    ]
     # the summary is a pure function of the stored points
     again = summarise(json.loads(json.dumps(res)))
     assert again["summary"] == res["summary"]
@@ -81,9 +112,15 @@ def test_points_reproduce_evaluate_point_bits(tiny, prepared):
     k = 2
     path = element_path(prepared(100), study.test, study.strain, study.dE, {k})
     assert path["curves"][k]["sigma"] == res["cases"][0]["points"][1]["stress"]
-    opts = gauss.GaussOptions(df=study.df, eps=study.eps, inertial_iter=study.inertial_iter,
-                              inertial_tangent=study.inertial_tangent, tol=1e-5,
-                              fallback_direction=((0, 0), (0, -1)), fallback_floor=0.01 * study.dE)
+    opts = gauss.GaussOptions(
+        df=study.df,
+        eps=study.eps,
+        inertial_iter=study.inertial_iter,
+        inertial_tangent=study.inertial_tangent,
+        tol=1e-5,
+        fallback_direction=((0, 0), (0, -1)),
+        fallback_floor=0.01 * study.dE,
+    )
     r = gauss.evaluate_point("dem", path["states"][k], path["F"][k], path["F"][k + 1], opts)
     D = np.array(res["cases"][0]["points"][1]["settings"][setting_label(study.df, study.eps)]["D"])
     assert r.D.tobytes() == D.tobytes()
@@ -94,7 +131,11 @@ def test_points_reproduce_evaluate_point_bits(tiny, prepared):
 def test_collapsed_base_states_are_counted_apart():
     def point(p, unstable):
         d = {"detq": {"unstable": unstable}}
-        return {"base": {"sigma": [[-p, 0.0], [0.0, -p]]}, "settings": {"a": d}, "condensed": {"detq": {"unstable": unstable}}}
+        return {
+            "base": {"sigma": [[-p, 0.0], [0.0, -p]]},
+            "settings": {"a": d},
+            "condensed": {"detq": {"unstable": unstable}},
+        }
 
     pts = [point(1e5, False), point(1e5, True), point(5e3, True)]
     classify_points(pts, 1e5, 0.1)
@@ -117,11 +158,22 @@ def test_estimate_wall_time(tiny):
     assert est["fit"]["sizes_measured"] == [100]
 
 
-@pytest.mark.parametrize("kw, field", [
-    (dict(test="triaxial"), "test"), (dict(strain=0.01, dE=3e-3), "dE"), (dict(points=0), "points"),
-    (dict(sizes=()), "sizes"), (dict(df_list=(0.1, -1.0)), "df_list"), (dict(eps=0.0), "eps"),
-    (dict(tol=-1.0), "tol"), (dict(sweep_n=1), "sweep_n"), (dict(collapse_p=0.0), "collapse_p"),
-    (dict(relax_fire="yes"), "relax_fire"), (dict(relax_fire=1), "relax_fire")])
+@pytest.mark.parametrize(
+    "kw, field",
+    [
+        (dict(test="triaxial"), "test"),
+        (dict(strain=0.01, dE=3e-3), "dE"),
+        (dict(points=0), "points"),
+        (dict(sizes=()), "sizes"),
+        (dict(df_list=(0.1, -1.0)), "df_list"),
+        (dict(eps=0.0), "eps"),
+        (dict(tol=-1.0), "tol"),
+        (dict(sweep_n=1), "sweep_n"),
+        (dict(collapse_p=0.0), "collapse_p"),
+        (dict(relax_fire="yes"), "relax_fire"),
+        (dict(relax_fire=1), "relax_fire"),
+    ],
+)
 def test_bad_settings_name_the_field(kw, field):
     with pytest.raises(ValueError, match=field):
         StudySettings(**kw)
@@ -143,11 +195,11 @@ def test_interrupted_study_resumes_with_same_bits(tiny, tmp_path, prepared):
     def dying(stage, i, total):
         if stage.endswith("tangents"):
             calls["n"] += 1
-            if calls["n"] == 5:        # after the first pass and part of the second
+            if calls["n"] == 5:  # after the first pass and part of the second
                 raise Killed
 
     parts = tmp_path / "parts"
-    get = lambda p: (prepared(p.n, p.seed), None)   # noqa: E731
+    get = lambda p: (prepared(p.n, p.seed), None)  # noqa: E731
     with pytest.raises(Killed):
         run_study(study, DemParams(), get_sample=get, progress=dying, cache_dir=parts)
     n_parts = len(list(parts.glob("*.json")))
@@ -155,12 +207,12 @@ def test_interrupted_study_resumes_with_same_bits(tiny, tmp_path, prepared):
     res = run_study(study, DemParams(), get_sample=get, cache_dir=parts)
     assert res["cache"]["entries_read"] == n_parts
     assert res["cache"]["entries_written"] == len(list(parts.glob("*.json"))) - n_parts > 0
+
     # wall times of the reused pieces are the ones measured when they ran; the rest is recomputed,
     # so compare everything but the times
     def no_times(x):
         if isinstance(x, dict):
-            return {k: no_times(v) for k, v in x.items()
-                    if k not in ("wall_time_s", "wall_time_this_run_s", "costs")}
+            return {k: no_times(v) for k, v in x.items() if k not in ("wall_time_s", "wall_time_this_run_s", "costs")}
         if isinstance(x, list):
             return [no_times(v) for v in x]
         return x
@@ -178,15 +230,17 @@ def test_interrupted_study_resumes_with_same_bits(tiny, tmp_path, prepared):
     assert sub["cases"][0]["settings"] == [setting_label(study.df, study.eps)]
     assert sub["summary"]["by_df"] == [] and sub["summary"]["by_eps"] == []
     assert no_times(sub["cases"][0]["points"]) == no_times(
-        [{**pt, "settings": {k: v for k, v in pt["settings"].items() if k == setting_label(study.df, study.eps)}}
-         for pt in ref["cases"][0]["points"]])
+        [
+            {**pt, "settings": {k: v for k, v in pt["settings"].items() if k == setting_label(study.df, study.eps)}}
+            for pt in ref["cases"][0]["points"]
+        ]
+    )
     # points taken from the last one back (a second process sharing the cache) give the same points
     rev = run_study(sizes_only, DemParams(), get_sample=get, cache_dir=tmp_path / "parts-rev", reverse_points=True)
     assert rev["cache"]["entries_written"] > 0
     assert no_times(rev["cases"][0]["points"]) == no_times(sub["cases"][0]["points"])
     # the same for the sweeps and the stress test, which a reversed process takes from the end
-    rev_full = run_study(study, DemParams(), get_sample=get, cache_dir=tmp_path / "parts-rev-full",
-                         reverse_points=True)
+    rev_full = run_study(study, DemParams(), get_sample=get, cache_dir=tmp_path / "parts-rev-full", reverse_points=True)
     assert rev_full["cache"]["entries_written"] == len(list(parts.glob("*.json")))
     assert no_times(rev_full["cases"]) == no_times(ref["cases"])
     # another tangent inertial number is another study: nothing is reused
@@ -198,12 +252,38 @@ def test_interrupted_study_resumes_with_same_bits(tiny, tmp_path, prepared):
 def test_command_line(tmp_path, sample_cache, prepared):
     from api.cli import main
 
-    prepared(100)     # makes sure the cached sample exists in sample_cache
+    prepared(100)  # makes sure the cached sample exists in sample_cache
     out = tmp_path / "stab"
-    rc = main(["stability", "--sizes", "100", "--strain", "0.004", "--de", "2e-3", "--points", "2",
-               "--df-list", "0.01", "--df-list-eps", "2e-5", "--eps-list", "2e-5", "--stress-eps", "2e-6",
-               "--stress-inertial", "5e-4", "--stress-tol", "1e-6", "--sample-cache", str(sample_cache),
-               "--out", str(out), "--no-progress"])
+    rc = main(
+        [
+            "stability",
+            "--sizes",
+            "100",
+            "--strain",
+            "0.004",
+            "--de",
+            "2e-3",
+            "--points",
+            "2",
+            "--df-list",
+            "0.01",
+            "--df-list-eps",
+            "2e-5",
+            "--eps-list",
+            "2e-5",
+            "--stress-eps",
+            "2e-6",
+            "--stress-inertial",
+            "5e-4",
+            "--stress-tol",
+            "1e-6",
+            "--sample-cache",
+            str(sample_cache),
+            "--out",
+            str(out),
+            "--no-progress",
+        ]
+    )
     assert rc == 0
     res = json.loads((out / "result.json").read_text())
     assert res["kind"] == "stability" and res["cases"][0]["settings"] == [setting_label(0.01, 2e-5)]
@@ -236,15 +316,17 @@ def test_pieces_are_named_by_their_sample_and_settings():
     tol = params.tol if study.tol is None else study.tol
     fp = PartCache.fingerprint(params.replace(n=3025, seed=1), study, tol)
     assert len(names) > 200 and not any(n.startswith(f"{fp}-") for n in names)
-    assert PartCache.fingerprint(params.replace(n=3025, seed=1), study, tol) == fp           # stable
-    assert PartCache.fingerprint(params.replace(n=3025, seed=1, kappa=2000.0), study, tol) != fp   # another sample
+    assert PartCache.fingerprint(params.replace(n=3025, seed=1), study, tol) == fp  # stable
+    assert PartCache.fingerprint(params.replace(n=3025, seed=1, kappa=2000.0), study, tol) != fp  # another sample
     # a run-only parameter that the preparation leaves out still names the pieces (their numbers change)
     assert PartCache.fingerprint(params.replace(n=3025, seed=1, mu=0.3), study, tol) != fp
-    damped = study_from_args(build_parser().parse_args(["stability", "biaxial", "--sizes", "3025",
-                                                        "--relax-damping", "0.7"]))
+    damped = study_from_args(
+        build_parser().parse_args(["stability", "biaxial", "--sizes", "3025", "--relax-damping", "0.7"])
+    )
     assert PartCache.fingerprint(params.replace(n=3025, seed=1, relax_damping=0.7), damped, tol) != fp
-    fire = study_from_args(build_parser().parse_args(["stability", "biaxial", "--sizes", "3025", "--points", "11",
-                                                      "--relax-fire"]))
+    fire = study_from_args(
+        build_parser().parse_args(["stability", "biaxial", "--sizes", "3025", "--points", "11", "--relax-fire"])
+    )
     assert fire.relax_fire and not study.relax_fire
     assert PartCache.fingerprint(params.replace(n=3025, seed=1), fire, tol) != fp
 

@@ -14,6 +14,7 @@ so torque and force balance make the Love stress symmetric at equilibrium and th
 holds to the solver's precision for the condensed tangent (with the radii as lever arms it was
 off by about 1 % of |W sigma| with friction).
 """
+
 import numpy as np
 import pytest
 
@@ -49,7 +50,7 @@ def test_three_disc_chain_closed_form(mu):
     ref[1, 0, 1, 0] = -fn * L.sum() / S
     np.testing.assert_allclose(D, ref, rtol=0, atol=1e-12 * kn)
     np.testing.assert_allclose(rve.measure(st).sigma[0, 0], ref[1, 0, 1, 0], rtol=1e-12)
-    assert D[0, 0, 0, 0] < (1 - 1e-3) * kn * np.sum(L ** 2) / S
+    assert D[0, 0, 0, 0] < (1 - 1e-3) * kn * np.sum(L**2) / S
     assert diag["mechanisms"] == 0 and diag["rattlers"] == 0
     assert diag["free_spins"] == (3 if mu == 0.0 else 0)
     # the compressed chain buckles: its two transverse modes have negative stiffness
@@ -87,8 +88,31 @@ def test_contact_linearisation_matches_kernel(sliding):
         tq = np.zeros(2)
         pft = st.pft.copy()
         pfn = np.zeros(pft.shape[0])
-        K.contact_forces(s, v, w, r, st.mass, h, np.zeros((2, 2)), st.pi, st.pj, st.pn, pft, pfn, p.kn, p.kt,
-                         0.0, p.mu, True, dt, True, f, tq, np.zeros(2, dtype=np.int64), np.zeros((2, 2)))
+        K.contact_forces(
+            s,
+            v,
+            w,
+            r,
+            st.mass,
+            h,
+            np.zeros((2, 2)),
+            st.pi,
+            st.pj,
+            st.pn,
+            pft,
+            pfn,
+            p.kn,
+            p.kt,
+            0.0,
+            p.mu,
+            True,
+            dt,
+            True,
+            f,
+            tq,
+            np.zeros(2, dtype=np.int64),
+            np.zeros((2, 2)),
+        )
         return f[0], pft[0]
 
     f0, ft0 = force(np.zeros(2), 0.0)
@@ -222,7 +246,7 @@ def test_stress_depends_only_on_committed_state_and_F(prepared):
     F1 = np.array([[1.0, 0.0], [0.0, 1.0 - 1e-3]])
     F2 = np.array([[1.0 + 2e-4, 5e-4], [0.0, 1.0 - 2e-3]])
     a = gauss.evaluate_point("dem", st, np.eye(2), F1, opts)
-    gauss.evaluate_point("dem", st, np.eye(2), F2, opts)     # another trial in between
+    gauss.evaluate_point("dem", st, np.eye(2), F2, opts)  # another trial in between
     b = gauss.evaluate_point("dem", st, np.eye(2), F1, opts)
     assert st.content_hash() == h0
     assert a.P.tobytes() == b.P.tobytes()
@@ -285,4 +309,4 @@ def test_compiled_assembly_equals_the_numpy_reference(prepared, sliding):
         x = x.toarray() if hasattr(x, "toarray") else x
         y = y.toarray() if hasattr(y, "toarray") else y
         assert np.max(np.abs(x - y)) <= 1e-14 * np.max(np.abs(y))
-    assert {k: v for k, v in a[4].items() if k != "network"} .keys() == {k for k in b[4] if k != "network"}
+    assert {k: v for k, v in a[4].items() if k != "network"}.keys() == {k for k in b[4] if k != "network"}
