@@ -139,7 +139,7 @@ class ServiceInfo(_Out):
     token_required: bool
     dask_dashboard: str | None
     poll_interval_s: float
-    limits: dict[str, int]
+    limits: dict[str, float]
     statuses: list[str]
 
 

@@ -5,8 +5,10 @@ come from keyword arguments (the command line) over environment variables over t
 Environment variables are ``RVEFARM_<FIELD>`` in upper case (``RVEFARM_MAX_DISCS=2000``), and the
 API token is ``RVEFARM_TOKEN`` (docs/design.md section 5). An empty ``RVEFARM_TOKEN`` means no token.
 
-Size limits are checked on submit (:func:`api.routes.runs.check_limits`), so that no request starts a 10^9-disc RVE or
-a million-element mesh by accident; a refused spec answers 422 naming the field and the bound.
+Work bounds (:mod:`services.limits`: discs, elements, steps, cells, DEM step caps, tolerances,
+inertial numbers, Newton iterations, cut-backs) are checked on submit
+(:func:`api.routes.runs.check_limits`), so that no request starts a 10^9-disc RVE or a relaxation
+without end; a refused spec answers 422 naming the field and the bound.
 """
 
 from __future__ import annotations
@@ -17,10 +19,14 @@ from typing import Any
 
 from pydantic import BaseModel, ConfigDict, Field, SecretStr, ValidationError
 
+from services.limits import BOUNDS, DEFAULTS
+
 __all__ = ["Settings", "is_loopback", "check_bind"]
 
 ENV_PREFIX = "RVEFARM_"
 MIN_TOKEN_LENGTH = 16
+_L = DEFAULTS
+_D = {b.name: b.description for b in BOUNDS}
 
 
 class Settings(BaseModel):
@@ -40,10 +46,17 @@ class Settings(BaseModel):
     )
     max_concurrent: int = Field(2, ge=1, le=1024, description="runs executing at once; more are queued")
     dask_dashboard: str | None = Field(None, description="URL of dask's own dashboard, linked from ours")
-    # Size limits checked on POST /runs.
-    max_discs: int = Field(5000, ge=1, description="bound on material.dem.n (discs per RVE)")
-    max_elements: int = Field(4096, ge=1, description="bound on mesh.nx * mesh.ny")
-    max_steps: int = Field(10000, ge=1, description="bound on loading.steps")
+    # Work bounds checked on POST /runs (services.limits: defaults, fields, messages).
+    max_discs: int = Field(_L["max_discs"], ge=1, description=_D["max_discs"])
+    max_elements: int = Field(_L["max_elements"], ge=1, description=_D["max_elements"])
+    max_steps: int = Field(_L["max_steps"], ge=1, description=_D["max_steps"])
+    max_cells: int = Field(_L["max_cells"], ge=1, description=_D["max_cells"])
+    max_prep_steps: int = Field(_L["max_prep_steps"], ge=1, description=_D["max_prep_steps"])
+    max_relax_steps: int = Field(_L["max_relax_steps"], ge=1, description=_D["max_relax_steps"])
+    min_dem_tol: float = Field(_L["min_dem_tol"], gt=0.0, lt=1.0, description=_D["min_dem_tol"])
+    min_inertial_number: float = Field(_L["min_inertial_number"], gt=0.0, le=0.5, description=_D["min_inertial_number"])
+    max_newton_iter: int = Field(_L["max_newton_iter"], ge=1, description=_D["max_newton_iter"])
+    max_cutbacks: int = Field(_L["max_cutbacks"], ge=0, description=_D["max_cutbacks"])
     max_body_bytes: int = Field(65536, ge=1024, description="bound on a request body [bytes]")
     poll_interval_s: float = Field(1.5, gt=0.0, le=60.0, description="dashboard refresh period [s]")
     allowed_hosts: str = Field(
@@ -71,13 +84,9 @@ class Settings(BaseModel):
         return value or None
 
     @property
-    def limits(self) -> dict[str, int]:
-        return {
-            "max_discs": self.max_discs,
-            "max_elements": self.max_elements,
-            "max_steps": self.max_steps,
-            "max_body_bytes": self.max_body_bytes,
-        }
+    def limits(self) -> dict[str, float]:
+        """The work bounds (services.limits) and the body size bound."""
+        return {**{name: getattr(self, name) for name in _L}, "max_body_bytes": self.max_body_bytes}
 
     @classmethod
     def from_env(cls, environ: dict[str, str] | None = None, **overrides: Any) -> "Settings":

@@ -47,7 +47,7 @@ evaluated with the cell rate of the drive (dh/dt = dF/dt h_ref over the last chu
 the affine part of the contact velocities in the dashpot, as LAMMPS's ``compute pressure``; the
 figure of :func:`worker.rve.measure` (which evaluates the dashpot without the cell rate) is
 reported beside it. Compacted phi: :func:`worker.rve.prepare` (mu_prep = 0) over
-``--prep-seeds`` seeds. References: the anchor README (/work/shared/anchors/lammps/README.md):
+``--prep-seeds`` seeds. References (the LAMMPS anchor's own figures for this model, docs/lammps.md):
 I = 1e-3: mu* 0.290-0.293, phi 0.812-0.817, z_nr 3.30-3.32; I = 1e-2: mu* 0.304-0.307,
 phi 0.807-0.810; compaction phi 0.848-0.850. PASS when the value lies within the reference
 range widened by 2 standard errors (ours) plus a margin: mu* 0.010, phi 0.003, z_nr 0.03,

@@ -15,8 +15,8 @@ time_shear(restart, I=1e-3, ...)       -> dict: ns per particle-step from LAMMPS
 shear_physics(restart, I, strain, ...) -> dict: steady-shear mu* = |sigma_xy|/p, phi, Z without rattlers
 contact_stress(x, radius, cell, kn)    -> dict: static Love stress / coordination from exported arrays
 
-The model and both inputs are the shared anchor's (``/work/shared/anchors/lammps``), copied
-unchanged to ``benchmarks/lammps/``; ``in.export.lmp`` is new and integrates nothing.
+The model and both inputs are those of the LAMMPS anchor for our RVE problem, kept unchanged in
+``benchmarks/lammps/``; ``in.export.lmp`` is ours and integrates nothing.
 
 Only one LAMMPS process runs at a time: every call takes an exclusive lock
 (``$TMPDIR/rvefarm-lammps.lock``), with 1 MPI rank and ``OMP_NUM_THREADS=1``.
@@ -48,7 +48,7 @@ import numpy as np
 HERE = os.path.dirname(os.path.abspath(__file__))
 INPUTS = os.path.join(HERE, "lammps")
 INPUT_FILES = ("common.lmp", "in.prep.lmp", "in.shear.lmp", "in.export.lmp")
-DEFAULT_VENV = "/work/lammps_venv"
+DEFAULT_VENV = os.path.join(os.path.dirname(HERE), ".lammps-venv")  # in the checkout, git-ignored
 SKIN = 0.0005  # m, neighbour skin of the anchor (0.125 d_min)
 LOCK_PATH = os.path.join(tempfile.gettempdir(), "rvefarm-lammps.lock")
 TIMEOUT_S = 1800
@@ -83,9 +83,9 @@ def _lmp_in(base):
 def find_lammps(root=None):
     """Path of the ``lmp`` binary of a pip-installed ``lammps[mpi]`` venv, or None.
 
-    Looks at ``root`` if given, else at $ANCHOR_ROOT, $LAMMPS_VENV and /work/lammps_venv, in
+    Looks at ``root`` if given, else at $ANCHOR_ROOT, $LAMMPS_VENV and ``.lammps-venv`` of the checkout, in
     that order. Each may be the venv itself or a folder holding it as ``venv/`` (the layout
-    of the shared run_anchor.py)."""
+    of the anchor's run script)."""
     roots = [root] if root else [os.environ.get("ANCHOR_ROOT"), os.environ.get("LAMMPS_VENV"), DEFAULT_VENV]
     for r in roots:
         if not r:
@@ -101,8 +101,8 @@ def _require_lmp(lmp=None):
     lmp = lmp or find_lammps()
     if not lmp:
         raise LammpsError(
-            "LAMMPS not found: install it with `python3 -m venv /work/lammps_venv && "
-            '/work/lammps_venv/bin/pip install "lammps[mpi]"` or set LAMMPS_VENV'
+            "LAMMPS not found: install it with `python3 -m venv .lammps-venv && "
+            '.lammps-venv/bin/pip install "lammps[mpi]"` (in the checkout) or set LAMMPS_VENV'
         )
     return lmp
 
@@ -426,7 +426,7 @@ def contact_stress(x, radius, cell, kn=MODEL["kn"]):
     l^c = x_j - x_i (minimum image; the cell must be wider than 2 (2 r_max) across).
     Z counts overlapping pairs like LAMMPS's compute contact/atom; Z_nr averages Z over discs
     with >= 2 contacts (contacts with rattlers still counted), as in in.shear.lmp.
-    residual: DESIGN's R = sqrt(mean over non-rattlers of |f_net|^2) / mean contact force, of
+    residual: R of docs/design.md section 1, = sqrt(mean over non-rattlers of |f_net|^2) / mean contact force, of
     these static normal forces (the true R of a frictionless state at rest; for sheared states
     the tangential forces are missing, so it is only indicative)."""
     x = np.asarray(x, float)

@@ -138,18 +138,14 @@ def farm_material(spec: SceneSpec, executor, store_url: str, keys: list[str], **
 def validate(spec_dict: dict, limits: dict | None = None) -> SceneSpec:
     """Parse and check a scene before any task is submitted (clear errors naming the field)."""
     spec = parse_scene(spec_dict) if not isinstance(spec_dict, SceneSpec) else spec_dict
+    p = None
     if spec.material.kind == "dem":
         p = dem_params(spec)
         gauss_options(spec)
-        lim = limits or {}
-        if "max_discs" in lim and p.n > lim["max_discs"]:
-            raise ValueError(f"material.dem.n = {p.n} exceeds the limit {lim['max_discs']}")
-    lim = limits or {}
-    ne = spec.mesh.nx * spec.mesh.ny
-    if "max_elements" in lim and ne > lim["max_elements"]:
-        raise ValueError(f"mesh: nx * ny = {ne} elements exceeds the limit {lim['max_elements']}")
-    if "max_steps" in lim and spec.loading.steps > lim["max_steps"]:
-        raise ValueError(f"loading.steps = {spec.loading.steps} exceeds the limit {lim['max_steps']}")
+    if limits is not None:  # the work bounds of services.limits (the service's settings)
+        from services.limits import check
+
+        check(spec, limits, p)
     return spec
 
 

@@ -22,13 +22,15 @@ from concurrent.futures import ThreadPoolExecutor
 import numpy as np
 
 from . import fe2
+from . import limits as limits_mod
 from .executor import DaskExecutor, SerialExecutor
 from .protocol import RunConflict, RunInfo, UnknownRun
 from .store import RunStore
 
 log = logging.getLogger(__name__)
 
-DEFAULT_LIMITS = {"max_discs": 5000, "max_elements": 4096, "max_steps": 10000}
+# the work bounds every submitted scene is checked against (services.limits, one table)
+DEFAULT_LIMITS = dict(limits_mod.DEFAULTS)
 
 
 class _Interrupted(Exception):

@@ -52,7 +52,7 @@ d(rows_q) = 0 gives dq = -A_qq^-1 A_qF dF and
 
     D_iJkL = dP_iJ/dF_kL = (A_FF - A_Fq A_qq^-1 A_qF)_{iJ,kL} / S_ref          [N/m],     (3)
 
-the DESIGN's (K_FF - K_Fp K_pp^-1 K_pF)/S_ref with K = -A on the disc rows (same Schur
+docs/design.md's (K_FF - K_Fp K_pp^-1 K_pF)/S_ref with K = -A on the disc rows (same Schur
 complement). Index order of F and P: xx, xy, yx, yy (2 k + L, as ``worker.gauss.KL_ORDER``).
 
 Null space removed before the solve: rattlers (discs with fewer than 2 overlapping contacts,

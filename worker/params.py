@@ -29,6 +29,31 @@ DT_LIMIT = {"gear": 0.064, "verlet": 0.215}
 FIRE_DT_MAX_LIMIT = 1.0
 
 
+def _check_type(name: str, annotation: str, val) -> None:
+    """Strict types: an integer field takes an integer (not a bool, a float or a string), a float
+    field an integer or a float (not a bool or a string), a bool field a bool, a string field a
+    string; ``float | None`` also None."""
+    ann = str(annotation)
+    if val is None and "None" in ann:
+        return
+    if ann.startswith("int"):
+        ok = isinstance(val, (int, np.integer)) and not isinstance(val, (bool, np.bool_))
+        want = "an integer"
+    elif ann.startswith("float"):
+        ok = isinstance(val, (int, float, np.integer, np.floating)) and not isinstance(val, (bool, np.bool_))
+        want = "a number"
+    elif ann.startswith("bool"):
+        ok = isinstance(val, (bool, np.bool_))
+        want = "true or false"
+    elif ann.startswith("str"):
+        ok = isinstance(val, str)
+        want = "a string"
+    else:  # pragma: no cover - every field is one of the above
+        return
+    if not ok:
+        raise ValueError(f"DEM parameter {name} must be {want}, got {val!r} ({type(val).__name__})")
+
+
 @dataclass(frozen=True)
 class DemParams:
     """Parameters of one periodic DEM cell.
@@ -105,6 +130,7 @@ class DemParams:
     def __post_init__(self) -> None:
         for f in dataclasses.fields(self):
             val = getattr(self, f.name)
+            _check_type(f.name, f.type, val)
             if isinstance(val, float) and not math.isfinite(val):
                 raise ValueError(f"DEM parameter {f.name} must be finite, got {val}")
         if not isinstance(self.n, int) or self.n < 2:
@@ -130,6 +156,11 @@ class DemParams:
             "servo_max_i",
             "skin",
         )
+        if not (math.isfinite(self.kn) and math.isfinite(self.kt)):
+            raise ValueError(
+                f"DEM parameters kappa = {self.kappa} and sigma0 = {self.sigma0} give a contact stiffness "
+                f"k_n = kappa sigma0 = {self.kn} that is not finite"
+            )
         if self.mu < 0.0:
             raise ValueError(f"DEM parameter mu must be >= 0, got {self.mu}")
         if self.mu_prep < 0.0:

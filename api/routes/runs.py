@@ -89,48 +89,34 @@ async def scene_body(request: Request) -> SceneSpec:
 SceneBody = Annotated[SceneSpec, Depends(scene_body)]
 
 
-def _default_discs() -> int:
-    try:
-        from worker.params import DemParams
-
-        return int(DemParams.n)
-    except Exception:  # pragma: no cover - worker absent or changed: the manager still validates
-        return 0
-
-
 def check_limits(spec: SceneSpec, settings: Settings) -> None:
-    """Refuse specs above the configured sizes.
+    """Refuse specs beyond the configured work bounds (:mod:`services.limits`).
 
     Raises
     ------
     RequestValidationError
-        One error per exceeded bound, located at the field (``body.material.dem.n``, ...), the
+        One error per broken bound, located at the field (``body.material.dem.n``, ...), the
         message naming the field, its value and the setting that bounds it.
     """
-    errors: list[dict[str, Any]] = []
+    from services import fe2
+    from services.limits import violations
 
-    def refuse(loc: tuple, value: Any, bound_name: str, what: str) -> None:
-        bound = getattr(settings, bound_name)
-        errors.append(
-            {
-                "type": "limit_exceeded",
-                "loc": ("body", *loc),
-                "input": value,
-                "msg": f"{what} = {value} exceeds the bound {bound_name} = {bound}",
-                "ctx": {"bound": bound_name, "limit": bound},
-            }
-        )
-
-    n = spec.material.dem.get("n")
-    if n is None and spec.material.kind == "dem":
-        n = _default_discs()
-    if isinstance(n, (int, float)) and not isinstance(n, bool) and n > settings.max_discs:
-        refuse(("material", "dem", "n"), n, "max_discs", "material.dem.n (discs per RVE)")
-    elements = spec.mesh.nx * spec.mesh.ny
-    if elements > settings.max_elements:
-        refuse(("mesh", "nx"), elements, "max_elements", "mesh.nx * mesh.ny (elements)")
-    if spec.loading.steps > settings.max_steps:
-        refuse(("loading", "steps"), spec.loading.steps, "max_steps", "loading.steps")
+    params = None
+    if spec.material.kind == "dem":
+        try:
+            params = fe2.dem_params(spec)
+        except ValueError:
+            params = None  # the manager's validation names the bad parameter
+    errors: list[dict[str, Any]] = [
+        {
+            "type": "limit_exceeded",
+            "loc": ("body", *v.bound.loc),
+            "input": v.value,
+            "msg": v.message,
+            "ctx": {"bound": v.bound.name, "limit": v.limit},
+        }
+        for v in violations(spec, settings.limits, params)
+    ]
     if errors:
         raise RequestValidationError(errors)
 

@@ -232,11 +232,21 @@ def progressed(base: str, run_id: str, steps: int, timeout: float = 60) -> dict:
     return wait_for(check, timeout, f"run {run_id} to commit {steps} steps", 0.05)
 
 
-def uninterrupted_curves(spec: dict) -> dict:
-    """Curves of a neo-hookean spec solved in this process in one go, as JSON would carry them."""
+def uninterrupted_curves(spec: dict, store_dir=None) -> dict:
+    """Curves of a spec solved in this process in one go, as JSON would carry them: a neo-hookean
+    one by the FEM alone, a DEM one by the FE2 driver with the serial executor (the farm gives
+    its bits) on a store in ``store_dir``."""
     import json
 
     from macro.run import run_scene
     from macro.spec import parse_scene
 
-    return json.loads(json.dumps(run_scene(parse_scene(spec), store_fields=False).curves()))
+    parsed = parse_scene(spec)
+    if parsed.material.kind != "dem":
+        return json.loads(json.dumps(run_scene(parsed, store_fields=False).curves()))
+    from services import fe2
+    from services.executor import SerialExecutor
+    from services.store import RunStore
+
+    doc = fe2.run_scene(parsed, RunStore(store_dir), "reference", executor=SerialExecutor())
+    return json.loads(json.dumps(doc["curves"]))

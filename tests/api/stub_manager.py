@@ -18,6 +18,7 @@ import uuid
 from pydantic import ValidationError
 
 from macro.spec import RESUME_SOLVER_KEYS, SolverSpec, parse_scene
+from services import fe2
 from services.protocol import RunConflict, RunInfo, UnknownRun
 
 _TERMINAL = ("finished", "failed", "cancelled")
@@ -33,10 +34,9 @@ class StubManager:
 
     # -- protocol ---------------------------------------------------------------------------
     def submit(self, spec: dict) -> str:
-        parsed = parse_scene(spec, source="request")
-        for key in parsed.material.dem:
-            if key not in ("n", "seed", "mu", "kappa", "tol", "integrator"):
-                raise ValueError(f"request: material.dem: unknown DEM parameter {key!r}")
+        # the real manager's validation (services.fe2.validate: the scene spec, the DEM parameters
+        # and the Gauss-point options), so the routes' 422 answers are tested on its errors
+        parsed = fe2.validate(parse_scene(spec, source="request"))
         run_id = uuid.uuid4().hex[:12]
         with self._lock:
             self._runs[run_id] = {

@@ -1,10 +1,12 @@
 """The compose deployment without a container engine: its three commands as local processes.
 
 ``dask scheduler``, ``dask worker tcp://...`` and ``rvefarm serve --scheduler tcp://... --store ...``
-(with RVEFARM_TOKEN) run as separate processes on 127.0.0.1, on free ports; a run is pushed through
-the REST API and finishes; the healthcheck URLs of docker-compose.yml answer; then the API process is
-killed (SIGKILL, a crash) mid-run and started again against the same scheduler and store (once the
-dead service's lock on the run is stale), and the run resumes and finishes. Every process is stopped by PID (its process group) in a finally block.
+(with RVEFARM_TOKEN) run as separate processes on 127.0.0.1, on free ports; runs are pushed through
+the REST API and finish, a DEM one's tasks computed by the worker process (the scheduler's record
+says so); the healthcheck URLs of docker-compose.yml answer; then the API process is killed
+(SIGKILL, a crash) in the middle of a DEM run and started again against the same scheduler and
+store (once the dead service's lock on the run is stale), and the run resumes on the worker and
+ends with the bits of an uninterrupted serial run. Every process is stopped by PID (its process group) in a finally block.
 """
 
 from __future__ import annotations
@@ -38,6 +40,18 @@ def _lock_timeout() -> float:
     from services.manager import RunManager
 
     return float(inspect.signature(RunManager).parameters["lock_timeout"].default)
+
+
+def _compute_seconds_on_workers(address: str) -> dict:
+    """Seconds of task compute the scheduler at ``address`` has recorded, per task prefix (its
+    workers' compute: the scheduler runs none)."""
+    from distributed import Client
+
+    def per_prefix(dask_scheduler=None):
+        return {n: float(tp.all_durations.get("compute", 0.0)) for n, tp in dask_scheduler.task_prefixes.items()}
+
+    with Client(address, timeout=30) as client:
+        return client.run_on_scheduler(per_prefix)
 
 
 def _dask_cli() -> str | None:
@@ -158,8 +172,23 @@ def test_scheduler_worker_and_serve_as_separate_processes(processes, tmp_path):
     code, page = http_json("GET", f"{base}/")
     assert code == 200 and "/static/app.js" in page
 
-    # a crash of the API service mid-run (SIGKILL: no shutdown at all); scheduler, worker and store stay
-    long_spec = load_spec("oedometer-small", steps=30)
+    # a DEM scene's Gauss-point tasks run on the separate worker process (the neo-Hookean runs
+    # above are evaluated in the service's driver and never reach a worker)
+    computed_before = _compute_seconds_on_workers(scheduler)
+    dem_spec = load_spec("oedometer-small", kind="dem", steps=2)
+    code, body = http_json("POST", f"{base}/runs", json=dem_spec, headers=AUTH)
+    assert code == 202, body
+    info = wait_run(base, body["id"], 240)
+    assert info["status"] == "finished", (info, processes.logs())
+    computed = _compute_seconds_on_workers(scheduler)
+    ran = {k: v - computed_before.get(k, 0.0) for k, v in computed.items() if v > computed_before.get(k, 0.0)}
+    assert ran and sum(ran.values()) > 0.0, (computed_before, computed)
+
+    # a crash of the API service mid-run (SIGKILL: no shutdown at all); scheduler, worker and store
+    # stay. The run is a DEM one (30-disc cells, its tasks on the worker process).
+    long_spec = load_spec("oedometer-small", kind="dem", steps=8)
+    long_spec["material"]["dem"] = {"n": 30, "seed": 1}
+    long_spec["farm"] = {"twin": False}
     code, body = http_json("POST", f"{base}/runs", json=long_spec, headers=AUTH)
     assert code == 202, body
     run_id = body["id"]
@@ -171,11 +200,12 @@ def test_scheduler_worker_and_serve_as_separate_processes(processes, tmp_path):
     time.sleep(_lock_timeout() + 1.0)
     api = processes.start("api-2", argv, env=env)
     wait_http_ok(f"{base}/health", 60, "rvefarm serve (after the crash) to answer /health", processes, api)
-    info = wait_run(base, run_id, 90)
-    assert info["status"] == "finished" and info["step"] == 30, (info, processes.logs())
+    info = wait_run(base, run_id, 240)
+    assert info["status"] == "finished" and info["step"] == 8, (info, processes.logs())
     _, curves = http_json("GET", f"{base}/runs/{run_id}/curves")
-    assert len(curves["curves"]["E"]) == 31
+    assert len(curves["curves"]["E"]) == 9
     loads = curves["curves"]["load"]
     assert all(b > a for a, b in zip(loads, loads[1:])), loads  # no step lost or doubled
-    ref = uninterrupted_curves(long_spec)
+    # the run resumed on the worker process ends with the bits of an uninterrupted serial run
+    ref = uninterrupted_curves(long_spec, tmp_path / "reference")
     assert all(curves["curves"][k] == ref[k] for k in ("E", "sigma", "p", "q", "E_v"))

@@ -249,9 +249,13 @@ def test_missing_required_field_and_scene_rules(client, spec):
 
 
 def test_manager_validation_error_is_422(client, spec):
+    # the stub validates as the real manager does (services.fe2.validate), a DEM scene's
+    # parameters included
+    spec["material"]["kind"] = "dem"
     spec["material"]["dem"]["frobnicate"] = 1
     r = client.post("/runs", json=spec, headers=AUTH)
-    assert r.status_code == 422 and "frobnicate" in r.json()["detail"][0]["msg"]
+    assert r.status_code == 422, r.text
+    assert "unknown DEM parameter 'frobnicate'" in r.json()["detail"][0]["msg"]
 
 
 @pytest.mark.parametrize(
@@ -260,9 +264,36 @@ def test_manager_validation_error_is_422(client, spec):
         (lambda s: s["material"]["dem"].update(n=10**9), ["body", "material", "dem", "n"], "max_discs"),
         (lambda s: s["mesh"].update(nx=500, ny=500), ["body", "mesh", "nx"], "max_elements"),
         (lambda s: s["loading"].update(steps=99999), ["body", "loading", "steps"], "max_steps"),
+        (lambda s: s["material"].update(cells=64), ["body", "material", "cells"], "max_cells"),
+        (
+            lambda s: s["material"]["dem"].update(max_prep_steps=10**15),
+            ["body", "material", "dem", "max_prep_steps"],
+            "max_prep_steps",
+        ),
+        (
+            lambda s: s["material"]["dem"].update(max_relax_steps=10**15),
+            ["body", "material", "dem", "max_relax_steps"],
+            "max_relax_steps",
+        ),
+        (
+            lambda s: s.setdefault("tangent", {}).update(max_relax_steps=10**15),
+            ["body", "tangent", "max_relax_steps"],
+            "max_relax_steps",
+        ),
+        (lambda s: s["material"]["dem"].update(tol=1e-300), ["body", "material", "dem", "tol"], "min_dem_tol"),
+        (lambda s: s.setdefault("tangent", {}).update(tol=1e-300), ["body", "tangent", "tol"], "min_dem_tol"),
+        (
+            lambda s: s.setdefault("tangent", {}).update(inertial_iter=1e-12),
+            ["body", "tangent", "inertial_iter"],
+            "min_inertial_number",
+        ),
+        (lambda s: s["solver"].update(max_iter=1000), ["body", "solver", "max_iter"], "max_newton_iter"),
+        (lambda s: s["solver"].update(max_cutbacks=45), ["body", "solver", "max_cutbacks"], "max_cutbacks"),
     ],
 )
-def test_size_limits_are_422_naming_field_and_bound(client, spec, edit, field, bound):
+def test_work_bounds_are_422_naming_field_and_bound(client, spec, edit, field, bound):
+    # a DEM scene: every bound of services.limits applies (the DEM ones only to DEM scenes)
+    spec["material"]["kind"] = "dem"
     edit(spec)
     r = client.post("/runs", json=spec, headers=AUTH)
     assert r.status_code == 422, r.text
@@ -270,7 +301,33 @@ def test_size_limits_are_422_naming_field_and_bound(client, spec, edit, field, b
     assert err["loc"] == field and bound in err["msg"] and err["ctx"]["bound"] == bound
 
 
+@pytest.mark.parametrize(
+    "key,value,message",
+    [
+        ("max_relax_steps", "5", "DEM parameter max_relax_steps must be an integer, got '5'"),
+        ("max_prep_steps", 2.5e6, "DEM parameter max_prep_steps must be an integer"),
+        ("mu", True, "DEM parameter mu must be a number, got True"),
+        ("attractive", 1, "DEM parameter attractive must be true or false"),
+    ],
+)
+def test_dem_parameters_have_strict_types(client, spec, key, value, message):
+    spec["material"]["kind"] = "dem"
+    spec["material"]["dem"][key] = value
+    r = client.post("/runs", json=spec, headers=AUTH)
+    assert r.status_code == 422, r.text
+    assert message in r.json()["detail"][0]["msg"]
+
+
+def test_a_stiffness_that_is_not_finite_is_refused(client, spec):
+    spec["material"]["kind"] = "dem"
+    spec["sigma0"] = 1e308
+    r = client.post("/runs", json=spec, headers=AUTH)
+    assert r.status_code == 422, r.text
+    assert "k_n = kappa sigma0 = inf that is not finite" in r.json()["detail"][0]["msg"]
+
+
 def test_limits_are_settings(make_app, spec):
+    spec["material"]["kind"] = "dem"
     spec["material"]["dem"]["n"] = 64
     with TestClient(make_app(max_discs=50), base_url="http://127.0.0.1") as c:
         r = c.post("/runs", json=spec)

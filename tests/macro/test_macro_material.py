@@ -56,11 +56,17 @@ def test_prestress_and_small_strain_moduli():
     m = NeoHookean(1, G, K, sigma0=S0)
     I = np.eye(2)[None]
     np.testing.assert_allclose(m.stress(I)[0], -S0 * np.eye(2), atol=1e-9)
-    # small strain: mean stress K tr(eps), shear stress G gamma (measured from the prestress)
+    # small strain, from the material itself (Cauchy stress sigma = P F^T / J): the mean stress
+    # grows by K tr(eps) from the prestress and the shear stress is G gamma
     e = 1e-7
-    s = cauchy(np.diag([1 + e, 1 + e]), s0=0.0)
-    assert s[0, 0] / (2 * e) == pytest.approx(K, rel=1e-5)
-    s = cauchy(np.array([[1.0, e], [0.0, 1.0]]), s0=0.0)
+
+    def sigma(F):
+        return m.stress(F[None])[0] @ F.T / np.linalg.det(F)
+
+    s = sigma(np.diag([1 + e, 1 + e]))
+    assert (s[0, 0] + S0) / (2 * e) == pytest.approx(K, rel=1e-5)
+    assert s[0, 1] == 0.0
+    s = sigma(np.array([[1.0, e], [0.0, 1.0]]))
     assert s[0, 1] / e == pytest.approx(G, rel=1e-5)
 
 

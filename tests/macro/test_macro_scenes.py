@@ -74,8 +74,13 @@ def test_anisotropic_biaxial_not_uniform_error_reported(record_property):
         f"\nanisotropic biaxial vs material point: F spread {spread:.3e}, rel. error sigma_yy "
         f"{err_syy:.3e}, E_xx {err_exx:.3e}"
     )
-    # the lateral pressure still holds on average and the error is an O(1e-2) effect, not a bug
-    assert 1e-4 < err_syy < 0.2
+    # the lateral pressure still holds on average. The field is not homogeneous, so the single
+    # material point is only an estimate: measured 1.08e-3 in sigma_yy and 1.36e-2 in E_xx on
+    # this 6 x 6 mesh. The band keeps the error of a non-uniform field (above 2e-4: a field
+    # that stayed uniform would agree to round-off) and catches a wrong fibre law or pressure
+    # load (several per cent).
+    assert 2e-4 < err_syy < 5e-3
+    assert err_exx < 5e-2
     assert rec.sigma[0, 0] == pytest.approx(-S0, rel=0.05)
 
 

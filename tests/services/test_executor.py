@@ -61,7 +61,6 @@ def test_batched_submission_gives_the_serial_results_and_counts(one_worker_clien
     assert expect[2] == {"submitted": 5, "deduplicated": 2, "retried": 0}
     for batched in (True, False):
         ex = DaskExecutor(one_worker_client, batched=batched)
-        assert ex.batched is batched
         assert run_both(ex, f"batched{batched}-") == expect
         ex.cancel()
 

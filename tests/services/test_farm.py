@@ -712,26 +712,36 @@ def test_killing_a_worker_loses_nothing(tmp_path, serial_oedo):
         store = RunStore(tmp_path / "store")
         out = {}
         spec = parse_scene(scene(farm={"twin": False}))
+        ex = DaskExecutor(client)
 
         def go():
             try:
-                out["doc"] = fe2.run_scene(spec, store, "oedo", executor=DaskExecutor(client))
+                out["doc"] = fe2.run_scene(spec, store, "oedo", executor=ex)
             except Exception as exc:  # pragma: no cover - reported below
                 out["exc"] = exc
 
         th = threading.Thread(target=go)
         th.start()
         pids = client.run(os.getpid)
-        # wait until tasks are running, then kill one worker process (it was started here)
-        deadline = time.time() + 60
-        while time.time() < deadline and not any(client.processing().values()):
-            time.sleep(0.05)
-        victim = sorted(pids.values())[0]
-        assert th.is_alive()  # the run is in progress when its worker dies
-        os.kill(victim, signal.SIGKILL)
+        # wait until a Gauss-point task of the run (not the sample's preparation) is running on a
+        # worker, then kill that worker's process (it was started here)
+        deadline = time.time() + 120
+        victim = None
+        while time.time() < deadline and victim is None:
+            for addr, keys in client.processing().items():
+                if any(not str(k).startswith("prepare-") for k in keys):
+                    victim, running = addr, list(keys)
+                    break
+            else:
+                time.sleep(0.02)
+        assert victim is not None and th.is_alive()  # the run is in progress when its worker dies
+        os.kill(pids[victim], signal.SIGKILL)
         th.join(timeout=300)
         assert not th.is_alive()
         assert "exc" not in out, out.get("exc")
+        # the killed worker's tasks ran again (rescheduled by dask or resubmitted by the executor)
+        # and the run ended with the serial run's bits
+        assert ex.counts.retried >= 1, (ex.counts, running)
         assert_same_histories(s_store, store, "oedo")
     finally:
         client.close()

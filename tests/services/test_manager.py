@@ -39,7 +39,7 @@ def test_submit_status_detq_curves_cancel(tmp_path):
             m.get("nope")
         with pytest.raises(ValueError, match="loading.steps"):
             m.submit({**nh_scene(), "loading": {"steps": 0}})
-        with pytest.raises(ValueError, match="limit"):
+        with pytest.raises(ValueError, match="exceeds the bound max_elements = 4096"):
             m.submit({**nh_scene(), "mesh": {"nx": 100, "ny": 100}})
         # a long run and a queued one behind it: cancel both
         long = m.submit(nh_scene(steps=2000))

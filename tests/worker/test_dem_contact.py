@@ -63,15 +63,25 @@ def test_energy_conserved_without_damping(integrator):
     v = rng.normal(0.0, 0.3, (20, 2))
     st = rve.make_state(x, radius, h, p, v=v)
     e0 = rve.energy(st)["total"]
+    mass = np.pi * p.rho * radius**2
+    p0 = (mass[:, None] * st.v).sum(axis=0)
+    # No force acts on a disc but a contact's, so a disc whose velocity changed over a chunk of
+    # steps collided in it: count those (free flight would leave every velocity's bits alone).
     collisions = 0
-    for _ in range(20):
-        st, _ = hold(st, 2000)
-        collisions += 1
+    for _ in range(200):
+        v_before = st.v.copy()
+        st, _ = hold(st, 200)
+        collisions += int(np.count_nonzero(np.any(st.v != v_before, axis=1)))
     e1 = rve.energy(st)["total"]
+    assert st.dem_steps == 40000
+    # measured 284 disc-chunks for gear (its step is a third of Verlet's), 739 for verlet
+    assert collisions >= 100, collisions
     # measured drift over 40000 steps at the default dt: gear 1e-4 .. 1e-3, verlet 3e-3
     assert abs(e1 - e0) / e0 < 5e-3
-    # and something actually happened: contacts were formed
-    assert st.dem_steps == 40000
+    # pair forces are equal and opposite: momentum is conserved to round-off
+    p1 = (mass[:, None] * st.v).sum(axis=0)
+    scale = (mass[:, None] * np.abs(st.v)).sum()
+    assert np.abs(p1 - p0).max() < 1e-12 * scale
 
 
 def test_coulomb_limit_exact():

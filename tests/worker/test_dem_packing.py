@@ -18,8 +18,10 @@ def test_preparation_is_isotropic_and_in_equilibrium(prepared):
     np.testing.assert_allclose(sym / p.sigma0, -np.eye(2), atol=p.servo_tol)
     assert max(ms.residual_force, ms.residual_torque) < 1.5 * p.tol
     np.testing.assert_allclose(st.F, np.eye(2), atol=1e-15)
-    # frictionless compaction: dense (LAMMPS, same model: phi = 0.848-0.850 at N = 400)
-    assert 0.83 < ms.phi < 0.86
+    # frictionless compaction: dense. Measured at N = 100: phi 0.851, 0.844, 0.854, 0.849, 0.852
+    # for seeds 1-5; LAMMPS, same model: 0.848-0.850 at N = 400. The band is the seeds' range
+    # widened by their spread.
+    assert 0.84 < ms.phi < 0.86
     assert ms.z_nr > 3.9  # isostatic frictionless packings have z close to 4
 
 
@@ -157,8 +159,10 @@ def test_simple_shear_through_flips(prepared):
     gam = [c["E"][0][1] for c in res["curves"]]
     np.testing.assert_allclose(gam, np.linspace(0, 0.8, 9), atol=1e-12)
     qp = np.mean([c["q_over_p"] for c in res["curves"][3:]])
-    # steady shear: q/p >= mu* = |sigma_xy|/p, which LAMMPS gives as 0.29 for N = 400 at I = 1e-3
-    assert 0.25 < qp < 0.45
+    # steady shear: q/p >= mu* = |sigma_xy|/p, which LAMMPS gives as 0.29 for N = 400 at I = 1e-3.
+    # Measured here at N = 100 from gamma 0.3 on: 0.279, 0.287, 0.345, 0.322, 0.294 for seeds 1-5
+    # (100 discs are noisy); the band is that range widened by 0.03.
+    assert 0.25 < qp < 0.375
     assert abs(res["state"].h_ref[0, 1]) > 0  # the reference cell was reduced along the way
 
 
@@ -167,6 +171,6 @@ def test_love_stress_symmetric_at_equilibrium(prepared):
     st = prepared(100)
     r = rve.drive(st, np.array([[1.0, 0.0], [0.0, 0.998]]), tol=1e-9)
     ms = rve.measure(r.state)
-    assert r.converged and ms.sliding_fraction >= 0.0
+    assert r.converged
     assert np.any(r.state.pft != 0.0)  # tangential forces are present
     assert abs(ms.skew) < 1e-7 * st.params.sigma0

@@ -186,6 +186,8 @@ def test_large_eps_ratio_loses_the_loading_direction(plastic):
     expected = C[:, :, 1, 1] + h / opts.eps * np.einsum("ijkl,kl->ij", C - Cep, G0)
     np.testing.assert_allclose(res.D[:, :, 1, 1], expected, rtol=0, atol=1e-9 * PARAMS.bulk_modulus)
     col = res.D[:, :, 1, 1]
+    # and so the "tangent" is the elastic one, not the elasto-plastic: with h / eps = 1e-2 the
+    # column's distance to C is 0.136 times its distance to C_ep here (the closed form above)
     assert np.max(np.abs(col - C[:, :, 1, 1])) < 0.2 * np.max(np.abs(col - Cep[:, :, 1, 1]))
 
 

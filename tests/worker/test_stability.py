@@ -5,7 +5,8 @@ import json
 import numpy as np
 import pytest
 
-from worker import acoustic, gauss
+from worker import acoustic, gauss, rve
+from worker.params import DemParams
 from worker.stability import (
     StudySettings,
     classify_points,
@@ -144,10 +145,29 @@ def test_collapsed_base_states_are_counted_apart():
     assert count_unstable(pts, "unstable_rigid") == {"a": 1, "condensed": 1}
 
 
+@pytest.mark.parametrize("spacing_y,expect", [(2.0, (0.5, 0.5, 32)), (3.0, (1.0, 0.0, 16))])
+def test_fabric_of_square_lattices(spacing_y, expect):
+    # 4 x 4 equal discs (radius r) overlapping by d along x; along y they touch too (spacing
+    # 2r - d: every disc has 4 contacts, phi = I/2) or are 3r apart (chains along x only:
+    # phi = diag(1, 0), anisotropy 2 along x). One contact per pair in the periodic cell.
+    r, d = 1e-3, 1e-6
+    sy = 2 * r - d if spacing_y == 2.0 else spacing_y * r
+    xs, ys = (np.arange(4) + 0.5) * (2 * r - d), (np.arange(4) + 0.5) * sy
+    x = np.stack(np.meshgrid(xs, ys), -1).reshape(-1, 2)
+    st = rve.make_state(x, np.full(16, r), np.diag([4 * (2 * r - d), 4 * sy]), DemParams(n=16))
+    fb = fabric(st)
+    phi_xx, phi_yy, contacts = expect
+    np.testing.assert_allclose(fb["tensor"], [[phi_xx, 0.0], [0.0, phi_yy]], atol=1e-12)
+    assert fb["anisotropy"] == pytest.approx(2.0 * abs(phi_xx - phi_yy), abs=1e-12)
+    assert fb["contacts"] == contacts
+    if phi_xx > phi_yy:
+        assert fb["angle"] == pytest.approx(0.0, abs=1e-12)
+
+
 def test_fabric_of_isotropic_sample(prepared):
+    # a prepared isotropic sample at N = 400: anisotropy measured 0.023, 0.022, 0.050, 0.063 for
+    # seeds 1-4 (sampling noise of ~790 contacts, ~2/sqrt(790) = 0.07); 784-807 contacts
     fb = fabric(prepared(400))
-    phi = np.array(fb["tensor"])
-    assert np.trace(phi) == pytest.approx(1.0)
     assert fb["anisotropy"] < 0.1 and fb["contacts"] > 700
 
 
