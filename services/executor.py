@@ -63,6 +63,7 @@ class SerialExecutor:
         self.last_new: list[str] = []  # keys run by the last ``run`` call (not deduplicated)
         self.counts = Counts()
         self.on_progress: Callable[[Counts], None] | None = None
+        self.should_stop: Callable[[], None] | None = None  # raises to stop (the driver's check)
 
     def run(self, jobs: list[Job]) -> dict[str, Any]:
         self.last_new = []
@@ -106,6 +107,20 @@ class _Lazy:
         pass
 
 
+# seconds between the driver's stop checks while it waits for its tasks
+STOP_POLL_S = 0.5
+
+
+def _unwanted_by_others(dask_scheduler=None, keys=(), client=None):
+    """The keys no client but ``client`` wants (forgotten ones included): safe to stop."""
+    out = []
+    for k in keys:
+        ts = dask_scheduler.tasks.get(k)
+        if ts is None or all(cs.client_key == client for cs in ts.who_wants):
+            out.append(k)
+    return out
+
+
 def _suspicious(dask_scheduler=None, keys=()):
     tasks = dask_scheduler.tasks
     return sum(int(tasks[k].suspicious) for k in keys if k in tasks)
@@ -142,6 +157,7 @@ class DaskExecutor:
         self.last_new: list[str] = []
         self.counts = Counts()
         self.on_progress: Callable[[Counts], None] | None = None
+        self.should_stop: Callable[[], None] | None = None  # raises to stop (the driver's check)
 
     def _submit(self, job: Job, key: str):
         args = tuple(self.futures[a.key] if isinstance(a, Dep) else a for a in job.args)
@@ -206,7 +222,8 @@ class DaskExecutor:
                 log.debug("progress callback failed", exc_info=True)
 
     def run(self, jobs: list[Job]) -> dict[str, Any]:
-        from distributed import KilledWorker, as_completed
+        from distributed import KilledWorker
+        from distributed import wait as dask_wait
 
         new = []
         self.last_new = []
@@ -234,8 +251,18 @@ class DaskExecutor:
         attempts: dict[str, int] = {}
         while want:
             key_of = {self.futures[k].key: k for k in want}
-            for chunk in as_completed([self.futures[k] for k in want]).batches():
-                ok = [f for f in chunk if f.status == "finished"]
+            remaining = [self.futures[k] for k in want]
+            while remaining:
+                # the driver's stop check (a cancel, a shutdown) runs while the tasks do: it
+                # raises, and the caller cancels the tasks (self.cancel)
+                if self.should_stop is not None:
+                    self.should_stop()
+                try:
+                    dask_wait(remaining, timeout=STOP_POLL_S, return_when="FIRST_COMPLETED")
+                except TimeoutError:
+                    continue
+                ok = [f for f in remaining if f.status == "finished"]
+                remaining = [f for f in remaining if not f.done()]
                 if not ok:
                     continue
                 try:
@@ -299,6 +326,19 @@ class DaskExecutor:
         same keys, and ``client.cancel`` would cancel them under it (its results come back as
         FutureCancelledError), as it would for a run submitting a cancelled run's keys again at
         once. Released, a task no other run holds is forgotten by the scheduler before it
-        starts; one already running ends and its result is dropped (a running Python task
-        cannot be interrupted either way)."""
+        starts; one already running, that no other run of this client and no other client
+        wants, is stopped inside its DEM time loop (:mod:`worker.cancel`: the flag its compiled
+        loop checks every ``check_every`` steps, set on every worker by ``client.run``)."""
+        keys = [str(k) for k in self.futures]
         self.release()
+        mine = [k for k in keys if self.client.refcount.get(k, 0) == 0]
+        if not mine:
+            return
+        try:
+            stop = self.client.run_on_scheduler(_unwanted_by_others, keys=mine, client=self.client.id)
+            if stop:
+                from worker.cancel import cancel_keys
+
+                self.client.run(cancel_keys, stop)
+        except Exception:  # a cancellation must never break the caller: the tasks then just end
+            log.debug("could not stop the running tasks", exc_info=True)

@@ -52,6 +52,12 @@ LOADING_DIRECTION = {  # d F / d(load) of the scene's homogeneous path: the rate
 MAX_RESIDUALS = 64
 
 
+class Stopped(Exception):
+    """Raised by ``should_stop`` to end a run without recording a status: the caller says what
+    the run is now (a shutting-down service leaves it resumable; a service that lost the run's
+    lock to another writes nothing)."""
+
+
 class Cancelled(Exception):
     """The run was cancelled (its store is kept)."""
 
@@ -355,6 +361,12 @@ def run_scene(
 
     executor.on_progress = lambda c: report()
 
+    def _stop_check() -> None:
+        if should_stop and should_stop():
+            raise Cancelled(run_id)
+
+    executor.should_stop = _stop_check  # checked while the executor waits for its tasks
+
     # ---- samples
     dem = spec.material.kind == "dem"
     twin_handle = None
@@ -621,6 +633,10 @@ def run_scene(
         _close_quietly(writer)
         store.update_run(run_id, status="cancelled", wall_time_s=wall_before + time.perf_counter() - t_start)
         raise
+    except Stopped:  # the caller stops the run and says what it is now (resumable, or not its own)
+        executor.cancel()
+        _close_quietly(writer)
+        raise
     except Exception as exc:
         executor.cancel()
         _close_quietly(writer)
@@ -633,6 +649,7 @@ def run_scene(
         raise
     finally:
         executor.on_progress = None  # the run's progress callback is not kept by the executor
+        executor.should_stop = None
     twin = None
     if twin_handle is not None and not twin_stored["done"]:
         tw = twin_handle.result()

@@ -33,8 +33,16 @@ log = logging.getLogger(__name__)
 DEFAULT_LIMITS = dict(limits_mod.DEFAULTS)
 
 
-class _Interrupted(Exception):
+class _Interrupted(fe2.Stopped):
     """The manager is shutting down: the run stays resumable."""
+
+
+class _Lost(fe2.Stopped):
+    """Another manager took the run over (this one's heartbeat had stopped): stop, write nothing."""
+
+
+# seconds between the driver's reads of a cancel stored by another service
+CANCEL_POLL_S = 1.0
 
 
 class RunManager:
@@ -77,6 +85,7 @@ class RunManager:
         self._lock = threading.Lock()
         self._progress: dict[str, fe2.Progress] = {}
         self._cancel: set[str] = set()
+        self._lost: set[str] = set()  # runs whose lock another manager holds now
         self._driving: set[str] = set()
         self._queued: set[str] = set()
         self._closing = False
@@ -123,6 +132,14 @@ class RunManager:
                 runs = list(self._driving)
             for rid in runs:
                 try:
+                    # renew only our own lock: a run another manager took over (this one was
+                    # paused past lock_timeout) is lost, and its driver stops at its next check
+                    lk = self.store.run_attrs(rid).get("lock") or {}
+                    if lk.get("owner") not in (None, self.owner):
+                        log.warning("run %s was taken over by %s: stopping", rid, lk.get("owner"))
+                        with self._lock:
+                            self._lost.add(rid)
+                        continue
                     self.store.update_run(rid, lock={"owner": self.owner, "heartbeat": time.time()})
                 except Exception:  # the store may be briefly unavailable; the next beat retries
                     log.debug("heartbeat failed for %s", rid, exc_info=True)
@@ -134,6 +151,10 @@ class RunManager:
                 if rid in self._queued or rid in self._driving:
                     continue
             a = self.store.run_attrs(rid)
+            if a.get("status") in ("queued", "running") and a.get("cancel_requested") and self._lock_free(rid):
+                log.info("run %s was cancelled while nobody drove it", rid)
+                self.store.update_run(rid, status="cancelled")
+                continue
             if a.get("status") in ("queued", "running") and self._lock_free(rid):
                 log.info("run %s was %s: taking it over", rid, a.get("status"))
                 self._enqueue(rid, resume=a.get("status") == "running" or "samples" in a)
@@ -166,7 +187,7 @@ class RunManager:
     def _execute(self, run_id: str, resume: bool) -> None:
         with self._lock:
             self._queued.discard(run_id)
-        if run_id in self._cancel:
+        if run_id in self._cancel or self.store.run_attrs(run_id).get("cancel_requested"):
             self.store.update_run(run_id, status="cancelled")
             return
         if self._closing:
@@ -185,10 +206,23 @@ class RunManager:
             with self._lock:
                 self._progress[run_id] = fe2.Progress(p.step, p.steps, p.load_factor, p.newton_iteration, dict(p.tasks))
 
+        polled = {"t": time.monotonic()}
+
         def should_stop() -> bool:
             if self._closing:
                 raise _Interrupted(run_id)
-            return run_id in self._cancel
+            if run_id in self._lost:
+                raise _Lost(run_id)
+            if run_id in self._cancel:
+                return True
+            # a cancel sent to another service sharing the store is stored with the run
+            if time.monotonic() - polled["t"] > CANCEL_POLL_S:
+                polled["t"] = time.monotonic()
+                if self.store.run_attrs(run_id).get("cancel_requested"):
+                    with self._lock:
+                        self._cancel.add(run_id)
+                    return True
+            return False
 
         try:
             has_cp = self.store.run_attrs(run_id).get("checkpoint") is not None
@@ -203,9 +237,14 @@ class RunManager:
             )
         except fe2.Cancelled:
             log.info("run %s cancelled", run_id)
+            executor.cancel()  # a cancel while its samples were prepared: their tasks stop too
+            if self.store.run_attrs(run_id).get("status") in ("queued", "running"):
+                self.store.update_run(run_id, status="cancelled")
         except _Interrupted:
             executor.cancel()
             self.store.update_run(run_id, status="running", error=None)  # resumable by the next manager
+        except _Lost:
+            executor.cancel()  # the run is another manager's now: nothing of it is written here
         except Exception as exc:
             log.exception("run %s failed", run_id)
             # a failure in any phase (a sample's preparation, the store, the solver) is recorded
@@ -284,6 +323,8 @@ class RunManager:
         info = self.get(run_id)
         if info.status in ("queued", "running"):
             self._cancel.add(run_id)
+            # stored with the run: the service driving it, whichever it is, honours it
+            self.store.update_run(run_id, cancel_requested=True)
             if info.status == "queued":
                 self.store.update_run(run_id, status="cancelled")
         return self.get(run_id)
@@ -323,7 +364,7 @@ class RunManager:
             time.sleep(0.02)
         if solver:
             fe2.change_solver(self.store, run_id, solver)
-        self.store.update_run(run_id, status="queued", error=None)
+        self.store.update_run(run_id, status="queued", error=None, cancel_requested=False)
         self._enqueue(run_id, resume=True)
         return self.get(run_id)
 

@@ -75,15 +75,22 @@ class OrderedWriter:
     complete only after its arrays, and its history rows are submitted before it, so a resume
     finds the last complete one."""
 
-    def __init__(self, name: str = "rvefarm-store"):
+    def __init__(self, name: str = "rvefarm-store", max_pending: int = 8):
         from concurrent.futures import ThreadPoolExecutor
 
         self._pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix=name)
         self._pending: list = []
         self._error: BaseException | None = None
+        # bounded: a driver faster than the store waits here instead of piling writes up (a
+        # queue without bound let the saved progress lag the reported step by tens of steps,
+        # and a cancel or the end of a run waited for the whole backlog)
+        self.max_pending = int(max_pending)
 
     def submit(self, fn, *args, **kw) -> None:
         self._check()
+        while len(self._pending) >= self.max_pending:
+            self._pending[0].exception()  # waits for the oldest write
+            self._check()
         self._pending.append(self._pool.submit(self._run, fn, args, kw))
 
     def _run(self, fn, args, kw):

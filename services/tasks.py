@@ -24,7 +24,7 @@ import time
 
 import numpy as np
 
-from worker import gauss
+from worker import cancel, gauss
 
 from .store import hash_arrays, open_store
 
@@ -43,14 +43,31 @@ def task_cpu_seconds() -> float:
     return _TASK_CPU["s"]
 
 
+def _dask_task_key():
+    """The key of the dask task the calling thread runs, or None (not in a task)."""
+    try:
+        from distributed.worker import thread_state
+    except ImportError:  # pragma: no cover - distributed is a dependency
+        return None
+    return getattr(thread_state, "key", None)
+
+
+# the compiled DEM loops of a task stop when its key is cancelled (worker.cancel)
+cancel.set_key_source(_dask_task_key)
+
+
 def _timed(fn):
     """Adds ``task_total_s``, the task's whole time on the worker (state load, DEM run, state
-    write), to its result, so the farm can tell DEM work (``wall_time_s``) from store I/O."""
+    write), to its result, so the farm can tell DEM work (``wall_time_s``) from store I/O. The
+    task's cancellation flag is let go when it ends."""
 
     @functools.wraps(fn)
     def wrapper(*args, **kw):
         t0, w0, c0 = time.perf_counter(), time.time(), time.thread_time()
-        out = fn(*args, **kw)
+        try:
+            out = fn(*args, **kw)
+        finally:
+            cancel.release()
         _TASK_CPU["s"] += time.thread_time() - c0
         out["task_total_s"] = time.perf_counter() - t0
         out["span"] = (os.getpid(), w0, time.time())  # worker process, start, end (epoch s): timelines

@@ -555,7 +555,7 @@ FIRE_N_NEG_MAX = 2000  # uphill steps in a row that end the relaxation (reported
 
 # indices of the results vector returned by ``advance`` and ``fire_relax``
 RES_STEPS = 0
-RES_STATUS = 1  # 0 ok (drive done or relaxation converged), 1 step cap, 2 NaN, 3 cell too narrow
+RES_STATUS = 1  # 0 ok (drive done or relaxation converged), 1 step cap, 2 NaN, 3 cell too narrow, 4 cancelled
 RES_RF = 2  # force residual
 RES_RT = 3  # torque residual
 RES_SERVO = 4  # max relative servo error
@@ -754,6 +754,7 @@ def advance(
     check_every,
     flip_thresh,
     relax_damping,
+    cancel,
 ):
     """Integrate the cell for up to ``nsteps`` steps at a fixed time step, in compiled code.
 
@@ -969,6 +970,9 @@ def advance(
             if not _all_finite(s, v, w):
                 status = 2
                 break
+            if cancel[0] != 0:  # set from another thread: the task was cancelled
+                status = 4
+                break
             if relax:
                 # residual of the stored (corrected) state, not of the predicted one
                 rf, rt = _stored_residuals(
@@ -981,7 +985,7 @@ def advance(
     if not relax and status == 1 and step == nsteps:
         status = 0
     # a relaxation checked its last step already; a drive reports the residual it ends with
-    if not relax and status != 3 and status != 2:
+    if not relax and status != 3 and status != 2 and status != 4:
         rf, rt = _stored_residuals(
             s, v, w, radius, mass, h, pi, pj, pn, pft, kn, kt, eta_fac, mu, attractive, dt, sigma0
         )
@@ -1034,6 +1038,7 @@ def fire_relax(
     check_every,
     flip_thresh,
     relax_damping,
+    cancel,
 ):
     """FIRE 2.0 relaxation (Guenole et al. 2020, algorithm 2, semi-implicit Euler) at fixed
     prescribed F (servo components active), up to ``nsteps`` steps, entirely in compiled code.
@@ -1291,6 +1296,9 @@ def fire_relax(
         if (step % check_every == 0) or step == nsteps:
             if not _all_finite(s, v, w):
                 status = 2
+                break
+            if cancel[0] != 0:  # set from another thread: the task was cancelled
+                status = 4
                 break
             rf, rt = _stored_residuals(
                 s, v, w, radius, mass, h, pi, pj, pn, pft, kn, kt, eta_fac, mu, attractive, dt, sigma0

@@ -22,6 +22,9 @@ from dataclasses import dataclass
 import numpy as np
 
 from . import kernels as K
+from .cancel import Cancelled
+from .cancel import flag as cancel_flag
+from .cancel import release as cancel_release
 from .params import DemParams, check_relax_damping, check_relax_fire
 from .state import RVEState
 from .types import DriveResult
@@ -238,78 +241,84 @@ def advance(
     law = (float(p.kn), float(p.kt), 2.0 * p.damping * math.sqrt(p.kn), float(mu_), bool(p.attractive))
     ctrl = (float(p.sigma0), float(tI), float(p.servo_gain_eff), float(p.servo_max_i / tI), float(p.servo_ti))
     pairs = (st.pi, st.pj, st.pn, st.pft, st.pfn)
-    if relax and fire:
-        dt_max = p.fire_dt_max * float(np.sqrt(m.min() / p.kn))
-        pi, pj, pn, pft, pfn, res = K.fire_relax(
-            st.s,
-            st.v,
-            st.a,
-            st.b,
-            st.w,
-            st.wa,
-            st.wb,
-            st.radius,
-            m,
-            st.inertia,
-            st.h,
-            st.h_ref,
-            pairs,
-            st.s_build,
-            st.h_build,
-            law,
-            st.dt,
-            max(dt_max, st.dt),
-            p.skin,
-            mode,
-            F_end,
-            target,
-            ctrl,
-            st.servo_int,
-            st.hdot,
-            int(nsteps),
-            float(tol_),
-            float(p.servo_tol),
-            int(p.check_every),
-            float(p.flip_tilt),
-            ld,
-        )
-    else:
-        integ = K.GEAR if p.integrator == "gear" else K.VERLET
-        pi, pj, pn, pft, pfn, res = K.advance(
-            st.s,
-            st.v,
-            st.a,
-            st.b,
-            st.w,
-            st.wa,
-            st.wb,
-            st.radius,
-            m,
-            st.inertia,
-            st.h,
-            st.h_ref,
-            pairs,
-            st.s_build,
-            st.h_build,
-            law,
-            st.dt,
-            p.skin,
-            integ,
-            mode,
-            F0,
-            F_end,
-            target,
-            ctrl,
-            st.servo_int,
-            st.hdot,
-            int(nsteps),
-            bool(relax),
-            float(tol_),
-            float(p.servo_tol),
-            int(p.check_every),
-            float(p.flip_tilt),
-            ld,
-        )
+    cancel = cancel_flag()  # set from another thread when the dask task running this is cancelled
+    try:
+        if relax and fire:
+            dt_max = p.fire_dt_max * float(np.sqrt(m.min() / p.kn))
+            pi, pj, pn, pft, pfn, res = K.fire_relax(
+                st.s,
+                st.v,
+                st.a,
+                st.b,
+                st.w,
+                st.wa,
+                st.wb,
+                st.radius,
+                m,
+                st.inertia,
+                st.h,
+                st.h_ref,
+                pairs,
+                st.s_build,
+                st.h_build,
+                law,
+                st.dt,
+                max(dt_max, st.dt),
+                p.skin,
+                mode,
+                F_end,
+                target,
+                ctrl,
+                st.servo_int,
+                st.hdot,
+                int(nsteps),
+                float(tol_),
+                float(p.servo_tol),
+                int(p.check_every),
+                float(p.flip_tilt),
+                ld,
+                cancel,
+            )
+        else:
+            integ = K.GEAR if p.integrator == "gear" else K.VERLET
+            pi, pj, pn, pft, pfn, res = K.advance(
+                st.s,
+                st.v,
+                st.a,
+                st.b,
+                st.w,
+                st.wa,
+                st.wb,
+                st.radius,
+                m,
+                st.inertia,
+                st.h,
+                st.h_ref,
+                pairs,
+                st.s_build,
+                st.h_build,
+                law,
+                st.dt,
+                p.skin,
+                integ,
+                mode,
+                F0,
+                F_end,
+                target,
+                ctrl,
+                st.servo_int,
+                st.hdot,
+                int(nsteps),
+                bool(relax),
+                float(tol_),
+                float(p.servo_tol),
+                int(p.check_every),
+                float(p.flip_tilt),
+                ld,
+                cancel,
+            )
+    finally:
+        cancel_release()  # a cancel arriving between two runs of the task is remembered by key
     st.pi, st.pj, st.pn, st.pft, st.pfn = pi, pj, pn, pft, pfn
     info = AdvanceInfo(
         steps=int(res[K.RES_STEPS]),
@@ -325,6 +334,8 @@ def advance(
     st.dem_steps += info.steps
     if info.status == 2:
         raise FloatingPointError("DEM integration produced NaN or inf (time step too large for the contact law?)")
+    if info.status == 4:
+        raise Cancelled("the task running this DEM work was cancelled")
     if info.status == 3:
         raise ValueError(
             "the cell became too narrow for its discs: perpendicular widths must stay above "

@@ -175,3 +175,101 @@ def test_a_run_that_fails_while_its_sample_is_prepared_is_failed_and_not_retried
         assert m.store.run_attrs(rid).get("lock") is None
     finally:
         m.close()
+
+
+def test_a_cancel_sent_to_another_service_is_honoured_by_the_driving_one(tmp_path):
+    """A DELETE reaching a service that does not drive the run answered 200 and did nothing: the
+    other service finished the run. The cancel is now stored with the run and the driving
+    service stops it (it reads the store between evaluations, at most every CANCEL_POLL_S)."""
+    url = str(tmp_path / "store")
+    m1 = RunManager(None, url, lock_timeout=30.0, heartbeat=0.2)
+    try:
+        rid = m1.submit(nh_scene(steps=5000))
+        t0 = time.time()
+        while m1.get(rid).step < 2 and time.time() - t0 < 30:
+            time.sleep(0.02)
+        m2 = RunManager(None, url, lock_timeout=30.0, heartbeat=0.2)
+        try:
+            assert m2.get(rid).status == "running" and rid not in m2._driving
+            t_cancel = time.time()
+            m2.cancel(rid)
+            info = m1.wait(rid, 30)
+            print(f"cancelled through the other service after {time.time() - t_cancel:.2f} s")
+            assert info.status == "cancelled", info
+            assert time.time() - t_cancel < 10.0
+            assert info.step < 5000
+            assert m2.get(rid).status == "cancelled"
+        finally:
+            m2.close()
+    finally:
+        m1.close()
+
+
+def test_a_driver_whose_lock_was_taken_over_stops_without_writing(tmp_path):
+    """Fencing: the heartbeat renews only the manager's own lock; a run whose lock another
+    manager holds (as after a pause past lock_timeout) is dropped at the next evaluation, and the
+    paused manager writes no status over the new owner's."""
+    url = str(tmp_path / "store")
+    m1 = RunManager(None, url, lock_timeout=30.0, heartbeat=0.1)
+    try:
+        rid = m1.submit(nh_scene(steps=5000))
+        t0 = time.time()
+        while m1.get(rid).step < 2 and time.time() - t0 < 30:
+            time.sleep(0.02)
+        # another service holds the run's lock now
+        m1.store.update_run(rid, lock={"owner": "another-service", "heartbeat": time.time() + 3600})
+        t0 = time.time()
+        while rid in m1._driving and time.time() - t0 < 30:
+            time.sleep(0.02)
+        assert rid not in m1._driving
+        a = m1.store.run_attrs(rid)
+        assert a["status"] == "running" and a["lock"]["owner"] == "another-service"
+        step = a["step"]
+        time.sleep(0.5)
+        assert m1.store.run_attrs(rid)["step"] == step  # nothing more written by m1
+    finally:
+        m1.close()
+
+
+@pytest.mark.distributed
+def test_cancel_stops_the_dem_work_running_on_a_worker(tmp_path):
+    """A run whose relaxations never end (tolerance 1e-300, a step cap of 10^12: no bounds
+    once the bounds allow it) kept a worker busy after its DELETE. The cancel now stops the
+    task inside its compiled loop: the worker is idle within seconds."""
+    from services.cluster import start_local_cluster
+
+    from .test_farm import scene
+
+    spec = scene(
+        material={"dem": {"n": 40, "seed": 1}},
+        tangent={"tol": 1e-300, "max_relax_steps": 10**12},
+        farm={"twin": False},
+    )
+    cluster, client = start_local_cluster(1, dashboard=False)
+    # the work bounds let such a run in only when they are raised (here, on purpose)
+    limits = {"max_relax_steps": 10**13, "min_dem_tol": 1e-301}
+    m = RunManager(client, str(tmp_path / "store"), limits=limits, lock_timeout=30.0, heartbeat=0.2)
+    try:
+        rid = m.submit(spec)
+        t0 = time.time()
+        # the sample is prepared, then a Gauss-point task relaxes for ever
+        while time.time() - t0 < 120:
+            busy = [k for ks in client.processing().values() for k in ks if not str(k).startswith("prepare-")]
+            if busy:
+                break
+            time.sleep(0.05)
+        assert busy, "no Gauss-point task started"
+        time.sleep(1.0)
+        t_cancel = time.time()
+        m.cancel(rid)
+        assert m.wait(rid, 30).status == "cancelled"
+        while any(client.processing().values()) and time.time() - t_cancel < 30:
+            time.sleep(0.05)
+        idle_after = time.time() - t_cancel
+        print(f"worker idle {idle_after:.2f} s after the cancel")
+        assert not any(client.processing().values()), client.processing()
+        assert idle_after < 10.0, idle_after
+    finally:
+        m.close()
+        client.close()
+        cluster.close()
