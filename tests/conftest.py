@@ -66,3 +66,11 @@ def inproc_dask():
     """inproc_dask(n) -> context manager of a client on an in-process LocalCluster of n
     single-threaded workers: the scheduler and the workers talk through inproc://, no network."""
     return _inproc_dask
+
+
+def pytest_collection_modifyitems(config, items):
+    """A test that starts a dask cluster is slow too: the fast tier (``-m "not slow"``, docs/testing.md)
+    leaves out every test marked ``slow`` or ``distributed``."""
+    for item in items:
+        if item.get_closest_marker("distributed") is not None:
+            item.add_marker(pytest.mark.slow)

@@ -84,6 +84,7 @@ def _attr(driver, css, name):
     return els[0].get_attribute(name) if els else None
 
 
+@pytest.mark.slow
 def test_dashboard_shows_live_progress_and_detq(browser, make_app, live_server, tmp_path):
     from selenium.webdriver.common.by import By
 
@@ -142,6 +143,7 @@ def test_dashboard_shows_live_progress_and_detq(browser, make_app, live_server, 
         assert not errors, errors
 
 
+@pytest.mark.slow
 def test_dashboard_resumes_a_failed_run_with_solver_changes(browser, make_app, live_server):
     """A failed run's row has a resume button; its prompt takes the solver changes (JSON), and the
     run goes on to finished (the stub fails a run named fail-* at step 2 and finishes it when resumed)."""

@@ -12,6 +12,7 @@ Bounded: a fixed number of examples per operation, derandomized, so it runs in w
 
 from __future__ import annotations
 
+import pytest
 import schemathesis  # noqa: E402 - a test dependency (pip install -e ".[test]"): missing, it fails
 from conftest import AUTH, TOKEN  # noqa: E402
 from hypothesis import HealthCheck, settings  # noqa: E402
@@ -20,6 +21,8 @@ from stub_manager import StubManager  # noqa: E402
 
 from api.app import create_app  # noqa: E402
 from api.settings import Settings  # noqa: E402
+
+pytestmark = pytest.mark.slow  # a fuzzing campaign of some minutes (docs/testing.md)
 
 MAX_EXAMPLES = 30
 

@@ -345,6 +345,7 @@ def biaxial_tiny(**over):
     ],
     ids=["default", "ensemble-condensed-newton"],
 )
+@pytest.mark.slow
 def test_resume_after_interruption_gives_the_same_history(tmp_path, over):
     spec = parse_scene(biaxial_tiny(**over))
     ref_store = RunStore(tmp_path / "ref")
@@ -388,6 +389,7 @@ def _interrupted_after(spec, store, record):
     return store.read_checkpoint("r")
 
 
+@pytest.mark.slow
 def test_a_lost_committed_state_resumes_from_the_checkpoint_before(tmp_path, caplog):
     """A committed state that a checkpoint names but the store has lost (a damaged or partly
     copied store) makes that checkpoint unusable: the resume starts from the one before it,
@@ -497,6 +499,7 @@ def test_state_cache_is_safe_across_threads():
     assert misses == [0, 0, 0, 0]
 
 
+@pytest.mark.slow
 def test_a_failed_store_write_fails_the_run_with_its_error(tmp_path, monkeypatch):
     """The history rows and checkpoints are written on a thread of their own while the run goes
     on; a write that fails there still stops the run, with the write's error as its message,
@@ -602,6 +605,7 @@ def _recording(monkeypatch):
     return runs, written
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("every", [1, 2])
 def test_only_checkpointed_committed_states_are_written(tmp_path, monkeypatch, every):
     """Base states of Newton iterations that did not converge stay in memory and are never
@@ -812,6 +816,7 @@ def test_unwritable_store_refused(tmp_path):
         os.chmod(ro, 0o700)
 
 
+@pytest.mark.slow
 def test_second_run_reuses_the_prepared_sample(tmp_path):
     store = RunStore(tmp_path / "store")
     spec = parse_scene(scene(loading={"steps": 1}, farm={"twin": False}))

@@ -24,6 +24,7 @@ def nh_scene(steps=4):
     }
 
 
+@pytest.mark.slow
 def test_submit_status_detq_curves_cancel(tmp_path):
     m = RunManager(None, str(tmp_path / "store"), max_concurrent=1)
     try:
@@ -54,6 +55,7 @@ def test_submit_status_detq_curves_cancel(tmp_path):
         m.close()
 
 
+@pytest.mark.slow
 def test_restart_mid_run_resumes_and_finishes(tmp_path):
     from macro.spec import parse_scene
     from services import fe2
@@ -82,6 +84,7 @@ def test_restart_mid_run_resumes_and_finishes(tmp_path):
         m2.close()
 
 
+@pytest.mark.slow
 def test_two_managers_never_drive_one_run(tmp_path):
     url = str(tmp_path / "store")
     m1 = RunManager(None, url, lock_timeout=30.0, heartbeat=0.2)
@@ -126,6 +129,7 @@ def test_cancelling_a_run_leaves_a_twin_run_of_the_same_scene_running(tmp_path, 
             m.close()
 
 
+@pytest.mark.slow
 def test_resume_of_a_cancelled_run_is_not_cancelled_again(tmp_path):
     """A run cancelled while queued stays in the manager's cancel set; resumed, it must run (the
     set forgets it) and finish with the histories of a run never cancelled. The queued run is made
@@ -216,11 +220,12 @@ def test_a_driver_whose_lock_was_taken_over_stops_without_writing(tmp_path):
         t0 = time.time()
         while m1.get(rid).step < 2 and time.time() - t0 < 30:
             time.sleep(0.02)
-        # another service holds the run's lock now
-        m1.store.update_run(rid, lock={"owner": "another-service", "heartbeat": time.time() + 3600})
+        # another service holds the run's lock now and renews it, as its heartbeat does (a
+        # single write could fall between m1's heartbeat read and write, and be overwritten)
         t0 = time.time()
         while rid in m1._driving and time.time() - t0 < 30:
-            time.sleep(0.02)
+            m1.store.update_run(rid, lock={"owner": "another-service", "heartbeat": time.time()})
+            time.sleep(0.05)
         assert rid not in m1._driving
         a = m1.store.run_attrs(rid)
         assert a["status"] == "running" and a["lock"]["owner"] == "another-service"

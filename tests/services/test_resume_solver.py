@@ -19,6 +19,8 @@ from services import fe2
 from services.executor import SerialExecutor
 from services.store import RunStore
 
+pytestmark = pytest.mark.slow  # FE2 runs with DEM cells (docs/testing.md)
+
 HIST = ("F", "P", "sigma", "E", "load", "newton_iter", "residual", "cutbacks")
 
 

@@ -24,6 +24,7 @@ def hold(state, nsteps, **kw):
     return rve.advance(state, {"xx": F[0, 0], "xy": F[0, 1], "yx": F[1, 0], "yy": F[1, 1]}, nsteps, **kw)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("integrator,dtf", [("gear", 0.01), ("verlet", 0.01)])
 def test_restitution_matches_damped_oscillator(integrator, dtf):
     # linear spring-dashpot with the viscous pull allowed: e = exp(-zeta pi / sqrt(1 - zeta^2))
@@ -84,6 +85,7 @@ def test_energy_conserved_without_damping(integrator):
     assert np.abs(p1 - p0).max() < 1e-12 * scale
 
 
+@pytest.mark.slow
 def test_coulomb_limit_exact():
     # disc j pressed on disc i with overlap d and dragged sideways: f_t grows by k_t v_t dt per
     # step until it sits exactly at mu f_n

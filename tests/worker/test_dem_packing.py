@@ -25,6 +25,7 @@ def test_preparation_is_isotropic_and_in_equilibrium(prepared):
     assert ms.z_nr > 3.9  # isostatic frictionless packings have z close to 4
 
 
+@pytest.mark.slow
 def test_relaxed_packing_gains_no_kinetic_energy(prepared):
     st = prepared(400)
     ke0 = rve.measure(st).kinetic_energy
@@ -150,6 +151,7 @@ def test_state_round_trip_lossless(prepared, tmp_path):
         load_state(tmp_path / "evil.npz")
 
 
+@pytest.mark.slow
 def test_simple_shear_through_flips(prepared):
     # simple shear beyond tilt 0.6 reduces the cell; F keeps growing continuously
     from worker import element

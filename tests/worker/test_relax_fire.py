@@ -44,6 +44,7 @@ def test_fire_stops_the_discs_when_they_run_uphill(compressed):
     assert np.sum(plain.v**2) > 0.5 * np.sum(kick.v**2)
 
 
+@pytest.mark.slow
 def test_fire_time_step_adapts_and_returns_to_the_drives(compressed):
     """FIRE 2.0's step grows by f_inc on downhill stretches up to fire_dt_max sqrt(m_min / k_n),
     and the state keeps the integrator's dt: a drive after it runs at the drive's step. Without

@@ -45,6 +45,7 @@ def tiny(prepared):
     return study, res
 
 
+@pytest.mark.slow
 def test_result_structure_and_counts(tiny):
     study, res = tiny
     json.dumps(res)  # plain JSON
@@ -199,6 +200,7 @@ def test_bad_settings_name_the_field(kw, field):
         StudySettings(**kw)
 
 
+@pytest.mark.slow
 def test_interrupted_study_resumes_with_same_bits(tiny, tmp_path, prepared):
     import dataclasses
 
@@ -269,6 +271,7 @@ def test_interrupted_study_resumes_with_same_bits(tiny, tmp_path, prepared):
     assert res2["cache"]["entries_read"] == 0
 
 
+@pytest.mark.slow
 def test_command_line(tmp_path, sample_cache, prepared):
     from api.cli import main
 
