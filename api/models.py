@@ -83,6 +83,11 @@ class RunOut(_Out):
         "component, N/m) and the relative residual it implies (residual)",
     )
     accepted_at_noise: int = Field(0, description="committed steps accepted at the ensemble's noise")
+    checkpoint_step: int | None = Field(
+        None,
+        description="the last record whose checkpoint is complete in the store: what a crash "
+        "keeps (a resume goes on after it); step is the step driven now",
+    )
 
 
 class RunList(_Out):

@@ -12,12 +12,13 @@ vectors, so the prestress sets the scale from step 0 on). A step (lambda_n -> la
    tangent to the prescribed increment, da = -(T^T K T)^-1 T^T (R_n + K dg); otherwise only the
    prescribed dofs move;
 2. iterate: evaluate the material at the trial F (always from the committed state), stop when
-   rho <= tol, or when rho <= noise_factor rho_noise, the residual the material's standard error
-   of P alone produces (an ensemble of cells per point; ``accepted_by = "noise"``). A material point that reports ``converged = False``, a non-finite stress, a singular
-   matrix, rho > divergence_factor rho_0, or the iteration cap with rho > floor_tol fail the step.
-   Stagnation: after an update made with a fresh tangent, rho_k > stagnation_ratio rho_(k-1)
-   means the material's noise floor is reached; the step is accepted when rho_k <= floor_tol,
-   else it fails. A step that fails for any reason but had an iterate at or below floor_tol is
+   rho <= tol. A material point that reports ``converged = False``, a non-finite stress, a singular
+   matrix, rho > divergence_factor rho_0, or the iteration cap with rho above floor_tol and the
+   noise fail the step. Stagnation: after an update made with a fresh tangent, rho_k >
+   stagnation_ratio rho_(k-1) means the material's noise floor is reached; the step is accepted
+   when rho_k <= floor_tol, or when rho_k <= noise_factor rho_noise, the residual the material's
+   standard error of P alone produces (an ensemble of cells per point; ``accepted_by =
+   "noise"``), else it fails. A step that fails for any reason but had an iterate at or below floor_tol is
    accepted at that iterate instead (evaluated again: the same trial F, the same response).
    After an update with a reused tangent, the same symptom only forces a fresh D;
 3. on success: ``material.commit()``, record the outputs; after ``easy_steps`` steps in a row with
@@ -281,8 +282,10 @@ class _Newton:
             done = lambda by: _Attempt(True, st, hist, it, evals, tangents, accepted_by=by, dem_steps=dem)  # noqa: E731
             if rho <= o.tol:
                 return done("tol")
-            if o.noise_factor > 0.0 and rho <= o.noise_factor * self.noise_residual(st):
-                return done("noise")
+            # acceptance at the measured noise, only where Newton stops making progress (as at
+            # the floor): an ensemble's standard error of P is mostly its cells' spread, which
+            # Newton balances, so a step within it is not accepted before Newton has tried
+            at_noise = o.noise_factor > 0.0 and rho <= o.noise_factor * self.noise_residual(st)
             if not np.isfinite(rho):
                 return fail("non-finite residual")
             if it > 0 and rho > o.divergence_factor * hist[0]:
@@ -291,11 +294,15 @@ class _Newton:
                 if fresh_update:
                     if rho <= o.floor_tol:
                         return done("floor")
+                    if at_noise:
+                        return done("noise")
                     return fail(f"stagnated at residual {rho:.3e} > floor_tol {o.floor_tol:g}")
                 force_D = True  # a reused tangent may be the culprit: refresh it first
             if it >= o.max_iter:
                 if rho <= o.floor_tol:
                     return done("floor")
+                if at_noise:
+                    return done("noise")
                 return fail(f"no convergence in {o.max_iter} iterations (residual {rho:.3e})")
             r = self.cons.reduce(st.R)
             da = self.reduced_solve(self.full_tangent(st, self.D_keep), -r)

@@ -225,6 +225,8 @@ class DaskExecutor:
         from distributed import KilledWorker
         from distributed import wait as dask_wait
 
+        from worker.cancel import Cancelled as TaskCancelled
+
         new = []
         self.last_new = []
         t_submit = time.time()
@@ -273,7 +275,9 @@ class DaskExecutor:
             for k in lost:
                 try:
                     self.futures[k].result()  # raises the task's own error
-                except (KilledWorker, OSError) as exc:
+                except (KilledWorker, OSError, TaskCancelled) as exc:
+                    # TaskCancelled: the execution dask handed this run was another run's,
+                    # cancelled under it (the same content key, submitted again at once)
                     attempts[k] = attempts.get(k, 0) + 1
                     if attempts[k] > self.retries:
                         raise

@@ -257,6 +257,11 @@ class RunManager:
         finally:
             with self._lock:
                 self._driving.discard(run_id)
+                # per-run state is freed when the run ends (its status and histories are in the store)
+                self._progress.pop(run_id, None)
+                self._cancel.discard(run_id)
+                self._lost.discard(run_id)
+            self.store.forget_run(run_id)
             self._release(run_id)
 
     def list_runs(self) -> list[RunInfo]:
@@ -291,6 +296,7 @@ class RunManager:
             timings={"wall_time_s": float(a.get("wall_time_s", 0.0))},
             noise=a.get("noise"),
             accepted_at_noise=int(a.get("accepted_at_noise", 0)),
+            checkpoint_step=None if a.get("checkpoint") is None else int(a["checkpoint"]),
         )
 
     def detq(self, run_id: str) -> dict:

@@ -37,6 +37,9 @@ class RunInfo:
     # point (max-abs component) [N/m] and the residual it implies; steps accepted at that noise
     noise: dict | None = None
     accepted_at_noise: int = 0
+    # the last record whose checkpoint is complete in the store: what a crash keeps (the run
+    # resumes after it), while ``step`` is the step driven now
+    checkpoint_step: int | None = None
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)

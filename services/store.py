@@ -395,6 +395,12 @@ class RunStore:
         return {n: np.asarray(v) for n, v in zip(arrays, zsync(read()))}
 
     # ------------------------------------------------------------------ checkpoints
+    def forget_run(self, run_id: str) -> None:
+        """Drop this process's caches of a run's history arrays (a run that ended)."""
+        for cache in (self._rows, self._hist):
+            for k in [k for k in cache if k[0] == run_id]:
+                cache.pop(k, None)
+
     def write_checkpoint(self, run_id: str, step: int, arrays: dict[str, np.ndarray], attrs: dict[str, Any]) -> None:
         g = self.run_group(run_id)["checkpoints"].require_group(str(step))
         if g.attrs.get("complete", False):

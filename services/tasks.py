@@ -59,11 +59,12 @@ cancel.set_key_source(_dask_task_key)
 def _timed(fn):
     """Adds ``task_total_s``, the task's whole time on the worker (state load, DEM run, state
     write), to its result, so the farm can tell DEM work (``wall_time_s``) from store I/O. The
-    task's cancellation flag is let go when it ends."""
+    task's cancellation flag (worker.cancel) is held from its start to its end."""
 
     @functools.wraps(fn)
     def wrapper(*args, **kw):
         t0, w0, c0 = time.perf_counter(), time.time(), time.thread_time()
+        cancel.flag()  # registered for the whole task: a cancel between its DEM runs is kept
         try:
             out = fn(*args, **kw)
         finally:

@@ -2,12 +2,15 @@
 
 The compiled loops (:func:`worker.kernels.advance`, :func:`worker.kernels.fire_relax`) read a
 one-element flag every ``check_every`` steps and stop with status 4 when it is set;
-:func:`worker.rve.advance` then raises :class:`Cancelled`. The flag of a running dask task is
-found by the task's key, which the farm supplies (:func:`set_key_source`; this package knows
-nothing of dask): :func:`flag` registers one for the calling thread's current task (a flag that
-is never set outside a task), and :func:`cancel_keys`, run on a worker by ``client.run`` from
-the driver (:meth:`services.executor.DaskExecutor.cancel`), sets the flags of the given keys. Setting a flag never changes a result that runs to its end: a cancelled task's
-result is never used.
+:func:`worker.rve.advance` then raises :class:`Cancelled`. The flag of a running task is found by
+the task's key, which the farm supplies (:func:`set_key_source`; this package knows nothing of
+dask). :func:`flag` registers the calling task's flag (a flag that is never set outside a task)
+and :func:`release` lets it go; registrations are counted, so the farm's task wrapper can hold
+the flag for the whole task while each DEM run takes and releases it. :func:`cancel_keys`, run
+on a worker by ``client.run`` from the driver (:meth:`services.executor.DaskExecutor.cancel`),
+sets the flags of the given keys that are running there; a key that is not running is not
+remembered, so the same work submitted again later (a resume) runs. A run that goes to its end
+never sees a flag, so cancellation changes no result.
 """
 
 from __future__ import annotations
@@ -19,8 +22,7 @@ import numpy as np
 __all__ = ["Cancelled", "flag", "release", "cancel_keys", "running_keys", "set_key_source"]
 
 _lock = threading.Lock()
-_flags: dict[str, np.ndarray] = {}  # task key -> flag of the running task
-_cancelled: set[str] = set()  # keys cancelled before their flag was registered
+_flags: dict[str, list] = {}  # task key -> [flag, registrations]
 _key_source = None  # () -> the calling thread's task key or None
 
 
@@ -40,48 +42,44 @@ def _current_key() -> str | None:
 
 
 def flag() -> np.ndarray:
-    """The flag the calling task's compiled loops check (int8, shape (1,)); outside a dask task a
-    fresh flag that nobody sets."""
+    """The flag the calling task's compiled loops check (int8, shape (1,)), registered once more
+    for the task; outside a task a fresh flag that nobody sets."""
     key = _current_key()
-    f = np.zeros(1, dtype=np.int8)
     if key is None:
-        return f
+        return np.zeros(1, dtype=np.int8)
     with _lock:
-        f = _flags.setdefault(key, f)
-        if key in _cancelled:
-            f[0] = 1
-    return f
+        entry = _flags.setdefault(key, [np.zeros(1, dtype=np.int8), 0])
+        entry[1] += 1
+        return entry[0]
 
 
 def release(key: str | None = None) -> None:
-    """Forget the flag of ``key`` (default: the calling task's), at the end of each compiled run
-    (:func:`worker.rve.advance`): a cancel that arrives before the task's next run is kept by
-    key (:func:`cancel_keys`) and stops that run at its first check."""
+    """One registration of ``key``'s flag (default: the calling task's) less; the last one
+    forgets it."""
     key = _current_key() if key is None else key
-    if key is not None:
-        with _lock:
-            _flags.pop(key, None)
-            _cancelled.discard(key)
+    if key is None:
+        return
+    with _lock:
+        entry = _flags.get(key)
+        if entry is not None:
+            entry[1] -= 1
+            if entry[1] <= 0:
+                del _flags[key]
 
 
 def cancel_keys(keys, dask_worker=None) -> int:
-    """Set the flags of the tasks ``keys`` on this process; returns how many were running. Keys
-    not running yet are remembered, so a task that starts later stops at its first check."""
+    """Set the flags of the tasks ``keys`` running on this process; returns how many."""
     n = 0
     with _lock:
         for k in keys:
-            k = str(k)
-            if k in _flags:
-                _flags[k][0] = 1
+            entry = _flags.get(str(k))
+            if entry is not None:
+                entry[0][0] = 1
                 n += 1
-            else:
-                _cancelled.add(k)
-        if len(_cancelled) > 100_000:  # bounded: old keys of tasks that never ran here
-            _cancelled.clear()
     return n
 
 
 def running_keys(dask_worker=None) -> list[str]:
-    """Keys with a registered flag on this process (tasks inside DEM work now)."""
+    """Keys with a registered flag on this process (tasks running here now)."""
     with _lock:
         return sorted(_flags)

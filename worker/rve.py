@@ -318,7 +318,7 @@ def advance(
                 cancel,
             )
     finally:
-        cancel_release()  # a cancel arriving between two runs of the task is remembered by key
+        cancel_release()
     st.pi, st.pj, st.pn, st.pft, st.pfn = pi, pj, pn, pft, pfn
     info = AdvanceInfo(
         steps=int(res[K.RES_STEPS]),

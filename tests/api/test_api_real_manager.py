@@ -101,6 +101,8 @@ def test_rest_flow_on_the_real_manager(real_app):
         info = _poll(c, run_id, 90)
         assert info["status"] == "finished", info
         assert info["step"] == info["steps"] == spec["loading"]["steps"] and info["progress"] == 1.0
+        # a finished run's last record is checkpointed: a resume would find everything
+        assert info["checkpoint_step"] == info["step"], info
         _check_histories(c, run_id, spec)
 
         assert c.get("/runs/no-such-run").status_code == 404

@@ -407,3 +407,33 @@ def test_forced_steps_resume_from_a_checkpoint_with_the_same_bits():
         for a, b in zip(tail, rest.steps):
             np.testing.assert_array_equal(a.sigma, b.sigma)
         assert rest.n_forced == full.n_forced - cps[k]["n_forced"] + counted_before
+
+
+class _SpreadReported:
+    """A smooth material that reports a large standard error of P (5 % of |P|), as an ensemble
+    of different cells does through their sample-to-sample spread, without any noise."""
+
+    def __init__(self, material):
+        self.inner, self.n_points = material, material.n_points
+
+    def evaluate(self, F, need_tangent):
+        r = self.inner.evaluate(F, need_tangent)
+        se = 0.05 * np.abs(r.P).max() * np.ones_like(r.P)
+        return r.__class__(P=r.P, D=r.D, converged=r.converged, P_se=se)
+
+    def commit(self):
+        self.inner.commit()
+
+
+def test_a_reported_spread_that_newton_can_balance_is_not_accepted_as_noise():
+    """On the paper-size biaxial, two cells per point reported a standard error whose residual
+    (1.5e-2-4.7e-2) swallowed every step's predictor: 27 steps were accepted at the noise without
+    a Newton iteration and the imbalance grew until an iterate inverted an element. Acceptance at
+    the noise now needs Newton to stagnate: a smooth material converges to tol whatever spread it
+    reports."""
+    spec, problem, mat = _setup(steps=3, tol=1e-8, floor_tol=1e-8, noise_factor=2.0)
+    res = solve(problem, _SpreadReported(mat), spec.solver)
+    assert res.finished
+    for rec in res.steps[1:]:
+        assert rec.accepted_by == "tol" and rec.iterations >= 1, (rec.accepted_by, rec.iterations)
+        assert rec.noise_residual > 1e-3  # the spread's residual, far above tol

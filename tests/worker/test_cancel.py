@@ -54,16 +54,31 @@ def test_a_cancelled_relaxation_stops_within_a_check(prepared, task_key, fire):
     assert cancel.running_keys() == []
 
 
-def test_a_key_cancelled_before_it_runs_stops_at_its_first_check(prepared, task_key):
+def test_a_key_that_is_not_running_is_not_remembered(prepared, task_key):
+    """A cancel reaches every worker, also those where the key never ran: it is not kept there,
+    so the same work submitted again (a resume of the cancelled run) runs to its end."""
     st = prepared(100)
-    cancel.cancel_keys(["later"])
+    assert cancel.cancel_keys(["later"]) == 0
     task_key.key = "later"
-    with pytest.raises(cancel.Cancelled):
-        rve.relax(st, tol=1e-300, max_steps=10**12)
-    cancel.release()
-    # and once released, the same key runs again (a resubmitted task)
-    r, info = rve.relax(st, max_steps=200)
-    assert info.status in (0, 1)
+    r, info = rve.relax(st, max_steps=300, tol=1e-300)
+    assert info.status == 1 and info.steps == 300
+    assert cancel.running_keys() == []
+
+
+def test_a_cancel_between_two_runs_of_a_task_stops_the_next(prepared, task_key):
+    """The farm's task wrapper holds the flag for the whole task (registrations are counted): a
+    cancel that arrives between two DEM runs of the task stops the next at its first check."""
+    st = prepared(100)
+    task_key.key = "two-runs"
+    cancel.flag()  # the task wrapper's hold
+    try:
+        rve.relax(st, max_steps=100)
+        assert cancel.cancel_keys(["two-runs"]) == 1  # between the runs
+        with pytest.raises(cancel.Cancelled):
+            rve.relax(st, tol=1e-300, max_steps=10**12)
+    finally:
+        cancel.release()
+    assert cancel.running_keys() == []
 
 
 def test_outside_a_task_nothing_can_cancel(prepared):
