@@ -11,6 +11,9 @@ Scenes use the neo-hookean stand-in (no DEM: seconds per run).
 from __future__ import annotations
 
 import copy
+import os
+import signal
+import time
 
 import pytest
 from conftest import (
@@ -227,3 +230,41 @@ def test_restart_of_serve_mid_run_resumes_and_loses_nothing(processes, tmp_path)
         assert curves["curves"][key] == ref[key], key
     code, dq = http_json("GET", f"{base}/runs/{run_id}/detq")
     assert code == 200 and len(dq["load"]) == len(dq["min"])
+
+
+@pytest.mark.slow
+def test_sigterm_during_dem_work_stops_serve_within_seconds_and_leaves_the_run_resumable(processes, tmp_path):
+    """SIGTERM of `serve` while a worker is inside a relaxation that would never end (tolerance
+    1e-300, the bounds raised on purpose) hung for more than 60 s. The shutdown goes through the
+    driver's stop check and the task cancellation: measured 2.6 s here; the run stays running,
+    to be resumed by the next service on the store."""
+    from services.store import RunStore
+
+    store = tmp_path / "store"
+    port = free_port()
+    base = f"http://127.0.0.1:{port}"
+    env = {**NO_TOKEN, "RVEFARM_MIN_DEM_TOL": "1e-301", "RVEFARM_MAX_RELAX_STEPS": str(10**13)}
+    argv = rvefarm_argv("serve", "--port", str(port), "--workers", "1", "--store", str(store))
+    serve = processes.start("serve", argv, env=env)
+    wait_http_ok(f"{base}/health", 60, "rvefarm serve to answer /health", processes, serve)
+    spec = load_spec("oedometer-small", kind="dem", steps=2)
+    spec["material"]["dem"] = {"n": 40, "seed": 1}
+    spec["tangent"] = {"tol": 1e-300, "max_relax_steps": 10**12}
+    spec["farm"] = {"twin": False}
+    code, body = http_json("POST", f"{base}/runs", json=spec)
+    assert code == 202, body
+    run_id = body["id"]
+    info = progressed(base, run_id, 0, timeout=120)
+    t0 = time.time()
+    while time.time() - t0 < 120 and not (info["status"] == "running" and info["tasks_submitted"] > 0):
+        time.sleep(0.2)
+        _, info = http_json("GET", f"{base}/runs/{run_id}")
+    assert info["status"] == "running" and info["tasks_submitted"] > 0, info
+    time.sleep(2.0)  # inside the relaxation
+    t_term = time.time()
+    os.killpg(serve.pid, signal.SIGTERM)
+    serve.wait(timeout=30)
+    took = time.time() - t_term
+    assert took < 10.0, (took, processes.logs())
+    a = RunStore(store).run_attrs(run_id)
+    assert a["status"] == "running" and a.get("lock") is None, a
