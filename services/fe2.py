@@ -35,6 +35,7 @@ from macro.scenes import problem_from_spec
 from macro.solver import solve
 from macro.spec import RESUME_SOLVER_KEYS, SceneSpec, SolverSpec, parse_scene
 from worker import acoustic, gauss
+from worker.catalog import LOADING_DIRECTION, TESTS
 
 from .executor import SerialExecutor
 from .material import FarmMaterial
@@ -42,13 +43,8 @@ from .store import OrderedWriter, RunStore, hash_arrays
 
 log = logging.getLogger(__name__)
 
-TWIN_TEST = {"oedometer": "oedometer", "biaxial": "biaxial", "isochoric": "isochoric", "shear": "shear"}
-LOADING_DIRECTION = {  # d F / d(load) of the scene's homogeneous path: the rate tangent's fallback
-    "oedometer": ((0.0, 0.0), (0.0, -1.0)),
-    "biaxial": ((0.0, 0.0), (0.0, -1.0)),
-    "isochoric": ((1.0, 0.0), (0.0, -1.0)),
-    "shear": ((0.0, 1.0), (0.0, 0.0)),
-}
+# a scene's direct-DEM twin is the element test of its name (worker.catalog: one list)
+TWIN_TEST = {name: name for name in TESTS}
 MAX_RESIDUALS = 64
 
 

@@ -23,7 +23,6 @@ Nothing stored is ever unpickled: states are numeric arrays, everything else JSO
 from __future__ import annotations
 
 import asyncio
-import hashlib
 import json
 import logging
 import os
@@ -40,21 +39,9 @@ from zarr.errors import ContainsArrayError, ContainsGroupError
 
 log = logging.getLogger(__name__)
 
-_ALLOWED_KINDS = "biuf"  # bool, signed/unsigned integers, floats: never object arrays
-
-
-def hash_arrays(d: dict[str, np.ndarray]) -> str:
-    """SHA-256 of a dict of arrays (names, dtypes, shapes and bytes, sorted by name)."""
-    h = hashlib.sha256()
-    for k in sorted(d):
-        a = _c(d[k])
-        if a.dtype.kind not in _ALLOWED_KINDS:
-            raise ValueError(f"array {k!r} has dtype {a.dtype}: only numeric arrays are stored")
-        h.update(k.encode())
-        h.update(str(a.dtype).encode())
-        h.update(str(a.shape).encode())
-        h.update(a.tobytes())
-    return h.hexdigest()
+# the content hash of a state and of any stored arrays: one function (worker.state)
+from worker.state import ALLOWED_KINDS as _ALLOWED_KINDS  # noqa: E402
+from worker.state import hash_arrays  # noqa: E402,F401 - re-exported: services.store.hash_arrays
 
 
 def _c(arr) -> np.ndarray:

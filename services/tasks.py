@@ -17,7 +17,6 @@ client. Task keys come from :mod:`services.keys`; every task receives its own ke
 from __future__ import annotations
 
 import functools
-import importlib
 import logging
 import os
 import time
@@ -31,7 +30,6 @@ from .store import hash_arrays, open_store
 log = logging.getLogger(__name__)
 
 # model -> (module, class) of its state type (all of them have to_dict / from_dict)
-STATE_TYPES = {"dem": ("worker.state", "RVEState"), "standin": ("worker.standin", "StandinState")}
 
 
 # CPU seconds of the task threads of this process, all tasks so far (read by the farm benchmark:
@@ -91,11 +89,10 @@ def _single_thread() -> None:
 
 
 def state_class(model: str):
-    try:
-        mod, cls = STATE_TYPES[model]
-    except KeyError:
-        raise ValueError(f"model: unknown RVE model {model!r}; known: {sorted(STATE_TYPES)}") from None
-    return getattr(importlib.import_module(mod), cls)
+    """The state type of ``model`` (the one registry, ``worker.models``)."""
+    from worker.models import get_state_class
+
+    return get_state_class(model)
 
 
 def load(store_url: str, model: str, key: str):

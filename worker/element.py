@@ -21,9 +21,8 @@ import time
 import numpy as np
 
 from . import rve
+from .catalog import TESTS  # noqa: E402,F401 - the element tests' one list (worker.catalog)
 from .state import RVEState
-
-TESTS = ("oedometer", "biaxial", "isochoric", "shear")
 
 
 def control_for(test: str, e: float, sigma0: float) -> dict:

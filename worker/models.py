@@ -12,6 +12,8 @@ Interface a model module must provide (see ``docs/gauss.md``):
 - ``steps_for(state, F_target, inertial_number) -> int``: the number of drive steps ``drive``
   uses when ``nsteps`` is None (a pure function), so the tangent runs of one Gauss point can be
   submitted in parallel with a step count known in advance;
+- ``STATE_CLASS``: the type of its states, with ``to_dict`` / ``from_dict`` (how the farm's
+  tasks store and load them: :func:`get_state_class`);
 - optionally ``condensed_tangent(state) -> (2, 2, 2, 2)`` for ``method = "condensed"``.
 """
 
@@ -21,7 +23,7 @@ import importlib
 from types import ModuleType
 from typing import Callable
 
-__all__ = ["MODELS", "get_drive", "get_module", "get_attr"]
+__all__ = ["MODELS", "get_drive", "get_module", "get_attr", "get_state_class"]
 
 MODELS: dict[str, str] = {
     "dem": "worker.rve:drive",
@@ -52,3 +54,8 @@ def get_drive(name: str) -> Callable:
 def get_attr(name: str, attr: str):
     """Optional function ``attr`` of model ``name``'s module, or None when it has none."""
     return getattr(get_module(name), attr, None)
+
+
+def get_state_class(name: str):
+    """The state type of the registered model ``name`` (its module's ``STATE_CLASS``)."""
+    return get_module(name).STATE_CLASS

@@ -31,6 +31,9 @@ from .types import DriveResult
 
 log = logging.getLogger(__name__)
 
+# the state type of this model (worker.models: one registry)
+STATE_CLASS = RVEState
+
 COMPONENTS = ("xx", "xy", "yx", "yy")
 _COMP_INDEX = {c: k for k, c in enumerate(COMPONENTS)}
 

@@ -52,6 +52,7 @@ from pathlib import Path
 import numpy as np
 
 from . import acoustic, element, gauss, rve
+from .catalog import LOADING_DIRECTION
 from .params import check_relax_damping, check_relax_fire
 from .state import RVEState
 
@@ -74,13 +75,8 @@ __all__ = [
 
 log = logging.getLogger(__name__)
 
-LOAD_DIRECTION = {
-    "oedometer": ((0.0, 0.0), (0.0, -1.0)),
-    "biaxial": ((0.0, 0.0), (0.0, -1.0)),
-    "isochoric": ((1.0, 0.0), (0.0, -1.0)),
-    "shear": ((0.0, 1.0), (0.0, 0.0)),
-}
-"""Loading direction of each element test (the Gauss options' fallback direction)."""
+LOAD_DIRECTION = LOADING_DIRECTION
+"""Loading direction of each element test (the Gauss options' fallback direction; worker.catalog)."""
 
 
 def _tuple_of(name, vals, typ, positive=True):

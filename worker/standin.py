@@ -446,3 +446,7 @@ def condensed_tangent(state: StandinState) -> np.ndarray:
     sliding: C_ep on the yield surface, C inside it.
     """
     return elastoplastic_tangent(state) if _at_yield(state) else elastic_tangent(state.params)
+
+
+# the state type of this model (worker.models: one registry)
+STATE_CLASS = StandinState

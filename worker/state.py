@@ -8,6 +8,7 @@ dtypes and shapes before building a state.
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 from dataclasses import dataclass
 
 import numpy as np
@@ -39,6 +40,26 @@ _ARRAYS = {
     "servo_int": ("f8", (4,)),  # PI servo integral per F component (xx, xy, yx, yy)
     "servo_target": ("f8", (4,)),  # its target stress, NaN when the component is not servoed
 }
+
+
+ALLOWED_KINDS = "biuf"  # bool, signed/unsigned integers, floats: never object arrays
+
+
+def hash_arrays(d: dict) -> str:
+    """SHA-256 of a dict of arrays (names, dtypes, shapes and bytes, sorted by name): the content
+    key of a stored state (``services.store``) and :meth:`RVEState.content_hash`. A 0-d array
+    keeps its shape ``()``."""
+    h = hashlib.sha256()
+    for k in sorted(d):
+        a = np.asarray(d[k])
+        a = a if a.flags.c_contiguous else a.copy(order="C")
+        if a.dtype.kind not in ALLOWED_KINDS:
+            raise ValueError(f"array {k!r} has dtype {a.dtype}: only numeric arrays are stored")
+        h.update(k.encode())
+        h.update(str(a.dtype).encode())
+        h.update(str(a.shape).encode())
+        h.update(a.tobytes())
+    return h.hexdigest()
 
 
 @dataclass
@@ -139,14 +160,6 @@ class RVEState:
         return cls(**kw, params=params, dem_steps=int(np.asarray(d["dem_steps"])))
 
     def content_hash(self) -> str:
-        """SHA-256 of the state's arrays (names, dtypes, shapes, bytes): equal states, equal hashes."""
-        import hashlib
-
-        hsh = hashlib.sha256()
-        for k, arr in sorted(self.to_dict().items()):
-            a = np.ascontiguousarray(arr)
-            hsh.update(k.encode())
-            hsh.update(str(a.dtype).encode())
-            hsh.update(str(a.shape).encode())
-            hsh.update(a.tobytes())
-        return hsh.hexdigest()
+        """SHA-256 of the state's arrays (names, dtypes, shapes, bytes): equal states, equal hashes;
+        the store's key of the state (:func:`hash_arrays`)."""
+        return hash_arrays(self.to_dict())

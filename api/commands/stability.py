@@ -13,9 +13,9 @@ from pathlib import Path
 
 import numpy as np
 
-from ._dem_options import add_dem_options, params_from_args
+from worker.catalog import TESTS  # noqa: E402 - the element tests' one list
 
-TESTS = ("oedometer", "biaxial", "isochoric", "shear")
+from ._dem_options import add_dem_options, params_from_args
 
 
 def register(sub) -> None:

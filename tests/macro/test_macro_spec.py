@@ -161,3 +161,31 @@ def test_the_scene_reference_in_docs_is_current():
 
     doc = Path(__file__).resolve().parents[2] / "docs" / "scene.md"
     assert doc.read_text() == reference_markdown(), "regenerate docs/scene.md (command at its top)"
+
+
+def test_the_scene_names_are_the_element_tests():
+    """macro may not import worker (the layers), so the spec spells the scene names itself: they
+    must stay the element tests of worker.catalog, the one list the DEM layer, the farm (the
+    twins, the loading directions) and the command line take."""
+    import typing
+
+    from macro.spec import SceneName
+    from worker.catalog import LOADING_DIRECTION, TESTS
+
+    assert typing.get_args(SceneName) == TESTS
+    assert tuple(LOADING_DIRECTION) == TESTS
+
+
+def test_the_two_named_sets_of_gauss_point_defaults():
+    """GaussOptions' own defaults are the paper's settings (worker.gauss.PAPER_SETTINGS); the
+    scene spec's defaults (macro.spec.TangentSpec) differ exactly where the FE2 front moved them:
+    inertial numbers ten times lower and FIRE 2.0 relaxations (docs/fe2_front.md)."""
+    from macro.spec import TangentSpec
+    from worker.gauss import PAPER_SETTINGS, GaussOptions
+
+    paper = GaussOptions()
+    assert {k: getattr(paper, k) for k in PAPER_SETTINGS} == PAPER_SETTINGS
+    scene = TangentSpec()
+    moved = {k for k in PAPER_SETTINGS if getattr(scene, k) != PAPER_SETTINGS[k]}
+    assert moved == {"inertial_iter", "inertial_tangent", "relax_fire"}
+    assert (scene.inertial_iter, scene.inertial_tangent, scene.relax_fire) == (1.5e-4, 1.5e-5, True)

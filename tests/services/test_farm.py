@@ -179,6 +179,9 @@ def test_store_round_trip_lossless_and_never_unpickles(tmp_path, prepared):
     from worker.state import RVEState
 
     assert RVEState.from_dict(back).content_hash() == st.content_hash()
+    # one content hash: the store's key of a state is the state's own hash, 0-d arrays included
+    assert any(np.ndim(v) == 0 for v in d.values())
+    assert key == st.content_hash()
     with pytest.raises(ValueError, match="numeric"):
         store.put_state({"x": np.array([object()], dtype=object)})
     # a corrupted stored state is detected by its content hash
