@@ -1,11 +1,11 @@
 """Bounds on the work a scene may ask for: the one table the service, the run manager and
 ``services.fe2.validate`` check a scene against.
 
-Each bound names a setting (``RVEFARM_<NAME>`` for ``rvefarm serve``, docs/service.md), the scene
-field it bounds (its location in a REST body), and whether the field's value must stay at or
-below it (``max``) or at or above it (``min``). Values are read from the parsed scene with the
-DEM layer's defaults filled in, so a scene that leaves a field out is checked on the value it
-will run with.
+Each bound is a setting (``RVEFARM_<NAME>`` for ``rvefarm serve``, docs/service.md) with one
+default, and bounds one or more scene fields (each with its location in a REST body) from above
+(``max``: value <= bound) or below (``min``: value >= bound). Values are read from the parsed
+scene with the DEM layer's defaults filled in, so a scene that leaves a field out is checked on
+the value it will run with; the bounds marked ``dem`` apply to DEM scenes only.
 """
 
 from __future__ import annotations
@@ -13,161 +13,160 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Any, Callable
 
-__all__ = ["Bound", "BOUNDS", "DEFAULTS", "Violation", "violations", "check"]
+__all__ = ["Bound", "Checked", "BOUNDS", "DEFAULTS", "Violation", "violations", "check"]
+
+
+@dataclass(frozen=True)
+class Checked:
+    """A scene field a bound checks."""
+
+    loc: tuple[str, ...]  # its location in a scene / REST body
+    what: str  # the field in words, for the message
+    value: Callable[[Any, Any], Any]  # (spec, DEM parameters) -> the value checked, or None
 
 
 @dataclass(frozen=True)
 class Bound:
     name: str  # the setting: Settings.<name>, RVEFARM_<NAME>
-    loc: tuple[str, ...]  # the field's location in a scene / REST body
-    what: str  # the field in words, for the message
     default: float
     kind: str  # "max": value <= bound; "min": value >= bound
-    value: Callable[[Any, Any], Any]  # (spec, dem params or None) -> the value checked, or None
     description: str
+    fields: tuple[Checked, ...]
+    dem: bool = True  # checked on DEM scenes only
 
 
 def _dem(field: str):
-    return lambda spec, p: None if p is None else getattr(p, field)
+    return lambda spec, p: getattr(p, field)
 
 
 BOUNDS: tuple[Bound, ...] = (
     Bound(
         "max_discs",
-        ("material", "dem", "n"),
-        "material.dem.n (discs per RVE)",
         5000,
         "max",
-        _dem("n"),
         "bound on material.dem.n (discs per RVE)",
+        (Checked(("material", "dem", "n"), "material.dem.n (discs per RVE)", _dem("n")),),
     ),
     Bound(
         "max_elements",
-        ("mesh", "nx"),
-        "mesh.nx * mesh.ny (elements)",
         4096,
         "max",
-        lambda s, p: s.mesh.nx * s.mesh.ny,
         "bound on mesh.nx * mesh.ny",
+        (Checked(("mesh", "nx"), "mesh.nx * mesh.ny (elements)", lambda s, p: s.mesh.nx * s.mesh.ny),),
+        dem=False,
     ),
     Bound(
         "max_steps",
-        ("loading", "steps"),
-        "loading.steps",
         10000,
         "max",
-        lambda s, p: s.loading.steps,
         "bound on loading.steps",
+        (Checked(("loading", "steps"), "loading.steps", lambda s, p: s.loading.steps),),
+        dem=False,
     ),
     Bound(
         "max_cells",
-        ("material", "cells"),
-        "material.cells (DEM cells per Gauss point)",
         16,
         "max",
-        lambda s, p: s.material.cells if p is not None else None,
         "bound on material.cells",
+        (Checked(("material", "cells"), "material.cells (DEM cells per Gauss point)", lambda s, p: s.material.cells),),
     ),
     Bound(
         "max_prep_steps",
-        ("material", "dem", "max_prep_steps"),
-        "material.dem.max_prep_steps (DEM steps of one preparation)",
         50_000_000,
         "max",
-        _dem("max_prep_steps"),
         "bound on material.dem.max_prep_steps",
+        (
+            Checked(
+                ("material", "dem", "max_prep_steps"),
+                "material.dem.max_prep_steps (DEM steps of one preparation)",
+                _dem("max_prep_steps"),
+            ),
+        ),
     ),
     Bound(
         "max_relax_steps",
-        ("material", "dem", "max_relax_steps"),
-        "material.dem.max_relax_steps (DEM steps of one relaxation)",
         10_000_000,
         "max",
-        _dem("max_relax_steps"),
         "bound on material.dem.max_relax_steps and tangent.max_relax_steps",
-    ),
-    Bound(
-        "max_relax_steps",
-        ("tangent", "max_relax_steps"),
-        "tangent.max_relax_steps (DEM steps of one relaxation)",
-        10_000_000,
-        "max",
-        lambda s, p: s.tangent.max_relax_steps if p is not None else None,
-        "bound on material.dem.max_relax_steps and tangent.max_relax_steps",
+        (
+            Checked(
+                ("material", "dem", "max_relax_steps"),
+                "material.dem.max_relax_steps (DEM steps of one relaxation)",
+                _dem("max_relax_steps"),
+            ),
+            Checked(
+                ("tangent", "max_relax_steps"),
+                "tangent.max_relax_steps (DEM steps of one relaxation)",
+                lambda s, p: s.tangent.max_relax_steps,
+            ),
+        ),
     ),
     Bound(
         "min_dem_tol",
-        ("material", "dem", "tol"),
-        "material.dem.tol (equilibrium residual of the preparation)",
         1e-10,
         "min",
-        _dem("tol"),
         "lower bound on material.dem.tol and tangent.tol (smaller tolerances cost unbounded work)",
-    ),
-    Bound(
-        "min_dem_tol",
-        ("tangent", "tol"),
-        "tangent.tol (equilibrium residual of every relaxation)",
-        1e-10,
-        "min",
-        lambda s, p: s.tangent.tol if p is not None else None,
-        "lower bound on material.dem.tol and tangent.tol (smaller tolerances cost unbounded work)",
+        (
+            Checked(
+                ("material", "dem", "tol"), "material.dem.tol (equilibrium residual of the preparation)", _dem("tol")
+            ),
+            Checked(
+                ("tangent", "tol"), "tangent.tol (equilibrium residual of every relaxation)", lambda s, p: s.tangent.tol
+            ),
+        ),
     ),
     Bound(
         "min_inertial_number",
-        ("tangent", "inertial_iter"),
-        "tangent.inertial_iter",
         1e-7,
         "min",
-        lambda s, p: s.tangent.inertial_iter if p is not None else None,
         "lower bound on the inertial numbers of the Gauss-point runs (drive steps grow as 1/I)",
-    ),
-    Bound(
-        "min_inertial_number",
-        ("tangent", "inertial_tangent"),
-        "tangent.inertial_tangent",
-        1e-7,
-        "min",
-        lambda s, p: s.tangent.inertial_tangent if p is not None else None,
-        "lower bound on the inertial numbers of the Gauss-point runs (drive steps grow as 1/I)",
+        (
+            Checked(("tangent", "inertial_iter"), "tangent.inertial_iter", lambda s, p: s.tangent.inertial_iter),
+            Checked(
+                ("tangent", "inertial_tangent"), "tangent.inertial_tangent", lambda s, p: s.tangent.inertial_tangent
+            ),
+        ),
     ),
     Bound(
         "max_newton_iter",
-        ("solver", "max_iter"),
-        "solver.max_iter (Newton iterations per step)",
         100,
         "max",
-        lambda s, p: s.solver.max_iter,
         "bound on solver.max_iter",
+        (
+            Checked(
+                ("solver", "max_iter"), "solver.max_iter (Newton iterations per step)", lambda s, p: s.solver.max_iter
+            ),
+        ),
+        dem=False,
     ),
     Bound(
         "max_cutbacks",
-        ("solver", "max_cutbacks"),
-        "solver.max_cutbacks",
         30,
         "max",
-        lambda s, p: s.solver.max_cutbacks,
         "bound on solver.max_cutbacks",
+        (Checked(("solver", "max_cutbacks"), "solver.max_cutbacks", lambda s, p: s.solver.max_cutbacks),),
+        dem=False,
     ),
 )
 
-# one default per setting
-DEFAULTS: dict[str, float] = {}
-for _b in BOUNDS:
-    DEFAULTS.setdefault(_b.name, _b.default)
-del _b
+DEFAULTS: dict[str, float] = {b.name: b.default for b in BOUNDS}
 
 
 @dataclass(frozen=True)
 class Violation:
     bound: Bound
+    field: Checked
     value: Any
     limit: float
 
     @property
+    def loc(self) -> tuple[str, ...]:
+        return self.field.loc
+
+    @property
     def message(self) -> str:
         rel = "exceeds" if self.bound.kind == "max" else "lies below"
-        return f"{self.bound.what} = {self.value} {rel} the bound {self.bound.name} = {self.limit}"
+        return f"{self.field.what} = {self.value} {rel} the bound {self.bound.name} = {self.limit}"
 
 
 def violations(spec, limits: dict | None = None, dem_params=None) -> list[Violation]:
@@ -178,14 +177,14 @@ def violations(spec, limits: dict | None = None, dem_params=None) -> list[Violat
     lim = {**DEFAULTS, **(limits or {})}
     out = []
     for b in BOUNDS:
-        if b.name not in lim or lim[b.name] is None:
+        if lim.get(b.name) is None or (b.dem and dem_params is None):
             continue
-        v = b.value(spec, dem_params)
-        if v is None:
-            continue
-        bad = v > lim[b.name] if b.kind == "max" else v < lim[b.name]
-        if bad:
-            out.append(Violation(b, v, lim[b.name]))
+        for f in b.fields:
+            v = f.value(spec, dem_params)
+            if v is None:
+                continue
+            if (v > lim[b.name]) if b.kind == "max" else (v < lim[b.name]):
+                out.append(Violation(b, f, v, lim[b.name]))
     return out
 
 

@@ -110,7 +110,7 @@ def check_limits(spec: SceneSpec, settings: Settings) -> None:
     errors: list[dict[str, Any]] = [
         {
             "type": "limit_exceeded",
-            "loc": ("body", *v.bound.loc),
+            "loc": ("body", *v.loc),
             "input": v.value,
             "msg": v.message,
             "ctx": {"bound": v.bound.name, "limit": v.limit},
