@@ -550,8 +550,7 @@ def run_scene(
         )
         store_twin_if_done()
         report(step=i, load_factor=rec.load_factor, newton_iteration=0)
-        if should_stop and should_stop():
-            raise Cancelled(run_id)
+        _stop_check()
 
     twin_stored = {"done": False}
 
@@ -593,8 +592,7 @@ def run_scene(
             self.calls = 0
 
         def evaluate(self, F, need_tangent):
-            if should_stop and should_stop():
-                raise Cancelled(run_id)
+            _stop_check()
             self.calls += 1
             r = self.inner.evaluate(F, need_tangent)
             report(newton_iteration=prog.newton_iteration + 1)
