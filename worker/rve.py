@@ -245,26 +245,16 @@ def advance(
     ctrl = (float(p.sigma0), float(tI), float(p.servo_gain_eff), float(p.servo_max_i / tI), float(p.servo_ti))
     pairs = (st.pi, st.pj, st.pn, st.pft, st.pfn)
     cancel = cancel_flag()  # set from another thread when the dask task running this is cancelled
+    # the cell and its discs (updated in place), the pair list and the contact law: both kernels
+    # take them first, and the tolerances and the cancellation flag last
+    cell = (st.s, st.v, st.a, st.b, st.w, st.wa, st.wb, st.radius, m, st.inertia, st.h, st.h_ref, pairs)
+    cell += (st.s_build, st.h_build, law)
+    checks = (float(p.servo_tol), int(p.check_every), float(p.flip_tilt), ld, cancel)
     try:
         if relax and fire:
             dt_max = p.fire_dt_max * float(np.sqrt(m.min() / p.kn))
             pi, pj, pn, pft, pfn, res = K.fire_relax(
-                st.s,
-                st.v,
-                st.a,
-                st.b,
-                st.w,
-                st.wa,
-                st.wb,
-                st.radius,
-                m,
-                st.inertia,
-                st.h,
-                st.h_ref,
-                pairs,
-                st.s_build,
-                st.h_build,
-                law,
+                *cell,
                 st.dt,
                 max(dt_max, st.dt),
                 p.skin,
@@ -276,31 +266,12 @@ def advance(
                 st.hdot,
                 int(nsteps),
                 float(tol_),
-                float(p.servo_tol),
-                int(p.check_every),
-                float(p.flip_tilt),
-                ld,
-                cancel,
+                *checks,
             )
         else:
             integ = K.GEAR if p.integrator == "gear" else K.VERLET
             pi, pj, pn, pft, pfn, res = K.advance(
-                st.s,
-                st.v,
-                st.a,
-                st.b,
-                st.w,
-                st.wa,
-                st.wb,
-                st.radius,
-                m,
-                st.inertia,
-                st.h,
-                st.h_ref,
-                pairs,
-                st.s_build,
-                st.h_build,
-                law,
+                *cell,
                 st.dt,
                 p.skin,
                 integ,
@@ -314,11 +285,7 @@ def advance(
                 int(nsteps),
                 bool(relax),
                 float(tol_),
-                float(p.servo_tol),
-                int(p.check_every),
-                float(p.flip_tilt),
-                ld,
-                cancel,
+                *checks,
             )
     finally:
         cancel_release()
