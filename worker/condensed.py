@@ -169,6 +169,26 @@ def _retained(net: ContactNetwork, nd: int, sticking: np.ndarray):
     return disc, keep_c, spin & disc
 
 
+def _numbering(disc: np.ndarray, spin: np.ndarray, nd: int):
+    """The unknowns: u_x, u_y of every retained disc but the pinned one, then r theta of the
+    spinning discs. Returns (pinned disc or -1, spinning discs, idx_u (nd, 2), idx_w (nd,), the
+    count m, the disc and the kind (0 u_x, 1 u_y, 2 r theta) of every unknown); -1: no unknown."""
+    kept = np.flatnonzero(disc)
+    pinned = int(kept[0]) if kept.size else -1
+    idx_u = -np.ones((nd, 2), dtype=np.int64)
+    movable = kept[kept != pinned]
+    idx_u[movable, 0] = 2 * np.arange(movable.size)
+    idx_u[movable, 1] = 2 * np.arange(movable.size) + 1
+    nu = 2 * movable.size
+    spinning = np.flatnonzero(spin)
+    idx_w = -np.ones(nd, dtype=np.int64)
+    idx_w[spinning] = nu + np.arange(spinning.size)
+    m = nu + spinning.size
+    dof_disc = np.concatenate([np.repeat(movable, 2), spinning]).astype(np.int64)
+    dof_kind = np.concatenate([np.tile([0, 1], movable.size), np.full(spinning.size, 2)]).astype(np.int64)
+    return pinned, spinning, idx_u, idx_w, m, dof_disc, dof_kind
+
+
 @njit(cache=True, nogil=True)
 def _assemble_kernel(ci, cj, n, t, L, fn, ft, dist, ri, rj, slide, kn, kt, mu_eff, idx_u, idx_w, Finv, m):
     """Per-contact blocks of the linearised network and their assembly (the einsum chain of
@@ -320,20 +340,7 @@ def assemble(state: RVEState, *, sliding: str = "slide"):
     disc, keep_c, spin = _retained(net, nd, ~slide_eff)
     Finv = np.linalg.inv(state.F)
 
-    # unknown numbering: u_x, u_y of every retained disc but the pinned one, then r theta of spinning discs
-    kept = np.flatnonzero(disc)
-    pinned = int(kept[0]) if kept.size else -1
-    idx_u = -np.ones((nd, 2), dtype=np.int64)
-    movable = kept[kept != pinned]
-    idx_u[movable, 0] = 2 * np.arange(movable.size)
-    idx_u[movable, 1] = 2 * np.arange(movable.size) + 1
-    nu = 2 * movable.size
-    spinning = np.flatnonzero(spin)
-    idx_w = -np.ones(nd, dtype=np.int64)
-    idx_w[spinning] = nu + np.arange(spinning.size)
-    m = nu + spinning.size
-    dof_disc = np.concatenate([np.repeat(movable, 2), spinning]).astype(np.int64)
-    dof_kind = np.concatenate([np.tile([0, 1], movable.size), np.full(spinning.size, 2)]).astype(np.int64)
+    pinned, spinning, idx_u, idx_w, m, dof_disc, dof_kind = _numbering(disc, spin, nd)
 
     c = np.flatnonzero(keep_c)
     i, j = net.i[c], net.j[c]
@@ -398,20 +405,7 @@ def assemble_reference(state: RVEState, *, sliding: str = "slide"):
     disc, keep_c, spin = _retained(net, nd, ~slide_eff)
     Finv = np.linalg.inv(state.F)
 
-    # unknown numbering: u_x, u_y of every retained disc but the pinned one, then r theta of spinning discs
-    kept = np.flatnonzero(disc)
-    pinned = int(kept[0]) if kept.size else -1
-    idx_u = -np.ones((nd, 2), dtype=np.int64)
-    movable = kept[kept != pinned]
-    idx_u[movable, 0] = 2 * np.arange(movable.size)
-    idx_u[movable, 1] = 2 * np.arange(movable.size) + 1
-    nu = 2 * movable.size
-    spinning = np.flatnonzero(spin)
-    idx_w = -np.ones(nd, dtype=np.int64)
-    idx_w[spinning] = nu + np.arange(spinning.size)
-    m = nu + spinning.size
-    dof_disc = np.concatenate([np.repeat(movable, 2), spinning]).astype(np.int64)
-    dof_kind = np.concatenate([np.tile([0, 1], movable.size), np.full(spinning.size, 2)]).astype(np.int64)
+    pinned, spinning, idx_u, idx_w, m, dof_disc, dof_kind = _numbering(disc, spin, nd)
 
     c = np.flatnonzero(keep_c)
     i, j = net.i[c], net.j[c]
