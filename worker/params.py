@@ -135,7 +135,7 @@ class DemParams:
                 raise ValueError(f"DEM parameter {f.name} must be finite, got {val}")
         if not isinstance(self.n, int) or self.n < 2:
             raise ValueError(f"DEM parameter n must be an integer >= 2, got {self.n!r}")
-        if isinstance(self.seed, bool) or not isinstance(self.seed, (int, np.integer)) or self.seed < 0:
+        if self.seed < 0:  # its type is checked above
             raise ValueError(f"DEM parameter seed must be an integer >= 0, got {self.seed!r}")
         if self.r_min <= 0.0:
             raise ValueError(f"DEM parameter r_min must be > 0, got {self.r_min}")
