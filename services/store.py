@@ -37,17 +37,13 @@ import zarr
 from zarr.core.sync import sync as zsync
 from zarr.errors import ContainsArrayError, ContainsGroupError
 
+# the content hash of a state and of any stored arrays, and the arrays' layout: one piece each
+# (worker.state)
+from worker.state import ALLOWED_KINDS as _ALLOWED_KINDS
+from worker.state import contiguous as _c
+from worker.state import hash_arrays  # noqa: F401 - re-exported: services.store.hash_arrays
+
 log = logging.getLogger(__name__)
-
-# the content hash of a state and of any stored arrays: one function (worker.state)
-from worker.state import ALLOWED_KINDS as _ALLOWED_KINDS  # noqa: E402
-from worker.state import hash_arrays  # noqa: E402,F401 - re-exported: services.store.hash_arrays
-
-
-def _c(arr) -> np.ndarray:
-    """C-contiguous array keeping its shape (np.ascontiguousarray turns 0-d into 1-d)."""
-    a = np.asarray(arr)
-    return a if a.flags.c_contiguous else a.copy(order="C")
 
 
 class OrderedWriter:

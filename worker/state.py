@@ -45,14 +45,19 @@ _ARRAYS = {
 ALLOWED_KINDS = "biuf"  # bool, signed/unsigned integers, floats: never object arrays
 
 
+def contiguous(arr) -> np.ndarray:
+    """C-contiguous array keeping its shape (np.ascontiguousarray turns 0-d into 1-d)."""
+    a = np.asarray(arr)
+    return a if a.flags.c_contiguous else a.copy(order="C")
+
+
 def hash_arrays(d: dict) -> str:
     """SHA-256 of a dict of arrays (names, dtypes, shapes and bytes, sorted by name): the content
     key of a stored state (``services.store``) and :meth:`RVEState.content_hash`. A 0-d array
     keeps its shape ``()``."""
     h = hashlib.sha256()
     for k in sorted(d):
-        a = np.asarray(d[k])
-        a = a if a.flags.c_contiguous else a.copy(order="C")
+        a = contiguous(d[k])
         if a.dtype.kind not in ALLOWED_KINDS:
             raise ValueError(f"array {k!r} has dtype {a.dtype}: only numeric arrays are stored")
         h.update(k.encode())
