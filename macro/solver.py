@@ -393,6 +393,227 @@ def _record(
     )
 
 
+@dataclass
+class _Path:
+    """Where the load stepper is: with the committed material states and the kept tangent, this
+    is everything a checkpoint holds (:data:`CHECKPOINT_KEYS`)."""
+
+    lam: float = 0.0  # committed load factor
+    dlam: float = 0.0  # the next increment
+    easy: int = 0  # easy steps in a row
+    cut_run: int = 0  # consecutive cut-backs of the step in hand
+    n_cut: int = 0
+    n_forced: int = 0
+    dem_steps: int = 0
+    step0: float = 0.0  # the step-0 residual
+    n_records: int = 0
+
+
+class _LoadStepper:
+    """Drives lambda from the committed state to 1: one attempt per :meth:`advance`, cut-back and
+    forced acceptance on failure, the increment adapted on success; its state is the checkpoint."""
+
+    def __init__(self, problem, material, opts, detq_fn, store_fields, callback, checkpoint):
+        self.problem, self.material, self.opts = problem, material, opts
+        self.detq_fn, self.store_fields = detq_fn, store_fields
+        self.callback, self.on_checkpoint = callback, checkpoint
+        self.nw = _Newton(problem, material, opts)
+        self.dlam_nom = 1.0 / problem.steps
+        self.dlam_max = opts.max_growth * self.dlam_nom  # easy stretches may grow past nominal
+        self.path = _Path(dlam=self.dlam_nom)
+        self.records: list[StepRecord] = []
+        self.committed: _State | None = None
+        self.tried: list[tuple[float, float, np.ndarray]] = []  # this step's failures: (lam1, best rho, dofs)
+        self.status, self.message = "finished", "reached load factor 1"
+
+    # ---- records and checkpoints ---------------------------------------------------------
+    def emit(self, rec: StepRecord) -> None:
+        self.path.n_records += 1
+        self.records.append(rec)
+        if self.callback is not None:
+            self.callback(rec)
+
+    def checkpoint(self) -> dict:
+        """The solver state after a committed step, as numbers and float64 arrays."""
+        p, nw, st = self.path, self.nw, self.committed
+        D = st.resp.D
+        return {
+            "lam": float(p.lam),
+            "dlam": float(p.dlam),
+            "easy": int(p.easy),
+            "cut_run": int(p.cut_run),
+            "n_cut": int(p.n_cut),
+            "dem_steps": int(p.dem_steps),
+            "step0": float(p.step0),
+            "n_forced": int(p.n_forced),
+            "n_records": int(p.n_records),
+            "n_evaluations": int(nw.n_evaluations),
+            "n_tangents": int(nw.n_tangents),
+            "D_age": int(nw.D_age),
+            "a": np.array(st.a, dtype=np.float64),
+            "P": np.array(st.resp.P, dtype=np.float64),
+            "D": None if D is None else np.array(D, dtype=np.float64),
+            "D_keep": None if nw.D_keep is None else np.array(nw.D_keep, dtype=np.float64),
+        }
+
+    def save(self) -> None:
+        if self.on_checkpoint is not None:
+            self.on_checkpoint(self.checkpoint())
+
+    # ---- the two ways to begin -----------------------------------------------------------
+    def start(self) -> None:
+        """Step 0: the material at F = I, committed, recorded and checkpointed."""
+        nw = self.nw
+        st, why, dem_steps = nw.evaluate(np.zeros(nw.cons.n_free), 0.0, True)
+        if st is None:
+            raise ValueError(f"the reference state cannot be evaluated: {why}")
+        nw.D_keep, nw.D_age = st.resp.D, 0
+        log.info("%s: step-0 residual %.3e (prestress P(I) against the boundary pressure)", self.problem.name, st.rho)
+        self.material.commit()
+        self.emit(_record(nw, st, 0, 0.0, 0.0, None, 0, self.store_fields, self.detq_fn))
+        self.path = _Path(dlam=self.dlam_nom, dem_steps=dem_steps, step0=st.rho, n_records=self.path.n_records)
+        self.committed = st
+        self.save()
+
+    def resume(self, cp: dict) -> None:
+        """Continue from a checkpoint (the material already holds the matching committed states)."""
+        missing = [k for k in CHECKPOINT_KEYS if k not in cp]
+        if missing:
+            raise ValueError(f"resume: checkpoint lacks {missing}")
+        nw = self.nw
+        self.path = _Path(
+            lam=float(cp["lam"]),
+            dlam=float(cp["dlam"]),
+            easy=int(cp["easy"]),
+            cut_run=int(cp["cut_run"]),
+            n_cut=int(cp["n_cut"]),
+            n_forced=int(cp.get("n_forced", 0)),  # checkpoints older than solver.accept_tol lack it
+            dem_steps=int(cp["dem_steps"]),
+            step0=float(cp["step0"]),
+            n_records=int(cp["n_records"]),
+        )
+        nw.n_evaluations, nw.n_tangents = int(cp["n_evaluations"]), int(cp["n_tangents"])
+        nw.D_keep = None if cp["D_keep"] is None else np.asarray(cp["D_keep"], dtype=np.float64)
+        nw.D_age = int(cp["D_age"])
+        D = None if cp["D"] is None else np.asarray(cp["D"], dtype=np.float64)
+        self.committed = nw.restore(
+            np.asarray(cp["a"], dtype=np.float64), self.path.lam, np.asarray(cp["P"], dtype=np.float64), D
+        )
+        log.info("%s: resumed at load factor %.6g (record %d)", self.problem.name, self.path.lam, self.path.n_records)
+
+    # ---- one step ------------------------------------------------------------------------
+    def advance(self) -> bool:
+        """One attempt from the committed state; False once the run has failed."""
+        p, nw = self.path, self.nw
+        p.dlam = min(p.dlam, 1.0 - p.lam)
+        lam1 = 1.0 if 1.0 - (p.lam + p.dlam) < 1e-9 * self.dlam_nom else p.lam + p.dlam
+        D_start, age_start = nw.D_keep, nw.D_age
+        att = nw.step(self.committed, p.lam, lam1)
+        p.dem_steps += att.dem_steps
+        if not att.ok:
+            nw.D_keep, nw.D_age = D_start, age_start
+            got = self._failed(att, lam1)
+            if got is None:
+                return self.status != "failed"
+            lam1, att = got
+        self._commit(att, lam1)
+        return True
+
+    def _failed(self, att: _Attempt, lam1: float):
+        """A failed attempt: cut back, or after the last cut-back force or fail. Returns the
+        forced ``(lam1, attempt)`` or None (cut back, or failed: see ``status``)."""
+        p, opts = self.path, self.opts
+        p.cut_run += 1
+        p.n_cut += 1
+        log.info(
+            "%s: step lambda %.6g -> %.6g failed (%s; best iterate %.3e); cut-back %d",
+            self.problem.name,
+            p.lam,
+            lam1,
+            att.reason,
+            att.best_rho,
+            p.cut_run,
+        )
+        if att.best_a is not None:
+            self.tried.append((lam1, att.best_rho, att.best_a))
+        if p.cut_run <= opts.max_cutbacks:
+            p.dlam *= opts.cutback_factor
+            p.easy = 0
+            return None
+        forced = _forced(self.nw, self.tried, opts.accept_tol)
+        if forced is None:
+            self.status = "failed"
+            self.message = f"step from load factor {p.lam:.6g} failed after {opts.max_cutbacks} cut-backs: {att.reason}"
+            if opts.accept_tol is not None:
+                best = min((t[1] for t in self.tried), default=float("inf"))
+                self.message += f" (best residual {best:.3e} > accept_tol {opts.accept_tol:g})"
+            log.warning("%s: %s", self.problem.name, self.message)
+            return None
+        lam1, att = forced
+        p.dem_steps += att.dem_steps
+        p.n_forced += 1
+        log.warning(
+            "%s: step to load factor %.6g accepted at residual %.3e <= accept_tol %g after %d cut-backs (%s)",
+            self.problem.name,
+            lam1,
+            att.state.rho,
+            opts.accept_tol,
+            opts.max_cutbacks,
+            "an earlier iterate than the attempt's last, within floor_tol"
+            if att.state.rho <= opts.floor_tol
+            else "not in equilibrium to floor_tol",
+        )
+        return lam1, att
+
+    def _commit(self, att: _Attempt, lam1: float) -> None:
+        """Commit an accepted attempt, record it, adapt the next increment, checkpoint."""
+        p, opts = self.path, self.opts
+        self.tried = []
+        self.material.commit()
+        self.committed = att.state
+        rec = _record(
+            self.nw, att.state, p.n_records, lam1, lam1 - p.lam, att, p.cut_run, self.store_fields, self.detq_fn
+        )
+        self.emit(rec)
+        log.info(
+            "%s: lambda=%.6g iterations=%d (%s) residuals=%s",
+            self.problem.name,
+            lam1,
+            att.iterations,
+            att.accepted_by,
+            " ".join(f"{r:.2e}" for r in att.residuals),
+        )
+        p.lam = lam1
+        p.cut_run = 0
+        p.easy = p.easy + 1 if att.iterations <= opts.easy_iterations else 0
+        if att.accepted_by == "forced":
+            p.dlam, p.easy = self.dlam_nom, 0  # a forced step: start again from the nominal increment
+        elif opts.hard_iterations is not None and att.iterations > opts.hard_iterations:
+            p.dlam = max(p.dlam * opts.cutback_factor, min(p.dlam, opts.min_fraction * self.dlam_nom))
+            p.easy = 0
+        elif p.easy >= opts.easy_steps and p.dlam < self.dlam_max:
+            p.dlam = min(p.dlam * opts.growth_factor, self.dlam_max)
+            p.easy = 0
+        self.save()
+
+    def result(self, wall_time_s: float) -> FEMResult:
+        p, nw = self.path, self.nw
+        return FEMResult(
+            scene=self.problem.name,
+            status=self.status,
+            message=self.message,
+            steps=self.records,
+            step0_residual=p.step0,
+            wall_time_s=wall_time_s,
+            n_evaluations=nw.n_evaluations,
+            n_tangents=nw.n_tangents,
+            n_cutbacks=p.n_cut,
+            dem_steps=p.dem_steps,
+            n_forced=p.n_forced,
+            options=self.opts.model_dump(mode="json"),
+        )
+
+
 def solve(
     problem: Problem,
     material: Material,
@@ -443,174 +664,11 @@ def solve(
             f"({problem.mesh.n_points} = 4 x {problem.mesh.n_elements} elements)"
         )
     t0 = time.perf_counter()
-    nw = _Newton(problem, material, opts)
-    records: list[StepRecord] = []
-
-    def emit(rec: StepRecord) -> None:
-        records.append(rec)
-        if callback is not None:
-            callback(rec)
-
-    dlam_nom = 1.0 / problem.steps
-    dlam_max = opts.max_growth * dlam_nom  # adaptive load steps: easy stretches may grow past nominal
-
-    def save(
-        committed: _State, lam: float, dlam: float, easy: int, cut_run: int, n_cut: int, dem_steps: int, step0: float
-    ) -> None:
-        if checkpoint is None:
-            return
-        D = committed.resp.D
-        checkpoint(
-            {
-                "lam": float(lam),
-                "dlam": float(dlam),
-                "easy": int(easy),
-                "cut_run": int(cut_run),
-                "n_cut": int(n_cut),
-                "dem_steps": int(dem_steps),
-                "step0": float(step0),
-                "n_forced": int(n_forced),
-                "n_records": int(n_records[0]),
-                "n_evaluations": int(nw.n_evaluations),
-                "n_tangents": int(nw.n_tangents),
-                "D_age": int(nw.D_age),
-                "a": np.array(committed.a, dtype=np.float64),
-                "P": np.array(committed.resp.P, dtype=np.float64),
-                "D": None if D is None else np.array(D, dtype=np.float64),
-                "D_keep": None if nw.D_keep is None else np.array(nw.D_keep, dtype=np.float64),
-            }
-        )
-
-    n_records = [0]
-    _emit = emit
-
-    def emit(rec: StepRecord) -> None:  # noqa: F811 - counts records for the checkpoint
-        n_records[0] += 1
-        _emit(rec)
-
+    stepper = _LoadStepper(problem, material, opts, detq_fn, store_fields, callback, checkpoint)
     if resume is None:
-        a0 = np.zeros(nw.cons.n_free)
-        st, why, dem_steps = nw.evaluate(a0, 0.0, True)
-        if st is None:
-            raise ValueError(f"the reference state cannot be evaluated: {why}")
-        nw.D_keep, nw.D_age = st.resp.D, 0
-        log.info("%s: step-0 residual %.3e (prestress P(I) against the boundary pressure)", problem.name, st.rho)
-        material.commit()
-        emit(_record(nw, st, 0, 0.0, 0.0, None, 0, store_fields, detq_fn))
-        step0 = st.rho
-        committed = st
-        lam = 0.0
-        dlam = dlam_nom
-        easy = cut_run = n_cut = n_forced = 0
-        save(committed, lam, dlam, easy, cut_run, n_cut, dem_steps, step0)
+        stepper.start()
     else:
-        missing = [k for k in CHECKPOINT_KEYS if k not in resume]
-        if missing:
-            raise ValueError(f"resume: checkpoint lacks {missing}")
-        lam, dlam = float(resume["lam"]), float(resume["dlam"])
-        easy, cut_run, n_cut = int(resume["easy"]), int(resume["cut_run"]), int(resume["n_cut"])
-        n_forced = int(resume.get("n_forced", 0))  # checkpoints older than solver.accept_tol lack it
-        dem_steps, step0 = int(resume["dem_steps"]), float(resume["step0"])
-        n_records[0] = int(resume["n_records"])
-        nw.n_evaluations, nw.n_tangents = int(resume["n_evaluations"]), int(resume["n_tangents"])
-        nw.D_keep = None if resume["D_keep"] is None else np.asarray(resume["D_keep"], dtype=np.float64)
-        nw.D_age = int(resume["D_age"])
-        D = None if resume["D"] is None else np.asarray(resume["D"], dtype=np.float64)
-        committed = nw.restore(
-            np.asarray(resume["a"], dtype=np.float64), lam, np.asarray(resume["P"], dtype=np.float64), D
-        )
-        log.info("%s: resumed at load factor %.6g (record %d)", problem.name, lam, n_records[0])
-
-    status, message = "finished", "reached load factor 1"
-    tried: list[tuple[float, float, np.ndarray]] = []  # (lam1, best residual, its dofs) of this step's failures
-    while lam < 1.0:
-        dlam = min(dlam, 1.0 - lam)
-        lam1 = 1.0 if 1.0 - (lam + dlam) < 1e-9 * dlam_nom else lam + dlam
-        D_start, age_start = nw.D_keep, nw.D_age
-        att = nw.step(committed, lam, lam1)
-        dem_steps += att.dem_steps
-        if not att.ok:
-            cut_run += 1
-            n_cut += 1
-            nw.D_keep, nw.D_age = D_start, age_start
-            log.info(
-                "%s: step lambda %.6g -> %.6g failed (%s; best iterate %.3e); cut-back %d",
-                problem.name,
-                lam,
-                lam1,
-                att.reason,
-                att.best_rho,
-                cut_run,
-            )
-            if att.best_a is not None:
-                tried.append((lam1, att.best_rho, att.best_a))
-            if cut_run > opts.max_cutbacks:
-                forced = _forced(nw, tried, opts.accept_tol)
-                if forced is not None:
-                    lam1, att = forced
-                    dem_steps += att.dem_steps
-                    n_forced += 1
-                    log.warning(
-                        "%s: step to load factor %.6g accepted at residual %.3e <= accept_tol %g "
-                        "after %d cut-backs (%s)",
-                        problem.name,
-                        lam1,
-                        att.state.rho,
-                        opts.accept_tol,
-                        opts.max_cutbacks,
-                        "an earlier iterate than the attempt's last, within floor_tol"
-                        if att.state.rho <= opts.floor_tol
-                        else "not in equilibrium to floor_tol",
-                    )
-                else:
-                    status = "failed"
-                    message = (
-                        f"step from load factor {lam:.6g} failed after {opts.max_cutbacks} cut-backs: {att.reason}"
-                    )
-                    if opts.accept_tol is not None:
-                        best = min((t[1] for t in tried), default=float("inf"))
-                        message += f" (best residual {best:.3e} > accept_tol {opts.accept_tol:g})"
-                    log.warning("%s: %s", problem.name, message)
-                    break
-            else:
-                dlam *= opts.cutback_factor
-                easy = 0
-                continue
-        tried = []
-        material.commit()
-        committed = att.state
-        emit(_record(nw, committed, n_records[0], lam1, lam1 - lam, att, cut_run, store_fields, detq_fn))
-        log.info(
-            "%s: lambda=%.6g iterations=%d (%s) residuals=%s",
-            problem.name,
-            lam1,
-            att.iterations,
-            att.accepted_by,
-            " ".join(f"{r:.2e}" for r in att.residuals),
-        )
-        lam = lam1
-        cut_run = 0
-        easy = easy + 1 if att.iterations <= opts.easy_iterations else 0
-        if att.accepted_by == "forced":
-            dlam, easy = dlam_nom, 0  # a forced step: start again from the nominal increment
-        elif opts.hard_iterations is not None and att.iterations > opts.hard_iterations:
-            dlam = max(dlam * opts.cutback_factor, min(dlam, opts.min_fraction * dlam_nom))
-            easy = 0
-        elif easy >= opts.easy_steps and dlam < dlam_max:
-            dlam = min(dlam * opts.growth_factor, dlam_max)
-            easy = 0
-        save(committed, lam, dlam, easy, cut_run, n_cut, dem_steps, step0)
-    return FEMResult(
-        scene=problem.name,
-        status=status,
-        message=message,
-        steps=records,
-        step0_residual=step0,
-        wall_time_s=time.perf_counter() - t0,
-        n_evaluations=nw.n_evaluations,
-        n_tangents=nw.n_tangents,
-        n_cutbacks=n_cut,
-        dem_steps=dem_steps,
-        n_forced=n_forced,
-        options=opts.model_dump(mode="json"),
-    )
+        stepper.resume(resume)
+    while stepper.path.lam < 1.0 and stepper.advance():
+        pass
+    return stepper.result(time.perf_counter() - t0)
