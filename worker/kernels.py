@@ -720,42 +720,7 @@ def _sigma(stress, h, sig):
 
 
 @njit(cache=True, nogil=True, error_model="numpy")
-def advance(
-    s,
-    v,
-    a,
-    b,
-    w,
-    wa,
-    wb,
-    radius,
-    mass,
-    inertia,
-    h,
-    h_ref,
-    pairs,
-    s_build,
-    h_build,
-    law,
-    dt,
-    skin,
-    integrator,
-    mode,
-    F_start,
-    F_end,
-    target,
-    ctrl,
-    sint,
-    hdot_out,
-    nsteps,
-    relax,
-    tol,
-    servo_tol,
-    check_every,
-    flip_thresh,
-    relax_damping,
-    cancel,
-):
+def advance(discs, props, cell, pairs, law, control, run, checks):
     """Integrate the cell for up to ``nsteps`` steps at a fixed time step, in compiled code.
 
     Drive (``relax`` false): prescribed components of F go linearly from F_start to F_end over
@@ -768,14 +733,33 @@ def advance(
     equilibrium test: the residuals are those of the undamped contact forces. (FIRE relaxations:
     :func:`fire_relax`.)
 
-    Structured arguments: ``pairs`` = (pi, pj, pn, pft, pfn), the pair list and its history;
-    ``law`` = (kn, kt, eta_fac, mu, attractive), the contact law; ``ctrl`` = (sigma0, t_inertial,
-    gain, max_rate, t_integral), the servo. Arrays s, v, a, b (N,2), w, wa, wb (N,), h, h_ref
-    (2,2), s_build (N,2), h_build (2,2) are updated in place. The pair list may be rebuilt, so the
-    (possibly new) arrays pi, pj, pn, pft, pfn are returned with a results vector (see RES_*).
-    ``hdot_out`` (2,2) receives the cell rate of the last step (the affine velocity field enters
-    the dashpots of the stored state).
+    Arguments, as tuples (numba passes them by reference; unpacked at the top, no cost):
+
+    - ``discs`` = (s, v, a, b, w, wa, wb): positions (scaled), velocities and the integrator's
+      derivatives, (N,2) and (N,), updated in place;
+    - ``props`` = (radius, mass, inertia), (N,);
+    - ``cell`` = (h, h_ref, s_build, h_build): the cell (2,2), its reference, the positions and
+      cell at the last list build, updated in place;
+    - ``pairs`` = (pi, pj, pn, pft, pfn): the pair list and its history;
+    - ``law`` = (kn, kt, eta_fac, mu, attractive): the contact law;
+    - ``control`` = (mode, F_start, F_end, target, ctrl, sint, hdot_out): per component of F
+      prescribed or servoed, its values, the servo (``ctrl`` = (sigma0, t_inertial, gain,
+      max_rate, t_integral)) and its integral (4,) updated in place; ``hdot_out`` (2,2) receives
+      the cell rate of the last step (the affine velocity field enters the dashpots of the
+      stored state);
+    - ``run`` = (dt, skin, integrator, nsteps, relax, tol);
+    - ``checks`` = (servo_tol, check_every, flip_thresh, relax_damping, cancel): the tolerances,
+      the check interval, the cell-flip threshold, the local damping and the cancellation flag.
+
+    The pair list may be rebuilt, so the (possibly new) arrays pi, pj, pn, pft, pfn are returned
+    with a results vector (see RES_*).
     """
+    s, v, a, b, w, wa, wb = discs
+    radius, mass, inertia = props
+    h, h_ref, s_build, h_build = cell
+    servo_tol, check_every, flip_thresh, relax_damping, cancel = checks
+    mode, F_start, F_end, target, ctrl, sint, hdot_out = control
+    dt, skin, integrator, nsteps, relax, tol = run
     pi, pj, pn, pft, pfn = pairs
     kn, kt, eta_fac, mu, attractive = law
     sigma0 = ctrl[0]
@@ -1006,40 +990,7 @@ def advance(
 
 
 @njit(cache=True, nogil=True, error_model="numpy")
-def fire_relax(
-    s,
-    v,
-    a,
-    b,
-    w,
-    wa,
-    wb,
-    radius,
-    mass,
-    inertia,
-    h,
-    h_ref,
-    pairs,
-    s_build,
-    h_build,
-    law,
-    dt0,
-    dt_max,
-    skin,
-    mode,
-    F_end,
-    target,
-    ctrl,
-    sint,
-    hdot_out,
-    nsteps,
-    tol,
-    servo_tol,
-    check_every,
-    flip_thresh,
-    relax_damping,
-    cancel,
-):
+def fire_relax(discs, props, cell, pairs, law, control, run, checks):
     """FIRE 2.0 relaxation (Guenole et al. 2020, algorithm 2, semi-implicit Euler) at fixed
     prescribed F (servo components active), up to ``nsteps`` steps, entirely in compiled code.
 
@@ -1060,9 +1011,17 @@ def fire_relax(
     tangential springs advance by k_t v_t dt with the adapted dt). The relaxation stops at the first check (every
     ``check_every`` steps) where R_f < tol, R_t < tol and the servo error < servo_tol, or after
     FIRE_N_NEG_MAX uphill steps in a row (status 1, as the step cap). At the end a = f / m and
-    wa = t / I at the final state, b = wb = 0, so a drive goes on from it at its own dt. Arguments as :func:`advance`; ``relax_damping`` (local damping) acts on the forces
+    wa = t / I at the final state, b = wb = 0, so a drive goes on from it at its own dt. Arguments as :func:`advance`, with ``control``
+    = (mode, F_end, target, ctrl, sint, hdot_out) and ``run`` = (dt0, dt_max, skin, nsteps, tol);
+    ``relax_damping`` (local damping) acts on the forces
     of the velocity update, after the power is taken.
     """
+    s, v, a, b, w, wa, wb = discs
+    radius, mass, inertia = props
+    h, h_ref, s_build, h_build = cell
+    servo_tol, check_every, flip_thresh, relax_damping, cancel = checks
+    mode, F_end, target, ctrl, sint, hdot_out = control
+    dt0, dt_max, skin, nsteps, tol = run
     pi, pj, pn, pft, pfn = pairs
     kn, kt, eta_fac, mu, attractive = law
     sigma0 = ctrl[0]

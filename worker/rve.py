@@ -245,48 +245,23 @@ def advance(
     ctrl = (float(p.sigma0), float(tI), float(p.servo_gain_eff), float(p.servo_max_i / tI), float(p.servo_ti))
     pairs = (st.pi, st.pj, st.pn, st.pft, st.pfn)
     cancel = cancel_flag()  # set from another thread when the dask task running this is cancelled
-    # the cell and its discs (updated in place), the pair list and the contact law: both kernels
-    # take them first, and the tolerances and the cancellation flag last
-    cell = (st.s, st.v, st.a, st.b, st.w, st.wa, st.wb, st.radius, m, st.inertia, st.h, st.h_ref, pairs)
-    cell += (st.s_build, st.h_build, law)
+    # the discs and the cell (updated in place), the pair list and the contact law, and the
+    # tolerances with the cancellation flag: the same for both kernels (worker.kernels.advance)
+    discs = (st.s, st.v, st.a, st.b, st.w, st.wa, st.wb)
+    props = (st.radius, m, st.inertia)
+    cell = (st.h, st.h_ref, st.s_build, st.h_build)
     checks = (float(p.servo_tol), int(p.check_every), float(p.flip_tilt), ld, cancel)
     try:
         if relax and fire:
             dt_max = p.fire_dt_max * float(np.sqrt(m.min() / p.kn))
-            pi, pj, pn, pft, pfn, res = K.fire_relax(
-                *cell,
-                st.dt,
-                max(dt_max, st.dt),
-                p.skin,
-                mode,
-                F_end,
-                target,
-                ctrl,
-                st.servo_int,
-                st.hdot,
-                int(nsteps),
-                float(tol_),
-                *checks,
-            )
+            control = (mode, F_end, target, ctrl, st.servo_int, st.hdot)
+            run = (st.dt, max(dt_max, st.dt), p.skin, int(nsteps), float(tol_))
+            pi, pj, pn, pft, pfn, res = K.fire_relax(discs, props, cell, pairs, law, control, run, checks)
         else:
             integ = K.GEAR if p.integrator == "gear" else K.VERLET
-            pi, pj, pn, pft, pfn, res = K.advance(
-                *cell,
-                st.dt,
-                p.skin,
-                integ,
-                mode,
-                F0,
-                F_end,
-                target,
-                ctrl,
-                st.servo_int,
-                st.hdot,
-                int(nsteps),
-                bool(relax),
-                float(tol_),
-                *checks,
-            )
+            control = (mode, F0, F_end, target, ctrl, st.servo_int, st.hdot)
+            run = (st.dt, p.skin, integ, int(nsteps), bool(relax), float(tol_))
+            pi, pj, pn, pft, pfn, res = K.advance(discs, props, cell, pairs, law, control, run, checks)
     finally:
         cancel_release()
     st.pi, st.pj, st.pn, st.pft, st.pfn = pi, pj, pn, pft, pfn
