@@ -290,6 +290,24 @@ def change_solver(store: RunStore, run_id: str, changes: dict) -> SceneSpec:
     return spec
 
 
+@dataclass(frozen=True)
+class Fence:
+    """A driver's claim on a run (fencing): the epoch of its lock, and a check that the lock is
+    still its own. Every commit, checkpoint and status a driver writes is preceded by the check;
+    a driver that has lost the run stops (:class:`Lost`) without writing."""
+
+    epoch: int
+    owns: Callable[[], bool]
+
+    def check(self, run_id: str) -> None:
+        if not self.owns():
+            raise Lost(run_id)
+
+
+class Lost(Stopped):
+    """Another driver holds the run's lock now: stop, write nothing."""
+
+
 def run_scene(
     spec: SceneSpec | dict,
     store: RunStore,
@@ -299,6 +317,7 @@ def run_scene(
     resume: bool = False,
     progress: Callable[[Progress], None] | None = None,
     should_stop: Callable[[], bool] | None = None,
+    fence: Fence | None = None,
 ) -> dict:
     """Run (or resume) an FE2 scene; returns the result dict (also stored in the run's attributes).
 
@@ -316,6 +335,13 @@ def run_scene(
         Called with a :class:`Progress` after every material evaluation and committed step.
     should_stop : callable, optional
         Polled between evaluations; True cancels the run (raises :class:`Cancelled`).
+    fence : Fence, optional
+        The driver's lock on the run (a service): checked before every write of the run; its
+        epoch is written with every committed step (history ``driver_epoch``).
+
+    A failure in any phase (the samples' preparation, the store, the solver) is recorded as
+    ``failed`` with its reason; a cancel in any phase as ``cancelled``; a :class:`Stopped`
+    records nothing.
     """
     t_start = time.perf_counter()
     if resume:
@@ -326,158 +352,254 @@ def run_scene(
         spec = validate(spec)
         run_id = run_id or new_run_id(spec.name)
         store.create_run(run_id, spec.model_dump(mode="json", by_alias=True), {"name": spec.name, "scene": spec.scene})
-    executor = executor or SerialExecutor()
-    problem = problem_from_spec(spec)
-    n = problem.mesh.n_points
-    store.update_run(run_id, status="running", steps=spec.loading.steps, n_points=n, error=None)
-    prog = Progress(steps=spec.loading.steps)
-    attrs = store.run_attrs(run_id)
-    wall_before = float(attrs.get("wall_time_s", 0.0)) if resume else 0.0
-    counts0 = (
-        attrs.get("tasks", {"submitted": 0, "deduplicated": 0, "retried": 0})
-        if resume
-        else {"submitted": 0, "deduplicated": 0, "retried": 0}
-    )
+    if fence is not None:
+        fence.check(run_id)
+    run = _SceneRun(spec, store, run_id, executor or SerialExecutor(), resume, progress, should_stop, fence, t_start)
+    return run.execute()
 
-    def totals() -> dict:
+
+class _SceneRun:
+    """One drive of a run, in phases: :meth:`samples`, :meth:`start_twin`, :meth:`material`,
+    :meth:`drive` (the solver, with :meth:`on_record` and :meth:`on_checkpoint` writing through
+    the run's ordered writer) and :meth:`finish`. :meth:`execute` runs them in one ``try``."""
+
+    def __init__(self, spec, store, run_id, executor, resume, progress, should_stop, fence, t_start):
+        self.spec, self.store, self.run_id, self.executor = spec, store, run_id, executor
+        self.resume, self.progress, self.should_stop, self.fence = resume, progress, should_stop, fence
+        self.t_start = t_start
+        self.dem = spec.material.kind == "dem"
+        self.epoch = 0 if fence is None else int(fence.epoch)
+        self.wall_before = 0.0
+        self.counts0 = {"submitted": 0, "deduplicated": 0, "retried": 0}
+        self.prog = Progress(steps=spec.loading.steps)
+        self.attrs: dict = {}
+        self.twin_handle = None
+        self.twin_stored = False
+        self.sample_keys: list[str] = []
+        self.writer: OrderedWriter | None = None
+        self.flush_s = 0.0
+
+    # ---- bookkeeping ---------------------------------------------------------------------
+    def wall(self) -> float:
+        return self.wall_before + time.perf_counter() - self.t_start
+
+    def totals(self) -> dict:
         """Task counts of this run, those before a resume included."""
-        c = executor.counts
+        c, c0 = self.executor.counts, self.counts0
         return {
-            "submitted": c.submitted + counts0["submitted"],
-            "deduplicated": c.deduplicated + counts0["deduplicated"],
-            "retried": c.retried + counts0["retried"],
+            "submitted": c.submitted + c0["submitted"],
+            "deduplicated": c.deduplicated + c0["deduplicated"],
+            "retried": c.retried + c0["retried"],
         }
 
-    def report(**kw):
+    def report(self, **kw) -> None:
         for k, v in kw.items():
-            setattr(prog, k, v)
-        prog.tasks = {"done": executor.counts.done + counts0.get("done", 0), **totals()}
-        if progress:
-            progress(prog)
+            setattr(self.prog, k, v)
+        self.prog.tasks = {"done": self.executor.counts.done + self.counts0.get("done", 0), **self.totals()}
+        if self.progress:
+            self.progress(self.prog)
 
-    executor.on_progress = lambda c: report()
+    def stop_check(self) -> None:
+        if self.should_stop and self.should_stop():
+            raise Cancelled(self.run_id)
 
-    def _stop_check() -> None:
-        if should_stop and should_stop():
-            raise Cancelled(run_id)
+    def check_fence(self) -> None:
+        if self.fence is not None:
+            self.fence.check(self.run_id)
 
-    executor.should_stop = _stop_check  # checked while the executor waits for its tasks
+    def update_status(self, **attrs) -> None:
+        """A status the run's driver records (fenced: nothing if the run is another's now)."""
+        if self.fence is None or self.fence.owns():
+            self.store.update_run(self.run_id, **attrs)
 
-    # ---- samples
-    dem = spec.material.kind == "dem"
-    twin_handle = None
-    sample_keys: list[str] = []
-    prep_steps = 0
-    if dem:
-        params = dem_params(spec)
+    # ---- the phases ----------------------------------------------------------------------
+    def execute(self) -> dict:
+        ex = self.executor
+        try:
+            self.open()
+            self.samples()
+            self.start_twin()
+            material, resume_dict = self.material()
+            result = self.drive(material, resume_dict)
+        except Cancelled:
+            ex.cancel()
+            self.close_writer()
+            self.update_status(status="cancelled", wall_time_s=self.wall())
+            raise
+        except Stopped:  # the caller stops the run and says what it is now (resumable, or not its own)
+            ex.cancel()
+            self.close_writer()
+            raise
+        except Exception as exc:
+            ex.cancel()
+            self.close_writer()
+            self.update_status(status="failed", error=f"{type(exc).__name__}: {exc}", wall_time_s=self.wall())
+            raise
+        finally:
+            ex.on_progress = None  # the run's progress callback is not kept by the executor
+            ex.should_stop = None
+        return self.finish(result)
+
+    def open(self) -> None:
+        """The run marked running; progress, counters and the stop check wired to the executor."""
+        spec, store, run_id = self.spec, self.store, self.run_id
+        self.problem = problem_from_spec(spec)
+        self.n = self.problem.mesh.n_points
+        store.update_run(run_id, status="running", steps=spec.loading.steps, n_points=self.n, error=None)
+        self.attrs = store.run_attrs(run_id)
+        if self.resume:
+            self.wall_before = float(self.attrs.get("wall_time_s", 0.0))
+            self.counts0 = self.attrs.get("tasks", self.counts0)
+        self.executor.on_progress = lambda c: self.report()
+        self.executor.should_stop = self.stop_check  # checked while the executor waits for its tasks
+
+    def samples(self) -> None:
+        """The run's samples: from its attributes (a resume), or prepared (cached in the store by
+        their parameters) and copied with the run's DEM parameters."""
+        if not self.dem:
+            return
+        spec, store, run_id, attrs = self.spec, self.store, self.run_id, self.attrs
+        params = self.params = dem_params(spec)
         if "samples" in attrs:
-            sample_keys = list(attrs["samples"])
-            prep_steps = int(attrs.get("prep_dem_steps", 0))
-        else:
-            seeds = cell_seeds(spec, params.seed, n)
-            uniq = sorted(set(seeds))
-            from .executor import Job
+            self.sample_keys = list(attrs["samples"])
+            return
+        seeds = cell_seeds(spec, params.seed, self.n)
+        uniq = sorted(set(seeds))
+        from .executor import Job
 
-            jobs = {}
-            by_seed = {}
-            known = store.prepared()
-            for s in uniq:
-                pj = params.replace(seed=s).to_json()
-                key = sample_key(pj)
-                hit = known.get(key)
-                if hit is not None and store.has_state(hit["state_key"]):
-                    by_seed[s] = {**hit, "dem_steps": 0, "reused": True}  # prepared by an earlier run
-                else:
-                    jobs[s] = Job(key, prepare_task, (store.url, pj))
-            if jobs:
-                res = executor.run(list(jobs.values()))
-                for s, j in jobs.items():
-                    by_seed[s] = res[j.key]
-                    store.add_prepared(j.key, res[j.key])
-            for s, r in by_seed.items():
-                if not r["converged"]:
-                    log.warning("sample seed %d: preparation ended at R = %.3g", s, r["residual"])
-            # the run's copies of the prepared samples, with the run's DEM parameters
-            run_keys = {s: run_sample(store, by_seed[s]["state_key"], params.replace(seed=s)) for s in uniq}
-            sample_keys = [run_keys[s] for s in seeds]
-            prep_steps = sum(r["dem_steps"] for r in by_seed.values())
-            store.update_run(
-                run_id,
-                samples=sample_keys,
-                prep_dem_steps=prep_steps,
-                preparation={str(s): {k: v for k, v in r.items() if k != "state_key"} for s, r in by_seed.items()},
-            )
-        if spec.farm.twin and "twin" not in attrs:
-            tkey = (
-                "twin-"
-                + hash_arrays(
-                    {
-                        "k": np.frombuffer(
-                            (
-                                sample_keys[0] + spec.scene + repr(spec.loading.strain) + str(spec.farm.twin_points)
-                            ).encode(),
-                            dtype=np.uint8,
-                        )
-                    }
-                )[:24]
-            )
-            twin_handle = executor.background(
-                tkey,
-                twin_task,
-                store.url,
-                sample_keys[0],
-                TWIN_TEST[spec.scene],
-                spec.loading.strain,
-                spec.farm.twin_points,
-            )
+        jobs = {}
+        by_seed = {}
+        known = store.prepared()
+        for s in uniq:
+            pj = params.replace(seed=s).to_json()
+            key = sample_key(pj)
+            hit = known.get(key)
+            if hit is not None and store.has_state(hit["state_key"]):
+                by_seed[s] = {**hit, "dem_steps": 0, "reused": True}  # prepared by an earlier run
+            else:
+                jobs[s] = Job(key, prepare_task, (store.url, pj))
+        if jobs:
+            res = self.executor.run(list(jobs.values()))
+            for s, j in jobs.items():
+                by_seed[s] = res[j.key]
+                store.add_prepared(j.key, res[j.key])
+        for s, r in by_seed.items():
+            if not r["converged"]:
+                log.warning("sample seed %d: preparation ended at R = %.3g", s, r["residual"])
+        # the run's copies of the prepared samples, with the run's DEM parameters
+        run_keys = {s: run_sample(store, by_seed[s]["state_key"], params.replace(seed=s)) for s in uniq}
+        self.sample_keys = [run_keys[s] for s in seeds]
+        self.check_fence()
+        store.update_run(
+            run_id,
+            samples=self.sample_keys,
+            prep_dem_steps=sum(r["dem_steps"] for r in by_seed.values()),
+            preparation={str(s): {k: v for k, v in r.items() if k != "state_key"} for s, r in by_seed.items()},
+        )
 
-    # ---- material and resume
-    cp = usable_checkpoint(store, run_id, dem) if resume else None
-    if resume and cp is None and dem:
-        lost = store.missing_states(sample_keys)
-        if lost:
-            raise ValueError(
-                f"store: run {run_id} has no checkpoint to resume from and its sample state "
-                f"{lost[0]} is not in the store"
-            )
-    if dem:
-        if cp is not None:
+    def start_twin(self) -> None:
+        """The direct-DEM twin on the first sample, in the background (unless stored already)."""
+        spec = self.spec
+        if not self.dem or not spec.farm.twin or "twin" in self.attrs:
+            return
+        sk = self.sample_keys[0]
+        name = (sk + spec.scene + repr(spec.loading.strain) + str(spec.farm.twin_points)).encode()
+        tkey = "twin-" + hash_arrays({"k": np.frombuffer(name, dtype=np.uint8)})[:24]
+        self.twin_handle = self.executor.background(
+            tkey,
+            twin_task,
+            self.store.url,
+            sk,
+            TWIN_TEST[spec.scene],
+            spec.loading.strain,
+            spec.farm.twin_points,
+        )
+
+    def material(self) -> tuple[Material, dict | None]:
+        """The material (farmed, from the checkpoint's committed states on a resume) and the
+        solver's resume state; the histories past the checkpoint are cut."""
+        spec, store, run_id, dem = self.spec, self.store, self.run_id, self.dem
+        cp = usable_checkpoint(store, run_id, dem) if self.resume else None
+        if self.resume and cp is None and dem:
+            lost = store.missing_states(self.sample_keys)
+            if lost:
+                raise ValueError(
+                    f"store: run {run_id} has no checkpoint to resume from and its sample state "
+                    f"{lost[0]} is not in the store"
+                )
+        if not dem:
+            material = analytic_material(spec, self.n)
+        elif cp is not None:
             _, arrays, cattrs = cp
-            material: Material = farm_material(
+            material = farm_material(
                 spec,
-                executor,
+                self.executor,
                 store.url,
                 cattrs["committed_keys"],
                 F_committed=arrays["mat_F_committed"],
                 F_prev=arrays["mat_F_prev"],
             )
         else:
-            material = farm_material(spec, executor, store.url, sample_keys)
-    else:
-        material = analytic_material(spec, n)
-    resume_dict = None
-    if cp is not None:
-        step_cp, arrays, cattrs = cp
-        resume_dict = dict(cattrs["scalars"])
-        for k in ("a", "P", "D", "D_keep"):
-            resume_dict[k] = arrays[k] if cattrs["present"][k] else None
-        store.truncate_history(run_id, int(resume_dict["n_records"]))
-        log.info("run %s: resuming after record %d", run_id, resume_dict["n_records"] - 1)
-    elif resume:
-        store.truncate_history(run_id, 0)
+            material = farm_material(spec, self.executor, store.url, self.sample_keys)
+        resume_dict = None
+        if cp is not None:
+            _, arrays, cattrs = cp
+            resume_dict = dict(cattrs["scalars"])
+            for k in ("a", "P", "D", "D_keep"):
+                resume_dict[k] = arrays[k] if cattrs["present"][k] else None
+            self.check_fence()
+            store.truncate_history(run_id, int(resume_dict["n_records"]))
+            log.info("run %s: resuming after record %d", run_id, resume_dict["n_records"] - 1)
+        elif self.resume:
+            self.check_fence()
+            store.truncate_history(run_id, 0)
+        return material, resume_dict
 
-    ref_detq = store.history(run_id, "detq_min")
-    ref_detq = None if ref_detq is None or ref_detq.shape[0] == 0 else ref_detq[0]
-    ref_holder = {"ref": ref_detq}
-    last_index = {"i": -1}
-    kept = store.history(run_id, "accepted_at_noise")  # the rows kept by a resume (truncated above)
-    at_noise = {"n": 0 if kept is None else int(np.sum(kept))}
-    steps_seen = {"n": 0, "t": 0.0, "a": 0.0, "f": 0.0}
+    def drive(self, material: Material, resume_dict: dict | None):
+        """The macro Newton driver on the material; every committed step and checkpoint written
+        in order by the run's writer, all of them in the store when it returns."""
+        store, run_id = self.store, self.run_id
+        self.mat = material
+        ref = store.history(run_id, "detq_min")
+        self.ref_detq = None if ref is None or ref.shape[0] == 0 else ref[0]
+        kept = store.history(run_id, "accepted_at_noise")  # the rows kept by a resume (truncated above)
+        self.at_noise = 0 if kept is None else int(np.sum(kept))
+        self.seen = {"n": 0, "t": 0.0, "a": 0.0, "f": 0.0}  # the material's running totals at the last record
+        watched = _Watch(material, self)
+        if not hasattr(material, "recorded_tangent"):
+            watched.recorded_tangent = None  # an analytic material: the solver records Newton's D
+        self.writer = OrderedWriter()
+        result = solve(
+            self.problem,
+            watched,
+            self.spec.solver,
+            store_fields=True,
+            callback=self.on_record,
+            checkpoint=self.on_checkpoint,
+            resume=resume_dict,
+        )
+        t_flush = time.perf_counter()
+        self.writer.close()  # every committed step's rows and checkpoint in the store
+        self.flush_s = time.perf_counter() - t_flush  # what was still queued when the solver returned
+        # the last step's futures (its committed states, stored now) are let go: the workers free
+        # them now, not when the garbage collector breaks the executor's cycle with this run
+        self.executor.release()
+        return result
 
-    def on_record(rec) -> None:
-        i = rec.index
-        last_index["i"] = i
-        # one row of every history, written together (one round trip to the store)
+    def close_writer(self) -> None:
+        if self.writer is not None:
+            _close_quietly(self.writer)
+
+    def _delta(self, name: str, attr: str, kind=float):
+        """The material's running total ``attr`` since the last record."""
+        total = kind(getattr(self.mat, attr, 0))
+        d = total - self.seen[name]
+        self.seen[name] = total
+        return d
+
+    def on_record(self, rec) -> None:
+        """A committed step: one row of every history and the run's progress, written together."""
+        spec, i = self.spec, rec.index
         row = {
             "load": np.float64(rec.load_factor * spec.loading.strain),
             "load_factor": np.float64(rec.load_factor),
@@ -495,177 +617,144 @@ def run_scene(
         rr = np.asarray(rec.residuals, dtype=np.float64)[:MAX_RESIDUALS]
         res[: rr.size] = rr
         row["residual"] = res
-        total = int(getattr(material, "dem_steps", 0))
-        row["dem_steps"] = np.int64(total - steps_seen["n"])
-        steps_seen["n"] = total
-        tt = float(getattr(material, "task_time_s", 0.0))
-        row["task_time_s"] = np.float64(tt - steps_seen["t"])
-        steps_seen["t"] = tt
-        ta = float(getattr(material, "task_total_s", 0.0))
-        row["task_total_s"] = np.float64(ta - steps_seen["a"])
-        steps_seen["a"] = ta
-        tf = float(getattr(material, "farm_call_s", 0.0))
-        row["farm_call_s"] = np.float64(tf - steps_seen["f"])
-        steps_seen["f"] = tf
+        row["dem_steps"] = np.int64(self._delta("n", "dem_steps", int))
+        row["task_time_s"] = np.float64(self._delta("t", "task_time_s"))
+        row["task_total_s"] = np.float64(self._delta("a", "task_total_s"))
+        row["farm_call_s"] = np.float64(self._delta("f", "farm_call_s"))
         if rec.D is not None:
             row["D"] = rec.D
-            rows = detq_rows(rec.F, rec.P, rec.D, ref_holder["ref"])
-            if ref_holder["ref"] is None:
-                ref_holder["ref"] = rows["detq_min"]
+            rows = detq_rows(rec.F, rec.P, rec.D, self.ref_detq)
+            if self.ref_detq is None:
+                self.ref_detq = rows["detq_min"]
             row.update(rows)
-            tinfo = getattr(material, "last_tangent_info", {}) or {}
+            tinfo = getattr(self.mat, "last_tangent_info", {}) or {}
             if "eps" in tinfo:  # the perturbation and its ratio to the variation, per point
                 row["eps"] = np.asarray(tinfo["eps"], dtype=np.float64)
                 row["eps_ratio"] = np.asarray(tinfo["eps_ratio"], dtype=np.float64)
         row["has_D"] = np.bool_(rec.D is not None)
         row["noise_residual"] = np.float64(rec.noise_residual)
         row["accepted_at_noise"] = np.bool_(rec.accepted_by == "noise")
+        row["driver_epoch"] = np.int64(self.epoch)
         if rec.P_se is not None:
             row["P_se"] = rec.P_se
         row = {k: np.array(v, copy=True) for k, v in row.items()}  # the writer's own copies
         extra = {}
         if rec.P_se is not None:
-            at_noise["n"] += int(rec.accepted_by == "noise")
+            self.at_noise += int(rec.accepted_by == "noise")
             extra = {
                 "noise": {
                     "step": int(i),
                     "residual": float(rec.noise_residual),
                     "P_se": np.max(np.abs(rec.P_se.reshape(rec.P_se.shape[0], -1)), axis=1).tolist(),
                 },
-                "accepted_at_noise": at_noise["n"],
+                "accepted_at_noise": self.at_noise,
             }
-        writer.submit(
-            _write_record,
-            store,
-            run_id,
-            i,
-            row,
-            dict(
-                step=i,
-                load_factor=rec.load_factor,
-                tasks=totals(),
-                wall_time_s=wall_before + time.perf_counter() - t_start,
-                **extra,
-            ),
-        )
-        store_twin_if_done()
-        report(step=i, load_factor=rec.load_factor, newton_iteration=0)
-        _stop_check()
+        attrs = dict(step=i, load_factor=rec.load_factor, tasks=self.totals(), wall_time_s=self.wall(), **extra)
+        self.writer.submit(_write_record, self.store, self.run_id, i, row, attrs, self.fence)
+        self.store_twin_if_done()
+        self.report(step=i, load_factor=rec.load_factor, newton_iteration=0)
+        self.stop_check()
 
-    twin_stored = {"done": False}
-
-    def store_twin_if_done() -> None:
-        # the twin, computed in the background on the farm, stored as soon as it is done (by the
-        # ordered writer, after the rows before it): a run interrupted later keeps it, and its
-        # resume does not submit it again. A serial executor computes it only when asked, at the end.
-        done = getattr(twin_handle, "done", None)
-        if twin_handle is None or twin_stored["done"] or done is None or not done():
+    def store_twin_if_done(self) -> None:
+        """The twin, computed in the background on the farm, stored as soon as it is done (by the
+        ordered writer, after the rows before it): a run interrupted later keeps it, and its
+        resume does not submit it again. A serial executor computes it only when asked, at the end."""
+        th = self.twin_handle
+        done = getattr(th, "done", None)
+        if th is None or self.twin_stored or done is None or not done():
             return
-        if getattr(twin_handle, "status", "finished") != "finished":
+        if getattr(th, "status", "finished") != "finished":
             return  # an error or a lost worker: raised at the end, where the result is taken
-        writer.submit(store.update_run, run_id, twin=json.dumps(twin_handle.result()))
-        twin_stored["done"] = True
+        self.writer.submit(
+            _fenced, self.fence, self.run_id, self.store.update_run, self.run_id, twin=json.dumps(th.result())
+        )
+        self.twin_stored = True
 
-    def on_checkpoint(cpd: dict) -> None:
+    def on_checkpoint(self, cpd: dict) -> None:
+        """Every ``farm.checkpoint_every`` committed steps and at the end: the solver state, the
+        material's committed states (flushed to the store first) and its committed F."""
         i = int(cpd["n_records"]) - 1
-        last = cpd["lam"] >= 1.0
-        if i % spec.farm.checkpoint_every != 0 and not last:
+        if i % self.spec.farm.checkpoint_every != 0 and not cpd["lam"] >= 1.0:
             return
-        arrays = {k: cpd[k] for k in ("a", "P", "D", "D_keep") if cpd[k] is not None}
-        present = {k: cpd[k] is not None for k in ("a", "P", "D", "D_keep")}
-        cattrs = {"scalars": {k: v for k, v in cpd.items() if k not in ("a", "P", "D", "D_keep")}, "present": present}
-        if dem:
-            material.flush()  # the committed states, in the workers' memory until now (before the checkpoint)
-            arrays["mat_F_committed"] = material.F_committed
-            arrays["mat_F_prev"] = material.F_prev
-            cattrs["committed_keys"] = list(material.committed_keys)
+        names = ("a", "P", "D", "D_keep")
+        arrays = {k: cpd[k] for k in names if cpd[k] is not None}
+        present = {k: cpd[k] is not None for k in names}
+        cattrs = {"scalars": {k: v for k, v in cpd.items() if k not in names}, "present": present}
+        if self.dem:
+            mat = self.mat
+            mat.flush()  # the committed states, in the workers' memory until now (before the checkpoint)
+            arrays["mat_F_committed"] = mat.F_committed
+            arrays["mat_F_prev"] = mat.F_prev
+            cattrs["committed_keys"] = list(mat.committed_keys)
         arrays = {k: np.array(v, copy=True) for k, v in arrays.items()}
         # after this step's history rows (submitted earlier, written first)
-        writer.submit(_write_checkpoint, store, run_id, i, arrays, cattrs, totals())
+        self.writer.submit(_write_checkpoint, self.store, self.run_id, i, arrays, cattrs, self.totals(), self.fence)
 
-    class _Watch:
-        """Material proxy: polls cancellation and reports Newton progress between evaluations."""
-
-        def __init__(self, inner):
-            self.inner = inner
-            self.n_points = inner.n_points
-            self.calls = 0
-
-        def evaluate(self, F, need_tangent):
-            _stop_check()
-            self.calls += 1
-            r = self.inner.evaluate(F, need_tangent)
-            report(newton_iteration=prog.newton_iteration + 1)
-            return r
-
-        def commit(self):
-            self.inner.commit()
-
-        def recorded_tangent(self, index):
-            fn = getattr(self.inner, "recorded_tangent", None)
-            return None if fn is None else fn(index)
-
-    if not hasattr(material, "recorded_tangent"):
-        del _Watch.recorded_tangent  # an analytic material: the solver records Newton's D
-    writer = OrderedWriter()
-    try:
-        result = solve(
-            problem,
-            _Watch(material),
-            spec.solver,
-            store_fields=True,
-            callback=on_record,
-            checkpoint=on_checkpoint,
-            resume=resume_dict,
-        )
-        writer.close()  # every committed step's rows and checkpoint in the store
-        # the last step's futures (its committed states, stored now) are let go: the workers free
-        # them now, not when the garbage collector breaks the executor's cycle with this run
-        executor.release()
-    except Cancelled:
-        executor.cancel()
-        _close_quietly(writer)
-        store.update_run(run_id, status="cancelled", wall_time_s=wall_before + time.perf_counter() - t_start)
-        raise
-    except Stopped:  # the caller stops the run and says what it is now (resumable, or not its own)
-        executor.cancel()
-        _close_quietly(writer)
-        raise
-    except Exception as exc:
-        executor.cancel()
-        _close_quietly(writer)
+    def finish(self, result) -> dict:
+        """The twin (if still to store), the final status and ``result.json``."""
+        store, run_id = self.store, self.run_id
+        if self.twin_handle is not None and not self.twin_stored:
+            tw = self.twin_handle.result()
+            self.check_fence()
+            store.update_run(run_id, twin=json.dumps(tw))
+        attrs = store.run_attrs(run_id)
+        twin = json.loads(attrs["twin"]) if "twin" in attrs else None
+        status = "finished" if result.status == "finished" else "failed"
+        self.check_fence()
         store.update_run(
             run_id,
-            status="failed",
-            error=f"{type(exc).__name__}: {exc}",
-            wall_time_s=wall_before + time.perf_counter() - t_start,
+            status=status,
+            wall_time_s=self.wall(),
+            final_flush_s=self.flush_s,
+            error=None if status == "finished" else result.message,
         )
-        raise
-    finally:
-        executor.on_progress = None  # the run's progress callback is not kept by the executor
-        executor.should_stop = None
-    twin = None
-    if twin_handle is not None and not twin_stored["done"]:
-        tw = twin_handle.result()
-        store.update_run(run_id, twin=json.dumps(tw))
-    if "twin" in store.run_attrs(run_id):
-        twin = json.loads(store.run_attrs(run_id)["twin"])
-    wall = wall_before + time.perf_counter() - t_start
-    status = "finished" if result.status == "finished" else "failed"
-    store.update_run(run_id, status=status, wall_time_s=wall, error=None if status == "finished" else result.message)
-    doc = build_result(store, run_id, spec, twin)
-    store.update_run(run_id, result=json.dumps(doc))
-    return doc
+        doc = build_result(store, run_id, self.spec, twin)
+        self.check_fence()
+        store.update_run(run_id, result=json.dumps(doc))
+        return doc
 
 
-def _write_record(store: RunStore, run_id: str, i: int, row: dict, attrs: dict) -> None:
+class _Watch:
+    """Material proxy: polls cancellation and reports Newton progress between evaluations."""
+
+    def __init__(self, inner, run: _SceneRun):
+        self.inner, self.run = inner, run
+        self.n_points = inner.n_points
+
+    def evaluate(self, F, need_tangent):
+        self.run.stop_check()
+        r = self.inner.evaluate(F, need_tangent)
+        self.run.report(newton_iteration=self.run.prog.newton_iteration + 1)
+        return r
+
+    def commit(self):
+        self.inner.commit()
+
+    def recorded_tangent(self, index):
+        return self.inner.recorded_tangent(index)
+
+
+def _fenced(fence: Fence | None, run_id: str, fn, *args, **kw):
+    """``fn(*args, **kw)`` on the run's writer, after the fence's check."""
+    if fence is not None:
+        fence.check(run_id)
+    return fn(*args, **kw)
+
+
+def _write_record(store: RunStore, run_id: str, i: int, row: dict, attrs: dict, fence: Fence | None = None) -> None:
     """A committed step's history rows and progress attributes (on the run's store writer)."""
+    if fence is not None:
+        fence.check(run_id)
     store.set_history_rows(run_id, i, row)
     store.update_run(run_id, **attrs)
 
 
-def _write_checkpoint(store: RunStore, run_id: str, i: int, arrays: dict, cattrs: dict, tasks: dict) -> None:
+def _write_checkpoint(
+    store: RunStore, run_id: str, i: int, arrays: dict, cattrs: dict, tasks: dict, fence: Fence | None = None
+) -> None:
     """A checkpoint (marked complete last), then the store's size (on the run's store writer)."""
+    if fence is not None:
+        fence.check(run_id)
     store.write_checkpoint(run_id, i, arrays, cattrs)
     nbytes = store.size_bytes()
     store.set_history_row(run_id, "store_bytes", i, np.int64(nbytes))
@@ -792,6 +881,8 @@ def build_result(store: RunStore, run_id: str, spec: SceneSpec, twin: dict | Non
             # nansum: a run begun before these histories existed has NaN rows before its resume
             "task_total_time_s": float(np.nansum(h["task_total_s"])) if "task_total_s" in h else 0.0,
             "farm_call_time_s": float(np.nansum(h["farm_call_s"])) if "farm_call_s" in h else 0.0,
+            # the wait for the store writes still queued when the solver returned
+            "final_flush_s": float(attrs.get("final_flush_s", 0.0)),
         },
         "samples": attrs.get("preparation"),
         "store_bytes": attrs.get("store_bytes"),

@@ -37,10 +37,6 @@ class _Interrupted(fe2.Stopped):
     """The manager is shutting down: the run stays resumable."""
 
 
-class _Lost(fe2.Stopped):
-    """Another manager took the run over (this one's heartbeat had stopped): stop, write nothing."""
-
-
 # seconds between the driver's reads of a cancel stored by another service
 CANCEL_POLL_S = 1.0
 
@@ -86,6 +82,7 @@ class RunManager:
         self._progress: dict[str, fe2.Progress] = {}
         self._cancel: set[str] = set()
         self._lost: set[str] = set()  # runs whose lock another manager holds now
+        self._epochs: dict[str, int] = {}  # the lock epoch of each run this manager drives
         self._driving: set[str] = set()
         self._queued: set[str] = set()
         self._closing = False
@@ -98,24 +95,46 @@ class RunManager:
 
     # ------------------------------------------------------------------ locking
     def _lock_free(self, run_id: str) -> bool:
-        lk = self.store.run_attrs(run_id).get("lock")
+        lk = self.store.run_lock(run_id)
         return (
-            not lk or lk.get("owner") == self.owner or time.time() - float(lk.get("heartbeat", 0)) > self.lock_timeout
+            not lk.get("owner")
+            or lk.get("owner") == self.owner
+            or time.time() - float(lk.get("heartbeat", 0)) > self.lock_timeout
         )
 
     def _acquire(self, run_id: str) -> bool:
+        """Take the run's lock with the next epoch (fencing: a driver of an earlier epoch, this
+        manager's or another's, finds the lock changed at its next write and stops)."""
         if not self._lock_free(run_id):
             return False
-        self.store.update_run(run_id, lock={"owner": self.owner, "heartbeat": time.time()})
+        epoch = int(self.store.run_lock(run_id).get("epoch", 0)) + 1
+        self.store.set_run_lock(run_id, self.owner, epoch, time.time())
         time.sleep(0.05)
-        lk = self.store.run_attrs(run_id).get("lock") or {}
-        return lk.get("owner") == self.owner
+        lk = self.store.run_lock(run_id)
+        if lk.get("owner") != self.owner or lk.get("epoch") != epoch:
+            return False
+        with self._lock:
+            self._epochs[run_id] = epoch
+        return True
+
+    def _owns(self, run_id: str) -> bool:
+        """The run's lock is still this drive's (owner and epoch); a run found lost is marked so."""
+        lk = self.store.run_lock(run_id)
+        with self._lock:
+            epoch = self._epochs.get(run_id)
+        if lk.get("owner") == self.owner and epoch is not None and lk.get("epoch") == epoch:
+            return True
+        with self._lock:
+            self._lost.add(run_id)
+        return False
 
     def _release(self, run_id: str) -> None:
         try:
-            lk = self.store.run_attrs(run_id).get("lock") or {}
-            if lk.get("owner") == self.owner:
-                self.store.update_run(run_id, lock=None)
+            lk = self.store.run_lock(run_id)
+            with self._lock:
+                epoch = self._epochs.pop(run_id, None)
+            if lk.get("owner") == self.owner and lk.get("epoch") == epoch:
+                self.store.set_run_lock(run_id, None, epoch, 0.0)
         except KeyError:
             pass
 
@@ -134,30 +153,51 @@ class RunManager:
                 try:
                     # renew only our own lock: a run another manager took over (this one was
                     # paused past lock_timeout) is lost, and its driver stops at its next check
-                    lk = self.store.run_attrs(rid).get("lock") or {}
-                    if lk.get("owner") not in (None, self.owner):
+                    with self._lock:
+                        epoch = self._epochs.get(rid)
+                    if epoch is None:
+                        continue  # not locked yet, or released
+                    if not self._owns(rid):
+                        lk = self.store.run_lock(rid)
                         log.warning("run %s was taken over by %s: stopping", rid, lk.get("owner"))
-                        with self._lock:
-                            self._lost.add(rid)
                         continue
-                    self.store.update_run(rid, lock={"owner": self.owner, "heartbeat": time.time()})
+                    self.store.set_run_lock(rid, self.owner, epoch, time.time())
                 except Exception:  # the store may be briefly unavailable; the next beat retries
                     log.debug("heartbeat failed for %s", rid, exc_info=True)
             time.sleep(self._hb_period)
 
+    def _claim(self, run_id: str) -> bool:
+        """Mark a run as this manager's (queued here) unless it is queued or driven here already:
+        a run is in one of the two sets from its submit or take-over to the end of its drive, so
+        the take-over scan never queues this manager's own run a second time."""
+        with self._lock:
+            if run_id in self._queued or run_id in self._driving:
+                return False
+            self._queued.add(run_id)
+            return True
+
+    def _unclaim(self, run_id: str) -> None:
+        with self._lock:
+            self._queued.discard(run_id)
+
     def _take_over(self) -> None:
         for rid in self.store.run_ids():
-            with self._lock:
-                if rid in self._queued or rid in self._driving:
-                    continue
-            a = self.store.run_attrs(rid)
-            if a.get("status") in ("queued", "running") and a.get("cancel_requested") and self._lock_free(rid):
-                log.info("run %s was cancelled while nobody drove it", rid)
-                self.store.update_run(rid, status="cancelled")
+            if not self._claim(rid):
                 continue
-            if a.get("status") in ("queued", "running") and self._lock_free(rid):
-                log.info("run %s was %s: taking it over", rid, a.get("status"))
-                self._enqueue(rid, resume=a.get("status") == "running" or "samples" in a)
+            try:
+                a = self.store.run_attrs(rid)
+                live = a.get("status") in ("queued", "running")
+                if live and a.get("cancel_requested") and self._lock_free(rid):
+                    log.info("run %s was cancelled while nobody drove it", rid)
+                    self.store.update_run(rid, status="cancelled")
+                elif live and self._lock_free(rid):
+                    log.info("run %s was %s: taking it over", rid, a.get("status"))
+                    self._enqueue(rid, resume=a.get("status") == "running" or "samples" in a)
+                    continue  # queued here now
+            except Exception:
+                self._unclaim(rid)
+                raise
+            self._unclaim(rid)
 
     # ------------------------------------------------------------------ protocol
     def submit(self, spec: dict) -> str:
@@ -165,12 +205,17 @@ class RunManager:
             raise RuntimeError("the run manager is shutting down")
         sp = fe2.validate(spec, self.limits)
         run_id = fe2.new_run_id(sp.name)
-        self.store.create_run(
-            run_id,
-            sp.model_dump(mode="json", by_alias=True),
-            {"name": sp.name, "scene": sp.scene, "steps": sp.loading.steps},
-        )
-        self._enqueue(run_id, resume=False)
+        self._claim(run_id)  # before the store has it: a take-over scan must not queue it too
+        try:
+            self.store.create_run(
+                run_id,
+                sp.model_dump(mode="json", by_alias=True),
+                {"name": sp.name, "scene": sp.scene, "steps": sp.loading.steps},
+            )
+            self._enqueue(run_id, resume=False)
+        except BaseException:
+            self._unclaim(run_id)
+            raise
         return run_id
 
     def _enqueue(self, run_id: str, resume: bool) -> None:
@@ -185,21 +230,37 @@ class RunManager:
         self._pool.submit(self._execute, run_id, resume)
 
     def _execute(self, run_id: str, resume: bool) -> None:
-        with self._lock:
+        with self._lock:  # from queued to driving in one move (see _claim)
             self._queued.discard(run_id)
+            self._driving.add(run_id)
+        try:
+            go = self._begin(run_id)
+        except BaseException:
+            with self._lock:
+                self._driving.discard(run_id)
+            raise
+        if not go:
+            with self._lock:
+                self._driving.discard(run_id)
+            return
+        self._drive(run_id, resume)
+
+    def _begin(self, run_id: str) -> bool:
+        """Whether this manager drives the run now (its lock taken); a cancelled one is recorded."""
         if run_id in self._cancel or self.store.run_attrs(run_id).get("cancel_requested"):
             self.store.update_run(run_id, status="cancelled")
-            return
+            return False
         if self._closing:
-            return
+            return False
         if not self._acquire(run_id):
             log.info("run %s is driven by another manager", run_id)
-            return
+            return False
         if self.store.run_attrs(run_id).get("status") not in ("queued", "running"):
             self._release(run_id)  # another manager finished it meanwhile
-            return
-        with self._lock:
-            self._driving.add(run_id)
+            return False
+        return True
+
+    def _drive(self, run_id: str, resume: bool) -> None:
         executor = DaskExecutor(self.client) if self.client is not None else SerialExecutor()
 
         def progress(p: fe2.Progress) -> None:
@@ -212,7 +273,7 @@ class RunManager:
             if self._closing:
                 raise _Interrupted(run_id)
             if run_id in self._lost:
-                raise _Lost(run_id)
+                raise fe2.Lost(run_id)
             if run_id in self._cancel:
                 return True
             # a cancel sent to another service sharing the store is stored with the run
@@ -234,23 +295,22 @@ class RunManager:
                 resume=resume and has_cp,
                 progress=progress,
                 should_stop=should_stop,
+                fence=fe2.Fence(self._epochs[run_id], lambda: self._owns(run_id)),
             )
         except fe2.Cancelled:
-            log.info("run %s cancelled", run_id)
-            executor.cancel()  # a cancel while its samples were prepared: their tasks stop too
-            if self.store.run_attrs(run_id).get("status") in ("queued", "running"):
-                self.store.update_run(run_id, status="cancelled")
+            log.info("run %s cancelled", run_id)  # recorded by the driver, in whichever phase
         except _Interrupted:
-            executor.cancel()
-            self.store.update_run(run_id, status="running", error=None)  # resumable by the next manager
-        except _Lost:
-            executor.cancel()  # the run is another manager's now: nothing of it is written here
+            if self._owns(run_id):
+                self.store.update_run(run_id, status="running", error=None)  # resumable by the next manager
+        except fe2.Lost:
+            log.warning("run %s: another service holds its lock now; this one stopped without writing", run_id)
         except Exception as exc:
             log.exception("run %s failed", run_id)
             # a failure in any phase (a sample's preparation, the store, the solver) is recorded
             # with its reason, so that no take-over scan queues the run again by itself
             try:
-                if self.store.run_attrs(run_id).get("status") in ("queued", "running"):
+                live = self.store.run_attrs(run_id).get("status") in ("queued", "running")
+                if live and self._owns(run_id):
                     self.store.update_run(run_id, status="failed", error=f"{type(exc).__name__}: {exc}")
             except Exception:
                 log.exception("run %s: its failure could not be recorded", run_id)
@@ -293,7 +353,11 @@ class RunManager:
             updated=float(a.get("updated", 0.0)),
             wall_time_s=float(a.get("wall_time_s", 0.0)),
             error=a.get("error"),
-            timings={"wall_time_s": float(a.get("wall_time_s", 0.0))},
+            timings={
+                "wall_time_s": float(a.get("wall_time_s", 0.0)),
+                # a finished run's wait for its last store writes (the ordered writer's queue)
+                **({"final_flush_s": float(a["final_flush_s"])} if "final_flush_s" in a else {}),
+            },
             noise=a.get("noise"),
             accepted_at_noise=int(a.get("accepted_at_noise", 0)),
             checkpoint_step=None if a.get("checkpoint") is None else int(a["checkpoint"]),

@@ -7,7 +7,10 @@ Layout (declared once, here)::
       states/<sha256>/        one committed RVE state (or prepared sample): the dict of typed
                               numeric arrays; attribute "complete" written last, so a state a
                               killed worker half wrote is never read (it is rewritten)
-      runs/<run id>/          attributes: spec (JSON), status, progress, timings, lock
+      runs/<run id>/          attributes: spec (JSON), status, progress, timings
+        lock                  attributes owner, epoch, heartbeat: the driving service's lock,
+                              apart from the run's attributes (a stale copy of those written by a
+                              paused service cannot bring an old lock back)
         history/<name>        per committed step (first axis), single writer: the run driver
                               F, P (steps, ngp, 2, 2), D (steps, ngp, 2, 2, 2, 2), detq_min,
                               detq_angle, unstable (steps, ngp), load (steps,), newton_iter (steps,),
@@ -129,6 +132,7 @@ class RunStore:
         self._rows: dict[tuple, int] = {}  # rows written per history array (cache of its "rows" attribute)
         self._hist: dict[tuple, Any] = {}  # (run, name) -> open AsyncArray of the run's writer
         self._state_bytes: dict[str, int] = {}  # complete state key -> bytes on disk (final)
+        self._run_bytes: dict[str, tuple] = {}  # ended run -> (its "updated" attribute, bytes on disk)
         is_url = "://" in self.url
         if not is_url:
             path = Path(self.url)
@@ -288,6 +292,22 @@ class RunStore:
         with _ATTRS_LOCK:  # the group is opened inside the lock: merged into the stored attributes
             self.run_group(run_id).attrs.update(attrs)
 
+    # ------------------------------------------------------------------ locks
+    def run_lock(self, run_id: str) -> dict:
+        """The run's lock: ``{"owner", "epoch", "heartbeat"}`` (owner None once released; the
+        epoch stays, the next lock takes the one after it); ``{}`` before the first. It is kept
+        apart from the run's attributes, so that a paused writer landing a stale copy of those
+        cannot bring an old lock back."""
+        g = self.run_group(run_id)
+        if "lock" not in g:
+            return {}
+        return dict(g["lock"].attrs)
+
+    def set_run_lock(self, run_id: str, owner: str | None, epoch: int, heartbeat: float) -> None:
+        with _ATTRS_LOCK:
+            g = self.run_group(run_id).require_group("lock")
+            g.attrs.put({"owner": owner, "epoch": int(epoch), "heartbeat": float(heartbeat)})
+
     def spec(self, run_id: str) -> dict:
         return json.loads(self.run_group(run_id).attrs["spec"])
 
@@ -439,9 +459,11 @@ class RunStore:
         """Bytes on disk (local stores only; 0 otherwise).
 
         A complete state never changes (its address is its content), so its size is walked once
-        and remembered; each call walks only the states that are new or still being written,
-        and the rest of the tree (run groups, top-level metadata). On a store of 2 200 states
-        (20 000 files) that is 80 ms a checkpoint instead of 0.65 s.
+        and remembered; so is an ended run's (finished, failed or cancelled), until its
+        ``updated`` attribute changes (a resume). Each call walks only the states that are new or
+        still being written, the runs that are live, and the top-level metadata. On a store of
+        2 200 states (20 000 files) that is 80 ms a checkpoint instead of 0.65 s; walking every
+        run's group at every checkpoint took 2-6 s once 240 short runs were in the store.
         """
         if "://" in self.url:
             return 0
@@ -450,8 +472,31 @@ class RunStore:
         for e in os.scandir(root):
             if e.name == "states" and e.is_dir(follow_symlinks=False):
                 total += self._states_bytes(e.path)
+            elif e.name == "runs" and e.is_dir(follow_symlinks=False):
+                total += self._runs_bytes(e.path)
             else:
                 total += _tree_bytes(e)
+        return total
+
+    def _runs_bytes(self, path: str) -> int:
+        total = 0
+        for e in os.scandir(path):
+            if not e.is_dir(follow_symlinks=False):
+                total += _tree_bytes(e)
+                continue
+            attrs = _attrs_on_disk(e.path)  # read before the walk, as for states
+            ended = attrs.get("status") in ("finished", "failed", "cancelled")
+            stamp = attrs.get("updated")
+            hit = self._run_bytes.get(e.name)
+            if ended and hit is not None and hit[0] == stamp:
+                total += hit[1]
+                continue
+            n = _tree_bytes(e)
+            if ended:
+                self._run_bytes[e.name] = (stamp, n)
+            else:
+                self._run_bytes.pop(e.name, None)
+            total += n
         return total
 
     def _states_bytes(self, path: str) -> int:
@@ -483,6 +528,16 @@ def _tree_bytes(entry: os.DirEntry) -> int:
         return sum(_tree_bytes(e) for e in os.scandir(entry.path))
     except FileNotFoundError:  # removed meanwhile
         return 0
+
+
+def _attrs_on_disk(path: str) -> dict:
+    """A local group's attributes, read from its metadata file ({} when absent or unreadable)."""
+    try:
+        with open(os.path.join(path, "zarr.json"), "rb") as f:
+            a = json.load(f).get("attributes", {})
+        return a if isinstance(a, dict) else {}
+    except (OSError, ValueError):
+        return {}
 
 
 def _complete_on_disk(path: str) -> bool:

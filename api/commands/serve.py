@@ -62,6 +62,9 @@ def register(subparsers) -> None:
     p.set_defaults(func=run)
 
 
+KEEP_ALIVE_S = 30
+
+
 def _bind(host: str, port: int) -> socket.socket:
     """Bind the listening socket ourselves, so that port 0 works and the printed port is the real one."""
     info = socket.getaddrinfo(host, port, type=socket.SOCK_STREAM, flags=socket.AI_PASSIVE)
@@ -97,7 +100,11 @@ def _server(app):
                 for sig, handler in previous.items():
                     signal.signal(sig, handler)
 
-    return Server(uvicorn.Config(app, log_level="warning", lifespan="on", access_log=False))
+    # idle keep-alive connections are held 30 s (uvicorn's default is 5 s: a client that reuses a
+    # connection after 5 s of quiet, as httpx may, met a connection closed under it)
+    return Server(
+        uvicorn.Config(app, log_level="warning", lifespan="on", access_log=False, timeout_keep_alive=KEEP_ALIVE_S)
+    )
 
 
 def _url(host: str, port: int) -> str:

@@ -267,4 +267,4 @@ def test_sigterm_during_dem_work_stops_serve_within_seconds_and_leaves_the_run_r
     took = time.time() - t_term
     assert took < 10.0, (took, processes.logs())
     a = RunStore(store).run_attrs(run_id)
-    assert a["status"] == "running" and a.get("lock") is None, a
+    assert a["status"] == "running" and RunStore(store).run_lock(run_id).get("owner") is None, a

@@ -265,6 +265,16 @@ def test_store_size_matches_a_full_walk_as_the_store_grows(tmp_path, prepared):
     other.put_state(d)
     assert store.size_bytes() == walk(root) == other.size_bytes()
     assert store.size_bytes() > store.state_nbytes(key) // 4  # states are compressed, not absent
+    # an ended run's size is remembered; written again (a resume), it is walked again
+    store.update_run("r", status="finished")
+    assert store.size_bytes() == walk(root)
+    assert "r" in store._run_bytes
+    store.update_run("r", status="running")
+    store.set_history_row("r", "a", 3, np.float64(3.0))
+    assert store.size_bytes() == walk(root)
+    store.set_history_row("r", "b", 0, np.zeros(100))
+    store.update_run("r", status="failed")
+    assert store.size_bytes() == walk(root)
 
 
 def test_store_size_skips_a_file_renamed_during_the_walk(tmp_path):

@@ -176,7 +176,7 @@ def test_a_run_that_fails_while_its_sample_is_prepared_is_failed_and_not_retried
         assert "max_prep_steps" in (info.error or ""), info.error
         time.sleep(2.5)  # several take-over scans
         assert m.get(rid).status == "failed"
-        assert m.store.run_attrs(rid).get("lock") is None
+        assert m.store.run_lock(rid).get("owner") is None  # released
     finally:
         m.close()
 
@@ -224,11 +224,11 @@ def test_a_driver_whose_lock_was_taken_over_stops_without_writing(tmp_path):
         # single write could fall between m1's heartbeat read and write, and be overwritten)
         t0 = time.time()
         while rid in m1._driving and time.time() - t0 < 30:
-            m1.store.update_run(rid, lock={"owner": "another-service", "heartbeat": time.time()})
+            m1.store.set_run_lock(rid, "another-service", 99, time.time())
             time.sleep(0.05)
         assert rid not in m1._driving
         a = m1.store.run_attrs(rid)
-        assert a["status"] == "running" and a["lock"]["owner"] == "another-service"
+        assert a["status"] == "running" and m1.store.run_lock(rid)["owner"] == "another-service"
         step = a["step"]
         time.sleep(0.5)
         assert m1.store.run_attrs(rid)["step"] == step  # nothing more written by m1
@@ -278,3 +278,27 @@ def test_cancel_stops_the_dem_work_running_on_a_worker(tmp_path):
         m.close()
         client.close()
         cluster.close()
+
+
+def test_the_take_over_scan_never_queues_the_managers_own_runs_again(tmp_path, caplog):
+    """A run is this manager's from its submit to the end of its drive. There were two gaps
+    (after the store had the run but before it was queued here, and between leaving the queue
+    and taking the lock): a take-over scan in one of them queued the run a second time, and the
+    second drive, at the next lock epoch, fenced the first out. Here the scan runs every 0.1 s
+    while 30 runs are submitted: each run is driven once, at epoch 1."""
+    import logging
+
+    caplog.set_level(logging.INFO, logger="services.manager")
+    m = RunManager(None, str(tmp_path / "store"), max_concurrent=2, lock_timeout=0.2, heartbeat=0.02)
+    try:
+        ids = [m.submit(nh_scene(steps=2)) for _ in range(30)]
+        infos = [m.wait(r, 120) for r in ids]
+        assert all(i.status == "finished" for i in infos), [(i.id, i.status, i.error) for i in infos]
+        taken = [r.getMessage() for r in caplog.records if "taking it over" in r.getMessage()]
+        assert not taken, taken[:5]
+        for r in ids:
+            epochs = m.store.history(r, "driver_epoch")
+            assert epochs.tolist() == [1, 1, 1], (r, epochs)
+            assert m.store.run_lock(r) == {"owner": None, "epoch": 1, "heartbeat": 0.0}
+    finally:
+        m.close()
