@@ -83,6 +83,7 @@ class RunManager:
         self._cancel: set[str] = set()
         self._lost: set[str] = set()  # runs whose lock another manager holds now
         self._epochs: dict[str, int] = {}  # the lock epoch of each run this manager drives
+        self._lock_io = threading.Lock()  # a lock's renewal and its release, one at a time
         self._driving: set[str] = set()
         self._queued: set[str] = set()
         self._closing = False
@@ -129,14 +130,15 @@ class RunManager:
         return False
 
     def _release(self, run_id: str) -> None:
-        try:
-            lk = self.store.run_lock(run_id)
-            with self._lock:
-                epoch = self._epochs.pop(run_id, None)
-            if lk.get("owner") == self.owner and lk.get("epoch") == epoch:
-                self.store.set_run_lock(run_id, None, epoch, 0.0)
-        except KeyError:
-            pass
+        with self._lock_io:  # not between the heartbeat's check and its renewal
+            try:
+                lk = self.store.run_lock(run_id)
+                with self._lock:
+                    epoch = self._epochs.pop(run_id, None)
+                if lk.get("owner") == self.owner and lk.get("epoch") == epoch:
+                    self.store.set_run_lock(run_id, None, epoch, 0.0)
+            except KeyError:
+                pass
 
     def _heartbeat(self) -> None:
         last_scan = time.time()
@@ -153,15 +155,16 @@ class RunManager:
                 try:
                     # renew only our own lock: a run another manager took over (this one was
                     # paused past lock_timeout) is lost, and its driver stops at its next check
-                    with self._lock:
-                        epoch = self._epochs.get(rid)
-                    if epoch is None:
-                        continue  # not locked yet, or released
-                    if not self._owns(rid):
-                        lk = self.store.run_lock(rid)
-                        log.warning("run %s was taken over by %s: stopping", rid, lk.get("owner"))
-                        continue
-                    self.store.set_run_lock(rid, self.owner, epoch, time.time())
+                    with self._lock_io:  # a release waits: it must not be renewed after it
+                        with self._lock:
+                            epoch = self._epochs.get(rid)
+                        if epoch is None:
+                            continue  # not locked yet, or released
+                        if not self._owns(rid):
+                            lk = self.store.run_lock(rid)
+                            log.warning("run %s was taken over by %s: stopping", rid, lk.get("owner"))
+                            continue
+                        self.store.set_run_lock(rid, self.owner, epoch, time.time())
                 except Exception:  # the store may be briefly unavailable; the next beat retries
                     log.debug("heartbeat failed for %s", rid, exc_info=True)
             time.sleep(self._hb_period)

@@ -134,6 +134,8 @@ class RunStore:
         self._state_bytes: dict[str, int] = {}  # complete state key -> bytes on disk (final)
         self._run_bytes: dict[str, tuple] = {}  # ended run -> (its "updated" attribute, bytes on disk)
         is_url = "://" in self.url
+        self._local = not is_url
+        self._path = None if is_url else os.path.abspath(self.url)  # as zarr resolved it, at open
         if not is_url:
             path = Path(self.url)
             try:
@@ -282,9 +284,28 @@ class RunStore:
         return g
 
     def run_ids(self) -> list[str]:
+        if self._local:
+            runs = os.path.join(self._path, "runs")
+            return sorted(e.name for e in os.scandir(runs) if os.path.isfile(os.path.join(e.path, "zarr.json")))
         return sorted(self.root["runs"].group_keys())
 
+    def _run_path(self, run_id: str) -> str:
+        """The directory of a run on a local store; an id that is not one name is no run."""
+        if not run_id or run_id.startswith(".") or "/" in run_id or "\\" in run_id or "\0" in run_id:
+            raise KeyError(run_id)
+        return os.path.join(self._path, "runs", run_id)
+
     def run_attrs(self, run_id: str) -> dict:
+        """The run's attributes. On a local store they are read from the group's metadata file
+        itself (0.03 ms), not through zarr's I/O loop, which every store operation of the
+        process shares: there a read waited 10-20 ms behind the drivers' history writes, and the
+        REST service's reads queued for seconds under load. zarr replaces the file whole (it
+        writes a temporary file and renames it), so a read sees one version or the other."""
+        if self._local:
+            meta = _metadata_on_disk(self._run_path(run_id))
+            if meta is None:
+                raise KeyError(run_id)
+            return dict(meta.get("attributes", {}))
         return dict(self.run_group(run_id).attrs)
 
     def update_run(self, run_id: str, **attrs) -> None:
@@ -298,6 +319,13 @@ class RunStore:
         epoch stays, the next lock takes the one after it); ``{}`` before the first. It is kept
         apart from the run's attributes, so that a paused writer landing a stale copy of those
         cannot bring an old lock back."""
+        if self._local:
+            meta = _metadata_on_disk(os.path.join(self._run_path(run_id), "lock"))
+            if meta is None:
+                if _metadata_on_disk(self._run_path(run_id)) is None:
+                    raise KeyError(run_id)
+                return {}
+            return dict(meta.get("attributes", {}))
         g = self.run_group(run_id)
         if "lock" not in g:
             return {}
@@ -528,6 +556,21 @@ def _tree_bytes(entry: os.DirEntry) -> int:
         return sum(_tree_bytes(e) for e in os.scandir(entry.path))
     except FileNotFoundError:  # removed meanwhile
         return 0
+
+
+def _metadata_on_disk(path: str) -> dict | None:
+    """A local group's metadata (zarr.json), None when it has none. zarr writes the file whole
+    (temporary file, then rename), so this reads one version or the other, never half of one."""
+    try:
+        with open(os.path.join(path, "zarr.json"), "rb") as f:
+            meta = json.load(f)
+    except FileNotFoundError:
+        return None
+    except NotADirectoryError:
+        return None
+    if not isinstance(meta, dict) or meta.get("node_type") != "group":
+        return None
+    return meta
 
 
 def _attrs_on_disk(path: str) -> dict:

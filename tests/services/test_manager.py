@@ -299,6 +299,9 @@ def test_the_take_over_scan_never_queues_the_managers_own_runs_again(tmp_path, c
         for r in ids:
             epochs = m.store.history(r, "driver_epoch")
             assert epochs.tolist() == [1, 1, 1], (r, epochs)
+            t0 = time.time()  # released just after the status is written
+            while m.store.run_lock(r).get("owner") is not None and time.time() - t0 < 10:
+                time.sleep(0.02)
             assert m.store.run_lock(r) == {"owner": None, "epoch": 1, "heartbeat": 0.0}
     finally:
         m.close()
