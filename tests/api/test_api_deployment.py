@@ -178,7 +178,9 @@ def test_scheduler_worker_and_serve_as_separate_processes(processes, tmp_path):
     dem_spec = load_spec("oedometer-small", kind="dem", steps=2)
     code, body = http_json("POST", f"{base}/runs", json=dem_spec, headers=AUTH)
     assert code == 202, body
-    info = wait_run(base, body["id"], 240)
+    # on a fresh numba cache the worker process compiles the DEM kernels first (this test runs
+    # early in the suite): minutes on a loaded 2-core machine, where the run itself takes seconds
+    info = wait_run(base, body["id"], 900)
     assert info["status"] == "finished", (info, processes.logs())
     computed = _compute_seconds_on_workers(scheduler)
     ran = {k: v - computed_before.get(k, 0.0) for k, v in computed.items() if v > computed_before.get(k, 0.0)}
