@@ -131,6 +131,7 @@ class RunStore:
         self.url = str(url)
         self._rows: dict[tuple, int] = {}  # rows written per history array (cache of its "rows" attribute)
         self._hist: dict[tuple, Any] = {}  # (run, name) -> open AsyncArray of the run's writer
+        self._hist_group: dict[str, Any] = {}  # run -> its open history AsyncGroup
         self._state_bytes: dict[str, int] = {}  # complete state key -> bytes on disk (final)
         self._run_bytes: dict[str, tuple] = {}  # ended run -> (its "updated" attribute, bytes on disk)
         is_url = "://" in self.url
@@ -373,14 +374,24 @@ class RunStore:
 
         # histories whose "rows" attribute grows with this row
         longer = [n for n in vals if self._rows.get((run_id, n), -1) < step + 1]
+        hist = self._hist_group.get(run_id)
+        if hist is None:
+            hist = self._hist_group[run_id] = self.run_group(run_id)["history"]._async_group
 
         async def one(name, v):
             z = self._hist[(run_id, name)]
+            if z.shape[0] <= step or name in longer:
+                # a metadata write (shape, "rows") starts from the array's metadata as stored now,
+                # not as this writer last saw it: a driver paused inside a write, whose run another
+                # took over, must not shrink the other's arrays when it goes on (a resize to a
+                # stale shape deletes the chunks past it)
+                z = await hist.getitem(name)
+                self._hist[(run_id, name)] = z
             if z.shape[0] <= step:  # grow geometrically: few metadata rewrites
                 await z.resize((max(step + 1, 2 * z.shape[0], 16), *z.shape[1:]))
             await z.setitem(step, v)
             if name in longer:
-                await z.update_attributes({"rows": step + 1})
+                await z.update_attributes({"rows": max(step + 1, int(z.metadata.attributes.get("rows", 0)))})
 
         async def all_rows():
             await asyncio.gather(*(one(n, v) for n, v in vals.items()))
@@ -431,6 +442,7 @@ class RunStore:
         for cache in (self._rows, self._hist):
             for k in [k for k in cache if k[0] == run_id]:
                 cache.pop(k, None)
+        self._hist_group.pop(run_id, None)
 
     def write_checkpoint(self, run_id: str, step: int, arrays: dict[str, np.ndarray], attrs: dict[str, Any]) -> None:
         g = self.run_group(run_id)["checkpoints"].require_group(str(step))
