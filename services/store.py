@@ -229,7 +229,7 @@ class RunStore:
         if hit is not None:
             return {k: v.copy() for k, v in hit.items()}
         if not self.has_state(key):
-            if "://" not in self.url and _complete_on_disk(os.path.join(self.url, "states", key)):
+            if self._local and _complete_on_disk(os.path.join(self.url, "states", key)):
                 # the file says complete, the open group does not: open the group again
                 log.warning("store: state %s is complete on disk but not through the open group: reopening", key)
                 self.root = zarr.open_group(store=self.url, mode="a")
@@ -505,7 +505,7 @@ class RunStore:
         2 200 states (20 000 files) that is 80 ms a checkpoint instead of 0.65 s; walking every
         run's group at every checkpoint took 2-6 s once 240 short runs were in the store.
         """
-        if "://" in self.url:
+        if not self._local:
             return 0
         root = self.url
         total = 0
@@ -576,9 +576,7 @@ def _metadata_on_disk(path: str) -> dict | None:
     try:
         with open(os.path.join(path, "zarr.json"), "rb") as f:
             meta = json.load(f)
-    except FileNotFoundError:
-        return None
-    except NotADirectoryError:
+    except (FileNotFoundError, NotADirectoryError):
         return None
     if not isinstance(meta, dict) or meta.get("node_type") != "group":
         return None
@@ -588,11 +586,11 @@ def _metadata_on_disk(path: str) -> dict | None:
 def _attrs_on_disk(path: str) -> dict:
     """A local group's attributes, read from its metadata file ({} when absent or unreadable)."""
     try:
-        with open(os.path.join(path, "zarr.json"), "rb") as f:
-            a = json.load(f).get("attributes", {})
-        return a if isinstance(a, dict) else {}
+        meta = _metadata_on_disk(path)
     except (OSError, ValueError):
         return {}
+    a = {} if meta is None else meta.get("attributes", {})
+    return a if isinstance(a, dict) else {}
 
 
 def _complete_on_disk(path: str) -> bool:
@@ -600,11 +598,7 @@ def _complete_on_disk(path: str) -> bool:
     :meth:`RunStore.has_state` answers, read from the file itself because ``size_bytes`` asks it
     of every state it has not seen (0.03 ms here against 1.6 ms through zarr: 3.5 s on the first
     checkpoint of a resumed run on a 2 200-state store)."""
-    try:
-        with open(os.path.join(path, "zarr.json"), "rb") as f:
-            return bool(json.load(f).get("attributes", {}).get("complete", False))
-    except (OSError, ValueError):
-        return False
+    return bool(_attrs_on_disk(path).get("complete", False))
 
 
 def _pack_name(dt: str) -> str:
