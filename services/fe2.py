@@ -308,6 +308,10 @@ class Lost(Stopped):
     """Another driver holds the run's lock now: stop, write nothing."""
 
 
+UNFENCED = Fence(0, lambda: True)
+"""The fence of a run outside a service (``rvefarm run``, tests): epoch 0, always its own."""
+
+
 def run_scene(
     spec: SceneSpec | dict,
     store: RunStore,
@@ -337,7 +341,8 @@ def run_scene(
         Polled between evaluations; True cancels the run (raises :class:`Cancelled`).
     fence : Fence, optional
         The driver's lock on the run (a service): checked before every write of the run; its
-        epoch is written with every committed step (history ``driver_epoch``).
+        epoch is written with every committed step (history ``driver_epoch``). Default
+        :data:`UNFENCED`.
 
     A failure in any phase (the samples' preparation, the store, the solver) is recorded as
     ``failed`` with its reason; a cancel in any phase as ``cancelled``; a :class:`Stopped`
@@ -352,8 +357,8 @@ def run_scene(
         spec = validate(spec)
         run_id = run_id or new_run_id(spec.name)
         store.create_run(run_id, spec.model_dump(mode="json", by_alias=True), {"name": spec.name, "scene": spec.scene})
-    if fence is not None:
-        fence.check(run_id)
+    fence = fence or UNFENCED
+    fence.check(run_id)
     run = _SceneRun(spec, store, run_id, executor or SerialExecutor(), resume, progress, should_stop, fence, t_start)
     return run.execute()
 
@@ -368,7 +373,6 @@ class _SceneRun:
         self.resume, self.progress, self.should_stop, self.fence = resume, progress, should_stop, fence
         self.t_start = t_start
         self.dem = spec.material.kind == "dem"
-        self.epoch = 0 if fence is None else int(fence.epoch)
         self.wall_before = 0.0
         self.counts0 = {"submitted": 0, "deduplicated": 0, "retried": 0}
         self.prog = Progress(steps=spec.loading.steps)
@@ -404,12 +408,17 @@ class _SceneRun:
             raise Cancelled(self.run_id)
 
     def check_fence(self) -> None:
-        if self.fence is not None:
-            self.fence.check(self.run_id)
+        self.fence.check(self.run_id)
+
+    def commit_attrs(self, **attrs) -> None:
+        """Run attributes the driver writes, after the fence's check (:class:`Lost` if the run
+        is another's now)."""
+        self.fence.check(self.run_id)
+        self.store.update_run(self.run_id, **attrs)
 
     def update_status(self, **attrs) -> None:
-        """A status the run's driver records (fenced: nothing if the run is another's now)."""
-        if self.fence is None or self.fence.owns():
+        """A status the run's driver records as it stops (nothing if the run is another's now)."""
+        if self.fence.owns():
             self.store.update_run(self.run_id, **attrs)
 
     # ---- the phases ----------------------------------------------------------------------
@@ -458,7 +467,7 @@ class _SceneRun:
         their parameters) and copied with the run's DEM parameters."""
         if not self.dem:
             return
-        spec, store, run_id, attrs = self.spec, self.store, self.run_id, self.attrs
+        spec, store, attrs = self.spec, self.store, self.attrs
         params = self.params = dem_params(spec)
         if "samples" in attrs:
             self.sample_keys = list(attrs["samples"])
@@ -489,9 +498,7 @@ class _SceneRun:
         # the run's copies of the prepared samples, with the run's DEM parameters
         run_keys = {s: run_sample(store, by_seed[s]["state_key"], params.replace(seed=s)) for s in uniq}
         self.sample_keys = [run_keys[s] for s in seeds]
-        self.check_fence()
-        store.update_run(
-            run_id,
+        self.commit_attrs(
             samples=self.sample_keys,
             prep_dem_steps=sum(r["dem_steps"] for r in by_seed.values()),
             preparation={str(s): {k: v for k, v in r.items() if k != "state_key"} for s, r in by_seed.items()},
@@ -634,7 +641,7 @@ class _SceneRun:
         row["has_D"] = np.bool_(rec.D is not None)
         row["noise_residual"] = np.float64(rec.noise_residual)
         row["accepted_at_noise"] = np.bool_(rec.accepted_by == "noise")
-        row["driver_epoch"] = np.int64(self.epoch)
+        row["driver_epoch"] = np.int64(self.fence.epoch)
         if rec.P_se is not None:
             row["P_se"] = rec.P_se
         row = {k: np.array(v, copy=True) for k, v in row.items()}  # the writer's own copies
@@ -650,7 +657,7 @@ class _SceneRun:
                 "accepted_at_noise": self.at_noise,
             }
         attrs = dict(step=i, load_factor=rec.load_factor, tasks=self.totals(), wall_time_s=self.wall(), **extra)
-        self.writer.submit(_write_record, self.store, self.run_id, i, row, attrs, self.fence)
+        self.writer.submit(_fenced, self.fence, self.run_id, _write_record, self.store, self.run_id, i, row, attrs)
         self.store_twin_if_done()
         self.report(step=i, load_factor=rec.load_factor, newton_iteration=0)
         self.stop_check()
@@ -688,29 +695,35 @@ class _SceneRun:
             cattrs["committed_keys"] = list(mat.committed_keys)
         arrays = {k: np.array(v, copy=True) for k, v in arrays.items()}
         # after this step's history rows (submitted earlier, written first)
-        self.writer.submit(_write_checkpoint, self.store, self.run_id, i, arrays, cattrs, self.totals(), self.fence)
+        self.writer.submit(
+            _fenced,
+            self.fence,
+            self.run_id,
+            _write_checkpoint,
+            self.store,
+            self.run_id,
+            i,
+            arrays,
+            cattrs,
+            self.totals(),
+        )
 
     def finish(self, result) -> dict:
         """The twin (if still to store), the final status and ``result.json``."""
         store, run_id = self.store, self.run_id
         if self.twin_handle is not None and not self.twin_stored:
-            tw = self.twin_handle.result()
-            self.check_fence()
-            store.update_run(run_id, twin=json.dumps(tw))
+            self.commit_attrs(twin=json.dumps(self.twin_handle.result()))
         attrs = store.run_attrs(run_id)
         twin = json.loads(attrs["twin"]) if "twin" in attrs else None
         status = "finished" if result.status == "finished" else "failed"
-        self.check_fence()
-        store.update_run(
-            run_id,
+        self.commit_attrs(
             status=status,
             wall_time_s=self.wall(),
             final_flush_s=self.flush_s,
             error=None if status == "finished" else result.message,
         )
         doc = build_result(store, run_id, self.spec, twin)
-        self.check_fence()
-        store.update_run(run_id, result=json.dumps(doc))
+        self.commit_attrs(result=json.dumps(doc))
         return doc
 
 
@@ -734,27 +747,20 @@ class _Watch:
         return self.inner.recorded_tangent(index)
 
 
-def _fenced(fence: Fence | None, run_id: str, fn, *args, **kw):
+def _fenced(fence: Fence, run_id: str, fn, *args, **kw):
     """``fn(*args, **kw)`` on the run's writer, after the fence's check."""
-    if fence is not None:
-        fence.check(run_id)
+    fence.check(run_id)
     return fn(*args, **kw)
 
 
-def _write_record(store: RunStore, run_id: str, i: int, row: dict, attrs: dict, fence: Fence | None = None) -> None:
+def _write_record(store: RunStore, run_id: str, i: int, row: dict, attrs: dict) -> None:
     """A committed step's history rows and progress attributes (on the run's store writer)."""
-    if fence is not None:
-        fence.check(run_id)
     store.set_history_rows(run_id, i, row)
     store.update_run(run_id, **attrs)
 
 
-def _write_checkpoint(
-    store: RunStore, run_id: str, i: int, arrays: dict, cattrs: dict, tasks: dict, fence: Fence | None = None
-) -> None:
+def _write_checkpoint(store: RunStore, run_id: str, i: int, arrays: dict, cattrs: dict, tasks: dict) -> None:
     """A checkpoint (marked complete last), then the store's size (on the run's store writer)."""
-    if fence is not None:
-        fence.check(run_id)
     store.write_checkpoint(run_id, i, arrays, cattrs)
     nbytes = store.size_bytes()
     store.set_history_row(run_id, "store_bytes", i, np.int64(nbytes))
