@@ -187,6 +187,7 @@ class RunManager:
         for rid in self.store.run_ids():
             if not self._claim(rid):
                 continue
+            queued = False
             try:
                 a = self.store.run_attrs(rid)
                 live = a.get("status") in ("queued", "running")
@@ -196,11 +197,10 @@ class RunManager:
                 elif live and self._lock_free(rid):
                     log.info("run %s was %s: taking it over", rid, a.get("status"))
                     self._enqueue(rid, resume=a.get("status") == "running" or "samples" in a)
-                    continue  # queued here now
-            except Exception:
-                self._unclaim(rid)
-                raise
-            self._unclaim(rid)
+                    queued = True
+            finally:
+                if not queued:
+                    self._unclaim(rid)
 
     # ------------------------------------------------------------------ protocol
     def submit(self, spec: dict) -> str:
@@ -236,17 +236,15 @@ class RunManager:
         with self._lock:  # from queued to driving in one move (see _claim)
             self._queued.discard(run_id)
             self._driving.add(run_id)
+        go = False
         try:
             go = self._begin(run_id)
-        except BaseException:
-            with self._lock:
-                self._driving.discard(run_id)
-            raise
-        if not go:
-            with self._lock:
-                self._driving.discard(run_id)
-            return
-        self._drive(run_id, resume)
+        finally:
+            if not go:
+                with self._lock:
+                    self._driving.discard(run_id)
+        if go:
+            self._drive(run_id, resume)
 
     def _begin(self, run_id: str) -> bool:
         """Whether this manager drives the run now (its lock taken); a cancelled one is recorded."""
