@@ -404,19 +404,35 @@ async def load_clients(srv: Server, args) -> dict:
 
 
 def run_load(args) -> dict:
-    with tempfile.TemporaryDirectory(prefix="service_load-") as tmp:
+    config = {
+        "seconds": args.seconds,
+        "pollers": args.pollers,
+        "submitters": args.submitters,
+        "steps": args.steps,
+        "think_s": args.think,
+        "list_share": args.list_share,
+        "submit_poll_s": args.submit_poll,
+        "timeout_s": args.timeout,
+    }
+
+    def measure(srv: Server) -> dict:
+        out = {"memory_before": memory_sample(srv.proc.pid)}
+        out.update(asyncio.run(load_clients(srv, args)))
+        out["memory_after"] = memory_sample(srv.proc.pid)
+        return out
+
+    return with_server(args, "load", config, measure)
+
+
+def with_server(args, part: str, config: dict, measure) -> dict:
+    """Start serve on a fresh store, ``measure(srv)`` against it, stop it; the part's summary
+    (configuration, machine load, serve's start-up and stop, error-like log lines)."""
+    with tempfile.TemporaryDirectory(prefix=f"service_{part}-") as tmp:
         srv = Server(Path(tmp), args.max_concurrent)
         summary: dict = {
-            "part": "load",
+            "part": part,
             "config": {
-                "seconds": args.seconds,
-                "pollers": args.pollers,
-                "submitters": args.submitters,
-                "steps": args.steps,
-                "think_s": args.think,
-                "list_share": args.list_share,
-                "submit_poll_s": args.submit_poll,
-                "timeout_s": args.timeout,
+                **config,
                 "workers": 1,
                 "keepalive_expiry_s": args.keepalive_expiry,
                 "scene": "oedometer-small, material.kind = neo-hookean",
@@ -429,9 +445,7 @@ def run_load(args) -> dict:
         try:
             srv.start()
             summary["serve_startup_s"] = round(srv.startup_s, 1)
-            summary["memory_before"] = memory_sample(srv.proc.pid)
-            summary.update(asyncio.run(load_clients(srv, args)))
-            summary["memory_after"] = memory_sample(srv.proc.pid)
+            summary.update(measure(srv))
             summary["loadavg_after"] = os.getloadavg()
         finally:
             summary["serve_stop"] = srv.stop()
@@ -559,37 +573,16 @@ async def rss_runs(srv: Server, args) -> dict:
 
 
 def run_rss(args) -> dict:
-    with tempfile.TemporaryDirectory(prefix="service_rss-") as tmp:
-        srv = Server(Path(tmp), args.max_concurrent)
-        summary: dict = {
-            "part": "rss",
-            "config": {
-                "runs": args.runs,
-                "steps": args.steps,
-                "in_flight": args.in_flight,
-                "every": args.every,
-                "warmup": args.warmup,
-                "poll_s": args.poll,
-                "workers": 1,
-                "keepalive_expiry_s": args.keepalive_expiry,
-                "max_seconds": args.max_seconds,
-                "scene": "oedometer-small, material.kind = neo-hookean",
-            },
-            "max_concurrent": args.max_concurrent or DEFAULT_MAX_CONCURRENT,
-            "cpus": os.cpu_count(),
-            "loadavg_before": os.getloadavg(),
-        }
-        try:
-            srv.start()
-            summary["serve_startup_s"] = round(srv.startup_s, 1)
-            summary.update(asyncio.run(rss_runs(srv, args)))
-            summary["loadavg_after"] = os.getloadavg()
-        finally:
-            summary["serve_stop"] = srv.stop()
-            summary["serve_log"] = srv.log_findings()
-            if summary["serve_log"]["error_like_lines"]:
-                summary["serve_log_tail"] = srv.log_tail(4000)
-    return summary
+    config = {
+        "runs": args.runs,
+        "steps": args.steps,
+        "in_flight": args.in_flight,
+        "every": args.every,
+        "warmup": args.warmup,
+        "poll_s": args.poll,
+        "max_seconds": args.max_seconds,
+    }
+    return with_server(args, "rss", config, lambda srv: asyncio.run(rss_runs(srv, args)))
 
 
 # ---------------------------------------------------------------------------------------------- main
