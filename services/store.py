@@ -380,18 +380,18 @@ class RunStore:
 
         async def one(name, v):
             z = self._hist[(run_id, name)]
-            if z.shape[0] <= step or name in longer:
-                # a metadata write (shape, "rows") starts from the array's metadata as stored now,
-                # not as this writer last saw it: a driver paused inside a write, whose run another
-                # took over, must not shrink the other's arrays when it goes on (a resize to a
-                # stale shape deletes the chunks past it)
+            if z.shape[0] <= step:  # grow geometrically: few metadata rewrites
+                # a resize starts from the array's shape as stored now, not as this writer last
+                # saw it: a driver paused inside a write, whose run another took over, must not
+                # resize the other's array to its stale shape when it goes on (that deletes the
+                # chunks past it). Only here: a re-read at every row costs ~30 % of a row's write.
                 z = await hist.getitem(name)
                 self._hist[(run_id, name)] = z
-            if z.shape[0] <= step:  # grow geometrically: few metadata rewrites
-                await z.resize((max(step + 1, 2 * z.shape[0], 16), *z.shape[1:]))
+                if z.shape[0] <= step:
+                    await z.resize((max(step + 1, 2 * z.shape[0], 16), *z.shape[1:]))
             await z.setitem(step, v)
             if name in longer:
-                await z.update_attributes({"rows": max(step + 1, int(z.metadata.attributes.get("rows", 0)))})
+                await z.update_attributes({"rows": step + 1})
 
         async def all_rows():
             await asyncio.gather(*(one(n, v) for n, v in vals.items()))
