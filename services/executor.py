@@ -25,6 +25,23 @@ except ImportError:  # pragma: no cover - older dask: one submit per job
     _Task = _TaskRef = _LLGExpr = _parse_input = None
 
 
+class SchedulerLost(Exception):
+    """The dask client lost its scheduler (a scheduler restart, a network cut): every future it
+    held was cancelled with it. Nothing of the run failed; its driver resumes it from its last
+    checkpoint once a scheduler answers at the address again (:mod:`services.manager`)."""
+
+
+def scheduler_lost(client, exc: BaseException) -> bool:
+    """Whether ``exc``, raised while working on ``client``, comes from the client's lost
+    connection to its scheduler rather than from a task: a cancelled future or a closed comm
+    while the client is reconnecting (or has given up), or a future cancelled for that reason."""
+    from concurrent.futures import CancelledError
+
+    if client is None or not isinstance(exc, (CancelledError, OSError)):
+        return False
+    return getattr(client, "status", "running") in ("connecting", "closed") or "scheduler-connection-lost" in str(exc)
+
+
 @dataclass(frozen=True)
 class Dep:
     key: str
@@ -222,6 +239,20 @@ class DaskExecutor:
                 log.debug("progress callback failed", exc_info=True)
 
     def run(self, jobs: list[Job]) -> dict[str, Any]:
+        """The results of the jobs to gather, by key (see :meth:`_run`); :class:`SchedulerLost`
+        if the client lost its scheduler meanwhile."""
+        try:
+            return self._run(jobs)
+        except Exception as exc:
+            if scheduler_lost(self.client, exc):
+                raise SchedulerLost(str(exc)) from exc
+            raise
+
+    def lost_scheduler(self, exc: BaseException) -> bool:
+        """Whether ``exc`` comes from the client's lost scheduler (:func:`scheduler_lost`)."""
+        return isinstance(exc, SchedulerLost) or scheduler_lost(self.client, exc)
+
+    def _run(self, jobs: list[Job]) -> dict[str, Any]:
         from distributed import KilledWorker
         from distributed import wait as dask_wait
 
@@ -276,6 +307,8 @@ class DaskExecutor:
                 try:
                     self.futures[k].result()  # raises the task's own error
                 except (KilledWorker, OSError, TaskCancelled) as exc:
+                    if scheduler_lost(self.client, exc):
+                        raise  # not this task's loss: every future went with the scheduler
                     # TaskCancelled: the execution dask handed this run was another run's,
                     # cancelled under it (the same content key, submitted again at once)
                     attempts[k] = attempts.get(k, 0) + 1

@@ -18,6 +18,7 @@ single writer of the run's histories. Order of work:
 
 from __future__ import annotations
 
+import contextlib
 import json
 import logging
 import math
@@ -25,7 +26,7 @@ import time
 import uuid
 from dataclasses import dataclass, field
 from datetime import datetime, timezone
-from typing import Callable
+from typing import Any, Callable
 
 import numpy as np
 
@@ -37,7 +38,7 @@ from macro.spec import RESUME_SOLVER_KEYS, SceneSpec, SolverSpec, parse_scene
 from worker import acoustic, gauss
 from worker.catalog import LOADING_DIRECTION, TESTS
 
-from .executor import SerialExecutor
+from .executor import SchedulerLost, SerialExecutor
 from .material import FarmMaterial
 from .store import OrderedWriter, RunStore, hash_arrays
 
@@ -292,16 +293,31 @@ def change_solver(store: RunStore, run_id: str, changes: dict) -> SceneSpec:
 
 @dataclass(frozen=True)
 class Fence:
-    """A driver's claim on a run (fencing): the epoch of its lock, and a check that the lock is
-    still its own. Every commit, checkpoint and status a driver writes is preceded by the check;
-    a driver that has lost the run stops (:class:`Lost`) without writing."""
+    """A driver's claim on a run (fencing): the epoch of its lock, a check that the lock is
+    still its own, and ``hold``, the run's write lock (:meth:`RunStore.write_lock`), which a
+    take-over takes too. Every commit, checkpoint and status a driver writes runs inside
+    :meth:`guard`: the lock held, the check passed. A driver that has lost the run stops
+    (:class:`Lost`) without writing."""
 
     epoch: int
     owns: Callable[[], bool]
+    hold: Callable[[], Any] = contextlib.nullcontext
 
     def check(self, run_id: str) -> None:
         if not self.owns():
             raise Lost(run_id)
+
+    @contextlib.contextmanager
+    def guard(self, run_id: str):
+        """The write lock held and the check passed, for the write inside the block. A lock
+        that stays held elsewhere (a writer paused inside a write) counts as lost: stop."""
+        with contextlib.ExitStack() as held:
+            try:
+                held.enter_context(self.hold())
+            except TimeoutError:
+                raise Lost(run_id) from None
+            self.check(run_id)
+            yield
 
 
 class Lost(Stopped):
@@ -346,7 +362,8 @@ def run_scene(
 
     A failure in any phase (the samples' preparation, the store, the solver) is recorded as
     ``failed`` with its reason; a cancel in any phase as ``cancelled``; a :class:`Stopped`
-    records nothing.
+    records nothing, nor does a lost scheduler (:class:`services.executor.SchedulerLost`,
+    raised: the run resumes from its checkpoint).
     """
     t_start = time.perf_counter()
     if resume:
@@ -407,19 +424,19 @@ class _SceneRun:
         if self.should_stop and self.should_stop():
             raise Cancelled(self.run_id)
 
-    def check_fence(self) -> None:
-        self.fence.check(self.run_id)
-
     def commit_attrs(self, **attrs) -> None:
         """Run attributes the driver writes, after the fence's check (:class:`Lost` if the run
         is another's now)."""
-        self.fence.check(self.run_id)
-        self.store.update_run(self.run_id, **attrs)
+        with self.fence.guard(self.run_id):
+            self.store.update_run(self.run_id, **attrs)
 
     def update_status(self, **attrs) -> None:
         """A status the run's driver records as it stops (nothing if the run is another's now)."""
-        if self.fence.owns():
-            self.store.update_run(self.run_id, **attrs)
+        try:
+            with self.fence.guard(self.run_id):
+                self.store.update_run(self.run_id, **attrs)
+        except Lost:
+            pass
 
     # ---- the phases ----------------------------------------------------------------------
     def execute(self) -> dict:
@@ -442,6 +459,9 @@ class _SceneRun:
         except Exception as exc:
             ex.cancel()
             self.close_writer()
+            if getattr(ex, "lost_scheduler", None) and ex.lost_scheduler(exc):
+                # not a failure of the run: its driver resumes it once the scheduler is back
+                raise SchedulerLost(str(exc)) from exc
             self.update_status(status="failed", error=f"{type(exc).__name__}: {exc}", wall_time_s=self.wall())
             raise
         finally:
@@ -454,7 +474,7 @@ class _SceneRun:
         spec, store, run_id = self.spec, self.store, self.run_id
         self.problem = problem_from_spec(spec)
         self.n = self.problem.mesh.n_points
-        store.update_run(run_id, status="running", steps=spec.loading.steps, n_points=self.n, error=None)
+        self.commit_attrs(status="running", steps=spec.loading.steps, n_points=self.n, error=None)
         self.attrs = store.run_attrs(run_id)
         if self.resume:
             self.wall_before = float(self.attrs.get("wall_time_s", 0.0))
@@ -554,12 +574,12 @@ class _SceneRun:
             resume_dict = dict(cattrs["scalars"])
             for k in ("a", "P", "D", "D_keep"):
                 resume_dict[k] = arrays[k] if cattrs["present"][k] else None
-            self.check_fence()
-            store.truncate_history(run_id, int(resume_dict["n_records"]))
+            with self.fence.guard(run_id):
+                store.truncate_history(run_id, int(resume_dict["n_records"]))
             log.info("run %s: resuming after record %d", run_id, resume_dict["n_records"] - 1)
         elif self.resume:
-            self.check_fence()
-            store.truncate_history(run_id, 0)
+            with self.fence.guard(run_id):
+                store.truncate_history(run_id, 0)
         return material, resume_dict
 
     def drive(self, material: Material, resume_dict: dict | None):
@@ -748,9 +768,10 @@ class _Watch:
 
 
 def _fenced(fence: Fence, run_id: str, fn, *args, **kw):
-    """``fn(*args, **kw)`` on the run's writer, after the fence's check."""
-    fence.check(run_id)
-    return fn(*args, **kw)
+    """``fn(*args, **kw)`` on the run's writer, inside the fence's guard (its check passed, the
+    run's write lock held: no take-over between the check and the write)."""
+    with fence.guard(run_id):
+        return fn(*args, **kw)
 
 
 def _write_record(store: RunStore, run_id: str, i: int, row: dict, attrs: dict) -> None:

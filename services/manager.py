@@ -23,7 +23,7 @@ import numpy as np
 
 from . import fe2
 from . import limits as limits_mod
-from .executor import DaskExecutor, SerialExecutor
+from .executor import DaskExecutor, SchedulerLost, SerialExecutor
 from .protocol import RunConflict, RunInfo, UnknownRun
 from .store import RunStore
 
@@ -39,6 +39,18 @@ class _Interrupted(fe2.Stopped):
 
 # seconds between the driver's reads of a cancel stored by another service
 CANCEL_POLL_S = 1.0
+# seconds a take-over waits for a run's write lock; held longer, a driver is inside a write of
+# the run (or paused there): the run is not free
+TAKE_OVER_WAIT_S = 0.5
+# seconds between a waiting run's looks for a scheduler that was lost (a restart, a network cut)
+SCHEDULER_POLL_S = 1.0
+
+
+def executor_lost_scheduler(executor, exc: BaseException) -> bool:
+    """Whether ``exc`` out of a drive on ``executor`` comes from a lost dask scheduler."""
+    return isinstance(exc, SchedulerLost) or bool(
+        getattr(executor, "lost_scheduler", None) and executor.lost_scheduler(exc)
+    )
 
 
 class RunManager:
@@ -73,6 +85,10 @@ class RunManager:
         if max_concurrent < 1:
             raise ValueError(f"max_concurrent must be >= 1, got {max_concurrent}")
         self.client = client
+        # the scheduler's address, for a new client if the one handed over gives up reconnecting
+        self._address = getattr(getattr(client, "scheduler", None), "address", None) if client is not None else None
+        self._client_lock = threading.Lock()
+        self._made_client = None  # a client this manager made (closed by close())
         self.store = RunStore(store_url)
         self.limits = {**DEFAULT_LIMITS, **(limits or {})}
         self.owner = uuid.uuid4().hex
@@ -106,11 +122,17 @@ class RunManager:
     def _acquire(self, run_id: str) -> bool:
         """Take the run's lock with the next epoch (fencing: a driver of an earlier epoch, this
         manager's or another's, finds the lock changed at its next write and stops)."""
-        if not self._lock_free(run_id):
+        try:
+            # inside the run's write lock: a driver paused inside a write of the run (holding it)
+            # holds the take-over off until it goes on; its next write then sees the new epoch
+            with self.store.write_lock(run_id, timeout=TAKE_OVER_WAIT_S):
+                if not self._lock_free(run_id):
+                    return False
+                epoch = int(self.store.run_lock(run_id).get("epoch", 0)) + 1
+                self.store.set_run_lock(run_id, self.owner, epoch, time.time())
+        except TimeoutError:
             return False
-        epoch = int(self.store.run_lock(run_id).get("epoch", 0)) + 1
-        self.store.set_run_lock(run_id, self.owner, epoch, time.time())
-        time.sleep(0.05)
+        time.sleep(0.05)  # a remote store has no write lock: a racing manager's lock write shows here
         lk = self.store.run_lock(run_id)
         if lk.get("owner") != self.owner or lk.get("epoch") != epoch:
             return False
@@ -131,14 +153,15 @@ class RunManager:
 
     def _release(self, run_id: str) -> None:
         with self._lock_io:  # not between the heartbeat's check and its renewal
+            with self._lock:
+                epoch = self._epochs.pop(run_id, None)
             try:
-                lk = self.store.run_lock(run_id)
-                with self._lock:
-                    epoch = self._epochs.pop(run_id, None)
-                if lk.get("owner") == self.owner and lk.get("epoch") == epoch:
-                    self.store.set_run_lock(run_id, None, epoch, 0.0)
-            except KeyError:
-                pass
+                with self.store.write_lock(run_id):
+                    lk = self.store.run_lock(run_id)
+                    if lk.get("owner") == self.owner and lk.get("epoch") == epoch:
+                        self.store.set_run_lock(run_id, None, epoch, 0.0)
+            except (KeyError, TimeoutError):
+                pass  # no such run any more, or its lock held elsewhere: it goes stale by itself
 
     def _heartbeat(self) -> None:
         last_scan = time.time()
@@ -160,11 +183,12 @@ class RunManager:
                             epoch = self._epochs.get(rid)
                         if epoch is None:
                             continue  # not locked yet, or released
-                        if not self._owns(rid):
-                            lk = self.store.run_lock(rid)
-                            log.warning("run %s was taken over by %s: stopping", rid, lk.get("owner"))
-                            continue
-                        self.store.set_run_lock(rid, self.owner, epoch, time.time())
+                        with self.store.write_lock(rid, timeout=self._hb_period):
+                            if not self._owns(rid):
+                                lk = self.store.run_lock(rid)
+                                log.warning("run %s was taken over by %s: stopping", rid, lk.get("owner"))
+                                continue
+                            self.store.set_run_lock(rid, self.owner, epoch, time.time())
                 except Exception:  # the store may be briefly unavailable; the next beat retries
                     log.debug("heartbeat failed for %s", rid, exc_info=True)
             time.sleep(self._hb_period)
@@ -262,7 +286,25 @@ class RunManager:
         return True
 
     def _drive(self, run_id: str, resume: bool) -> None:
-        executor = DaskExecutor(self.client) if self.client is not None else SerialExecutor()
+        try:
+            # a lost scheduler ends one drive without a verdict: once a scheduler answers again,
+            # the run goes on from its last checkpoint (same bits), its lock held all along
+            while not self._drive_once(run_id, resume):
+                resume = True
+        finally:
+            with self._lock:
+                self._driving.discard(run_id)
+                # per-run state is freed when the run ends (its status and histories are in the store)
+                self._progress.pop(run_id, None)
+                self._cancel.discard(run_id)
+                self._lost.discard(run_id)
+            self.store.forget_run(run_id)
+            self._release(run_id)
+
+    def _drive_once(self, run_id: str, resume: bool) -> bool:
+        """One drive of the run; False if the scheduler was lost and came back (drive again)."""
+        client = self.client
+        executor = DaskExecutor(client) if client is not None else SerialExecutor()
 
         def progress(p: fe2.Progress) -> None:
             with self._lock:
@@ -296,34 +338,87 @@ class RunManager:
                 resume=resume and has_cp,
                 progress=progress,
                 should_stop=should_stop,
-                fence=fe2.Fence(self._epochs[run_id], lambda: self._owns(run_id)),
+                fence=fe2.Fence(
+                    self._epochs[run_id], lambda: self._owns(run_id), lambda: self.store.write_lock(run_id)
+                ),
             )
         except fe2.Cancelled:
             log.info("run %s cancelled", run_id)  # recorded by the driver, in whichever phase
         except _Interrupted:
-            if self._owns(run_id):
-                self.store.update_run(run_id, status="running", error=None)  # resumable by the next manager
+            self._leave_resumable(run_id)
         except fe2.Lost:
             log.warning("run %s: another service holds its lock now; this one stopped without writing", run_id)
         except Exception as exc:
+            if executor_lost_scheduler(executor, exc):
+                log.warning("run %s: the dask scheduler was lost (%s); waiting for it to resume the run", run_id, exc)
+                self.store.forget_run(run_id)  # the next drive reads the run afresh
+                return self._await_scheduler(run_id)
             log.exception("run %s failed", run_id)
             # a failure in any phase (a sample's preparation, the store, the solver) is recorded
             # with its reason, so that no take-over scan queues the run again by itself
             try:
-                live = self.store.run_attrs(run_id).get("status") in ("queued", "running")
-                if live and self._owns(run_id):
-                    self.store.update_run(run_id, status="failed", error=f"{type(exc).__name__}: {exc}")
+                if self.store.run_attrs(run_id).get("status") in ("queued", "running"):
+                    self._write_if_owned(run_id, status="failed", error=f"{type(exc).__name__}: {exc}")
             except Exception:
                 log.exception("run %s: its failure could not be recorded", run_id)
-        finally:
-            with self._lock:
-                self._driving.discard(run_id)
-                # per-run state is freed when the run ends (its status and histories are in the store)
-                self._progress.pop(run_id, None)
-                self._cancel.discard(run_id)
-                self._lost.discard(run_id)
-            self.store.forget_run(run_id)
-            self._release(run_id)
+        return True
+
+    def _write_if_owned(self, run_id: str, **attrs) -> bool:
+        """Run attributes written if the run is still this manager's (checked inside the run's
+        write lock, as a driver's writes are); whether they were."""
+        try:
+            with self.store.write_lock(run_id):
+                if not self._owns(run_id):
+                    return False
+                self.store.update_run(run_id, **attrs)
+                return True
+        except TimeoutError:
+            return False
+
+    def _leave_resumable(self, run_id: str) -> None:
+        self._write_if_owned(run_id, status="running", error=None)  # resumable by the next manager
+
+    def _await_scheduler(self, run_id: str) -> bool:
+        """After the scheduler was lost under a drive: False once a scheduler answers at its
+        address again (the run is driven again, from its checkpoint); True if the run ends here
+        meanwhile: cancelled (recorded), taken by another service, or this one shutting down
+        (left resumable). The run's lock is renewed all the while (it stays in ``_driving``)."""
+        while True:
+            if self._closing:
+                self._leave_resumable(run_id)
+                return True
+            if run_id in self._lost or not self._owns(run_id):
+                return True
+            if run_id in self._cancel or self.store.run_attrs(run_id).get("cancel_requested"):
+                log.info("run %s cancelled while the scheduler was away", run_id)
+                self._write_if_owned(run_id, status="cancelled")
+                return True
+            if self._client_ready():
+                log.warning("run %s: the dask scheduler answers again: resuming the run", run_id)
+                return False
+            time.sleep(SCHEDULER_POLL_S)
+
+    def _client_ready(self) -> bool:
+        """Whether the client is connected to a scheduler. dask's client reconnects by itself
+        for its connect timeout and then closes; a closed one is replaced by a new client to the
+        same address (one attempt per call)."""
+        with self._client_lock:
+            status = getattr(self.client, "status", "running")
+            if status == "running":
+                return True
+            if status != "closed" or not self._address:
+                return False  # still reconnecting
+            from distributed import Client
+
+            try:
+                client = Client(self._address, timeout=f"{SCHEDULER_POLL_S * 4}s")
+            except OSError:
+                return False
+            if self._made_client is not None:
+                self._made_client.close()
+            self.client = self._made_client = client
+            log.warning("a new dask client for the scheduler at %s", self._address)
+            return True
 
     def list_runs(self) -> list[RunInfo]:
         return [self.get(r) for r in self.store.run_ids()]
@@ -453,3 +548,5 @@ class RunManager:
         """Stop: running runs are interrupted and stay resumable; nothing is cancelled."""
         self._closing = True
         self._pool.shutdown(wait=wait, cancel_futures=True)
+        if self._made_client is not None:
+            self._made_client.close()

@@ -26,6 +26,8 @@ Nothing stored is ever unpickled: states are numeric arrays, everything else JSO
 from __future__ import annotations
 
 import asyncio
+import contextlib
+import fcntl
 import json
 import logging
 import os
@@ -336,6 +338,39 @@ class RunStore:
         with _ATTRS_LOCK:
             g = self.run_group(run_id).require_group("lock")
             g.attrs.put({"owner": owner, "epoch": int(epoch), "heartbeat": float(heartbeat)})
+
+    @contextlib.contextmanager
+    def write_lock(self, run_id: str, timeout: float = 30.0):
+        """Held around every write of a run's driver (with the fence's check inside it) and
+        around every change of the run's lock, so that a driver's check and its write cannot
+        interleave with a take-over: a driver paused inside a write holds off the take-over
+        until it goes on, and its next write then sees the lock changed. On a local store it is
+        a file lock (``flock``) on ``runs/<id>/lock/fence``, exclusive across the processes and
+        threads of the host, let go by the kernel when its process dies. On a remote store it is
+        nothing: there the fence's check alone guards a write (docs/service.md, Faults).
+
+        Raises TimeoutError after ``timeout`` seconds without it, KeyError for no such run."""
+        if not self._local:
+            yield
+            return
+        run_dir = self._run_path(run_id)
+        if not os.path.isdir(run_dir):
+            raise KeyError(run_id)
+        os.makedirs(os.path.join(run_dir, "lock"), exist_ok=True)
+        fd = os.open(os.path.join(run_dir, "lock", "fence"), os.O_RDWR | os.O_CREAT, 0o644)
+        try:
+            deadline = time.monotonic() + timeout
+            while True:
+                try:
+                    fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+                    break
+                except BlockingIOError:
+                    if time.monotonic() > deadline:
+                        raise TimeoutError(f"run {run_id}: its write lock is held by another writer") from None
+                    time.sleep(0.005)
+            yield
+        finally:
+            os.close(fd)  # lets go of the lock
 
     def spec(self, run_id: str) -> dict:
         return json.loads(self.run_group(run_id).attrs["spec"])

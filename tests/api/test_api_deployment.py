@@ -110,23 +110,29 @@ def test_serve_refuses_a_public_address_without_a_token(processes):
     assert "refusing to bind '0.0.0.0'" in processes.log(proc) and "RVEFARM_TOKEN" in processes.log(proc)
 
 
-@pytest.mark.distributed
-@pytest.mark.skipif(_dask_cli() is None, reason="the dask command line is not installed")
-def test_scheduler_worker_and_serve_as_separate_processes(processes, tmp_path):
-    dask = _dask_cli()
-    s_port, s_dash, w_dash, api_port = (free_port() for _ in range(4))
-    scheduler = f"tcp://127.0.0.1:{s_port}"
-    base = f"http://127.0.0.1:{api_port}"
-
-    sched = processes.start(
-        "scheduler",
-        [dask, "scheduler", "--host", "127.0.0.1", "--port", str(s_port), "--dashboard-address", f"127.0.0.1:{s_dash}"],
-    )
-    wait_http_ok(f"http://127.0.0.1:{s_dash}/health", 60, "the scheduler's /health", processes, sched)
-    worker = processes.start(
-        "worker",
+def _start_scheduler(processes, name: str, port: int, dash: int):
+    proc = processes.start(
+        name,
         [
-            dask,
+            _dask_cli(),
+            "scheduler",
+            "--host",
+            "127.0.0.1",
+            "--port",
+            str(port),
+            "--dashboard-address",
+            f"127.0.0.1:{dash}",
+        ],
+    )
+    wait_http_ok(f"http://127.0.0.1:{dash}/health", 60, f"the {name}'s /health", processes, proc)
+    return proc
+
+
+def _start_worker(processes, name: str, scheduler: str, dash: int, tmp_path):
+    proc = processes.start(
+        name,
+        [
+            _dask_cli(),
             "worker",
             scheduler,
             "--nthreads",
@@ -134,24 +140,39 @@ def test_scheduler_worker_and_serve_as_separate_processes(processes, tmp_path):
             "--host",
             "127.0.0.1",
             "--dashboard-address",
-            f"127.0.0.1:{w_dash}",
+            f"127.0.0.1:{dash}",
             "--local-directory",
             str(tmp_path / "dask-worker"),
         ],
     )
-    wait_http_ok(f"http://127.0.0.1:{w_dash}/health", 60, "the worker's /health", processes, worker)
+    wait_http_ok(f"http://127.0.0.1:{dash}/health", 60, f"the {name}'s /health", processes, proc)
+    return proc
 
-    argv = rvefarm_argv(
-        "serve",
-        "--host",
-        "127.0.0.1",
-        "--port",
-        str(api_port),
-        "--scheduler",
-        scheduler,
-        "--store",
-        str(tmp_path / "store"),
+
+def _serve_argv(api_port: int, scheduler: str, store) -> list[str]:
+    return rvefarm_argv(
+        "serve", "--host", "127.0.0.1", "--port", str(api_port), "--scheduler", scheduler, "--store", str(store)
     )
+
+
+def _small_dem_run(steps: int = 8) -> dict:
+    """A DEM run of a few seconds: 30-disc cells, no twin."""
+    spec = load_spec("oedometer-small", kind="dem", steps=steps)
+    spec["material"]["dem"] = {"n": 30, "seed": 1}
+    spec["farm"] = {"twin": False}
+    return spec
+
+
+@pytest.mark.distributed
+@pytest.mark.skipif(_dask_cli() is None, reason="the dask command line is not installed")
+def test_scheduler_worker_and_serve_as_separate_processes(processes, tmp_path):
+    s_port, s_dash, w_dash, api_port = (free_port() for _ in range(4))
+    scheduler = f"tcp://127.0.0.1:{s_port}"
+    base = f"http://127.0.0.1:{api_port}"
+    _start_scheduler(processes, "scheduler", s_port, s_dash)
+    _start_worker(processes, "worker", scheduler, w_dash, tmp_path)
+
+    argv = _serve_argv(api_port, scheduler, tmp_path / "store")
     env = {"RVEFARM_TOKEN": TOKEN}
     api = processes.start("api-1", argv, env=env)
     wait_http_ok(f"{base}/health", 60, "rvefarm serve's /health", processes, api)
@@ -188,9 +209,7 @@ def test_scheduler_worker_and_serve_as_separate_processes(processes, tmp_path):
 
     # a crash of the API service mid-run (SIGKILL: no shutdown at all); scheduler, worker and store
     # stay. The run is a DEM one (30-disc cells, its tasks on the worker process).
-    long_spec = load_spec("oedometer-small", kind="dem", steps=8)
-    long_spec["material"]["dem"] = {"n": 30, "seed": 1}
-    long_spec["farm"] = {"twin": False}
+    long_spec = _small_dem_run()
     code, body = http_json("POST", f"{base}/runs", json=long_spec, headers=AUTH)
     assert code == 202, body
     run_id = body["id"]
@@ -211,3 +230,48 @@ def test_scheduler_worker_and_serve_as_separate_processes(processes, tmp_path):
     # the run resumed on the worker process ends with the bits of an uninterrupted serial run
     ref = uninterrupted_curves(long_spec, tmp_path / "reference")
     assert all(curves["curves"][k] == ref[k] for k in ("E", "sigma", "p", "q", "E_v"))
+
+
+@pytest.mark.distributed
+@pytest.mark.skipif(_dask_cli() is None, reason="the dask command line is not installed")
+def test_a_scheduler_restart_mid_run_is_waited_for_and_the_run_resumes_with_its_bits(processes, tmp_path):
+    """The dask scheduler killed (SIGKILL) under a running DEM run, its worker gone with it, and
+    started again on the same address 25 s later: longer than the service's dask client keeps
+    reconnecting (20 s), so the service needs a client of its own making. The run is never
+    failed meanwhile; it resumes from its checkpoint and ends with the uninterrupted run's bits."""
+    s_port, s_dash, w_dash, api_port = (free_port() for _ in range(4))
+    scheduler = f"tcp://127.0.0.1:{s_port}"
+    base = f"http://127.0.0.1:{api_port}"
+    sched = _start_scheduler(processes, "scheduler-1", s_port, s_dash)
+    worker = _start_worker(processes, "worker-1", scheduler, w_dash, tmp_path)
+    api = processes.start("api", _serve_argv(api_port, scheduler, tmp_path / "store"), env={"RVEFARM_TOKEN": TOKEN})
+    wait_http_ok(f"{base}/health", 60, "rvefarm serve's /health", processes, api)
+
+    spec = _small_dem_run()
+    code, body = http_json("POST", f"{base}/runs", json=spec, headers=AUTH)
+    assert code == 202, body
+    run_id = body["id"]
+    # a fresh numba cache: the worker compiles the DEM kernels first (minutes on a loaded machine)
+    before = progressed(base, run_id, 3, timeout=900)
+    assert before["status"] == "running", before
+    processes.stop(sched, sig=signal.SIGKILL)
+    t_lost = time.monotonic()
+    while time.monotonic() - t_lost < 25.0:  # the scheduler away: the run waits, never failed
+        code, info = http_json("GET", f"{base}/runs/{run_id}")
+        assert code == 200 and info["status"] == "running", (info, processes.logs())
+        time.sleep(1.0)
+    processes.stop(worker)  # a worker that lost its scheduler ends by itself; this one surely
+    _start_scheduler(processes, "scheduler-2", s_port, s_dash)
+    _start_worker(processes, "worker-2", scheduler, w_dash, tmp_path)
+    info = wait_run(base, run_id, 240)
+    assert info["status"] == "finished" and info["step"] == 8, (info, processes.logs())
+    log = processes.log(api)
+    assert "the dask scheduler was lost" in log and "a new dask client" in log, log
+    _, curves = http_json("GET", f"{base}/runs/{run_id}/curves")
+    loads = curves["curves"]["load"]
+    assert len(loads) == 9 and all(b > a for a, b in zip(loads, loads[1:])), loads
+    ref = uninterrupted_curves(spec, tmp_path / "reference")
+    assert all(curves["curves"][k] == ref[k] for k in ("E", "sigma", "p", "q", "E_v"))
+    # the service goes on taking runs on the new client
+    code, body = http_json("POST", f"{base}/runs", json=load_spec("shear-small", steps=2), headers=AUTH)
+    assert code == 202 and wait_run(base, body["id"], 60)["status"] == "finished"

@@ -2,20 +2,25 @@
 
 Service A drives a run and is paused (SIGSTOP) past the lock timeout; service B, on the same
 store and scheduler, takes the run over and drives it; A is then let go on (SIGCONT). A must
-stop without driving further: its pending commits and checkpoints are refused by the fence
-(the lock's owner and epoch are checked before every write), and the run ends once, driven by
-B. Every committed step carries the epoch of the drive that wrote it (history
-``driver_epoch``), which is what this test reads back from the store. The write A was inside of
-when it was paused can still land (no compare-and-swap in the store), and with it one 16-row
-chunk of A's view per history array: the bound checked here, and the hazard docs/service.md
-describes.
+stop without driving further: every write of a driver runs inside the run's write lock (a file
+lock on a local store, which a take-over takes too) with the lock's owner and epoch checked
+inside it, so A's pending commits and checkpoints are refused, and the run ends once, driven by
+B, with the bits of an uninterrupted run. Every committed step carries the epoch of the drive
+that wrote it (history ``driver_epoch``), which is what this test reads back from the store.
+
+The pause is placed outside A's writes: paused inside one, A holds the write lock, and the
+take-over waits until A goes on (A then keeps the run; ``tests/services/test_manager.py`` shows
+that case). The test pauses A, and lets it go on and pauses it again, until A holds no write
+lock at the pause.
 """
 
 from __future__ import annotations
 
+import fcntl
 import os
 import signal
 import time
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -27,22 +32,47 @@ from conftest import (
     load_spec,
     progressed,
     rvefarm_argv,
+    uninterrupted_curves,
     wait_http_ok,
     wait_run,
 )
 from test_api_deployment import _dask_cli, _lock_timeout
 
-# Not in the default run: the open hazard described above (a write in flight at the pause
-# rewriting one chunk) and the timing of a pause on a loaded machine make its outcome depend on
-# where the pause falls; it failed in both clean-clone CI runs on this loaded 2-core machine, where it
-# had passed alone. Run it by hand: RVEFARM_FAULT_TESTS=1 python3 -m pytest tests/api/test_api_fencing.py
-pytestmark = [
-    pytest.mark.slow,
-    pytest.mark.skipif(
-        os.environ.get("RVEFARM_FAULT_TESTS") != "1",
-        reason="fault test with a known open hazard; run with RVEFARM_FAULT_TESTS=1 (docs/testing.md)",
-    ),
-]
+pytestmark = [pytest.mark.slow, pytest.mark.distributed]
+
+
+def _wait_stopped(pid: int, timeout: float = 10.0) -> None:
+    """Until every thread of process ``pid`` is in the stopped state ('T' in /proc)."""
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        states = []
+        for task in Path(f"/proc/{pid}/task").iterdir():
+            try:
+                states.append(task.joinpath("stat").read_text().rsplit(")", 1)[1].split()[0])
+            except FileNotFoundError:
+                pass  # a thread that ended meanwhile
+        if states and all(st in ("T", "t") for st in states):
+            return
+        time.sleep(0.001)
+    raise AssertionError(f"process {pid} did not stop")
+
+
+def _pause_outside_a_write(proc, fence_file: Path) -> None:
+    """SIGSTOP to ``proc``'s group, at a moment it holds no write lock of the run."""
+    for _ in range(500):
+        os.killpg(proc.pid, signal.SIGSTOP)
+        _wait_stopped(proc.pid)  # the signal is delivered asynchronously: probe only once it is
+        fd = os.open(fence_file, os.O_RDWR)
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            return  # free: the pause fell between two writes (closing the fd lets go of it)
+        except BlockingIOError:
+            pass
+        finally:
+            os.close(fd)
+        os.killpg(proc.pid, signal.SIGCONT)
+        time.sleep(0.013)
+    raise AssertionError("every pause fell inside a write")
 
 
 def _serve(processes, name, port, scheduler, store):
@@ -75,7 +105,7 @@ def test_a_paused_service_whose_run_was_taken_over_writes_nothing_more(processes
     assert code == 202, body
     run_id = body["id"]
     progressed(base_a, run_id, 10, timeout=120)
-    os.killpg(a.pid, signal.SIGSTOP)
+    _pause_outside_a_write(a, Path(store) / "runs" / run_id / "lock" / "fence")
     t_stop = time.monotonic()
     try:
         rs = RunStore(store)
@@ -111,16 +141,14 @@ def test_a_paused_service_whose_run_was_taken_over_writes_nothing_more(processes
     assert epochs is not None and epochs.shape == (steps + 1,)
     first_b = int(np.argmax(epochs == epoch_b))
     assert first_b > 0 and epochs[first_b] == epoch_b
-    # A drives no further: its queued writes are refused by the fence. What can still land is
-    # the one write A was inside of when it was paused (its check passed before the pause), and
-    # history rows share 16-row chunks, which that write rewrites whole: it can bring back A's
-    # view of one chunk per history array (A's rows, or unwritten rows), over rows B wrote.
-    # This is the hazard docs/service.md (Faults) describes; A driving on would write far more
-    # (a stale lock write that won the lock back once let it write 113 of the 120 rows).
-    late = int(np.sum(epochs[first_b:] != epoch_b))
-    assert late <= 16, (late, first_b, epochs.tolist())
+    # A drives no further: its queued writes are refused by the fence, each checked inside the
+    # write lock the take-over took. Every row from B's first on is B's.
+    assert np.all(epochs[first_b:] == epoch_b), (first_b, epochs.tolist())
+    assert np.all(epochs[:first_b] == epoch_a), (first_b, epochs.tolist())
     assert rs.run_lock(run_id) == {"owner": None, "epoch": epoch_b, "heartbeat": 0.0}  # released by B at the end
     assert "another service holds its lock now" in processes.log(a), processes.log(a)[-3000:]
     # one run, ended once: every step recorded by B's drive
     _, curves = http_json("GET", f"{base_b}/runs/{run_id}/curves")
     assert len(curves["curves"]["load"]) == steps + 1
+    ref = uninterrupted_curves(spec)
+    assert all(curves["curves"][k] == ref[k] for k in ("E", "sigma", "p", "q", "E_v"))

@@ -236,6 +236,38 @@ def test_a_driver_whose_lock_was_taken_over_stops_without_writing(tmp_path):
         m1.close()
 
 
+def test_a_driver_paused_inside_a_write_holds_the_take_over_off_until_it_goes_on(tmp_path):
+    """A driver paused inside a write of its run holds the run's write lock (here the test holds
+    it for the driver, as a paused writer would): its heartbeat cannot renew the lock meanwhile,
+    so the lock goes stale, yet no other manager takes the run over while the write lock is held
+    (a take-over takes it too). Once let go, the driver writes on and keeps its run: no two
+    epochs of writes interleave."""
+    url = str(tmp_path / "store")
+    m1 = RunManager(None, url, lock_timeout=30.0, heartbeat=0.1)
+    m2 = RunManager(None, url, resume=False, lock_timeout=0.5)
+    try:
+        rid = m1.submit(nh_scene(steps=5000))
+        t0 = time.time()
+        while m1.get(rid).step < 2 and time.time() - t0 < 30:
+            time.sleep(0.02)
+        epoch = m1.store.run_lock(rid)["epoch"]
+        with m1.store.write_lock(rid):
+            time.sleep(1.0)  # no renewal meanwhile: stale for m2 (lock_timeout 0.5 s)
+            assert time.time() - m1.store.run_lock(rid)["heartbeat"] > m2.lock_timeout
+            step = m1.store.run_attrs(rid)["step"]
+            assert not m2._acquire(rid)
+            time.sleep(0.3)
+            assert m1.store.run_attrs(rid)["step"] == step  # m1's writes wait for the lock too
+        t0 = time.time()
+        while m1.store.run_attrs(rid)["step"] <= step + 2 and time.time() - t0 < 30:
+            time.sleep(0.02)
+        assert m1.store.run_attrs(rid)["step"] > step + 2 and rid in m1._driving
+        assert m1.store.run_lock(rid)["epoch"] == epoch and m1.store.run_lock(rid)["owner"] == m1.owner
+    finally:
+        m2.close()
+        m1.close()
+
+
 @pytest.mark.distributed
 def test_cancel_stops_the_dem_work_running_on_a_worker(tmp_path):
     """A run whose relaxations never end (tolerance 1e-300, a step cap of 10^12: no bounds
