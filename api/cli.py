@@ -15,7 +15,7 @@ import os
 import sys
 
 # Subcommand modules, in the order shown by --help.
-COMMANDS = ("prepare", "dem", "fem", "stability", "run", "serve")
+COMMANDS = ("prepare", "dem", "fem", "stability", "run", "serve", "export")
 
 
 def _set_thread_env() -> None:

@@ -116,6 +116,8 @@ class StepRecord:
     noise_residual : float
         The relative residual the standard error of P alone produces (0 without ensembles):
         ``accepted_by = "noise"`` means the residual was within ``solver.noise_factor`` of it.
+    u : (n_nodes, 2) float64 or None
+        Nodal displacements [m] (with the fields: None without them).
     """
 
     index: int
@@ -143,6 +145,7 @@ class StepRecord:
     info: dict = field(default_factory=dict)
     P_se: np.ndarray | None = None
     noise_residual: float = 0.0
+    u: np.ndarray | None = None
 
     def to_dict(self, include_fields: bool = True) -> dict:
         d = {

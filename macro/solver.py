@@ -390,6 +390,7 @@ def _record(
         info=dict(st.resp.info) if isinstance(st.resp.info, dict) else {},
         P_se=None if getattr(st.resp, "P_se", None) is None else np.array(st.resp.P_se),
         noise_residual=nw.noise_residual(st),
+        u=st.u.reshape(-1, 2).copy() if store_fields else None,
     )
 
 

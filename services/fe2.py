@@ -664,6 +664,8 @@ class _SceneRun:
         row["driver_epoch"] = np.int64(self.fence.epoch)
         if rec.P_se is not None:
             row["P_se"] = rec.P_se
+        if rec.u is not None:
+            row["u"] = rec.u  # nodal displacements, for the fields on the mesh (export, xarray)
         row = {k: np.array(v, copy=True) for k, v in row.items()}  # the writer's own copies
         extra = {}
         if rec.P_se is not None:
