@@ -63,9 +63,20 @@ class RunOut(_Out):
     name: str
     scene: str
     status: Status = Field(description="queued | running | finished | failed | cancelled")
-    step: int = Field(0, description="committed macro steps")
-    steps: int = Field(0, description="planned macro steps")
-    progress: float = Field(0.0, ge=0.0, le=1.0, description="step / steps (1 when finished)")
+    step: int = Field(0, description="the last committed record (cut-backs add records)")
+    steps: int = Field(0, description="planned macro steps (loading.steps)")
+    progress: float = Field(
+        0.0,
+        ge=0.0,
+        le=1.0,
+        description="the load fraction reached, lambda (1 when finished): cut-backs add records (step), not progress",
+    )
+    load_factor: float = Field(0.0, description="the committed load factor lambda in [0, 1]")
+    strain: float = Field(0.0, description="the macro strain of the load path reached (lambda * loading.strain)")
+    cutbacks: int = Field(0, description="failed step attempts so far (each halves the step)")
+    eta_s: float | None = Field(
+        None, description="time left [s] at the rate of load over the last committed records (running runs)"
+    )
     newton_iteration: int = Field(0, description="Newton iteration of the step in progress")
     tasks_done: int = 0
     tasks_submitted: int = 0
@@ -168,12 +179,10 @@ def run_out(info: RunInfo | dict) -> RunOut:
     """Shape a manager's RunInfo into the response model (progress added)."""
     d = finite(info.to_dict() if hasattr(info, "to_dict") else dict(info))
     d = {k: v for k, v in d.items() if k in RunOut.model_fields}
-    steps, step = d.get("steps") or 0, d.get("step") or 0
-    if d.get("status") == "finished":
-        progress = 1.0
-    else:
-        progress = min(1.0, max(0.0, step / steps)) if steps > 0 else 0.0
-    d["progress"] = progress
+    # the load fraction: records are not progress (cut-backs add them; a 20-step run at half its
+    # load once showed 20/20)
+    lam = d.get("load_factor") or 0.0
+    d["progress"] = 1.0 if d.get("status") == "finished" else min(1.0, max(0.0, float(lam)))
     d["timings"] = d.get("timings") or {}
     return RunOut.model_validate(d)
 

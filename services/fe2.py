@@ -219,13 +219,35 @@ def twin_task(store_url: str, state_key: str, test: str, strain: float, points: 
 
 
 # ---------------------------------------------------------------------------- the run
+# committed records the estimate of the time left looks back over (the recent rate)
+ETA_RECORDS = 5
+
+
 @dataclass
 class Progress:
+    """Where a run is. The load fraction ``load_factor`` is its progress: cut-backs add records
+    (``step`` counts them), not load. ``eta_s``: the time left at the rate of load over the last
+    :data:`ETA_RECORDS` committed records (None before two)."""
+
     step: int = 0
     steps: int = 0
     load_factor: float = 0.0
     newton_iteration: int = 0
     tasks: dict = field(default_factory=dict)
+    strain: float = 0.0
+    cutbacks: int = 0
+    eta_s: float | None = None
+
+
+def eta_seconds(recent: list[tuple[float, float]]) -> float | None:
+    """Seconds left to load factor 1 at the rate of the ``(wall time, load factor)`` points
+    given (oldest first): None without two points or without progress between them."""
+    if len(recent) < 2:
+        return None
+    (t0, l0), (t1, l1) = recent[0], recent[-1]
+    if l1 <= l0 or t1 <= t0:
+        return None
+    return max(0.0, (1.0 - l1) * (t1 - t0) / (l1 - l0))
 
 
 def _sigma_of(F: np.ndarray, P: np.ndarray) -> np.ndarray:
@@ -591,6 +613,9 @@ class _SceneRun:
         self.ref_detq = None if ref is None or ref.shape[0] == 0 else ref[0]
         kept = store.history(run_id, "accepted_at_noise")  # the rows kept by a resume (truncated above)
         self.at_noise = 0 if kept is None else int(np.sum(kept))
+        kept = store.history(run_id, "cutbacks")
+        self.cutbacks = 0 if kept is None else int(np.sum(kept))
+        self.recent: list[tuple[float, float]] = []  # (wall, load factor) of the last records
         self.seen = {"n": 0, "t": 0.0, "a": 0.0, "f": 0.0}  # the material's running totals at the last record
         watched = _Watch(material, self)
         if not hasattr(material, "recorded_tangent"):
@@ -678,10 +703,25 @@ class _SceneRun:
                 },
                 "accepted_at_noise": self.at_noise,
             }
-        attrs = dict(step=i, load_factor=rec.load_factor, tasks=self.totals(), wall_time_s=self.wall(), **extra)
+        self.cutbacks += int(rec.cutbacks)
+        self.recent = (self.recent + [(self.wall(), float(rec.load_factor))])[-ETA_RECORDS:]
+        eta = eta_seconds(self.recent)
+        strain = float(rec.load_factor * spec.loading.strain)
+        attrs = dict(
+            step=i,
+            load_factor=rec.load_factor,
+            strain=strain,
+            cutbacks=self.cutbacks,
+            eta_s=eta,
+            tasks=self.totals(),
+            wall_time_s=self.wall(),
+            **extra,
+        )
         self.writer.submit(_fenced, self.fence, self.run_id, _write_record, self.store, self.run_id, i, row, attrs)
         self.store_twin_if_done()
-        self.report(step=i, load_factor=rec.load_factor, newton_iteration=0)
+        self.report(
+            step=i, load_factor=rec.load_factor, strain=strain, cutbacks=self.cutbacks, eta_s=eta, newton_iteration=0
+        )
         self.stop_check()
 
     def store_twin_if_done(self) -> None:

@@ -12,6 +12,7 @@ heartbeat, so two services on one store never drive the same run.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import logging
 import threading
@@ -253,6 +254,8 @@ class RunManager:
                 step=max(int(a.get("step", 0)), 0),
                 steps=int(a.get("steps", 0)),
                 load_factor=float(a.get("load_factor", 0.0)),
+                strain=float(a.get("strain", 0.0)),
+                cutbacks=int(a.get("cutbacks", 0)),
             )
         self._pool.submit(self._execute, run_id, resume)
 
@@ -308,7 +311,7 @@ class RunManager:
 
         def progress(p: fe2.Progress) -> None:
             with self._lock:
-                self._progress[run_id] = fe2.Progress(p.step, p.steps, p.load_factor, p.newton_iteration, dict(p.tasks))
+                self._progress[run_id] = dataclasses.replace(p, tasks=dict(p.tasks))
 
         polled = {"t": time.monotonic()}
 
@@ -441,6 +444,9 @@ class RunManager:
             steps=int(a.get("steps", 0)),
             newton_iteration=int(p.newton_iteration if live else 0),
             load_factor=float(p.load_factor if live else a.get("load_factor", 0.0)),
+            strain=float(p.strain if live else a.get("strain", 0.0)),
+            cutbacks=int(p.cutbacks if live else a.get("cutbacks", 0)),
+            eta_s=(p.eta_s if live else None) if a.get("status") == "running" else None,
             tasks_done=int(p.tasks.get("done", 0) if live else tasks.get("submitted", 0)),
             tasks_submitted=int(p.tasks.get("submitted", 0) if live else tasks.get("submitted", 0)),
             tasks_deduplicated=int(tasks.get("deduplicated", 0)),

@@ -24,6 +24,9 @@ class RunInfo:
     steps: int = 0  # planned macro steps
     newton_iteration: int = 0  # current Newton iteration of the step in progress
     load_factor: float = 0.0  # committed load factor in [0, 1] (true progress: cut-backs add records)
+    strain: float = 0.0  # the macro strain of the load path reached (load_factor * loading.strain)
+    cutbacks: int = 0  # failed step attempts so far
+    eta_s: float | None = None  # time left at the rate of load over the last records [s]
     tasks_done: int = 0
     tasks_submitted: int = 0
     tasks_deduplicated: int = 0

@@ -69,16 +69,19 @@ def run(args) -> int:
     if not args.no_progress:
         from tqdm import tqdm
 
-        bar = tqdm(total=None, desc=run_id, unit="step", file=sys.stderr)
+        # the bar is the load fraction (cut-backs add records, not load); the time left is the
+        # driver's estimate from the rate of load over the last records
+        bar = tqdm(
+            total=100.0,
+            desc=run_id,
+            file=sys.stderr,
+            bar_format="{desc}: {percentage:5.1f}% of the load |{bar}| [{elapsed}{postfix}]",
+        )
 
     def progress(p):
         if bar is not None:
-            bar.total = p.steps
-            bar.n = p.step
-            bar.set_postfix_str(
-                f"newton {p.newton_iteration} tasks {p.tasks.get('done', 0)}/{p.tasks.get('submitted', 0)}",
-                refresh=True,
-            )
+            bar.n = round(100.0 * p.load_factor, 2)
+            bar.set_postfix_str(progress_text(p), refresh=True)
 
     print(json.dumps({"run_id": run_id, "store": args.store}), flush=True)
     t0 = time.perf_counter()
@@ -109,6 +112,21 @@ def run(args) -> int:
         )
     )
     return 0 if doc["status"] == "finished" else 1
+
+
+def progress_text(p) -> str:
+    """The figures beside the load fraction: strain, records, cut-backs, Newton, tasks, time left."""
+    parts = [
+        f"strain {p.strain:.4g}",
+        f"{p.step} rec",
+        f"{p.cutbacks} cutbacks",
+        f"newton {p.newton_iteration}",
+        f"tasks {p.tasks.get('done', 0)}/{p.tasks.get('submitted', 0)}",
+    ]
+    if p.eta_s is not None:
+        m, sec = divmod(int(round(p.eta_s)), 60)
+        parts.append(f"~{m // 60}:{m % 60:02d}:{sec:02d} left")
+    return ", ".join(parts)
 
 
 def parse_solver_sets(sets: list[str]) -> dict:

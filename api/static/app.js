@@ -58,14 +58,26 @@
   function fmtNum(v, digits) { return (typeof v === "number" && isFinite(v)) ? v.toFixed(digits) : "–"; }
 
   // ---- runs table --------------------------------------------------------------------------
+  // progress is the load fraction reached (GET /runs/{id} "progress"): cut-backs add records,
+  // not load, so the records are shown beside it, not as the bar
+  function fmtEta(s) {
+    if (typeof s !== "number" || !isFinite(s)) return "";
+    if (s < 90) return `${Math.round(s)} s`;
+    if (s < 5400) return `${Math.round(s / 60)} min`;
+    return `${(s / 3600).toFixed(1)} h`;
+  }
+
   function progressBar(run) {
+    const pct = 100 * (run.progress || 0);
     const bar = el("div", {"class": "bar " + run.status, "role": "progressbar",
-                           "aria-valuemin": "0", "aria-valuemax": String(run.steps || 0),
-                           "aria-valuenow": String(run.step || 0)});
+                           "aria-valuemin": "0", "aria-valuemax": "100",
+                           "aria-valuenow": pct.toFixed(0)});
     const fill = el("div");
-    fill.style.width = (100 * (run.progress || 0)).toFixed(1) + "%";
+    fill.style.width = pct.toFixed(1) + "%";
     bar.appendChild(fill);
-    bar.appendChild(el("span", {}, `${run.step}/${run.steps}`));
+    const eta = TERMINAL.has(run.status) ? "" : fmtEta(run.eta_s);
+    bar.appendChild(el("span", {}, `${pct.toFixed(0)} %` + (eta ? ` · ${eta} left` : "")));
+    bar.title = `load ${pct.toFixed(1)} % (strain ${fmtNum(run.strain, 4)}), ${run.step} records, ${run.cutbacks || 0} cut-backs`;
     return bar;
   }
 
@@ -215,7 +227,9 @@
   }
 
   function summary(run) {
-    const parts = [`step ${run.step}/${run.steps}`];
+    const parts = [`load ${(100 * (run.progress || 0)).toFixed(1)} % (strain ${fmtNum(run.strain, 4)})`,
+                   `${run.step} records (${run.steps} planned steps), ${run.cutbacks || 0} cut-backs`];
+    if (!TERMINAL.has(run.status) && fmtEta(run.eta_s)) parts.push(`about ${fmtEta(run.eta_s)} left`);
     if (!TERMINAL.has(run.status)) parts.push(`Newton iteration ${run.newton_iteration}`);
     parts.push(`tasks ${run.tasks_done}/${run.tasks_submitted} (deduplicated ${run.tasks_deduplicated}, retried ${run.tasks_retried})`);
     parts.push(`wall ${fmtNum(run.wall_time_s, 2)} s`);

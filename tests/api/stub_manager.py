@@ -68,6 +68,8 @@ class StubManager:
             status=status,
             step=step,
             steps=steps,
+            load_factor=step / steps,  # no cut-backs in the stub: one record per step
+            strain=step / steps * spec.loading.strain,
             newton_iteration=0 if status in _TERMINAL else 2,
             tasks_done=4 * step,
             tasks_submitted=4 * step + (0 if status in _TERMINAL else 4),

@@ -114,7 +114,7 @@ def test_dashboard_shows_live_progress_and_detq(browser, make_app, live_server, 
             "the run to show as finished",
         )
         assert browser.execute_script("return window.__noReload") == 1, "the page reloaded"
-        assert _attr(browser, f"{row} [role=progressbar]", "aria-valuenow") == "12"
+        assert _attr(browser, f"{row} [role=progressbar]", "aria-valuenow") == "100"  # percent of the load
 
         # the selected run's plots: curves, and det Q per Gauss point with unstable points marked
         assert browser.find_element(By.ID, "run-detail").is_displayed()
