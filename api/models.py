@@ -130,6 +130,40 @@ class DetQOut(BaseModel):
     )
 
 
+class GaussFieldsOut(BaseModel):
+    """Per Gauss point (element-major) at one committed step; the histories the run has."""
+
+    model_config = ConfigDict(extra="allow")
+
+    X: list[list[float]] = Field(description="[gauss point] reference place (x, y) [m]")
+    F: list[list[list[float | None]]] | None = Field(None, description="[gauss point] deformation gradient")
+    P: list[list[list[float | None]]] | None = Field(
+        None, description="[gauss point] first Piola-Kirchhoff stress [N/m]"
+    )
+    detq_min: list[float | None] | None = Field(None, description="[gauss point] min over theta of det Q")
+    detq_normalised: list[float | None] | None = Field(None, description="[gauss point] det Q over its value at step 0")
+    detq_angle: list[float | None] | None = Field(None, description="[gauss point] theta of the minimum [rad]")
+    unstable: list[bool | None] | None = Field(None, description="[gauss point] det Q <= 0 beyond the noise band")
+    P_se: list[list[list[float | None]]] | None = Field(None, description="[gauss point] standard error of P [N/m]")
+
+
+class FieldsOut(BaseModel):
+    """One committed step's fields on the mesh: the mesh, the nodal displacements and the
+    Gauss-point fields."""
+
+    id: str
+    step: int = Field(description="the committed step")
+    steps: int = Field(description="committed steps so far")
+    load_factor: float | None = None
+    strain: float | None = Field(None, description="macro strain of the load path")
+    X: list[list[float]] = Field(description="[node] reference coordinates (x, y) [m]")
+    connectivity: list[list[int]] = Field(description="[element] node indices, counter-clockwise")
+    u: list[list[float | None]] | None = Field(
+        None, description="[node] displacement (x, y) [m]; null for runs made before it was recorded"
+    )
+    gauss: GaussFieldsOut
+
+
 class CurvesOut(BaseModel):
     """Macro curves, one entry per output point (docs/design.md section 5 ``curves``), and the
     direct-DEM twin's curves when it was run."""

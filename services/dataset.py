@@ -130,3 +130,51 @@ def run_dataset(store, run_id: str):
         spec=json.dumps(rs.spec(run_id)),
     )
     return ds
+
+
+# the per-Gauss-point histories a field snapshot carries (those the run has)
+FIELD_NAMES = ("F", "P", "detq_min", "detq_angle", "unstable", "P_se")
+
+
+def fields_at(store, run_id: str, step: int | None = None) -> dict:
+    """One committed step's fields on the mesh, as plain lists (the REST route and the Python
+    client; no xarray needed): ``step`` (default the last), ``steps`` (committed so far),
+    ``load_factor``, ``strain``, the mesh (``X``, ``connectivity``), the nodal displacements
+    ``u`` (None for runs made before they were recorded) and per Gauss point ``gauss``: ``X``
+    (reference places) and the histories of :data:`FIELD_NAMES` the run has, with
+    ``detq_normalised`` (det Q over its value at step 0). ValueError for a step outside the
+    committed ones; KeyError for no such run."""
+    from macro.scenes import problem_from_spec
+    from macro.spec import parse_scene
+
+    from .store import RunStore
+
+    rs = store if isinstance(store, RunStore) else RunStore(str(store))
+    names = ("load_factor", "load", "u", *FIELD_NAMES)
+    n = rs.history_length(run_id, "load_factor")
+    if n == 0:
+        raise ValueError(f"run {run_id}: no committed step yet")
+    if step is None:
+        step = n - 1
+    if not 0 <= step < n:
+        raise ValueError(f"step: {step} is outside the run's committed steps 0..{n - 1}")
+    rows = rs.history_rows(run_id, names, step)
+    mesh = problem_from_spec(parse_scene(rs.spec(run_id))).mesh
+    gauss = {"X": gauss_point_coordinates(mesh).tolist()}
+    for name in FIELD_NAMES:
+        if name in rows:
+            gauss[name] = rows[name].tolist()
+    if "detq_min" in rows:
+        ref = rs.history_rows(run_id, ("detq_min",), 0)["detq_min"]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            gauss["detq_normalised"] = np.where(ref != 0, rows["detq_min"] / ref, np.nan).tolist()
+    return {
+        "step": int(step),
+        "steps": int(n),
+        "load_factor": float(rows["load_factor"]),
+        "strain": float(rows["load"]) if "load" in rows else float("nan"),
+        "X": mesh.X.tolist(),
+        "connectivity": mesh.elements.tolist(),
+        "u": rows["u"].tolist() if "u" in rows else None,
+        "gauss": gauss,
+    }

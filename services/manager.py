@@ -486,6 +486,13 @@ class RunManager:
         tw = s.run_attrs(run_id).get("twin")
         return {"curves": out, "twin": json.loads(tw)["curves"] if tw else None}
 
+    def fields(self, run_id: str, step: int | None = None) -> dict:
+        """One committed step's fields on the mesh (:func:`services.dataset.fields_at`)."""
+        from .dataset import fields_at
+
+        self.get(run_id)
+        return fields_at(self.store, run_id, step)
+
     def result(self, run_id: str) -> dict | None:
         self.get(run_id)
         r = self.store.run_attrs(run_id).get("result")

@@ -75,6 +75,10 @@ class RunManagerProtocol(Protocol):
     def curves(self, run_id: str) -> dict:
         """{"curves": [...per output point, docs/design.md section 5 keys...], "twin": {...} | None}."""
 
+    def fields(self, run_id: str, step: int | None = None) -> dict:
+        """One committed step's fields on the mesh (services.dataset.fields_at). Raises
+        UnknownRun; ValueError for a step outside the committed ones."""
+
     def cancel(self, run_id: str) -> RunInfo:
         """Cancel a queued or running run (its store is kept). Raises UnknownRun."""
 

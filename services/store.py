@@ -454,6 +454,22 @@ class RunStore:
         z = h[name]
         return np.asarray(z[: _rows(z)])
 
+    def history_length(self, run_id: str, name: str) -> int:
+        """Committed rows of history ``name`` (0 if the run has none)."""
+        h = self.run_group(run_id)["history"]
+        return _rows(h[name]) if name in h else 0
+
+    def history_rows(self, run_id: str, names, step: int) -> dict[str, np.ndarray]:
+        """Row ``step`` of each history of ``names`` the run has (one chunk read each)."""
+        h = self.run_group(run_id)["history"]
+        arrays = dict(h.arrays())
+        out = {}
+        for name in names:
+            z = arrays.get(name)
+            if z is not None and step < _rows(z):
+                out[name] = np.asarray(z[step])
+        return out
+
     def histories(self, run_id: str, names=None) -> dict[str, np.ndarray]:
         """Several histories (default: all) as :meth:`history` gives them, read together: the
         history group opened and listed once and the arrays read concurrently in one round trip

@@ -18,7 +18,7 @@ import logging
 from typing import Annotated, Any
 from urllib.parse import quote
 
-from fastapi import APIRouter, Depends, HTTPException, Path, Request, Response, status
+from fastapi import APIRouter, Depends, HTTPException, Path, Query, Request, Response, status
 from fastapi.exceptions import RequestValidationError
 from pydantic import BaseModel, ConfigDict, Field, StrictBool, StrictFloat, StrictInt, StrictStr, ValidationError
 
@@ -31,6 +31,7 @@ from ..models import (
     CurvesOut,
     DetQOut,
     ErrorOut,
+    FieldsOut,
     RunCreated,
     RunList,
     RunOut,
@@ -189,6 +190,26 @@ def get_curves(run_id: RunId, manager: ManagerDep) -> CurvesOut:
     return CurvesOut(
         id=run_id, curves=columns(data.get("curves")), twin=None if twin is None else columns(twin), **extra
     )
+
+
+@router.get(
+    "/{run_id}/fields",
+    response_model=FieldsOut,
+    summary="Fields on the mesh at a committed step",
+    responses={**_NOT_FOUND, 422: {"model": ErrorOut, "description": "no such committed step"}},
+)
+def get_fields(
+    run_id: RunId,
+    manager: ManagerDep,
+    step: Annotated[int | None, Query(ge=0, description="a committed step (default the last)")] = None,
+) -> FieldsOut:
+    """The mesh, the nodal displacements and, per Gauss point, F, P, det Q (normalised by its
+    first value), the band angle, the unstable flag and the standard error of P."""
+    try:
+        data = manager.fields(run_id, step)
+    except ValueError as exc:
+        raise HTTPException(status_code=status.HTTP_422_UNPROCESSABLE_ENTITY, detail=str(exc)) from None
+    return FieldsOut(id=run_id, **finite(data))
 
 
 @router.delete(

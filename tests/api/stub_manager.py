@@ -116,6 +116,36 @@ class StubManager:
         twin = {"curves": {k: list(v) for k, v in curves.items()}}
         return {"curves": curves, "twin": twin if spec.material.kind == "dem" else None}
 
+    def fields(self, run_id: str, step: int | None = None) -> dict:
+        """The mesh at a committed step: a uniform vertical compression of the stub's curves."""
+        from macro.scenes import problem_from_spec
+        from services.dataset import gauss_point_coordinates
+
+        r = self._run(run_id)
+        spec = r["spec"]
+        n = self._state(r)[0] + 1
+        step = n - 1 if step is None else step
+        if not 0 <= step < n:
+            raise ValueError(f"step: {step} is outside the run's committed steps 0..{n - 1}")
+        mesh = problem_from_spec(spec).mesh
+        lam = step / spec.loading.steps
+        e = lam * spec.loading.strain
+        u = [[0.0, -e * y] for _, y in mesh.X.tolist()]
+        n_gp = 4 * mesh.elements.shape[0]
+        return {
+            "step": step,
+            "steps": n,
+            "load_factor": lam,
+            "strain": e,
+            "X": mesh.X.tolist(),
+            "connectivity": mesh.elements.tolist(),
+            "u": u,
+            "gauss": {
+                "X": gauss_point_coordinates(mesh).tolist(),
+                "detq_normalised": [1.0 - lam * (0.5 + 1.5 * g / max(1, n_gp - 1)) for g in range(n_gp)],
+            },
+        }
+
     def cancel(self, run_id: str) -> RunInfo:
         r = self._run(run_id)
         with self._lock:

@@ -19,6 +19,23 @@ def finished(client, run_id):
     return r.json() if r.json()["status"] == "finished" else None
 
 
+def test_fields_of_a_committed_step_and_their_refusals(client, spec):
+    run_id = client.post("/runs", json=spec, headers=AUTH).json()["id"]
+    wait_for(lambda: finished(client, run_id), 10, "the stub run to finish", 0.02)
+    steps = spec["loading"]["steps"]
+    last = client.get(f"/runs/{run_id}/fields")
+    assert last.status_code == 200, last.text
+    f = last.json()
+    assert f["id"] == run_id and f["step"] == steps and f["steps"] == steps + 1
+    n_el = spec["mesh"]["nx"] * spec["mesh"]["ny"]
+    assert len(f["connectivity"]) == n_el and len(f["gauss"]["X"]) == 4 * n_el and len(f["u"]) == len(f["X"])
+    assert client.get(f"/runs/{run_id}/fields", params={"step": 0}).json()["strain"] == 0.0
+    r = client.get(f"/runs/{run_id}/fields", params={"step": steps + 1})
+    assert r.status_code == 422 and f"committed steps 0..{steps}" in r.json()["detail"]
+    assert client.get(f"/runs/{run_id}/fields", params={"step": -1}).status_code == 422
+    assert client.get("/runs/no-such-run/fields").status_code == 404
+
+
 def test_flow_submit_poll_detq_curves(client, spec):
     r = client.post("/runs", json=spec, headers=AUTH)
     assert r.status_code == 202, r.text
