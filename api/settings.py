@@ -44,6 +44,11 @@ class Settings(BaseModel):
     scheduler: str | None = Field(
         None, description="address of an existing dask scheduler (replaces the embedded cluster)"
     )
+    cluster: str | None = Field(
+        None,
+        description="a cluster spec file (TOML, [cluster]: local, an address, SLURM or PBS through "
+        "dask-jobqueue; docs/deploy.md), in place of workers / scheduler",
+    )
     max_concurrent: int = Field(2, ge=1, le=1024, description="runs executing at once; more are queued")
     dask_dashboard: str | None = Field(None, description="URL of dask's own dashboard, linked from ours")
     # Work bounds checked on POST /runs (services.limits: defaults, fields, messages).

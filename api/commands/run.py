@@ -16,6 +16,12 @@ def register(sub) -> None:
     g.add_argument("--scheduler", default=None, help="address of an existing dask scheduler")
     g.add_argument("--workers", type=int, default=None, help="local cluster worker processes (default 2)")
     g.add_argument("--serial", action="store_true", help="no dask: run every task in this process")
+    g.add_argument(
+        "--cluster",
+        default=None,
+        metavar="FILE",
+        help="a cluster spec (TOML): local, an address, or SLURM / PBS through dask-jobqueue (docs/deploy.md)",
+    )
     p.add_argument("--store", default="rvefarm-store", help="run store: a directory or an fsspec URL")
     p.add_argument("--resume", default=None, metavar="RUN_ID", help="continue a run from its last checkpoint")
     p.add_argument(
@@ -63,7 +69,15 @@ def run(args) -> int:
     else:
         from services.cluster import connect
 
-        cluster, client = connect(scheduler=args.scheduler, n_workers=args.workers or 2)
+        if args.cluster:
+            from services.cluster import load_cluster_spec, start_cluster
+
+            try:
+                cluster, client = start_cluster(load_cluster_spec(args.cluster))
+            except ModuleNotFoundError as exc:
+                raise ValueError(str(exc)) from None
+        else:
+            cluster, client = connect(scheduler=args.scheduler, n_workers=args.workers or 2)
         executor = DaskExecutor(client)
     bar = None
     if not args.no_progress:

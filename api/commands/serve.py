@@ -46,6 +46,12 @@ def register(subparsers) -> None:
         metavar="ADDRESS",
         help="connect to this dask scheduler (e.g. tcp://scheduler:8786) instead",
     )
+    where.add_argument(
+        "--cluster",
+        default=None,
+        metavar="FILE",
+        help="a cluster spec (TOML): local, an address, or SLURM / PBS through dask-jobqueue (docs/deploy.md)",
+    )
     p.add_argument(
         "--store",
         default=None,
@@ -115,7 +121,18 @@ def _url(host: str, port: int) -> str:
 
 
 def connect(settings):
-    """(cluster or None, client) for the settings: an existing scheduler or a local cluster."""
+    """(cluster or None, client) for the settings: a cluster spec, an existing scheduler or a
+    local cluster."""
+    if settings.cluster:
+        from services.cluster import load_cluster_spec, start_cluster
+
+        spec = load_cluster_spec(settings.cluster)  # ValueError naming the field
+        try:
+            return start_cluster(spec)
+        except ModuleNotFoundError as exc:
+            raise ValueError(str(exc)) from None
+        except OSError as exc:
+            raise ValueError(f"cluster spec {settings.cluster}: cannot start or reach the cluster: {exc}") from None
     if settings.scheduler:
         from distributed import Client
 
@@ -146,6 +163,7 @@ def run(args: argparse.Namespace) -> int:
         port=args.port,
         workers=args.workers,
         scheduler=args.scheduler,
+        cluster=args.cluster,
         store=args.store,
         max_concurrent=args.max_concurrent,
     )
