@@ -164,6 +164,22 @@ class FieldsOut(BaseModel):
     gauss: GaussFieldsOut
 
 
+class CellOut(BaseModel):
+    """A Gauss point's DEM cell at a checkpointed step: discs, periodic cell, touching contacts."""
+
+    id: str
+    step: int = Field(description="the checkpointed step the state is from (at or before the one asked)")
+    gauss_point: int
+    cell: int = Field(description="the cell of the point's ensemble")
+    h: list[list[float]] = Field(description="the periodic cell, columns the cell vectors [m]")
+    x: list[list[float]] = Field(description="[disc] centre (x, y) [m]")
+    radius: list[float] = Field(description="[disc] radius [m]")
+    a: list[list[float]] = Field(description="[contact] centre of one disc [m]")
+    b: list[list[float]] = Field(description="[contact] centre of the periodic image of its partner [m]")
+    fn: list[float] = Field(description="[contact] normal force [N/m]")
+    ft: list[float] = Field(description="[contact] tangential force [N/m]")
+
+
 class CurvesOut(BaseModel):
     """Macro curves, one entry per output point (docs/design.md section 5 ``curves``), and the
     direct-DEM twin's curves when it was run."""

@@ -132,3 +132,68 @@ def plot_fe2(doc: dict, out: str | Path) -> None:
         fig.tight_layout()
         fig.savefig(out / "detq.png", dpi=90)
         plt.close(fig)
+
+
+def _draw_specimen(ax, f: dict, magnify: float, norm) -> None:
+    """One step's deformed mesh on ``ax``: elements coloured by the mean normalised det Q of
+    their Gauss points, the points as dots, unstable ones as black crosses."""
+    from matplotlib.collections import PolyCollection
+
+    X = np.asarray(f["X"])
+    conn = np.asarray(f["connectivity"])
+    u = np.zeros_like(X) if f.get("u") is None else np.asarray(f["u"])
+    x = X + magnify * u
+    g = f["gauss"]
+    d = np.asarray(g.get("detq_normalised", [np.nan] * (4 * len(conn))), dtype=np.float64)
+    elem = np.nanmean(d.reshape(-1, 4), axis=1) if np.isfinite(d).any() else np.full(len(conn), np.nan)
+    ax.add_collection(PolyCollection([X[e] for e in conn], facecolors="none", edgecolors="0.75", linestyles=":"))
+    pc = PolyCollection([x[e] for e in conn], array=elem, cmap="RdBu", norm=norm, edgecolors="k", linewidths=0.6)
+    ax.add_collection(pc)
+    from macro.element import GAUSS_XI, shape
+
+    xg = np.einsum("gc,ecd->egd", shape(GAUSS_XI), x[conn]).reshape(-1, 2)
+    ax.scatter(xg[:, 0], xg[:, 1], c=d, cmap="RdBu", norm=norm, s=14, edgecolors="k", linewidths=0.4)
+    unst = np.asarray(g.get("unstable", [False] * len(xg)), dtype=bool)
+    if unst.any():
+        ax.plot(xg[unst, 0], xg[unst, 1], "kx", ms=7)
+    ax.set_aspect("equal")
+    ax.autoscale_view()
+    ax.set_title(f"step {f['step']}, strain {f['strain']:.3g}\n{int(unst.sum())} unstable", fontsize=8)
+    ax.set_xticks([])
+    ax.set_yticks([])
+    return pc
+
+
+def plot_specimen(store, run_id: str, out: str | Path, magnify: float = 1.0, strip: int = 5) -> list[Path]:
+    """``specimen.png``: the deformed specimen at the last committed step, coloured by det Q over
+    its first value (unstable points crossed); ``specimen_strip.png``: ``strip`` steps from the
+    first to the last. Nothing for a run without nodal displacements (history ``u``)."""
+    from matplotlib.colors import Normalize
+
+    from services.dataset import fields_at
+
+    out = Path(out)
+    last = fields_at(store, run_id)
+    if last.get("u") is None:
+        return []
+    plt = _fig()
+    norm = Normalize(vmin=-1.0, vmax=1.0)
+    written = []
+    fig, ax = plt.subplots(figsize=(4.5, 5.5))
+    pc = _draw_specimen(ax, last, magnify, norm)
+    fig.colorbar(pc, ax=ax, shrink=0.8, label="min det Q / det Q at step 0")
+    fig.suptitle(f"{run_id}" + (f" (displacements x{magnify:g})" if magnify != 1 else ""), fontsize=8)
+    fig.tight_layout()
+    fig.savefig(out / "specimen.png", dpi=90)
+    plt.close(fig)
+    written.append(out / "specimen.png")
+    n = last["steps"]
+    steps = sorted(set(np.linspace(0, n - 1, min(strip, n)).round().astype(int).tolist()))
+    fig, axs = plt.subplots(1, len(steps), figsize=(2.6 * len(steps), 3.6), squeeze=False)
+    for a, s in zip(axs[0], steps):
+        pc = _draw_specimen(a, fields_at(store, run_id, s), magnify, norm)
+    fig.colorbar(pc, ax=list(axs[0]), shrink=0.8, label="det Q / det Q0")
+    fig.savefig(out / "specimen_strip.png", dpi=90)
+    plt.close(fig)
+    written.append(out / "specimen_strip.png")
+    return written

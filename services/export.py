@@ -224,44 +224,75 @@ def cell_checkpoint(store, run_id: str, step: int | None) -> tuple[int, list[str
     return step, list(keys), cells
 
 
-def write_cell(store, run_id: str, gauss_point: int, out: str | os.PathLike, step=None, cell: int = 0) -> list[Path]:
-    """The DEM cell of ``gauss_point`` (its ``cell``-th of an ensemble) at a checkpointed step:
-    ``*_discs.vtu`` (vertices: radius, velocity, spin), ``*_contacts.vtu`` (lines between the
-    centres of touching discs, the periodic image taken: normal force ``fn`` and tangential
-    force ``ft``, N/m) and ``*_box.vtu`` (the periodic cell)."""
-    meshio = _meshio()
+def cell_data(store, run_id: str, gauss_point: int, step: int | None = None, cell: int = 0, at_or_before=False) -> dict:
+    """The DEM cell of ``gauss_point`` (its ``cell``-th of an ensemble) at a checkpointed step
+    (``at_or_before``: the latest checkpoint at or before ``step``), as arrays: ``step``,
+    ``x`` (disc centres), ``radius``, ``v``, ``w``, ``h`` (the cell, columns the cell vectors),
+    and the touching contacts: ``a``, ``b`` (the centre of a disc and of the periodic image of
+    its partner), ``fn``, ``ft`` (normal and tangential force, N/m)."""
     from worker import rve
     from worker.state import RVEState
 
+    if at_or_before and step is not None:
+        earlier = [s for s in store.checkpoint_steps(run_id) if s <= step]
+        if not earlier:
+            raise ValueError(f"step: no checkpoint at or before step {step}, so no stored cell state")
+        step = max(earlier)
     step, keys, cells = cell_checkpoint(store, run_id, step)
     n_points = len(keys) // cells
     if not 0 <= gauss_point < n_points:
-        raise ValueError(f"--gauss-point {gauss_point}: the run has points 0..{n_points - 1}")
+        raise ValueError(f"gauss_point: {gauss_point} is outside the run's points 0..{n_points - 1}")
     if not 0 <= cell < cells:
-        raise ValueError(f"--cell {cell}: the run has cells 0..{cells - 1} per point")
+        raise ValueError(f"cell: {cell} is outside the run's cells 0..{cells - 1} per point")
     st = RVEState.from_dict(store.get_state(keys[gauss_point * cells + cell]))
     _, _, _, _, pfn, pft = rve.contact_state(st)
     x = st.s @ st.h.T
-    out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
-    stem = f"{run_id}_gp{gauss_point:03d}_cell{cell}_step{step:04d}"
-    discs = meshio.Mesh(
-        _padded(x),
-        [("vertex", np.arange(st.n).reshape(-1, 1))],
-        point_data={"radius": st.radius, "velocity": _padded(st.v), "spin": st.w},
-    )
     touching = pfn > 0
     ci, cj, cn = st.pi[touching], st.pj[touching], st.pn[touching]
     branch = (st.s[cj] + cn - st.s[ci]) @ st.h.T  # to the image of j that touches i
-    pts = np.concatenate([x[ci], x[ci] + branch])
-    m = ci.size
+    return {
+        "step": int(step),
+        "gauss_point": int(gauss_point),
+        "cell": int(cell),
+        "x": x,
+        "radius": st.radius,
+        "v": st.v,
+        "w": st.w,
+        "h": st.h,
+        "a": x[ci],
+        "b": x[ci] + branch,
+        "i": ci,
+        "j": cj,
+        "fn": pfn[touching],
+        "ft": pft[touching],
+    }
+
+
+def write_cell(store, run_id: str, gauss_point: int, out: str | os.PathLike, step=None, cell: int = 0) -> list[Path]:
+    """The DEM cell of ``gauss_point`` (its ``cell``-th of an ensemble) at a checkpointed step
+    (:func:`cell_data`): ``*_discs.vtu`` (vertices: radius, velocity, spin), ``*_contacts.vtu``
+    (lines between the centres of touching discs, the periodic image taken: normal force
+    ``fn`` and tangential force ``ft``, N/m) and ``*_box.vtu`` (the periodic cell)."""
+    meshio = _meshio()
+    c = cell_data(store, run_id, gauss_point, step, cell)
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    stem = f"{run_id}_gp{gauss_point:03d}_cell{cell}_step{c['step']:04d}"
+    n = c["x"].shape[0]
+    discs = meshio.Mesh(
+        _padded(c["x"]),
+        [("vertex", np.arange(n).reshape(-1, 1))],
+        point_data={"radius": c["radius"], "velocity": _padded(c["v"]), "spin": c["w"]},
+    )
+    m = c["fn"].size
+    pts = np.concatenate([c["a"], c["b"]])
     lines = np.stack([np.arange(m), np.arange(m) + m], axis=1)
     contacts = meshio.Mesh(
         _padded(pts) if m else np.zeros((0, 3)),
         [("line", lines)],
-        cell_data={"fn": [pfn[touching]], "ft": [pft[touching]]},
+        cell_data={"fn": [c["fn"]], "ft": [c["ft"]]},
     )
-    corners = np.array([[0.0, 0.0], [1.0, 0.0], [1.0, 1.0], [0.0, 1.0]]) @ st.h.T
+    corners = np.array([[0.0, 0.0], [1.0, 0.0], [1.0, 1.0], [0.0, 1.0]]) @ c["h"].T
     box = meshio.Mesh(_padded(corners), [("quad", np.array([[0, 1, 2, 3]]))])
     paths = [out / f"{stem}_discs.vtu", out / f"{stem}_contacts.vtu", out / f"{stem}_box.vtu"]
     for p, mesh in zip(paths, (discs, contacts, box)):

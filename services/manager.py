@@ -493,6 +493,17 @@ class RunManager:
         self.get(run_id)
         return fields_at(self.store, run_id, step)
 
+    def cell(self, run_id: str, gauss_point: int, step: int | None = None, cell: int = 0) -> dict:
+        """A Gauss point's DEM cell at the latest checkpoint at or before ``step`` (default the
+        last), as lists: the discs (``x``, ``radius``), the periodic cell ``h`` and the touching
+        contacts (``a``, ``b``, ``fn``, ``ft``). ValueError for a point, cell or step out of range."""
+        from .export import cell_data
+
+        self.get(run_id)
+        c = cell_data(self.store, run_id, gauss_point, step, cell, at_or_before=True)
+        keep = ("x", "radius", "h", "a", "b", "fn", "ft")
+        return {**{k: c[k] for k in ("step", "gauss_point", "cell")}, **{k: c[k].tolist() for k in keep}}
+
     def result(self, run_id: str) -> dict | None:
         self.get(run_id)
         r = self.store.run_attrs(run_id).get("result")

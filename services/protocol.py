@@ -79,6 +79,10 @@ class RunManagerProtocol(Protocol):
         """One committed step's fields on the mesh (services.dataset.fields_at). Raises
         UnknownRun; ValueError for a step outside the committed ones."""
 
+    def cell(self, run_id: str, gauss_point: int, step: int | None = None, cell: int = 0) -> dict:
+        """A Gauss point's DEM cell at the latest checkpoint at or before ``step``. Raises
+        UnknownRun; ValueError for a point, cell or step out of range, or a run without cells."""
+
     def cancel(self, run_id: str) -> RunInfo:
         """Cancel a queued or running run (its store is kept). Raises UnknownRun."""
 

@@ -110,9 +110,10 @@ def run(args) -> int:
             cluster.close()
     out.mkdir(parents=True, exist_ok=True)
     (out / "result.json").write_text(json.dumps(doc, indent=1))
-    from api.plots import plot_fe2
+    from api.plots import plot_fe2, plot_specimen
 
     plot_fe2(doc, out)
+    plot_specimen(store, run_id, out)  # the deformed specimen coloured by det Q, and a strip of steps
     print(
         json.dumps(
             {

@@ -28,6 +28,7 @@ from services.protocol import RunConflict
 
 from ..deps import ManagerDep, SettingsDep, TokenDep
 from ..models import (
+    CellOut,
     CurvesOut,
     DetQOut,
     ErrorOut,
@@ -210,6 +211,30 @@ def get_fields(
     except ValueError as exc:
         raise HTTPException(status_code=status.HTTP_422_UNPROCESSABLE_ENTITY, detail=str(exc)) from None
     return FieldsOut(id=run_id, **finite(data))
+
+
+@router.get(
+    "/{run_id}/cell",
+    response_model=CellOut,
+    summary="A Gauss point's DEM cell",
+    responses={**_NOT_FOUND, 422: {"model": ErrorOut, "description": "no such point, cell or checkpointed step"}},
+)
+def get_cell(
+    run_id: RunId,
+    manager: ManagerDep,
+    gauss_point: Annotated[int, Query(ge=0, description="the Gauss point (element-major)")],
+    step: Annotated[
+        int | None, Query(ge=0, description="the latest checkpoint at or before it (default the last)")
+    ] = None,
+    cell: Annotated[int, Query(ge=0, description="the cell of the point's ensemble")] = 0,
+) -> CellOut:
+    """The point's cell state at a checkpoint (states are stored there: farm.checkpoint_every):
+    discs, periodic cell and the contacts that carry force, for drawing its force chains."""
+    try:
+        data = manager.cell(run_id, gauss_point, step, cell)
+    except ValueError as exc:
+        raise HTTPException(status_code=status.HTTP_422_UNPROCESSABLE_ENTITY, detail=str(exc)) from None
+    return CellOut(id=run_id, **finite(data))
 
 
 @router.delete(

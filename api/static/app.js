@@ -1,4 +1,5 @@
-/* rvefarm dashboard: polls the REST API (GET /runs, /runs/{id}, /runs/{id}/curves, /runs/{id}/detq)
+/* rvefarm dashboard: polls the REST API (GET /runs, /runs/{id}, /runs/{id}/curves, /runs/{id}/detq,
+ * /runs/{id}/fields; /runs/{id}/cell on a click on a Gauss point)
  * and redraws without reloading; submits, cancels and resumes runs. Plots use plot.js (same package). No external scripts.
  */
 (function () {
@@ -10,7 +11,13 @@
   const state = {
     period: 1500, selected: null, runs: new Map(), rows: new Map(),
     fetchedKey: null, tokenRequired: false,
+    // the specimen view: the step shown (null: follow the last committed one), its fields, the
+    // Gauss points' places on the canvas (for a click), the last curves drawn (for redraws)
+    spec: {step: null, fields: null, places: [], steps: 0},
+    last: null,
   };
+
+  function compressionPositive() { return $("compression-positive").checked; }
 
   const EXAMPLE = {
     name: "oedometer-nh", scene: "oedometer", platen: "smooth", sigma0: 1.0e5,
@@ -163,6 +170,8 @@
   function select(id) {
     state.selected = id;
     state.fetchedKey = null;
+    state.spec = {step: null, fields: null, places: [], steps: 0};
+    $("cell-box").hidden = true;
     if (location.hash !== "#run=" + id) history.replaceState(null, "", "#run=" + id);
     for (const [rid, tr] of state.rows) tr.classList.toggle("selected", rid === id);
     refreshDetail();
@@ -174,31 +183,92 @@
     return {x: E.map(e => e && e[1][1]), label: "E_yy (nominal, tension +)"};
   }
 
+  // the sign of stresses and strains shown: continuum mechanics (tension +) or, with the switch,
+  // geotechnics (compression +); shear strain and stress keep their sign
+  function signed(v, sgn) { return (typeof v === "number") ? sgn * v : v; }
+
   function stressSeries(run, curves, dashed) {
-    const ax = strainAxis(run, curves);
+    const ax = strainAxis(run, curves), sgn = compressionPositive() ? -1 : 1;
     const S = curves.sigma || [];
-    const comp = run.scene === "shear" ? [["σ_xy", 0, 1], ["σ_yy", 1, 1]] : [["σ_yy", 1, 1], ["σ_xx", 0, 0]];
+    const comp = run.scene === "shear" ? [["σ_xy", 0, 1, 1], ["σ_yy", 1, 1, sgn]] : [["σ_yy", 1, 1, sgn], ["σ_xx", 0, 0, sgn]];
     const colors = ["#2563eb", "#dc2626"];
-    return comp.map(([name, i, j], k) => ({
-      label: dashed ? name + " twin" : name, x: ax.x, y: S.map(s => s && s[i][j]),
+    const xs = run.scene === "shear" ? 1 : sgn;
+    return comp.map(([name, i, j, g], k) => ({
+      label: dashed ? name + " twin" : name, x: ax.x.map(v => signed(v, xs)), y: S.map(s => s && g * s[i][j]),
       color: colors[k], dash: dashed ? [5, 4] : null,
     }));
   }
 
   function drawCurves(run, data) {
     const curves = data.curves || {}, twin = data.twin;
+    const cp = compressionPositive(), sgn = cp ? -1 : 1;
     const ax = strainAxis(run, curves);
+    const xlabel = (cp && run.scene !== "shear") ? ax.label.replace("tension +", "compression +").replace("E_yy", "−E_yy") : ax.label;
     let series = stressSeries(run, curves, false);
     if (twin) series = series.concat(stressSeries(run, twin, true));
-    Plot.draw($("plot-stress"), {title: "stress–strain", xlabel: ax.label, ylabel: "σ [N/m] (tension +)", series: series});
-    const vol = [{label: "E_v FE2", x: ax.x, y: curves.E_v || [], color: "#16a34a"}];
-    if (twin) vol.push({label: "E_v twin", x: strainAxis(run, twin).x, y: twin.E_v || [], color: "#16a34a", dash: [5, 4]});
-    Plot.draw($("plot-volume"), {title: "volumetric strain", xlabel: ax.label, ylabel: "E_v = det F − 1 (dilation +)",
-                                 series: vol, zeroLine: true});
+    Plot.draw($("plot-stress"), {title: "stress–strain", xlabel: xlabel,
+                                 ylabel: cp ? "−σ [N/m] (compression +)" : "σ [N/m] (tension +)", series: series});
+    $("caption-stress").textContent = `Mean Cauchy stress against nominal strain (${cp ? "compression" : "tension"} positive; dashed: direct-DEM twin)`;
+    const xs = run.scene === "shear" ? 1 : sgn;
+    const vol = [{label: "E_v FE2", x: ax.x.map(v => signed(v, xs)), y: (curves.E_v || []).map(v => signed(v, sgn)), color: "#16a34a"}];
+    if (twin) vol.push({label: "E_v twin", x: strainAxis(run, twin).x.map(v => signed(v, xs)),
+                        y: (twin.E_v || []).map(v => signed(v, sgn)), color: "#16a34a", dash: [5, 4]});
+    Plot.draw($("plot-volume"), {title: "volumetric strain", xlabel: xlabel,
+                                 ylabel: cp ? "−E_v (contraction +)" : "E_v = det F − 1 (dilation +)", series: vol, zeroLine: true});
+    const pq = [{label: "FE2", x: curves.p || [], y: curves.q || [], color: "#9333ea"}];
+    if (twin && twin.p) pq.push({label: "twin", x: twin.p, y: twin.q || [], color: "#9333ea", dash: [5, 4]});
+    Plot.draw($("plot-pq"), {title: "stress path", xlabel: "p′ [N/m] (compression +)", ylabel: "q [N/m]", series: pq});
+  }
+
+  // ---- the specimen and a Gauss point's cell ------------------------------------------------
+  function specimenOptions() {
+    return {field: $("spec-field").value, magnify: parseFloat($("spec-mag").value) || 1};
+  }
+
+  function drawSpecimen() {
+    const f = state.spec.fields;
+    if (!f) return;
+    state.spec.places = Specimen.draw($("plot-specimen"), f, specimenOptions());
+    $("spec-step").max = String(Math.max(0, f.steps - 1));
+    $("spec-step").value = String(f.step);
+    $("spec-step-label").textContent = `${f.step} of ${f.steps - 1}` + (state.spec.step === null ? " (following)" : "");
+  }
+
+  async function refreshSpecimen(id) {
+    const q = state.spec.step === null ? "" : `?step=${state.spec.step}`;
+    try {
+      const f = await api(`/runs/${encodeURIComponent(id)}/fields${q}`);
+      if (id !== state.selected) return;
+      state.spec.fields = f;
+      drawSpecimen();
+    } catch (e) { /* no committed step yet: nothing to draw */ }
+  }
+
+  async function showCell(ev) {
+    const id = state.selected, f = state.spec.fields;
+    if (!id || !f) return;
+    const rect = ev.target.getBoundingClientRect(), mx = ev.clientX - rect.left, my = ev.clientY - rect.top;
+    let best = -1, bd = 144;  // within 12 px
+    state.spec.places.forEach(([x, y], k) => { const d = (x - mx) ** 2 + (y - my) ** 2; if (d < bd) { bd = d; best = k; } });
+    if (best < 0) return;
+    try {
+      const c = await api(`/runs/${encodeURIComponent(id)}/cell?gauss_point=${best}&step=${f.step}`);
+      $("cell-box").hidden = false;
+      Specimen.drawCell($("plot-cell"), c);
+    } catch (e) {
+      $("cell-box").hidden = false;
+      const cv = $("plot-cell"), ctx = cv.getContext("2d");
+      ctx.clearRect(0, 0, cv.width, cv.height); ctx.fillStyle = "#66707a";
+      ctx.fillText("no cell: " + e.message, 10, 20);
+      cv.dataset.contacts = "0";
+    }
   }
 
   function drawDetq(detq) {
-    const mins = detq.min || [], unstable = detq.unstable || [];
+    const raw = detq.min || [], unstable = detq.unstable || [];
+    // det Q over each point's first value: its axis would read 3e15 against a noise band of 6e9
+    const first = raw.length ? raw[0] : [];
+    const mins = raw.map(r => (r || []).map((v, g) => (typeof v === "number" && first && first[g]) ? v / first[g] : null));
     const nSteps = mins.length;
     const load = (detq.load && detq.load.length === nSteps) ? detq.load : mins.map((_, k) => k);
     const nGp = nSteps ? Math.max(...mins.map(r => (r || []).length)) : 0;
@@ -213,14 +283,17 @@
       marks: unstable.map(r => !!(r && r[g])), width: 1.2,
     }));
     let band = detq.noise_band;
-    // one value, one per step or one per step and Gauss point: show the latest, largest
+    // one value, one per step or one per step and Gauss point: show the latest, largest, relative
+    // to the smallest first det Q (the plot's scale)
     if (Array.isArray(band)) band = band.length ? band[band.length - 1] : null;
     if (Array.isArray(band)) band = band.filter(v => typeof v === "number").reduce((a, b) => Math.max(a, b), -Infinity);
-    const nb = (typeof band === "number" && isFinite(band)) ? ` (noise band ${band.toExponential(1)})` : "";
+    const ref = (first || []).filter(v => typeof v === "number" && v !== 0).map(Math.abs);
+    const rel = ref.length ? band / Math.min(...ref) : NaN;
+    const nb = (typeof band === "number" && isFinite(rel)) ? ` (noise band ${rel.toExponential(1)} of det Q₀)` : "";
     const nUnstable = unstable.length ? unstable[unstable.length - 1].filter(Boolean).length : 0;
     Plot.draw($("plot-detq"), {
       title: `min det Q per Gauss point${nb}` + (nGp > gps.length ? `, lowest ${gps.length} of ${nGp}` : ""),
-      xlabel: detq.load && detq.load.length === nSteps ? "load" : "step", ylabel: "min_θ det Q",
+      xlabel: detq.load && detq.load.length === nSteps ? "load" : "step", ylabel: "min_θ det Q / det Q₀",
       series: series, zeroLine: true, empty: "no det Q yet (recorded at committed steps with a tangent)",
     });
     $("plot-detq").dataset.unstableNow = String(nUnstable);
@@ -257,6 +330,8 @@
       if (id !== state.selected) return;
       drawCurves(run, curves);
       drawDetq(detq);
+      state.last = {run, curves};
+      await refreshSpecimen(id);
       state.fetchedKey = key;
     } catch (e) { /* next poll retries */ }
   }
@@ -290,6 +365,16 @@
     $("token").value = sessionStorage.getItem("rvefarm-token") || "";
     $("token").addEventListener("change", () => sessionStorage.setItem("rvefarm-token", token()));
     $("token-box").addEventListener("submit", ev => ev.preventDefault());
+    for (const [k, label] of Object.entries(Specimen.FIELDS)) $("spec-field").appendChild(el("option", {value: k}, label));
+    $("spec-field").addEventListener("change", drawSpecimen);
+    $("spec-mag").addEventListener("input", drawSpecimen);
+    $("spec-step").addEventListener("input", () => {
+      const v = parseInt($("spec-step").value, 10), max = parseInt($("spec-step").max, 10);
+      state.spec.step = (v >= max && state.runs.has(state.selected) && !TERMINAL.has(state.runs.get(state.selected).status)) ? null : v;
+      if (state.selected) refreshSpecimen(state.selected);
+    });
+    $("plot-specimen").addEventListener("click", showCell);
+    $("compression-positive").addEventListener("change", () => { if (state.last) drawCurves(state.last.run, state.last.curves); });
     const m = /^#run=(.+)$/.exec(location.hash);
     if (m) state.selected = decodeURIComponent(m[1]);
     try {

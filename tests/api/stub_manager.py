@@ -143,7 +143,39 @@ class StubManager:
             "gauss": {
                 "X": gauss_point_coordinates(mesh).tolist(),
                 "detq_normalised": [1.0 - lam * (0.5 + 1.5 * g / max(1, n_gp - 1)) for g in range(n_gp)],
+                "unstable": [1.0 - lam * (0.5 + 1.5 * g / max(1, n_gp - 1)) <= 0.0 for g in range(n_gp)],
+                "detq_angle": [math.pi / 4 + 0.01 * g for g in range(n_gp)],
             },
+        }
+
+    def cell(self, run_id: str, gauss_point: int, step: int | None = None, cell: int = 0) -> dict:
+        """A 4 x 4 square lattice of touching discs, loaded more along y as the run goes on."""
+        r = self._run(run_id)
+        spec = r["spec"]
+        n_gp = 4 * spec.mesh.nx * spec.mesh.ny
+        if not 0 <= gauss_point < n_gp:
+            raise ValueError(f"gauss_point: {gauss_point} is outside the run's points 0..{n_gp - 1}")
+        n = self._state(r)[0]
+        step = n if step is None else min(step, n)
+        d = 1.0e-3
+        x = [[(i + 0.5) * d, (j + 0.5) * d] for j in range(4) for i in range(4)]
+        a, b, fn = [], [], []
+        for j in range(4):
+            for i in range(4):
+                a += [[(i + 0.5) * d, (j + 0.5) * d]] * 2
+                b += [[(i + 1.5) * d, (j + 0.5) * d], [(i + 0.5) * d, (j + 1.5) * d]]
+                fn += [1.0e3, 1.0e3 * (1.0 + step)]
+        return {
+            "step": step,
+            "gauss_point": gauss_point,
+            "cell": cell,
+            "h": [[4 * d, 0.0], [0.0, 4 * d]],
+            "x": x,
+            "radius": [0.5 * d] * 16,
+            "a": a,
+            "b": b,
+            "fn": fn,
+            "ft": [0.0] * len(fn),
         }
 
     def cancel(self, run_id: str) -> RunInfo:

@@ -129,6 +129,35 @@ def test_dashboard_shows_live_progress_and_detq(browser, make_app, live_server, 
         assert int(_attr(browser, "#plot-detq", "data-marked")) > 0, "no unstable point marked"
         assert int(_attr(browser, "#plot-stress", "data-points")) > 0
         assert int(_attr(browser, "#plot-volume", "data-points")) > 0
+        assert int(_attr(browser, "#plot-pq", "data-points")) > 0
+
+        # the specimen at the last committed step: its elements, its unstable points marked
+        wait_for(lambda: _attr(browser, "#plot-specimen", "data-step") == "12", 10, "the specimen at the last step")
+        assert _attr(browser, "#plot-specimen", "data-elements") == str(spec["mesh"]["nx"] * spec["mesh"]["ny"])
+        assert int(_attr(browser, "#plot-specimen", "data-unstable")) > 0
+        # the slider shows an earlier step (no point unstable there yet), another field
+        browser.execute_script(
+            "const s = document.getElementById('spec-step'); s.value = 3; s.dispatchEvent(new Event('input'));"
+        )
+        wait_for(lambda: _attr(browser, "#plot-specimen", "data-step") == "3", 10, "the specimen at step 3")
+        assert _attr(browser, "#plot-specimen", "data-unstable") == "0"
+        browser.execute_script(
+            "const f = document.getElementById('spec-field'); f.value = 'E_v'; f.dispatchEvent(new Event('change'));"
+        )
+        assert _attr(browser, "#plot-specimen", "data-field") == "E_v"
+        # a click on a Gauss point draws its DEM cell's force chains (the stub: 16 discs, 32 contacts)
+        browser.execute_script(
+            "const c = document.getElementById('plot-specimen'), r = c.getBoundingClientRect();"
+            "const p = JSON.parse(c.dataset.places)[2];"
+            "c.dispatchEvent(new MouseEvent('click', {clientX: r.left + p[0], clientY: r.top + p[1], bubbles: true}));"
+        )
+        wait_for(lambda: _attr(browser, "#plot-cell", "data-contacts") == "32", 10, "the Gauss point's cell")
+        assert browser.find_element(By.ID, "cell-box").is_displayed()
+        assert _attr(browser, "#plot-cell", "data-discs") == "16" and _attr(browser, "#plot-cell", "data-step") == "3"
+        # the geotechnical convention: compression positive
+        browser.find_element(By.ID, "compression-positive").click()
+        assert "compression positive" in browser.find_element(By.ID, "caption-stress").text
+        browser.save_screenshot(str(tmp_path / "dashboard-specimen.png"))
 
         link = browser.find_element(By.ID, "dask-link")
         assert link.is_displayed() and link.get_attribute("href") == DASK_LINK

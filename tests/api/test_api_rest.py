@@ -36,6 +36,20 @@ def test_fields_of_a_committed_step_and_their_refusals(client, spec):
     assert client.get("/runs/no-such-run/fields").status_code == 404
 
 
+def test_a_gauss_points_cell_and_its_refusals(client, spec):
+    run_id = client.post("/runs", json=spec, headers=AUTH).json()["id"]
+    wait_for(lambda: finished(client, run_id), 10, "the stub run to finish", 0.02)
+    r = client.get(f"/runs/{run_id}/cell", params={"gauss_point": 1, "step": 2})
+    assert r.status_code == 200, r.text
+    c = r.json()
+    assert c["gauss_point"] == 1 and c["step"] == 2 and len(c["a"]) == len(c["b"]) == len(c["fn"]) > 0
+    assert len(c["x"]) == len(c["radius"]) and len(c["h"]) == 2
+    r = client.get(f"/runs/{run_id}/cell", params={"gauss_point": 99})
+    assert r.status_code == 422 and "gauss_point: 99" in r.json()["detail"]
+    assert client.get(f"/runs/{run_id}/cell").status_code == 422  # gauss_point is required
+    assert client.get("/runs/no-such-run/cell", params={"gauss_point": 0}).status_code == 404
+
+
 def test_flow_submit_poll_detq_curves(client, spec):
     r = client.post("/runs", json=spec, headers=AUTH)
     assert r.status_code == 202, r.text

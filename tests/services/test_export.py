@@ -170,3 +170,20 @@ def test_export_command_and_its_errors(run, tmp_path, capsys):
     assert "checkpointed steps only" in capsys.readouterr().err
     assert main(["export", "no-such-run", "--store", store.url]) == 2
     assert "no run 'no-such-run'" in capsys.readouterr().err
+
+
+def test_the_cell_at_or_before_a_step_and_the_specimen_pictures(run, tmp_path):
+    import matplotlib.image as mpimg
+
+    from api.plots import plot_specimen
+
+    store, rid = run
+    c = export.cell_data(store, rid, 2, step=2, at_or_before=True)
+    assert c["step"] == 2 and c["fn"].size == c["a"].shape[0] == c["b"].shape[0] > 0
+    with pytest.raises(ValueError, match="gauss_point: 8 is outside the run's points 0..7"):
+        export.cell_data(store, rid, 8)
+    paths = plot_specimen(store, rid, tmp_path)
+    assert [p.name for p in paths] == ["specimen.png", "specimen_strip.png"]
+    for p in paths:
+        img = mpimg.imread(p)
+        assert img.ndim == 3 and img.shape[0] > 100 and img.std() > 0  # a picture, not a blank
