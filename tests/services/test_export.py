@@ -6,6 +6,7 @@ stresses, every contact line is shorter than its two radii."""
 
 from __future__ import annotations
 
+import sys
 import xml.etree.ElementTree as ET
 
 import numpy as np
@@ -187,3 +188,17 @@ def test_the_cell_at_or_before_a_step_and_the_specimen_pictures(run, tmp_path):
     for p in paths:
         img = mpimg.imread(p)
         assert img.ndim == 3 and img.shape[0] > 100 and img.std() > 0  # a picture, not a blank
+
+
+def test_without_the_extras_the_commands_say_which_to_install(run, tmp_path, monkeypatch, capsys):
+    from api.cli import main
+    from services.cluster import load_cluster_spec, start_cluster
+
+    store, rid = run
+    for name in ("meshio", "xarray", "dask_jobqueue"):
+        monkeypatch.setitem(sys.modules, name, None)  # import of it raises ModuleNotFoundError
+    assert main(["export", rid, "--store", store.url, "--out", str(tmp_path)]) == 2
+    assert "pip install -e '.[export]'" in capsys.readouterr().err
+    spec = load_cluster_spec({"cluster": {"kind": "slurm", "memory": "4GiB", "walltime": "01:00:00"}})
+    with pytest.raises(ModuleNotFoundError, match=r"pip install -e '\.\[hpc\]'"):
+        start_cluster(spec)
