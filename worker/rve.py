@@ -578,7 +578,7 @@ def relax(
     return advance(
         state,
         control,
-        int(max_steps or p.max_relax_steps),
+        int(p.max_relax_steps if max_steps is None else max_steps),
         relax=True,
         tol=tol,
         relax_damping=relax_damping,
@@ -634,15 +634,14 @@ def drive(
     before = contact_keys(state)
     control = {c: Ft.reshape(4)[k] for c, k in _COMP_INDEX.items()}
     st, info = advance(state, control, n)
-    st, rinfo = advance(
-        st,
-        control,
-        int(max_relax_steps or p.max_relax_steps),
-        relax=True,
-        tol=tol,
-        relax_damping=relax_damping,
-        relax_fire=relax_fire,
-    )
+    relax_cap = int(p.max_relax_steps if max_relax_steps is None else max_relax_steps)
+    if relax_cap > 0:
+        st, rinfo = advance(
+            st, control, relax_cap, relax=True, tol=tol, relax_damping=relax_damping, relax_fire=relax_fire
+        )
+    else:  # no relaxation: the drive's own, flowing state ("converged" if it is in equilibrium anyway)
+        within = info.residual < (p.tol if tol is None else float(tol))
+        rinfo = dataclasses.replace(info, steps=0, rebuilds=0, status=0 if within else 1)
     forces = contact_state(st)  # one force evaluation serves the contact changes and the measures
     after = contact_keys(st, forces)
     ms = measure(st, forces=forces)

@@ -71,6 +71,9 @@ __all__ = [
     "summarise",
     "estimate_wall_time",
     "PartCache",
+    "PROTOCOLS",
+    "seed_statistics",
+    "fit_inv_sqrt_n",
 ]
 
 log = logging.getLogger(__name__)
@@ -92,6 +95,16 @@ def _tuple_of(name, vals, typ, positive=True):
         if positive and not v > 0:
             raise ValueError(f"{name}: entries must be > 0, got {v}")
     return out
+
+
+PROTOCOLS = ("relaxed", "driven")
+"""``relaxed``: every run ends in a relaxation at fixed F (the base state is the path state
+relaxed at F_{n+1}); ``driven``: no run relaxes, the base state is the flowing state the drive
+reaches at F_{n+1} at the iteration inertial number, the variation and the perturbations drive on
+from it at the tangent one, and eps is relative to the variation (module docstring)."""
+
+DRIVEN_EPS_RELATIVE = 0.01
+"""The driven protocol's eps / (df max|dF|) unless set: eps well inside the variation."""
 
 
 @dataclass(frozen=True)
@@ -125,6 +138,12 @@ class StudySettings:
         (``unstable_rigid`` excludes it).
     sweeps : run the df and eps sweeps (False: the size sweep alone, figures 5 and 6; pieces
         already in a part cache are shared with the full study).
+    protocol : ``relaxed`` or ``driven`` (:data:`PROTOCOLS`).
+    eps_relative, eps_floor, eps_cap : eps = eps_relative * df * max|F_{n+1} - F_n| within
+        [eps_floor, eps_cap] (the driven protocol's default: :data:`DRIVEN_EPS_RELATIVE`); None:
+        the absolute eps of each setting.
+    unstable_se : with several seeds, a point counts as unstable beyond the noise where the
+        seeds' mean normalised det Q + unstable_se * its standard error < 0.
     """
 
     test: str = "biaxial"
@@ -153,10 +172,28 @@ class StudySettings:
     rel_noise: float = acoustic.DEFAULT_REL_NOISE
     collapse_p: float = 0.1
     sweeps: bool = True  # False: the size sweep only (no df / eps sweeps: figures 5 and 6 alone)
+    protocol: str = "relaxed"  # PROTOCOLS: relaxed base states, or the driven, flowing ones
+    eps_relative: float | None = None  # eps = eps_relative df max|dF| in [eps_floor, eps_cap]; driven: 0.01
+    eps_floor: float = 2.0e-7
+    eps_cap: float = 1.0e-3
+    unstable_se: float = 2.0  # a point is unstable beyond the noise where mean + unstable_se * se < 0
 
     def __post_init__(self):
         if self.test not in element.TESTS:
             raise ValueError(f"test: must be one of {element.TESTS}, got {self.test!r}")
+        if self.protocol not in PROTOCOLS:
+            raise ValueError(f"protocol: must be one of {PROTOCOLS}, got {self.protocol!r}")
+        for name in ("eps_floor", "eps_cap", "unstable_se") + (
+            ("eps_relative",) if self.eps_relative is not None else ()
+        ):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or not v > 0:
+                raise ValueError(f"{name}: must be a finite number > 0, got {v!r}")
+            object.__setattr__(self, name, float(v))
+        if self.eps_floor > self.eps_cap:
+            raise ValueError(f"eps_floor: {self.eps_floor} exceeds eps_cap {self.eps_cap}")
+        if self.protocol == "driven" and self.eps_relative is None:
+            object.__setattr__(self, "eps_relative", DRIVEN_EPS_RELATIVE)
         for name in (
             "strain",
             "dE",
@@ -324,6 +361,10 @@ def _opts(study: StudySettings, tol: float, df: float, eps: float, **kw) -> gaus
         fallback_direction=LOAD_DIRECTION[study.test],
         fallback_floor=0.01 * study.dE,
     )
+    if study.eps_relative is not None:
+        base.update(eps_relative=study.eps_relative, eps_floor=study.eps_floor, eps_cap=study.eps_cap)
+    if study.protocol == "driven":
+        base["max_relax_steps"] = 0  # no relaxation: the drive's own flowing states
     base.update(kw)
     return gauss.GaussOptions(**base)
 
@@ -532,6 +573,13 @@ class PartCache:
                 {"relax_damping": study.relax_damping, "relax_fire": study.relax_fire},
                 {"relax_damping": 0.0, **gauss.ABSENT_AS},
             ),
+            # later settings, only when they are not the earlier behaviour's
+            **({"protocol": study.protocol} if study.protocol != "relaxed" else {}),
+            **(
+                {"eps_relative": study.eps_relative, "eps_floor": study.eps_floor, "eps_cap": study.eps_cap}
+                if study.eps_relative is not None
+                else {}
+            ),
         }
         return hashlib.sha256(json.dumps(d, sort_keys=True, default=str).encode()).hexdigest()[:16]
 
@@ -629,6 +677,76 @@ def count_unstable(points: list[dict], key: str = "unstable") -> dict:
     return out
 
 
+def seed_statistics(cases: list[dict], label: str, unstable_se: float = 2.0) -> list[dict]:
+    """Per size, over its seeds, per sample point k: the mean normalised det Q of setting
+    ``label``, its seed standard error ``detq_se`` (std / sqrt(K), None with one seed; also
+    written into each case's point) and whether the point is unstable beyond that noise (mean +
+    ``unstable_se`` se < 0); ``unstable_beyond_noise`` counts those points (None with one seed)."""
+    out = []
+    for n in sorted({c["n"] for c in cases}):
+        cs = [c for c in cases if c["n"] == n and c["points"] and label in c["points"][0]["settings"]]
+        if not cs:
+            continue
+        points = []
+        for i, pt0 in enumerate(cs[0]["points"]):
+            same = [c["points"][i] for c in cs if i < len(c["points"]) and c["points"][i]["k"] == pt0["k"]]
+            vals = np.array(
+                [v for v in (q["settings"][label]["detq"].get("normalised") for q in same) if v is not None],
+                dtype=float,
+            )
+            K = int(vals.size)
+            mean = float(vals.mean()) if K else None
+            se = float(vals.std(ddof=1) / math.sqrt(K)) if K > 1 else None
+            for q in same:
+                q["settings"][label]["detq"]["detq_se"] = se
+            points.append(
+                {
+                    "k": int(pt0["k"]),
+                    "strain": pt0["strain"],
+                    "detq_mean": mean,
+                    "detq_se": se,
+                    "seeds": K,
+                    "unstable": None if se is None else bool(mean + unstable_se * se < 0.0),
+                }
+            )
+        several = len(cs) > 1
+        out.append(
+            {
+                "n": int(n),
+                "inv_sqrt_n": 1.0 / math.sqrt(n),
+                "seeds": [c["seed"] for c in cs],
+                "points": points,
+                "unstable_beyond_noise": int(sum(bool(q["unstable"]) for q in points)) if several else None,
+            }
+        )
+    return out
+
+
+def fit_inv_sqrt_n(rows: list[dict]) -> dict | None:
+    """Least squares ``unstable_beyond_noise = intercept + slope / sqrt(N)`` over the sizes with a
+    count: ``slope`` and ``slope_se`` (from the residuals; None with only two sizes), None with
+    fewer than two sizes."""
+    pts = [(r["inv_sqrt_n"], r["unstable_beyond_noise"]) for r in rows if r.get("unstable_beyond_noise") is not None]
+    if len(pts) < 2:
+        return None
+    x, y = (np.array(v, dtype=float) for v in zip(*pts))
+    A = np.stack([np.ones_like(x), x], axis=1)
+    coef, *_ = np.linalg.lstsq(A, y, rcond=None)
+    dof = len(x) - 2
+    slope_se = intercept_se = None
+    if dof > 0:
+        cov = float(np.sum((y - A @ coef) ** 2) / dof) * np.linalg.inv(A.T @ A)
+        slope_se, intercept_se = float(math.sqrt(cov[1, 1])), float(math.sqrt(cov[0, 0]))
+    return {
+        "model": "unstable_beyond_noise = intercept + slope / sqrt(N)",
+        "slope": float(coef[1]),
+        "slope_se": slope_se,
+        "intercept": float(coef[0]),
+        "intercept_se": intercept_se,
+        "sizes": len(x),
+    }
+
+
 def summarise(result: dict) -> dict:
     """(Re)compute the classification, the per-case counts and ``result["summary"]`` in place.
 
@@ -684,6 +802,10 @@ def summarise(result: dict) -> dict:
         "unstable_rigid_per_setting": {f"N={c['n']},seed={c['seed']}": c["unstable_rigid"] for c in cases},
         "collapsed_per_case": {f"N={c['n']},seed={c['seed']}": c["collapsed"] for c in cases},
     }
+    # the seeds' scatter as det Q's error bar: unstable only beyond it, counted per size, fitted
+    by_seeds = seed_statistics([c for c in cases if c["n"] in st["sizes"]], default, st.get("unstable_se", 2.0))
+    result["summary"]["by_size_seeds"] = by_seeds
+    result["fit"] = result["summary"]["fit"] = fit_inv_sqrt_n(by_seeds)
     return result
 
 

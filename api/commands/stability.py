@@ -32,7 +32,12 @@ def register(sub) -> None:
         default=1e-3,
         help="reference increment dE between samples; df is relative to it (default 1e-3)",
     )
-    g.add_argument("--points", type=int, default=20, help="M, sample points with a tangent (default 20)")
+    g.add_argument(
+        "--points",
+        type=int,
+        default=None,
+        help="M, sample points with a tangent (default 20; with --protocol driven every increment, strain / dE)",
+    )
     g.add_argument(
         "--sizes",
         type=int,
@@ -40,7 +45,28 @@ def register(sub) -> None:
         default=None,
         help="specimen sizes N (default 400 1024 3025 4900; --n N alone means --sizes N)",
     )
-    g.add_argument("--seeds", type=int, nargs="+", default=None, help="sample seeds (default: --seed, else 1)")
+    g.add_argument(
+        "--seeds",
+        type=int,
+        nargs="+",
+        default=None,
+        help="K: seeds 1..K; several values: those seeds (default: --seed, else 1). With several "
+        "seeds det Q gets an error bar (detq_se) and unstable points are counted beyond it",
+    )
+    g.add_argument(
+        "--protocol",
+        choices=("relaxed", "driven"),
+        default="relaxed",
+        help="relaxed (default, the protocol of the results in docs/stability.md): runs end in a "
+        "relaxation at fixed F; driven: no relaxation, the base state is the flowing state of the "
+        "test, the variation and perturbations drive on from it, eps relative to the variation",
+    )
+    g.add_argument(
+        "--eps-relative",
+        type=float,
+        default=None,
+        help="eps = r df max|dF| (within 2e-7 .. 1e-3) instead of the absolute --eps (driven: 0.01)",
+    )
     g.add_argument("--df", type=float, default=0.01, help="variation factor of the size sweep (default 0.01)")
     g.add_argument("--eps", type=float, default=2e-5, help="perturbation of the size sweep (default 2e-5)")
     g.add_argument(
@@ -141,17 +167,27 @@ def register(sub) -> None:
     p.set_defaults(func=run)
 
 
+def _increments(args) -> int:
+    """strain / dE when it is an integer (StudySettings refuses it otherwise), else 20."""
+    k = args.strain / args.dE
+    return int(round(k)) if abs(k - round(k)) <= 1e-6 * k and round(k) >= 2 else 20
+
+
 def study_from_args(args):
     from worker.stability import StudySettings
 
     sizes = args.sizes or ([args.n] if args.n is not None else [400, 1024, 3025, 4900])
     seeds = args.seeds or ([args.seed] if args.seed is not None else [1])
+    if args.seeds and len(args.seeds) == 1:  # --seeds K: K samples, seeds 1..K
+        if args.seeds[0] < 1:
+            raise ValueError(f"--seeds: K must be >= 1, got {args.seeds[0]}")
+        seeds = list(range(1, args.seeds[0] + 1))
     sweep_n = args.sweep_n if args.sweep_n is not None else (3025 if 3025 in sizes else max(sizes))
     return StudySettings(
         test=args.test,
         strain=args.strain,
         dE=args.dE,
-        points=args.points,
+        points=args.points if args.points is not None else (20 if args.protocol == "relaxed" else _increments(args)),
         sizes=tuple(sizes),
         seeds=tuple(seeds),
         df=args.df,
@@ -173,6 +209,8 @@ def study_from_args(args):
         stress_tol=tuple(args.stress_tol),
         rel_noise=args.rel_noise,
         collapse_p=args.collapse_p,
+        protocol=args.protocol,
+        eps_relative=args.eps_relative,
         sweeps=not args.no_sweeps,
     )
 
