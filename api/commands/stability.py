@@ -67,7 +67,13 @@ def register(sub) -> None:
         default=None,
         help="eps = r df max|dF| (within 2e-7 .. 1e-3) instead of the absolute --eps (driven: 0.01)",
     )
-    g.add_argument("--df", type=float, default=0.01, help="variation factor of the size sweep (default 0.01)")
+    g.add_argument(
+        "--df",
+        type=float,
+        default=None,
+        help="variation factor of the size sweep (default 0.01; with --protocol driven 1: a variation of "
+        "dE, past the contacts' elastic range)",
+    )
     g.add_argument("--eps", type=float, default=2e-5, help="perturbation of the size sweep (default 2e-5)")
     g.add_argument(
         "--df-list",
@@ -167,6 +173,10 @@ def register(sub) -> None:
     p.set_defaults(func=run)
 
 
+DRIVEN_DF = 1.0
+"""The driven protocol's variation factor unless set: df dE = dE, an elasto-plastic variation."""
+
+
 def _increments(args) -> int:
     """strain / dE when it is an integer (StudySettings refuses it otherwise), else 20."""
     k = args.strain / args.dE
@@ -190,7 +200,7 @@ def study_from_args(args):
         points=args.points if args.points is not None else (20 if args.protocol == "relaxed" else _increments(args)),
         sizes=tuple(sizes),
         seeds=tuple(seeds),
-        df=args.df,
+        df=args.df if args.df is not None else (0.01 if args.protocol == "relaxed" else DRIVEN_DF),
         eps=args.eps,
         df_list=tuple(args.df_list),
         df_list_eps=args.df_list_eps,

@@ -143,5 +143,7 @@ def test_the_command_line_options():
     )
     st = study_from_args(args)
     assert st.protocol == "driven" and st.seeds == (1, 2, 3) and st.points == 10 and st.eps_relative == 0.01
+    assert st.df == 1.0  # the driven variation is dE long
     st = study_from_args(build_parser().parse_args(["stability", "--seeds", "4", "7"]))
     assert st.seeds == (4, 7) and st.protocol == "relaxed" and st.points == 20 and st.eps_relative is None
+    assert st.df == 0.01
