@@ -47,29 +47,6 @@ TAKE_OVER_WAIT_S = 0.5
 SCHEDULER_POLL_S = 1.0
 
 
-def trim_heap() -> None:
-    """Give the C heap's free pages back to the system (glibc ``malloc_trim``; nothing elsewhere).
-
-    A service runs many runs in threads, and glibc keeps a heap arena per thread: the resident
-    memory rose by steps (2 MB every 100-200 short runs, with no Python object left behind:
-    the gc's object counts grew by 72 over 400 runs) as arenas kept the freed pages of ended
-    runs. Called when a run ends (docs/service_load.md)."""
-    global _MALLOC_TRIM
-    if _MALLOC_TRIM is None:
-        try:
-            import ctypes
-            import ctypes.util
-
-            _MALLOC_TRIM = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6").malloc_trim
-        except (OSError, AttributeError):
-            _MALLOC_TRIM = False  # not glibc
-    if _MALLOC_TRIM:
-        _MALLOC_TRIM(0)
-
-
-_MALLOC_TRIM = None
-
-
 def executor_lost_scheduler(executor, exc: BaseException) -> bool:
     """Whether ``exc`` out of a drive on ``executor`` comes from a lost dask scheduler."""
     return isinstance(exc, SchedulerLost) or bool(
@@ -326,7 +303,6 @@ class RunManager:
                 self._lost.discard(run_id)
             self.store.forget_run(run_id)
             self._release(run_id)
-            trim_heap()
 
     def _drive_once(self, run_id: str, resume: bool) -> bool:
         """One drive of the run; False if the scheduler was lost and came back (drive again)."""
