@@ -145,6 +145,10 @@ class GaussFieldsOut(BaseModel):
     detq_angle: list[float | None] | None = Field(None, description="[gauss point] theta of the minimum [rad]")
     unstable: list[bool | None] | None = Field(None, description="[gauss point] det Q <= 0 beyond the noise band")
     P_se: list[list[list[float | None]]] | None = Field(None, description="[gauss point] standard error of P [N/m]")
+    dem_steps_gp: list[int] | None = Field(
+        None,
+        description="[gauss point] DEM time steps of the point's tasks in the step (a shared task counts for each)",
+    )
 
 
 class FieldsOut(BaseModel):

@@ -59,6 +59,11 @@ VARIABLES: dict[str, tuple[tuple[str, ...], str, str]] = {
     "noise_residual": ((), "1", "relative residual the standard error of P produces"),
     "has_D": ((), "1", "a tangent was recorded at this step"),
     "dem_steps": ((), "1", "DEM time steps spent on the step, all points"),
+    "dem_steps_gp": (
+        ("gauss_point",),
+        "1",
+        "DEM time steps of the point's tasks in the step (a shared task counts for each point)",
+    ),
     "task_time_s": ((), "s", "Gauss-point task time of the step"),
     "task_total_s": ((), "s", "task time including the tasks' overheads"),
     "farm_call_s": ((), "s", "wall time the driver waited for the farm"),
@@ -133,7 +138,7 @@ def run_dataset(store, run_id: str):
 
 
 # the per-Gauss-point histories a field snapshot carries (those the run has)
-FIELD_NAMES = ("F", "P", "detq_min", "detq_angle", "unstable", "P_se")
+FIELD_NAMES = ("F", "P", "detq_min", "detq_angle", "unstable", "P_se", "dem_steps_gp")
 
 
 def fields_at(store, run_id: str, step: int | None = None) -> dict:

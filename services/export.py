@@ -66,6 +66,8 @@ def gauss_point_fields(ds) -> dict[str, np.ndarray]:
     if "P_se" in ds:
         se = ds["P_se"].values
         out["P_se_max"] = np.max(np.abs(se.reshape(*se.shape[:2], -1)), axis=-1)
+    if "dem_steps_gp" in ds:
+        out["dem_steps"] = ds["dem_steps_gp"].values.astype(np.float64)
     return out
 
 

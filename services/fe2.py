@@ -617,6 +617,7 @@ class _SceneRun:
         self.cutbacks = 0 if kept is None else int(np.sum(kept))
         self.recent: list[tuple[float, float]] = []  # (wall, load factor) of the last records
         self.seen = {"n": 0, "t": 0.0, "a": 0.0, "f": 0.0}  # the material's running totals at the last record
+        self.seen_gp = np.zeros(self.n, dtype=np.int64)
         watched = _Watch(material, self)
         if not hasattr(material, "recorded_tangent"):
             watched.recorded_tangent = None  # an analytic material: the solver records Newton's D
@@ -670,6 +671,10 @@ class _SceneRun:
         res[: rr.size] = rr
         row["residual"] = res
         row["dem_steps"] = np.int64(self._delta("n", "dem_steps", int))
+        per_point = getattr(self.mat, "dem_steps_points", None)
+        if per_point is not None:  # the DEM steps of each point's tasks since the last record
+            row["dem_steps_gp"] = per_point - self.seen_gp
+            self.seen_gp = per_point.copy()
         row["task_time_s"] = np.float64(self._delta("t", "task_time_s"))
         row["task_total_s"] = np.float64(self._delta("a", "task_total_s"))
         row["farm_call_s"] = np.float64(self._delta("f", "farm_call_s"))

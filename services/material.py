@@ -171,11 +171,23 @@ class FarmMaterial:
         self.committed_bkeys: list[str | None] = [None] * self.n_slots
         self.stored: set[str] = set(self.committed_keys)
         self.dem_steps = 0
+        # per Gauss point, the DEM steps of its slots' tasks run so far (a task shared by several
+        # points, deduplicated or merged, counts for each of them)
+        self.dem_steps_points = np.zeros(self.n_points, dtype=np.int64)
         self.task_time_s = 0.0  # wall time spent inside DEM drives by the tasks of this material
         self.task_total_s = 0.0  # whole time of those tasks on the workers (DEM + state load / write)
         self.farm_call_s = 0.0  # time the driver waited for the farm (submit to last result)
         self.last_info: dict = {}
         self.last_tangent_info: dict = {}
+
+    def _count_point_steps(self, res: dict, slot_keys: list[list[str]]) -> None:
+        """Add the DEM steps of the tasks the last farm call ran to the points whose slots use them."""
+        ran = set(self.executor.last_new)
+        per_slot = np.array(
+            [sum(int(res[k].get("dem_steps", 0)) for k in keys if k in ran and k in res) for keys in slot_keys],
+            dtype=np.int64,
+        )
+        self.dem_steps_points += per_slot.reshape(self.n_points, self.cells).sum(axis=1)
 
     @staticmethod
     def _kw(opts: gauss.GaussOptions) -> dict:
@@ -337,6 +349,7 @@ class FarmMaterial:
         self._trial_D = D
         self._trial_tinfo = tinfo if need_tangent else {}
         self.dem_steps += steps
+        self._count_point_steps(res, [[b, *tk.values()] for b, tk in zip(bkeys, tkeys)])
         self.last_info = {
             "dem_steps": steps,
             "task_time_s": task_s,
@@ -393,6 +406,7 @@ class FarmMaterial:
         self.farm_call_s += time.perf_counter() - t_call
         steps = sum(int(res[k].get("dem_steps", 0)) for k in self.executor.last_new if k in res)
         self.dem_steps += steps
+        self._count_point_steps(res, [list(tk.values()) for tk in tkeys])
         self.task_time_s += sum(float(res[k].get("wall_time_s", 0.0)) for k in self.executor.last_new if k in res)
         self.task_total_s += sum(float(res[k].get("task_total_s", 0.0)) for k in self.executor.last_new if k in res)
         # the base results are not needed by combine for the tangent: a stand-in "base" entry

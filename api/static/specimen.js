@@ -21,6 +21,7 @@
     q_over_p: "q/p (sin φ mobilised)",
     sigma_yy: "σ_yy [N/m]",
     P_se_max: "standard error of P [N/m]",
+    dem_steps: "DEM steps spent in the step",
   };
 
   function finite(v) { return typeof v === "number" && isFinite(v); }
@@ -47,6 +48,7 @@
     out.detq_normalised = g.detq_normalised || new Array(n).fill(null);
     out.P_se_max = (g.P_se || []).map(m => m ? Math.max(...m.flat().map(Math.abs)) : null);
     if (!out.P_se_max.length) out.P_se_max = new Array(n).fill(null);
+    out.dem_steps = g.dem_steps_gp || new Array(n).fill(null);
     return out;
   }
 

@@ -202,3 +202,17 @@ def test_without_the_extras_the_commands_say_which_to_install(run, tmp_path, mon
     spec = load_cluster_spec({"cluster": {"kind": "slurm", "memory": "4GiB", "walltime": "01:00:00"}})
     with pytest.raises(ModuleNotFoundError, match=r"pip install -e '\.\[hpc\]'"):
         start_cluster(spec)
+
+
+def test_dem_steps_are_recorded_per_gauss_point(run):
+    store, rid = run
+    per_point = store.history(rid, "dem_steps_gp")
+    total = store.history(rid, "dem_steps")
+    assert per_point.shape == (STEPS + 1, 8) and per_point.dtype.kind == "i"
+    # each committed step's work is some point's; a task shared by points (equal F here: one
+    # sample, a uniform oedometer) counts for each of them, so the points' sum is at least the
+    # step's total and no point has more than the total
+    assert np.all(per_point[1:] > 0)
+    assert np.all(per_point.sum(axis=1) >= total) and np.all(per_point.max(axis=1) <= total)
+    ds = run_dataset(store, rid)
+    np.testing.assert_array_equal(export.gauss_point_fields(ds)["dem_steps"], per_point)
