@@ -42,6 +42,12 @@ def scheduler_lost(client, exc: BaseException) -> bool:
     return getattr(client, "status", "running") in ("connecting", "closed") or "scheduler-connection-lost" in str(exc)
 
 
+def lost_scheduler(executor, exc: BaseException) -> bool:
+    """Whether ``exc``, out of work on ``executor`` (serial or farmed), comes from a lost dask
+    scheduler: a :class:`SchedulerLost`, or :func:`scheduler_lost` on the executor's client."""
+    return isinstance(exc, SchedulerLost) or scheduler_lost(getattr(executor, "client", None), exc)
+
+
 @dataclass(frozen=True)
 class Dep:
     key: str
@@ -247,10 +253,6 @@ class DaskExecutor:
             if scheduler_lost(self.client, exc):
                 raise SchedulerLost(str(exc)) from exc
             raise
-
-    def lost_scheduler(self, exc: BaseException) -> bool:
-        """Whether ``exc`` comes from the client's lost scheduler (:func:`scheduler_lost`)."""
-        return isinstance(exc, SchedulerLost) or scheduler_lost(self.client, exc)
 
     def _run(self, jobs: list[Job]) -> dict[str, Any]:
         from distributed import KilledWorker

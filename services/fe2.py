@@ -38,7 +38,7 @@ from macro.spec import RESUME_SOLVER_KEYS, SceneSpec, SolverSpec, parse_scene
 from worker import acoustic, gauss
 from worker.catalog import LOADING_DIRECTION, TESTS
 
-from .executor import SchedulerLost, SerialExecutor
+from .executor import SchedulerLost, SerialExecutor, lost_scheduler
 from .material import FarmMaterial
 from .store import OrderedWriter, RunStore, hash_arrays
 
@@ -481,7 +481,7 @@ class _SceneRun:
         except Exception as exc:
             ex.cancel()
             self.close_writer()
-            if getattr(ex, "lost_scheduler", None) and ex.lost_scheduler(exc):
+            if lost_scheduler(ex, exc):
                 # not a failure of the run: its driver resumes it once the scheduler is back
                 raise SchedulerLost(str(exc)) from exc
             self.update_status(status="failed", error=f"{type(exc).__name__}: {exc}", wall_time_s=self.wall())
