@@ -24,7 +24,7 @@ import numpy as np
 
 from . import fe2
 from . import limits as limits_mod
-from .executor import DaskExecutor, SchedulerLost, SerialExecutor
+from .executor import DaskExecutor, SerialExecutor, lost_scheduler
 from .protocol import RunConflict, RunInfo, UnknownRun
 from .store import RunStore
 
@@ -45,13 +45,6 @@ CANCEL_POLL_S = 1.0
 TAKE_OVER_WAIT_S = 0.5
 # seconds between a waiting run's looks for a scheduler that was lost (a restart, a network cut)
 SCHEDULER_POLL_S = 1.0
-
-
-def executor_lost_scheduler(executor, exc: BaseException) -> bool:
-    """Whether ``exc`` out of a drive on ``executor`` comes from a lost dask scheduler."""
-    return isinstance(exc, SchedulerLost) or bool(
-        getattr(executor, "lost_scheduler", None) and executor.lost_scheduler(exc)
-    )
 
 
 class RunManager:
@@ -352,7 +345,7 @@ class RunManager:
         except fe2.Lost:
             log.warning("run %s: another service holds its lock now; this one stopped without writing", run_id)
         except Exception as exc:
-            if executor_lost_scheduler(executor, exc):
+            if lost_scheduler(executor, exc):
                 log.warning("run %s: the dask scheduler was lost (%s); waiting for it to resume the run", run_id, exc)
                 self.store.forget_run(run_id)  # the next drive reads the run afresh
                 return self._await_scheduler(run_id)
@@ -446,7 +439,7 @@ class RunManager:
             load_factor=float(p.load_factor if live else a.get("load_factor", 0.0)),
             strain=float(p.strain if live else a.get("strain", 0.0)),
             cutbacks=int(p.cutbacks if live else a.get("cutbacks", 0)),
-            eta_s=(p.eta_s if live else None) if a.get("status") == "running" else None,
+            eta_s=p.eta_s if live else None,
             tasks_done=int(p.tasks.get("done", 0) if live else tasks.get("submitted", 0)),
             tasks_submitted=int(p.tasks.get("submitted", 0) if live else tasks.get("submitted", 0)),
             tasks_deduplicated=int(tasks.get("deduplicated", 0)),
