@@ -223,6 +223,19 @@ def start_cluster(spec):
     return cluster, client
 
 
+def start_from_file(path):
+    """(cluster or None, client) for the cluster spec file at ``path`` (``--cluster FILE``):
+    ValueError naming the field for a bad spec, the extra to install when it is missing, or the
+    cluster that could not be started or reached."""
+    spec = load_cluster_spec(path)
+    try:
+        return start_cluster(spec)
+    except ModuleNotFoundError as exc:
+        raise ValueError(str(exc)) from None
+    except OSError as exc:
+        raise ValueError(f"cluster spec {path}: cannot start or reach the cluster: {exc}") from None
+
+
 def _adaptive_local():
     """A local cluster that starts with no worker (its adaptive bounds add them)."""
     import dask

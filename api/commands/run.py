@@ -67,15 +67,10 @@ def run(args) -> int:
     if args.serial:
         executor = SerialExecutor()
     else:
-        from services.cluster import connect
+        from services.cluster import connect, start_from_file
 
         if args.cluster:
-            from services.cluster import load_cluster_spec, start_cluster
-
-            try:
-                cluster, client = start_cluster(load_cluster_spec(args.cluster))
-            except ModuleNotFoundError as exc:
-                raise ValueError(str(exc)) from None
+            cluster, client = start_from_file(args.cluster)
         else:
             cluster, client = connect(scheduler=args.scheduler, n_workers=args.workers or 2)
         executor = DaskExecutor(client)

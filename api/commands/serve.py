@@ -124,15 +124,9 @@ def connect(settings):
     """(cluster or None, client) for the settings: a cluster spec, an existing scheduler or a
     local cluster."""
     if settings.cluster:
-        from services.cluster import load_cluster_spec, start_cluster
+        from services.cluster import start_from_file
 
-        spec = load_cluster_spec(settings.cluster)  # ValueError naming the field
-        try:
-            return start_cluster(spec)
-        except ModuleNotFoundError as exc:
-            raise ValueError(str(exc)) from None
-        except OSError as exc:
-            raise ValueError(f"cluster spec {settings.cluster}: cannot start or reach the cluster: {exc}") from None
+        return start_from_file(settings.cluster)
     if settings.scheduler:
         from distributed import Client
 
