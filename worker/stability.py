@@ -106,6 +106,10 @@ from it at the tangent one, and eps is relative to the variation (module docstri
 DRIVEN_EPS_RELATIVE = 0.01
 """The driven protocol's eps / (df max|dF|) unless set: eps well inside the variation."""
 
+DRIVEN_DF = 1.0
+"""The driven protocol's variation factor unless set (``rvefarm stability``): df dE = dE, an
+elasto-plastic variation past the contacts' elastic range."""
+
 
 @dataclass(frozen=True)
 class StudySettings:

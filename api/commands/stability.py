@@ -173,18 +173,10 @@ def register(sub) -> None:
     p.set_defaults(func=run)
 
 
-DRIVEN_DF = 1.0
-"""The driven protocol's variation factor unless set: df dE = dE, an elasto-plastic variation."""
-
-
-def _increments(args) -> int:
-    """strain / dE when it is an integer (StudySettings refuses it otherwise), else 20."""
-    k = args.strain / args.dE
-    return int(round(k)) if abs(k - round(k)) <= 1e-6 * k and round(k) >= 2 else 20
-
-
 def study_from_args(args):
-    from worker.stability import StudySettings
+    import dataclasses
+
+    from worker.stability import DRIVEN_DF, StudySettings
 
     sizes = args.sizes or ([args.n] if args.n is not None else [400, 1024, 3025, 4900])
     seeds = args.seeds or ([args.seed] if args.seed is not None else [1])
@@ -193,14 +185,14 @@ def study_from_args(args):
             raise ValueError(f"--seeds: K must be >= 1, got {args.seeds[0]}")
         seeds = list(range(1, args.seeds[0] + 1))
     sweep_n = args.sweep_n if args.sweep_n is not None else (3025 if 3025 in sizes else max(sizes))
-    return StudySettings(
+    study = StudySettings(
         test=args.test,
         strain=args.strain,
         dE=args.dE,
-        points=args.points if args.points is not None else (20 if args.protocol == "relaxed" else _increments(args)),
+        points=20 if args.points is None else args.points,
         sizes=tuple(sizes),
         seeds=tuple(seeds),
-        df=args.df if args.df is not None else (0.01 if args.protocol == "relaxed" else DRIVEN_DF),
+        df=0.01 if args.df is None else args.df,
         eps=args.eps,
         df_list=tuple(args.df_list),
         df_list_eps=args.df_list_eps,
@@ -223,6 +215,13 @@ def study_from_args(args):
         eps_relative=args.eps_relative,
         sweeps=not args.no_sweeps,
     )
+    if study.protocol == "driven":  # its own defaults: every increment, a variation of dE
+        study = dataclasses.replace(
+            study,
+            points=study.increments if args.points is None else study.points,
+            df=DRIVEN_DF if args.df is None else study.df,
+        )
+    return study
 
 
 def run(args) -> int:
