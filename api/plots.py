@@ -149,9 +149,9 @@ def _draw_specimen(ax, f: dict, magnify: float, norm) -> None:
     ax.add_collection(PolyCollection([X[e] for e in conn], facecolors="none", edgecolors="0.75", linestyles=":"))
     pc = PolyCollection([x[e] for e in conn], array=elem, cmap="RdBu", norm=norm, edgecolors="k", linewidths=0.6)
     ax.add_collection(pc)
-    from macro.element import GAUSS_XI, shape
+    from services.dataset import gauss_point_places
 
-    xg = np.einsum("gc,ecd->egd", shape(GAUSS_XI), x[conn]).reshape(-1, 2)
+    xg = gauss_point_places(x, conn)
     ax.scatter(xg[:, 0], xg[:, 1], c=d, cmap="RdBu", norm=norm, s=14, edgecolors="k", linewidths=0.4)
     unst = np.asarray(g.get("unstable", [False] * len(xg)), dtype=bool)
     if unst.any():

@@ -82,12 +82,19 @@ def _xarray():
     return xarray
 
 
-def gauss_point_coordinates(mesh) -> np.ndarray:
-    """(n_elements * 4, 2) reference coordinates of the Gauss points, element-major."""
+def gauss_point_places(X: np.ndarray, elements: np.ndarray) -> np.ndarray:
+    """(..., n_elements * 4, 2) places of the Gauss points, element-major, for node coordinates
+    ``X`` (..., n_nodes, 2): the reference ones, or current ones (X + u) of one or many steps."""
     from macro.element import GAUSS_XI, shape
 
     N = shape(GAUSS_XI)  # (4 points, 4 corners)
-    return np.einsum("gc,ecd->egd", N, mesh.X[mesh.elements]).reshape(-1, 2)
+    places = np.einsum("gc,...ecd->...egd", N, X[..., elements, :])
+    return places.reshape(*places.shape[:-3], -1, 2)
+
+
+def gauss_point_coordinates(mesh) -> np.ndarray:
+    """(n_elements * 4, 2) reference coordinates of the Gauss points, element-major."""
+    return gauss_point_places(mesh.X, mesh.elements)
 
 
 def run_dataset(store, run_id: str):
@@ -101,7 +108,8 @@ def run_dataset(store, run_id: str):
 
     rs = store if isinstance(store, RunStore) else RunStore(str(store))
     attrs = rs.run_attrs(run_id)
-    spec = parse_scene(rs.spec(run_id))
+    raw_spec = rs.spec(run_id)
+    spec = parse_scene(raw_spec)
     mesh = problem_from_spec(spec).mesh
     hist = rs.histories(run_id)
     n = min((v.shape[0] for v in hist.values()), default=0)
@@ -132,7 +140,7 @@ def run_dataset(store, run_id: str):
         scene=str(attrs.get("scene", "")),
         status=str(attrs.get("status", "")),
         loading_strain=float(spec.loading.strain),
-        spec=json.dumps(rs.spec(run_id)),
+        spec=json.dumps(raw_spec),
     )
     return ds
 

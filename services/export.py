@@ -26,6 +26,8 @@ from pathlib import Path
 
 import numpy as np
 
+from .dataset import gauss_point_places
+
 FORMATS = ("vtu", "xdmf", "netcdf")
 
 
@@ -75,7 +77,8 @@ def _padded(u: np.ndarray) -> np.ndarray:
     return np.concatenate([u, np.zeros((*u.shape[:-1], 1))], axis=-1)
 
 
-def _steps(ds, steps) -> list[int]:
+def committed_steps(ds, steps) -> list[int]:
+    """The committed steps of ``ds`` asked for (None: all); ValueError for one outside them."""
     n = ds.sizes["step"]
     if steps is None:
         return list(range(n))
@@ -98,17 +101,6 @@ def _displacements(ds) -> np.ndarray:
     return ds["u"].values
 
 
-def _gp_positions(ds, u: np.ndarray) -> np.ndarray:
-    """(step, gauss_point, 2) current Gauss-point places: the reference ones plus the
-    displacement interpolated from the element's nodes."""
-    from macro.element import GAUSS_XI, shape
-
-    N = shape(GAUSS_XI)
-    conn = ds["connectivity"].values
-    ue = u[:, conn]  # (step, element, corner, 2)
-    return ds["X_gp"].values[None] + np.einsum("gc,secd->segd", N, ue).reshape(u.shape[0], -1, 2)
-
-
 def _write_pvd(path: Path, files: list[tuple[float, str]]) -> None:
     root = ET.Element("VTKFile", type="Collection", version="0.1")
     coll = ET.SubElement(root, "Collection")
@@ -128,10 +120,10 @@ def write_vtu(ds, out: str | os.PathLike, steps=None) -> list[Path]:
     X = _padded(ds["X"].values)
     conn = ds["connectivity"].values
     n_el = conn.shape[0]
-    xg = _gp_positions(ds, u)
+    xg = gauss_point_places(ds["X"].values[None] + u, conn)  # (step, gauss_point, 2), current
     strain = ds["strain"].values
     mesh_files, gp_files, written = [], [], []
-    for s in _steps(ds, steps):
+    for s in committed_steps(ds, steps):
         cell_data = {k: [_element_means(v[s], n_el)] for k, v in gp.items()}
         m = meshio.Mesh(X, [("quad", conn)], point_data={"displacement": _padded(u[s])}, cell_data=cell_data)
         name = f"{rid}_mesh_{s:04d}.vtu"
@@ -166,7 +158,7 @@ def write_xdmf(ds, out: str | os.PathLike, steps=None) -> list[Path]:
     strain = ds["strain"].values
     with meshio.xdmf.TimeSeriesWriter(path, data_format="XML") as w:
         w.write_points_cells(_padded(ds["X"].values), [("quad", conn)])
-        for s in _steps(ds, steps):
+        for s in committed_steps(ds, steps):
             w.write_data(
                 float(strain[s]),
                 point_data={"displacement": _padded(u[s])},

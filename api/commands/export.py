@@ -66,7 +66,7 @@ def _export(args) -> int:
             paths = export.write_xdmf(ds, out, _steps(args.steps))
         else:
             if args.steps is not None:
-                ds = ds.isel(step=export._steps(ds, _steps(args.steps)))
+                ds = ds.isel(step=export.committed_steps(ds, _steps(args.steps)))
             paths = export.write_netcdf(ds, out)
     print(
         f"rvefarm export: {len(paths)} file(s) in {out}: "
