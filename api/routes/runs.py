@@ -193,6 +193,15 @@ def get_curves(run_id: RunId, manager: ManagerDep) -> CurvesOut:
     )
 
 
+def _query_answer(call, *args):
+    """``call(*args)`` of the manager; its ValueError (a query value out of range, named in the
+    message) answered as 422 with that message."""
+    try:
+        return call(*args)
+    except ValueError as exc:
+        raise HTTPException(status_code=status.HTTP_422_UNPROCESSABLE_ENTITY, detail=str(exc)) from None
+
+
 @router.get(
     "/{run_id}/fields",
     response_model=FieldsOut,
@@ -206,11 +215,7 @@ def get_fields(
 ) -> FieldsOut:
     """The mesh, the nodal displacements and, per Gauss point, F, P, det Q (normalised by its
     first value), the band angle, the unstable flag and the standard error of P."""
-    try:
-        data = manager.fields(run_id, step)
-    except ValueError as exc:
-        raise HTTPException(status_code=status.HTTP_422_UNPROCESSABLE_ENTITY, detail=str(exc)) from None
-    return FieldsOut(id=run_id, **finite(data))
+    return FieldsOut(id=run_id, **finite(_query_answer(manager.fields, run_id, step)))
 
 
 @router.get(
@@ -230,11 +235,7 @@ def get_cell(
 ) -> CellOut:
     """The point's cell state at a checkpoint (states are stored there: farm.checkpoint_every):
     discs, periodic cell and the contacts that carry force, for drawing its force chains."""
-    try:
-        data = manager.cell(run_id, gauss_point, step, cell)
-    except ValueError as exc:
-        raise HTTPException(status_code=status.HTTP_422_UNPROCESSABLE_ENTITY, detail=str(exc)) from None
-    return CellOut(id=run_id, **finite(data))
+    return CellOut(id=run_id, **finite(_query_answer(manager.cell, run_id, gauss_point, step, cell)))
 
 
 @router.delete(
