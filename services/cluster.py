@@ -31,15 +31,18 @@ QUIET_DASK = {
 }
 
 
-def start_local_cluster(n_workers: int = 2, processes: bool = True, dashboard: bool = True, quiet: bool = True):
+def start_local_cluster(
+    n_workers: int = 2, processes: bool = True, dashboard: bool = True, quiet: bool = True, adaptive: bool = False
+):
     """A LocalCluster on 127.0.0.1 with one single-threaded worker per process; returns (cluster, client).
 
-    ``quiet``: with :data:`QUIET_DASK` (False: dask's own intervals, for the farm benchmark)."""
+    ``quiet``: with :data:`QUIET_DASK` (False: dask's own intervals, for the farm benchmark).
+    ``adaptive``: the caller scales it (``cluster.adapt``), so it may start with no worker."""
     import dask
     from distributed import Client, LocalCluster
 
-    if n_workers < 1:
-        raise ValueError(f"workers must be >= 1, got {n_workers}")
+    if n_workers < (0 if adaptive else 1):
+        raise ValueError(f"workers must be >= {0 if adaptive else 1}, got {n_workers}")
     for k, v in worker_env().items():
         os.environ.setdefault(k, v)
     kw = {"host": "127.0.0.1", "env": worker_env()} if processes else {}  # in-process: inproc://, no network
@@ -213,8 +216,8 @@ def start_cluster(spec):
     if spec.kind == "address":
         return None, Client(spec.address, timeout="20s")
     if spec.kind == "local":
-        n = spec.workers if spec.adaptive_minimum is None else max(spec.adaptive_minimum, 0)
-        cluster, client = start_local_cluster(n) if n >= 1 else _adaptive_local()
+        adaptive = spec.adaptive_minimum is not None
+        cluster, client = start_local_cluster(spec.adaptive_minimum if adaptive else spec.workers, adaptive=adaptive)
     else:
         cluster = _jobqueue_cluster(spec)
         client = Client(cluster)
@@ -234,22 +237,3 @@ def start_from_file(path):
         raise ValueError(str(exc)) from None
     except OSError as exc:
         raise ValueError(f"cluster spec {path}: cannot start or reach the cluster: {exc}") from None
-
-
-def _adaptive_local():
-    """A local cluster that starts with no worker (its adaptive bounds add them)."""
-    import dask
-    from distributed import Client, LocalCluster
-
-    for k, v in worker_env().items():
-        os.environ.setdefault(k, v)
-    with dask.config.set({"distributed.worker.daemon": False, **QUIET_DASK}):
-        cluster = LocalCluster(
-            n_workers=0,
-            threads_per_worker=1,
-            processes=True,
-            host="127.0.0.1",
-            dashboard_address="127.0.0.1:0",
-            env=worker_env(),
-        )
-    return cluster, Client(cluster)
