@@ -178,16 +178,16 @@ class Client:
             import xarray as xr
         except ModuleNotFoundError:
             raise ModuleNotFoundError("Client.dataset needs xarray: pip install -e '.[export]'") from None
+        from services.dataset import history_dims
+
         c = self.curves(run_id)
         d = self.detq(run_id)
         n = len(c["E"])
         data = {}
-        for k, v in c.items():
+        for k, v in c.items():  # the dimensions and units of the store's histories of these names
             if isinstance(v, np.ndarray) and v.shape[:1] == (n,) and k not in ("load", "load_factor"):
-                data[k] = (("step", *(f"{k}_{i}" for i in range(v.ndim - 1))), v)
-        for name in ("E", "sigma"):
-            if name in data and data[name][1].ndim == 3:
-                data[name] = (("step", "i", "j"), data[name][1])
+                dims, unit, desc = history_dims(k, v.ndim)
+                data[k] = (("step", *dims), v, {"units": unit, "description": desc})
         coords = {"step": np.arange(n)}
         if "load_factor" in c:
             coords["load_factor"] = ("step", c["load_factor"])

@@ -72,6 +72,16 @@ VARIABLES: dict[str, tuple[tuple[str, ...], str, str]] = {
 }
 
 
+def history_dims(name: str, ndim: int) -> tuple[tuple[str, ...], str, str]:
+    """(dimensions after "step", unit, description) of a history of ``ndim`` dimensions (step
+    included): from :data:`VARIABLES`, or generic ``name_0, name_1, ...`` for a history it does
+    not list or whose layout differs."""
+    dims, unit, desc = VARIABLES.get(name, ((), "", ""))
+    if len(dims) != ndim - 1:
+        return tuple(f"{name}_{k}" for k in range(ndim - 1)), unit, desc
+    return dims, unit, desc
+
+
 def _xarray():
     try:
         import xarray
@@ -115,11 +125,9 @@ def run_dataset(store, run_id: str):
     n = min((v.shape[0] for v in hist.values()), default=0)
     data = {}
     for name, v in hist.items():
-        dims, unit, desc = VARIABLES.get(name, (tuple(f"{name}_{k}" for k in range(v.ndim - 1)), "", ""))
-        if len(dims) != v.ndim - 1:  # a layout this reader does not know: generic dimensions
-            dims = tuple(f"{name}_{k}" for k in range(v.ndim - 1))
         if name in ("load", "load_factor"):
             continue  # coordinates
+        dims, unit, desc = history_dims(name, v.ndim)
         data[name] = (("step", *dims), v[:n], {"units": unit, "description": desc})
     coords = {
         "step": np.arange(n),
