@@ -33,6 +33,7 @@ from conftest import (
     progressed,
     rvefarm_argv,
     uninterrupted_curves,
+    wait_for,
     wait_http_ok,
     wait_run,
 )
@@ -145,7 +146,10 @@ def test_a_paused_service_whose_run_was_taken_over_writes_nothing_more(processes
     # write lock the take-over took. Every row from B's first on is B's.
     assert np.all(epochs[first_b:] == epoch_b), (first_b, epochs.tolist())
     assert np.all(epochs[:first_b] == epoch_a), (first_b, epochs.tolist())
-    assert rs.run_lock(run_id) == {"owner": None, "epoch": epoch_b, "heartbeat": 0.0}  # released by B at the end
+    # released by B at the end of its drive, just after the final status it wrote
+    released = {"owner": None, "epoch": epoch_b, "heartbeat": 0.0}
+    wait_for(lambda: rs.run_lock(run_id) == released, 10, "B to release the run's lock")
+    assert rs.run_lock(run_id) == released
     assert "another service holds its lock now" in processes.log(a), processes.log(a)[-3000:]
     # one run, ended once: every step recorded by B's drive
     _, curves = http_json("GET", f"{base_b}/runs/{run_id}/curves")
