@@ -34,12 +34,14 @@ class SchedulerLost(Exception):
 def scheduler_lost(client, exc: BaseException) -> bool:
     """Whether ``exc``, raised while working on ``client``, comes from the client's lost
     connection to its scheduler rather than from a task: a cancelled future or a closed comm
-    while the client is reconnecting (or has given up), or a future cancelled for that reason."""
+    while the client is not running (reconnecting, or closing or closed after it gave up), or a
+    future cancelled for that reason. A client that gives up cancels the futures submitted while
+    it was reconnecting with no reason ("unknown"), its status then "closing"."""
     from concurrent.futures import CancelledError
 
     if client is None or not isinstance(exc, (CancelledError, OSError)):
         return False
-    return getattr(client, "status", "running") in ("connecting", "closed") or "scheduler-connection-lost" in str(exc)
+    return getattr(client, "status", "running") != "running" or "scheduler-connection-lost" in str(exc)
 
 
 def lost_scheduler(executor, exc: BaseException) -> bool:
@@ -260,6 +262,9 @@ class DaskExecutor:
 
         from worker.cancel import Cancelled as TaskCancelled
 
+        status = getattr(self.client, "status", "running")
+        if status != "running":  # work submitted now would wait for the reconnection, or its end
+            raise SchedulerLost(f"the dask client is {status}: its scheduler connection is lost")
         new = []
         self.last_new = []
         t_submit = time.time()

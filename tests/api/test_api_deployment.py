@@ -258,7 +258,7 @@ def test_a_scheduler_restart_mid_run_is_waited_for_and_the_run_resumes_with_its_
     t_lost = time.monotonic()
     while time.monotonic() - t_lost < 25.0:  # the scheduler away: the run waits, never failed
         code, info = http_json("GET", f"{base}/runs/{run_id}")
-        assert code == 200 and info["status"] == "running", (info, processes.logs())
+        assert code == 200 and info["status"] == "running", (info.get("error"), processes.log(api), info)
         time.sleep(1.0)
     processes.stop(worker)  # a worker that lost its scheduler ends by itself; this one surely
     _start_scheduler(processes, "scheduler-2", s_port, s_dash)

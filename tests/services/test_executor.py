@@ -3,10 +3,12 @@ per job and the serial executor, dependencies inside a batch and on earlier batc
 priorities, and the error for a dependency the batch cannot satisfy."""
 
 import time
+from concurrent.futures import CancelledError
+from types import SimpleNamespace
 
 import pytest
 
-from services.executor import DaskExecutor, Dep, Job, SerialExecutor
+from services.executor import DaskExecutor, Dep, Job, SchedulerLost, SerialExecutor, lost_scheduler, scheduler_lost
 
 
 def leaf(x, key):
@@ -128,3 +130,29 @@ def test_a_cancelled_run_stops_its_queued_tasks(one_worker_client):
     time.sleep(3.5)
     started = [k for k in STARTED if k.startswith("alone-")]
     assert len(started) <= 2, started
+
+
+@pytest.mark.parametrize(
+    "status, exc, lost",
+    [
+        # a task's own failure on a connected client is the run's failure
+        ("running", ValueError("bad input"), False),
+        ("running", OSError("worker disk full"), False),
+        # a future cancelled because the connection went, reason and all
+        ("running", CancelledError("k cancelled for reason: scheduler-connection-lost."), True),
+        # cancelled or closed while the client is away: reconnecting, giving up, given up
+        ("connecting", CancelledError("k cancelled for reason: scheduler-connection-lost."), True),
+        ("closing", CancelledError("5 Futures cancelled for reason: unknown."), True),
+        ("closed", OSError("Timed out trying to connect"), True),
+        # no client (the serial executor), or an error that is not a cancel or a comm error
+        (None, CancelledError("x"), False),
+        ("closed", ValueError("bad input"), False),
+    ],
+)
+def test_a_lost_scheduler_is_told_from_a_tasks_failure(status, exc, lost):
+    """The client's status at the error decides, whatever the cancel's reason: a client that gives
+    up reconnecting cancels the futures submitted meanwhile with reason "unknown" while "closing"."""
+    client = None if status is None else SimpleNamespace(status=status)
+    assert scheduler_lost(client, exc) is lost
+    assert lost_scheduler(SimpleNamespace(client=client), exc) is lost
+    assert lost_scheduler(SerialExecutor(), SchedulerLost("gone")) is True
