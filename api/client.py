@@ -99,8 +99,14 @@ class Client:
         """Submit a scene (a TOML file, a dict or a SceneSpec); returns the run id."""
         return self._call("POST", "/runs", json=_scene_dict(scene))["id"]
 
-    def runs(self) -> list[dict]:
-        return self._call("GET", "/runs")["runs"]
+    def runs(
+        self, status: str | list[str] | None = None, order: str = "id", offset: int = 0, limit: int | None = None
+    ) -> list[dict]:
+        """The runs (GET /runs): all by default; ``status`` (one or a list) filters them, ``order``
+        is id, created or -created (newest first), ``offset`` and ``limit`` take a page."""
+        params: list[tuple[str, Any]] = [("status", s) for s in ([status] if isinstance(status, str) else status or [])]
+        params += [("order", order), ("offset", offset)] + ([("limit", limit)] if limit is not None else [])
+        return self._call("GET", "/runs", params=params)["runs"]
 
     def run(self, run_id: str) -> dict:
         """Status and progress (``progress`` is the load fraction)."""

@@ -103,6 +103,9 @@ class RunOut(_Out):
 
 class RunList(_Out):
     runs: list[RunOut]
+    total: int = Field(0, description="the runs the listing's status filter matched (all pages)")
+    offset: int = Field(0, description="the index of the page's first run in that listing")
+    limit: int | None = Field(None, description="the page size asked for; null: every run from offset")
 
 
 class DetQOut(BaseModel):

@@ -395,7 +395,12 @@ def run_scene(
     else:
         spec = validate(spec)
         run_id = run_id or new_run_id(spec.name)
-        store.create_run(run_id, spec.model_dump(mode="json", by_alias=True), {"name": spec.name, "scene": spec.scene})
+        try:  # a run the manager created (its id, spec and creation time stand) or a new one
+            store.run_attrs(run_id)
+        except KeyError:
+            store.create_run(
+                run_id, spec.model_dump(mode="json", by_alias=True), {"name": spec.name, "scene": spec.scene}
+            )
     fence = fence or UNFENCED
     fence.check(run_id)
     run = _SceneRun(spec, store, run_id, executor or SerialExecutor(), resume, progress, should_stop, fence, t_start)

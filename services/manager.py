@@ -25,7 +25,7 @@ import numpy as np
 from . import fe2
 from . import limits as limits_mod
 from .executor import DaskExecutor, SerialExecutor, lost_scheduler
-from .protocol import RunConflict, RunInfo, UnknownRun
+from .protocol import RunConflict, RunInfo, UnknownRun, check_page
 from .store import RunStore
 
 log = logging.getLogger(__name__)
@@ -417,13 +417,37 @@ class RunManager:
             return True
 
     def list_runs(self) -> list[RunInfo]:
-        return [self.get(r) for r in self.store.run_ids()]
+        return self.runs_page()[0]
 
-    def get(self, run_id: str) -> RunInfo:
+    def runs_page(
+        self, status: tuple[str, ...] = (), order: str = "id", offset: int = 0, limit: int | None = None
+    ) -> tuple[list[RunInfo], int]:
+        """See :meth:`services.protocol.RunManagerProtocol.runs_page`. Only the page's runs are
+        made into :class:`RunInfo`; a filter or an order by time reads every run's attributes
+        (the metadata file of each, on a local store)."""
+        check_page(status, order, offset, limit)
+        end = None if limit is None else offset + limit
+        ids = self.store.run_ids()  # sorted by id
+        if not status and order == "id":
+            return [self._info(r, self._attrs(r)) for r in ids[offset:end]], len(ids)
+        attrs = {r: self._attrs(r) for r in ids}
+        kept = [r for r in ids if not status or str(attrs[r].get("status", "queued")) in status]
+        if order != "id":
+            sign = -1.0 if order == "-created" else 1.0
+            kept.sort(key=lambda r: (sign * float(attrs[r].get("created", 0.0)), r))
+        return [self._info(r, attrs[r]) for r in kept[offset:end]], len(kept)
+
+    def _attrs(self, run_id: str) -> dict:
         try:
-            a = self.store.run_attrs(run_id)
+            return self.store.run_attrs(run_id)
         except KeyError:
             raise UnknownRun(run_id) from None
+
+    def get(self, run_id: str) -> RunInfo:
+        return self._info(run_id, self._attrs(run_id))
+
+    def _info(self, run_id: str, a: dict) -> RunInfo:
+        """A run's status and progress from its attributes and, while it runs here, its live progress."""
         with self._lock:
             p = self._progress.get(run_id)
         tasks = a.get("tasks", {}) or {}
@@ -505,10 +529,15 @@ class RunManager:
     def cancel(self, run_id: str) -> RunInfo:
         info = self.get(run_id)
         if info.status in ("queued", "running"):
-            self._cancel.add(run_id)
+            with self._lock:  # a driver that begins after this sees the cancel (see _begin)
+                self._cancel.add(run_id)
+                driven_here = run_id in self._driving
             # stored with the run: the service driving it, whichever it is, honours it
             self.store.update_run(run_id, cancel_requested=True)
-            if info.status == "queued":
+            # a queued run nobody drives yet is cancelled now; a driver that has begun records the
+            # cancel itself as it stops (written here too, the run would read "cancelled" and then
+            # "running" again until the driver's next check)
+            if info.status == "queued" and not driven_here:
                 self.store.update_run(run_id, status="cancelled")
         return self.get(run_id)
 

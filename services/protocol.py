@@ -10,6 +10,10 @@ from dataclasses import asdict, dataclass, field
 from typing import Any, Protocol
 
 STATUSES = ("queued", "running", "finished", "failed", "cancelled")
+# the orders of a run listing: by id (the names, then the time of submission), by creation time
+# (oldest first), or newest first
+ORDERS = ("id", "created", "-created")
+MAX_PAGE = 1000  # the largest page of a run listing (GET /runs?limit=)
 
 
 @dataclass
@@ -65,6 +69,13 @@ class RunManagerProtocol(Protocol):
 
     def list_runs(self) -> list[RunInfo]: ...
 
+    def runs_page(
+        self, status: tuple[str, ...] = (), order: str = "id", offset: int = 0, limit: int | None = None
+    ) -> tuple[list[RunInfo], int]:
+        """One page of the runs: those with a status in ``status`` (every run if empty), in
+        ``order`` (one of :data:`ORDERS`), ``limit`` of them from ``offset`` (all if None); and
+        how many runs the filter matched."""
+
     def get(self, run_id: str) -> RunInfo:
         """Raises UnknownRun."""
 
@@ -92,3 +103,35 @@ class RunManagerProtocol(Protocol):
         finished), ValueError (an option that cannot change or a value out of bounds, named)."""
 
     def close(self) -> None: ...
+
+
+def page_of(
+    infos: list[RunInfo], status: tuple[str, ...] = (), order: str = "id", offset: int = 0, limit: int | None = None
+) -> tuple[list[RunInfo], int]:
+    """:meth:`RunManagerProtocol.runs_page` over runs already read (a manager without a cheaper
+    way to filter and sort)."""
+    check_page(status, order, offset, limit)
+    kept = [r for r in infos if not status or r.status in status]
+    kept.sort(key=_ORDER_KEYS[order])
+    end = None if limit is None else offset + limit
+    return kept[offset:end], len(kept)
+
+
+_ORDER_KEYS = {
+    "id": lambda r: r.id,
+    "created": lambda r: (r.created, r.id),
+    "-created": lambda r: (-r.created, r.id),
+}
+
+
+def check_page(status: tuple[str, ...], order: str, offset: int, limit: int | None) -> None:
+    """ValueError naming the bad argument of a run listing."""
+    bad = [s for s in status if s not in STATUSES]
+    if bad:
+        raise ValueError(f"status: {bad[0]!r} is none of {', '.join(STATUSES)}")
+    if order not in ORDERS:
+        raise ValueError(f"order: {order!r} is none of {', '.join(ORDERS)}")
+    if offset < 0:
+        raise ValueError(f"offset: {offset} < 0")
+    if limit is not None and not 1 <= limit <= MAX_PAGE:
+        raise ValueError(f"limit: {limit} outside [1, {MAX_PAGE}]")

@@ -15,7 +15,7 @@ before any dependency runs. The OpenAPI schema still documents it as ``SceneSpec
 from __future__ import annotations
 
 import logging
-from typing import Annotated, Any
+from typing import Annotated, Any, Literal
 from urllib.parse import quote
 
 from fastapi import APIRouter, Depends, HTTPException, Path, Query, Request, Response, status
@@ -24,7 +24,7 @@ from pydantic import BaseModel, ConfigDict, Field, StrictBool, StrictFloat, Stri
 
 from macro.spec import SceneSpec
 from services.fe2 import RUN_ID_PATTERN
-from services.protocol import RunConflict
+from services.protocol import MAX_PAGE, ORDERS, STATUSES, RunConflict
 
 from ..deps import ManagerDep, SettingsDep, TokenDep
 from ..models import (
@@ -158,10 +158,23 @@ def submit_run(
     return RunCreated(id=str(run_id))
 
 
+Status = Literal[STATUSES]
+Order = Literal[ORDERS]
+
+
 @router.get("", response_model=RunList, summary="List runs")
-def list_runs(manager: ManagerDep) -> RunList:
-    """Every run the manager knows (those of earlier sessions on the same store included)."""
-    return RunList(runs=[run_out(r) for r in manager.list_runs()])
+def list_runs(
+    manager: ManagerDep,
+    status: Annotated[list[Status] | None, Query(description="only runs in these states (repeatable)")] = None,
+    order: Annotated[Order, Query(description="id, created (oldest first) or -created (newest first)")] = "id",
+    offset: Annotated[int, Query(ge=0, description="skip this many runs of the listing")] = 0,
+    limit: Annotated[int | None, Query(ge=1, le=MAX_PAGE, description="at most this many runs")] = None,
+) -> RunList:
+    """The runs the manager knows (those of earlier sessions on the same store included): all of
+    them by default, in id order; or a page of them (``offset``, ``limit``), filtered by
+    ``status`` and ordered by creation time. ``total`` counts the runs the filter matched."""
+    runs, total = _query_answer(manager.runs_page, tuple(status or ()), order, offset, limit)
+    return RunList(runs=[run_out(r) for r in runs], total=total, offset=offset, limit=limit)
 
 
 @router.get("/{run_id}", response_model=RunOut, summary="Status and progress", responses=_NOT_FOUND)

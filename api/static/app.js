@@ -6,6 +6,7 @@
   "use strict";
 
   const TERMINAL = new Set(["finished", "failed", "cancelled"]);
+  const LIST_LIMIT = 200;  // runs listed on the dashboard, newest first
   const MAX_GP_SERIES = 64;
   const $ = id => document.getElementById(id);
   const state = {
@@ -340,8 +341,12 @@
   async function refresh() {
     const pill = $("service-status");
     try {
-      const data = await api("/runs");
+      // the newest runs only: a store of thousands of runs is listed a page at a time
+      const data = await api(`/runs?order=-created&limit=${LIST_LIMIT}`);
       renderRuns(data.runs);
+      const more = $("runs-more");
+      more.hidden = data.total <= data.runs.length;
+      more.textContent = `the newest ${data.runs.length} of ${data.total} runs (GET /runs?offset=&limit= for the others)`;
       pill.textContent = "live"; pill.className = "pill ok";
       if (!state.selected && data.runs.length) {
         const running = data.runs.find(r => !TERMINAL.has(r.status));

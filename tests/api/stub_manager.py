@@ -19,7 +19,7 @@ from pydantic import ValidationError
 
 from macro.spec import RESUME_SOLVER_KEYS, SolverSpec, parse_scene
 from services import fe2
-from services.protocol import RunConflict, RunInfo, UnknownRun
+from services.protocol import RunConflict, RunInfo, UnknownRun, page_of
 
 _TERMINAL = ("finished", "failed", "cancelled")
 
@@ -53,6 +53,9 @@ class StubManager:
         with self._lock:
             ids = list(self._runs)
         return [self.get(i) for i in ids]
+
+    def runs_page(self, status=(), order="id", offset=0, limit=None):
+        return page_of(self.list_runs(), status, order, offset, limit)
 
     def get(self, run_id: str) -> RunInfo:
         r = self._run(run_id)

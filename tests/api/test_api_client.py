@@ -72,6 +72,10 @@ def test_submit_wait_and_fetch_through_the_client(serve):
         rid2 = c.submit(parse_scene(load_spec("shear-small", steps=2)))
         assert c.wait(rid2, timeout=120, poll=0.2, progress=False)["status"] == "finished"
         assert rid2 in {r["id"] for r in c.runs()}
+        # pages, newest first, and the status filter, through the query
+        assert [r["id"] for r in c.runs(order="-created", limit=1)] == [rid2]
+        assert {r["id"] for r in c.runs(status=["finished", "failed"])} >= {rid, rid2}
+        assert c.runs(status="queued") == [] and c.runs(offset=10**6) == []
 
 
 def test_the_dataset_holds_the_curves_and_det_q(serve):

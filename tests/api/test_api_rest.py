@@ -79,6 +79,63 @@ def test_flow_submit_poll_detq_curves(client, spec):
     assert curves["twin"] is None  # neo-hookean: no direct-DEM twin
 
 
+def test_runs_are_listed_in_pages_filtered_by_status_and_ordered_by_creation(make_app, spec):
+    """GET /runs with no query lists every run, in id order (as before pages existed); pages of it
+    tile the listing with no run lost or repeated; the status filter and the order by creation
+    time are checked against the runs' own statuses and creation times."""
+    with TestClient(make_app(StubManager(step_s=0.0)), base_url="http://127.0.0.1") as c:
+        made = []
+        for k in range(7):
+            spec["name"] = f"fail-{k}" if k % 3 == 0 else f"ok-{k}"  # the stub fails "fail*" runs
+            made.append(c.post("/runs", json=spec).json()["id"])
+        info = {i: c.get(f"/runs/{i}").json() for i in made}
+        assert sorted(x["status"] for x in info.values()) == ["failed"] * 3 + ["finished"] * 4
+
+        whole = c.get("/runs").json()
+        assert [r["id"] for r in whole["runs"]] == sorted(made)
+        assert (whole["total"], whole["offset"], whole["limit"]) == (7, 0, None)
+        pages = [c.get("/runs", params={"offset": o, "limit": 3}).json() for o in (0, 3, 6)]
+        assert [len(p["runs"]) for p in pages] == [3, 3, 1] and all(p["total"] == 7 for p in pages)
+        assert [r["id"] for p in pages for r in p["runs"]] == sorted(made)
+        assert c.get("/runs", params={"offset": 7}).json()["runs"] == []
+
+        newest = c.get("/runs", params={"order": "-created"}).json()["runs"]
+        by_time = sorted(made, key=lambda i: (-info[i]["created"], i))
+        assert [r["id"] for r in newest] == by_time
+        oldest = c.get("/runs", params={"order": "created", "limit": 2}).json()
+        assert [r["id"] for r in oldest["runs"]] == by_time[::-1][:2]
+
+        failed = c.get("/runs", params={"status": "failed"}).json()
+        assert failed["total"] == 3 and {r["id"] for r in failed["runs"]} == {
+            i for i in made if info[i]["name"].startswith("fail")
+        }
+        both = c.get("/runs", params=[("status", "failed"), ("status", "finished"), ("limit", 5)]).json()
+        assert both["total"] == 7 and len(both["runs"]) == 5
+        assert c.get("/runs", params={"status": "queued"}).json() == {
+            "runs": [],
+            "total": 0,
+            "offset": 0,
+            "limit": None,
+        }
+
+
+@pytest.mark.parametrize(
+    "params, field",
+    [
+        ({"status": "done"}, "status"),
+        ({"order": "newest"}, "order"),
+        ({"offset": -1}, "offset"),
+        ({"limit": 0}, "limit"),
+        ({"limit": 1001}, "limit"),
+        ({"limit": "ten"}, "limit"),
+    ],
+)
+def test_a_bad_listing_query_is_422_naming_the_field(client, params, field):
+    r = client.get("/runs", params=params)
+    assert r.status_code == 422, r.text
+    assert any(d["loc"][-1] == field or d["loc"][-2:-1] == [field] for d in r.json()["detail"]), r.json()
+
+
 def test_curves_twin_and_record_lists_are_columns(make_app, spec):
     class Records(StubManager):
         def curves(self, run_id):

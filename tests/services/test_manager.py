@@ -337,3 +337,38 @@ def test_the_take_over_scan_never_queues_the_managers_own_runs_again(tmp_path, c
             assert m.store.run_lock(r) == {"owner": None, "epoch": 1, "heartbeat": 0.0}
     finally:
         m.close()
+
+
+def test_a_page_of_runs_read_from_the_store_is_the_page_of_all_runs(tmp_path):
+    """The manager's listing reads only the page's runs into RunInfo and filters and orders on the
+    stored attributes; it must give what filtering and ordering every run's RunInfo gives
+    (services.protocol.page_of), on runs of each status of a real store."""
+    from services.protocol import page_of
+
+    m = RunManager(None, str(tmp_path / "store"), max_concurrent=1)
+    try:
+        done = [m.submit({**nh_scene(steps=1), "name": f"r{k}"}) for k in range(3)]
+        for rid in done:
+            assert m.wait(rid, 120).status == "finished"
+        long = m.submit({**nh_scene(steps=2000), "name": "long"})
+        queued = m.submit({**nh_scene(), "name": "queued"})
+        m.cancel(queued)
+        m.cancel(long)
+        assert m.wait(long, 60).status == "cancelled"
+        everything = m.list_runs()
+        assert sorted(r.status for r in everything) == ["cancelled"] * 2 + ["finished"] * 3
+        # the creation times are the submissions' (a driver starting a run once wrote them again)
+        created = {r.name: r.created for r in everything}
+        assert created["r0"] < created["r1"] < created["r2"] < created["long"] < created["queued"], created
+        for status in ((), ("finished",), ("cancelled", "queued")):
+            for order in ("id", "created", "-created"):
+                for offset, limit in ((0, None), (1, 2), (4, 3), (9, 1)):
+                    got, total = m.runs_page(status, order, offset, limit)
+                    want, n = page_of(everything, status, order, offset, limit)
+                    assert [r.id for r in got] == [r.id for r in want] and total == n, (status, order, offset)
+        assert [r.id for r in m.runs_page(order="-created", limit=1)[0]] == [queued]
+        for bad, field in ((dict(status=("done",)), "status"), (dict(order="x"), "order"), (dict(limit=0), "limit")):
+            with pytest.raises(ValueError, match=field):
+                m.runs_page(**bad)
+    finally:
+        m.close()
