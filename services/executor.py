@@ -41,7 +41,13 @@ def scheduler_lost(client, exc: BaseException) -> bool:
 
     if client is None or not isinstance(exc, (CancelledError, OSError)):
         return False
-    return getattr(client, "status", "running") != "running" or "scheduler-connection-lost" in str(exc)
+    return client_status(client) != "running" or "scheduler-connection-lost" in str(exc)
+
+
+def client_status(client) -> str:
+    """The dask client's status; anything but "running" means its scheduler connection is lost
+    (reconnecting, or closing or closed after it gave up)."""
+    return getattr(client, "status", "running")
 
 
 def lost_scheduler(executor, exc: BaseException) -> bool:
@@ -262,7 +268,7 @@ class DaskExecutor:
 
         from worker.cancel import Cancelled as TaskCancelled
 
-        status = getattr(self.client, "status", "running")
+        status = client_status(self.client)
         if status != "running":  # work submitted now would wait for the reconnection, or its end
             raise SchedulerLost(f"the dask client is {status}: its scheduler connection is lost")
         new = []

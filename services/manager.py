@@ -24,7 +24,7 @@ import numpy as np
 
 from . import fe2
 from . import limits as limits_mod
-from .executor import DaskExecutor, SerialExecutor, lost_scheduler
+from .executor import DaskExecutor, SerialExecutor, client_status, lost_scheduler
 from .protocol import RunConflict, RunInfo, UnknownRun, check_page
 from .store import RunStore
 
@@ -399,7 +399,7 @@ class RunManager:
         for its connect timeout and then closes; a closed one is replaced by a new client to the
         same address (one attempt per call)."""
         with self._client_lock:
-            status = getattr(self.client, "status", "running")
+            status = client_status(self.client)
             if status == "running":
                 return True
             if status != "closed" or not self._address:
