@@ -25,7 +25,7 @@ import numpy as np
 from . import fe2
 from . import limits as limits_mod
 from .executor import DaskExecutor, SerialExecutor, client_status, lost_scheduler
-from .protocol import RunConflict, RunInfo, UnknownRun, check_page
+from .protocol import RunConflict, RunInfo, UnknownRun, check_page, order_key
 from .store import RunStore
 
 log = logging.getLogger(__name__)
@@ -433,8 +433,7 @@ class RunManager:
         attrs = {r: self._attrs(r) for r in ids}
         kept = [r for r in ids if not status or str(attrs[r].get("status", "queued")) in status]
         if order != "id":
-            sign = -1.0 if order == "-created" else 1.0
-            kept.sort(key=lambda r: (sign * float(attrs[r].get("created", 0.0)), r))
+            kept.sort(key=lambda r: order_key(order, r, float(attrs[r].get("created", 0.0))))
         return [self._info(r, attrs[r]) for r in kept[offset:end]], len(kept)
 
     def _attrs(self, run_id: str) -> dict:

@@ -112,16 +112,16 @@ def page_of(
     way to filter and sort)."""
     check_page(status, order, offset, limit)
     kept = [r for r in infos if not status or r.status in status]
-    kept.sort(key=_ORDER_KEYS[order])
+    kept.sort(key=lambda r: order_key(order, r.id, r.created))
     end = None if limit is None else offset + limit
     return kept[offset:end], len(kept)
 
 
-_ORDER_KEYS = {
-    "id": lambda r: r.id,
-    "created": lambda r: (r.created, r.id),
-    "-created": lambda r: (-r.created, r.id),
-}
+def order_key(order: str, run_id: str, created: float) -> tuple:
+    """The sort key of a run in a listing of ``order`` (ties of creation time go by id)."""
+    if order == "id":
+        return (run_id,)
+    return (-created if order == "-created" else created, run_id)
 
 
 def check_page(status: tuple[str, ...], order: str, offset: int, limit: int | None) -> None:
