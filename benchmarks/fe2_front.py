@@ -73,6 +73,18 @@ ENSEMBLES = [
     ("one cell of 1600", {**FIRE, "material.dem.n": 1600}),
 ]
 VARIANTS += ENSEMBLES
+# how many Newton evaluations a step takes at the defaults (--only newton:)
+NEWTON = [
+    ("newton: defaults", FIRE),
+    ("newton: secant predictor", {**FIRE, "solver.predictor": "secant"}),
+    ("newton: tangent reuse 1", {**FIRE, "solver.tangent_reuse": 1}),
+    ("newton: solver tol 3e-3", {**FIRE, "solver.tol": 3e-3}),
+    ("newton: solver tol 5e-3", {**FIRE, "solver.tol": 5e-3}),
+    ("newton: tangent reuse 2", {**FIRE, "solver.tangent_reuse": 2}),
+    ("newton: solver tol 3e-3, tangent reuse 1", {**FIRE, "solver.tol": 3e-3, "solver.tangent_reuse": 1}),
+    ("newton: solver tol 3e-3, tangent reuse 2", {**FIRE, "solver.tol": 3e-3, "solver.tangent_reuse": 2}),
+]
+VARIANTS += NEWTON
 FINE = (
     "fine reference (verlet, damped 0.7, Ii 5e-5 It 5e-6, ttol 1e-6, stol 1e-4)",
     {
@@ -179,6 +191,7 @@ def run_one(label: str, overrides: dict, args, client, sample_store: Path | None
         "wall_s": wall - prep,
         "prep_s": prep,
         "newton": doc["newton"],
+        "residuals": doc.get("residuals"),
         "iterations": int(sum(doc["newton"])),
         "dem_steps": doc["dem_steps"],
         "tasks": doc["tasks"],

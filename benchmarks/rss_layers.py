@@ -3,6 +3,7 @@
     python3 benchmarks/rss_layers.py --layer fe2 [--runs 300] [--every 50]
     python3 benchmarks/rss_layers.py --layer manager [--runs 300]
     python3 benchmarks/rss_layers.py --layer manager-dask [--runs 300]
+    python3 benchmarks/rss_layers.py --layer http [--runs 300] [--listing full|page] [--trace 100]
 
 Each run is a 2-step neo-Hookean biaxial (2 x 2 elements), as in ``service_load.py --rss``, on a
 fresh store under a temporary directory. The layers:
@@ -12,7 +13,15 @@ fresh store under a temporary directory. The layers:
 - ``manager``: a ``RunManager`` without dask (its run threads, locks, heartbeat and fencing), two
   runs submitted at a time and waited for by polling ``get``;
 - ``manager-dask``: the same on a local cluster of one worker process, its scheduler in this
-  process (as ``rvefarm serve --workers 1`` has it).
+  process (as ``rvefarm serve --workers 1`` has it);
+- ``http``: the manager without dask behind the service's app (``api.app.create_app``), served by
+  uvicorn on a loopback port in a thread of this process and driven over HTTP by this thread as
+  ``service_load.py --rss`` drives serve: ``POST /runs``, then ``GET /runs/{id}`` every 0.1 s
+  until the run has ended, two runs in flight; at every sample one ``GET /runs``, the whole
+  listing (``--listing full``, as that benchmark asks) or a one-run page (``page``).
+
+``--trace K`` (any layer) starts tracemalloc after K runs and, at the end, prints the 15 sources
+of the largest growth in traced memory since then (tracebacks of 10 frames, as JSON lines).
 
 Prints one JSON line every ``--every`` runs: the runs ended, this process's VmRSS [MB] after a
 ``gc.collect()``, the seconds so far. ``service_load.py --rss`` measures the whole service
@@ -52,7 +61,7 @@ def sample(runs: int, t0: float) -> None:
     print(json.dumps({"runs": runs, "rss_mb": round(rss_mb(), 1), "t_s": round(time.time() - t0, 1)}), flush=True)
 
 
-def fe2_layer(store_dir: Path, runs: int, every: int) -> None:
+def fe2_layer(store_dir: Path, runs: int, every: int, hooks) -> None:
     from macro.spec import parse_scene
     from services import fe2
     from services.executor import SerialExecutor
@@ -62,13 +71,14 @@ def fe2_layer(store_dir: Path, runs: int, every: int) -> None:
     for i in range(runs + 1):
         if i % every == 0:
             sample(i, t0)
+        hooks(i)
         if i < runs:
             rid = f"nh-{i:06d}"
             fe2.run_scene(spec, store, rid, executor=SerialExecutor())
             store.forget_run(rid)
 
 
-def manager_layer(store_dir: Path, runs: int, every: int, dask: bool) -> None:
+def manager_layer(store_dir: Path, runs: int, every: int, dask: bool, hooks) -> None:
     from services.manager import RunManager
 
     cluster = client = None
@@ -83,6 +93,7 @@ def manager_layer(store_dir: Path, runs: int, every: int, dask: bool) -> None:
         while done <= runs:
             if done % every == 0:
                 sample(done, t0)
+            hooks(done)
             if done == runs:
                 break
             ids = [m.submit(SPEC) for _ in range(min(2, runs - done))]
@@ -96,19 +107,97 @@ def manager_layer(store_dir: Path, runs: int, every: int, dask: bool) -> None:
             cluster.close()
 
 
+def http_layer(store_dir: Path, runs: int, every: int, listing: str, hooks) -> None:
+    import threading
+
+    import httpx
+    import uvicorn
+
+    from api.app import create_app
+    from api.settings import Settings
+    from services.manager import RunManager
+
+    m = RunManager(None, str(store_dir), max_concurrent=2)
+    app = create_app(m, Settings(port=0, store=str(store_dir)))
+    server = uvicorn.Server(uvicorn.Config(app, host="127.0.0.1", port=0, log_level="warning", lifespan="on"))
+    th = threading.Thread(target=server.run, daemon=True)
+    th.start()
+    while not server.started:
+        time.sleep(0.05)
+    port = server.servers[0].sockets[0].getsockname()[1]
+    query = {} if listing == "full" else {"limit": 1}
+    t0, done = time.time(), 0
+    try:
+        with httpx.Client(base_url=f"http://127.0.0.1:{port}", timeout=60.0) as c:
+            while done <= runs:
+                if done % every == 0:
+                    c.get("/runs", params=query).raise_for_status()
+                    sample(done, t0)
+                hooks(done)
+                if done == runs:
+                    break
+                ids = []
+                for _ in range(min(2, runs - done)):
+                    r = c.post("/runs", json=SPEC)
+                    r.raise_for_status()
+                    ids.append(r.json()["id"])
+                for rid in ids:
+                    while c.get(f"/runs/{rid}").json()["status"] not in ("finished", "failed", "cancelled"):
+                        time.sleep(0.1)
+                done += len(ids)
+    finally:
+        server.should_exit = True
+        th.join(30)
+
+
+class Trace:
+    """tracemalloc from run ``start`` on; :meth:`report` prints the largest growths since."""
+
+    def __init__(self, start: int | None):
+        self.start, self.base = start, None
+
+    def __call__(self, done: int) -> None:
+        import tracemalloc
+
+        if self.start is not None and self.base is None and done >= self.start:
+            gc.collect()
+            tracemalloc.start(10)
+            self.base = tracemalloc.take_snapshot()
+
+    def report(self) -> None:
+        import tracemalloc
+
+        if self.base is None:
+            return
+        gc.collect()
+        snap = tracemalloc.take_snapshot()
+        filt = [tracemalloc.Filter(False, tracemalloc.__file__)]
+        diff = snap.filter_traces(filt).compare_to(self.base.filter_traces(filt), "traceback")
+        print(json.dumps({"traced_mb_growth": round(sum(d.size_diff for d in diff) / 2**20, 3)}), flush=True)
+        for d in diff[:15]:
+            frames = [f"{f.filename.split('site-packages/')[-1]}:{f.lineno}" for f in d.traceback[-10:]]
+            print(json.dumps({"kb": round(d.size_diff / 1024, 1), "blocks": d.count_diff, "at": frames}), flush=True)
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    p.add_argument("--layer", choices=("fe2", "manager", "manager-dask"), required=True)
+    p.add_argument("--layer", choices=("fe2", "manager", "manager-dask", "http"), required=True)
+    p.add_argument("--listing", choices=("full", "page"), default="full", help="http: the GET /runs of a sample")
+    p.add_argument("--trace", type=int, default=None, help="tracemalloc from this many runs on")
     p.add_argument("--runs", type=int, default=300, help="runs (default 300)")
     p.add_argument("--every", type=int, default=50, help="sample every this many runs, even (default 50)")
     args = p.parse_args(argv)
     if args.runs < 1 or args.every < 2 or args.every % 2:
         p.error("--runs must be >= 1 and --every an even number >= 2")
+    trace = Trace(args.trace)
     with tempfile.TemporaryDirectory(prefix="rss_layers-") as tmp:
         if args.layer == "fe2":
-            fe2_layer(Path(tmp) / "store", args.runs, args.every)
+            fe2_layer(Path(tmp) / "store", args.runs, args.every, trace)
+        elif args.layer == "http":
+            http_layer(Path(tmp) / "store", args.runs, args.every, args.listing, trace)
         else:
-            manager_layer(Path(tmp) / "store", args.runs, args.every, dask=args.layer == "manager-dask")
+            manager_layer(Path(tmp) / "store", args.runs, args.every, args.layer == "manager-dask", trace)
+    trace.report()
     return 0
 
 

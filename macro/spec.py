@@ -316,10 +316,11 @@ class SolverSpec(_Spec):
         "and steps)",
         json_schema_extra=_u("1"),
     )
-    predictor: Literal["tangent", "none"] = Field(
+    predictor: Literal["tangent", "secant", "none"] = Field(
         "tangent",
         description="tangent: first trial of a step from the last tangent's linear response "
-        "to the prescribed increment; none: prescribed dofs moved alone",
+        "to the prescribed increment; secant: the last committed step's displacement increment, "
+        "scaled to this one (tangent on the first step); none: prescribed dofs moved alone",
         json_schema_extra=_u("-"),
     )
     fbar: bool = Field(False, description="F-bar element against volumetric locking", json_schema_extra=_u("-"))

@@ -437,3 +437,60 @@ def test_a_reported_spread_that_newton_can_balance_is_not_accepted_as_noise():
     for rec in res.steps[1:]:
         assert rec.accepted_by == "tol" and rec.iterations >= 1, (rec.accepted_by, rec.iterations)
         assert rec.noise_residual > 1e-3  # the spread's residual, far above tol
+
+
+class _Recording:
+    """Passes through, and keeps the F of every evaluation and where each commit fell."""
+
+    def __init__(self, material):
+        self.inner, self.n_points, self.seen, self.commits = material, material.n_points, [], []
+
+    def evaluate(self, F, need_tangent):
+        self.seen.append(np.array(F))
+        return self.inner.evaluate(F, need_tangent)
+
+    def commit(self):
+        self.commits.append(len(self.seen))
+        self.inner.commit()
+
+
+def test_the_secant_predictor_repeats_the_last_step_scaled_to_the_next():
+    """predictor = "secant": a step's first trial is u_n + (dlam / dlam_prev) (u_n - u_(n-1)),
+    and F is linear in u, so its F is F_n + r (F_n - F_(n-1)) at every point (r = dlam /
+    dlam_prev). A material that refuses large increments cuts some steps back: those are skipped
+    (their first accepted trial is not the predictor's); the tangent's predictor would miss by
+    5-7e-5 here."""
+    spec, problem, mat = _setup(steps=4, strain=0.08, tol=1e-10, predictor="secant")
+    rec = _Recording(StepLimited(mat, max_increment=0.012))
+    res = solve(problem, rec, spec.solver)
+    assert res.finished and res.n_cutbacks > 0
+    steps = res.steps
+    ratios = set()
+    checked = 0
+    for n in range(2, len(steps)):
+        if steps[n].cutbacks:  # its first accepted trial is a later attempt's; the others are refused
+            continue
+        r = steps[n].increment / steps[n - 1].increment
+        ratios.add(round(r, 6))
+        expect = steps[n - 1].F + r * (steps[n - 1].F - steps[n - 2].F)
+        # step n's evaluations follow commit n - 1; without a cut-back its first is the predictor's
+        np.testing.assert_allclose(rec.seen[rec.commits[n - 1]], expect, rtol=0, atol=1e-13)
+        checked += 1
+    assert checked >= 3 and 1.0 in ratios
+    # the tangent's predictor on the same problem: the same answer, not the same trials
+    spec_t, problem_t, mat_t = _setup(steps=4, strain=0.08, tol=1e-10)
+    tan = solve(problem_t, StepLimited(mat_t, max_increment=0.012), spec_t.solver)
+    assert tan.finished
+    np.testing.assert_allclose(res.final.sigma, tan.final.sigma, rtol=1e-7)
+
+
+def test_the_secant_predictor_falls_back_to_the_tangent_on_the_first_step():
+    spec, problem, mat = _setup(steps=3, tol=1e-10, predictor="secant")
+    rs = _Recording(mat)
+    solve(problem, rs, spec.solver)
+    spec_t, problem_t, mat_t = _setup(steps=3, tol=1e-10, predictor="tangent")
+    rt = _Recording(mat_t)
+    solve(problem_t, rt, spec_t.solver)
+    # step 0 at F = I, then the first step's first trial: the tangent's, bit for bit
+    np.testing.assert_array_equal(rs.seen[1], rt.seen[1])
+    assert not np.array_equal(rs.seen[1], rs.seen[0])
