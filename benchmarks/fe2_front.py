@@ -73,10 +73,11 @@ ENSEMBLES = [
     ("one cell of 1600", {**FIRE, "material.dem.n": 1600}),
 ]
 VARIANTS += ENSEMBLES
-# how many Newton evaluations a step takes at the defaults (--only newton:)
+# the Newton iterations of the FIRE default: tangent reuse and the solver tolerance (--only newton:);
+# "newton: defaults" is the FIRE row at this script's solver.tol 1e-3 (TODAY), the spec's default
+# before this front
 NEWTON = [
     ("newton: defaults", FIRE),
-    ("newton: secant predictor", {**FIRE, "solver.predictor": "secant"}),
     ("newton: tangent reuse 1", {**FIRE, "solver.tangent_reuse": 1}),
     ("newton: solver tol 3e-3", {**FIRE, "solver.tol": 3e-3}),
     ("newton: solver tol 5e-3", {**FIRE, "solver.tol": 5e-3}),

@@ -21,7 +21,8 @@ fresh store under a temporary directory. The layers:
   listing (``--listing full``, as that benchmark asks) or a one-run page (``page``).
 
 ``--trace K`` (any layer) starts tracemalloc after K runs and, at the end, prints the 15 sources
-of the largest growth in traced memory since then (tracebacks of 10 frames, as JSON lines).
+of the largest growth in traced memory since then (tracebacks of ``--trace-frames`` frames, as
+JSON lines; tracing slows the runs several times over).
 
 Prints one JSON line every ``--every`` runs: the runs ended, this process's VmRSS [MB] after a
 ``gc.collect()``, the seconds so far. ``service_load.py --rss`` measures the whole service
@@ -153,15 +154,15 @@ def http_layer(store_dir: Path, runs: int, every: int, listing: str, hooks) -> N
 class Trace:
     """tracemalloc from run ``start`` on; :meth:`report` prints the largest growths since."""
 
-    def __init__(self, start: int | None):
-        self.start, self.base = start, None
+    def __init__(self, start: int | None, frames: int):
+        self.start, self.frames, self.base = start, frames, None
 
     def __call__(self, done: int) -> None:
         import tracemalloc
 
         if self.start is not None and self.base is None and done >= self.start:
             gc.collect()
-            tracemalloc.start(10)
+            tracemalloc.start(self.frames)
             self.base = tracemalloc.take_snapshot()
 
     def report(self) -> None:
@@ -175,7 +176,7 @@ class Trace:
         diff = snap.filter_traces(filt).compare_to(self.base.filter_traces(filt), "traceback")
         print(json.dumps({"traced_mb_growth": round(sum(d.size_diff for d in diff) / 2**20, 3)}), flush=True)
         for d in diff[:15]:
-            frames = [f"{f.filename.split('site-packages/')[-1]}:{f.lineno}" for f in d.traceback[-10:]]
+            frames = [f"{f.filename.split('site-packages/')[-1]}:{f.lineno}" for f in d.traceback]
             print(json.dumps({"kb": round(d.size_diff / 1024, 1), "blocks": d.count_diff, "at": frames}), flush=True)
 
 
@@ -184,12 +185,13 @@ def main(argv=None) -> int:
     p.add_argument("--layer", choices=("fe2", "manager", "manager-dask", "http"), required=True)
     p.add_argument("--listing", choices=("full", "page"), default="full", help="http: the GET /runs of a sample")
     p.add_argument("--trace", type=int, default=None, help="tracemalloc from this many runs on")
+    p.add_argument("--trace-frames", type=int, default=3, help="frames kept per traced block (default 3)")
     p.add_argument("--runs", type=int, default=300, help="runs (default 300)")
     p.add_argument("--every", type=int, default=50, help="sample every this many runs, even (default 50)")
     args = p.parse_args(argv)
     if args.runs < 1 or args.every < 2 or args.every % 2:
         p.error("--runs must be >= 1 and --every an even number >= 2")
-    trace = Trace(args.trace)
+    trace = Trace(args.trace, args.trace_frames)
     with tempfile.TemporaryDirectory(prefix="rss_layers-") as tmp:
         if args.layer == "fe2":
             fe2_layer(Path(tmp) / "store", args.runs, args.every, trace)

@@ -9,10 +9,8 @@ Convergence is measured by the relative residual rho = |r| / max(|f_int|, |f_ext
 vectors, so the prestress sets the scale from step 0 on). A step (lambda_n -> lambda_n + dlambda):
 
 1. predictor (``predictor = "tangent"``): the free dofs follow the linear response of the last
-   tangent to the prescribed increment, da = -(T^T K T)^-1 T^T (R_n + K dg); ``"secant"``: they
-   repeat the last committed step's increment scaled to this one, da = (dlambda / dlambda_prev)
-   (a_n - a_(n-1)) (the tangent's response on the first step, with no committed step before it);
-   ``"none"``: only the prescribed dofs move;
+   tangent to the prescribed increment, da = -(T^T K T)^-1 T^T (R_n + K dg); otherwise only the
+   prescribed dofs move;
 2. iterate: evaluate the material at the trial F (always from the committed state), stop when
    rho <= tol. A material point that reports ``converged = False``, a non-finite stress, a singular
    matrix, rho > divergence_factor rho_0, or the iteration cap with rho above floor_tol and the
@@ -225,14 +223,10 @@ class _Newton:
         return m == 0 or force or self.D_keep is None or self.D_age > m
 
     # ---- one load step ----------------------------------------------------------------
-    def step(self, committed: _State, lam0: float, lam1: float, last_step=None) -> _Attempt:
-        """One attempt lam0 -> lam1 from ``committed``; ``last_step`` = (a_(n-1), dlambda_prev),
-        the committed step before it (the secant predictor), or None."""
+    def step(self, committed: _State, lam0: float, lam1: float) -> _Attempt:
         o = self.opts
         a = committed.a.copy()
-        if o.predictor == "secant" and last_step is not None and last_step[1] > 0.0:
-            a = a + ((lam1 - lam0) / last_step[1]) * (committed.a - last_step[0])
-        elif o.predictor != "none" and self.D_keep is not None and self.cons.n_free > 0:
+        if o.predictor == "tangent" and self.D_keep is not None and self.cons.n_free > 0:
             K = self.full_tangent(committed, self.D_keep)
             dg = self.cons.g(lam1) - self.cons.g(lam0)
             da = self.reduced_solve(K, -self.cons.reduce(committed.R + K @ dg))
@@ -414,7 +408,6 @@ class _Path:
     dem_steps: int = 0
     step0: float = 0.0  # the step-0 residual
     n_records: int = 0
-    dlam_prev: float = 0.0  # the last committed step's increment (0: none yet)
 
 
 class _LoadStepper:
@@ -431,7 +424,6 @@ class _LoadStepper:
         self.path = _Path(dlam=self.dlam_nom)
         self.records: list[StepRecord] = []
         self.committed: _State | None = None
-        self.a_prev: np.ndarray | None = None  # the free dofs committed before self.committed
         self.tried: list[tuple[float, float, np.ndarray]] = []  # this step's failures: (lam1, best rho, dofs)
         self.status, self.message = "finished", "reached load factor 1"
 
@@ -463,8 +455,6 @@ class _LoadStepper:
             "P": np.array(st.resp.P, dtype=np.float64),
             "D": None if D is None else np.array(D, dtype=np.float64),
             "D_keep": None if nw.D_keep is None else np.array(nw.D_keep, dtype=np.float64),
-            "dlam_prev": float(p.dlam_prev),
-            "a_prev": None if self.a_prev is None else np.array(self.a_prev, dtype=np.float64),
         }
 
     def save(self) -> None:
@@ -502,11 +492,7 @@ class _LoadStepper:
             dem_steps=int(cp["dem_steps"]),
             step0=float(cp["step0"]),
             n_records=int(cp["n_records"]),
-            # checkpoints older than the secant predictor lack the step before: its first step
-            # after the resume is predicted by the tangent
-            dlam_prev=float(cp.get("dlam_prev", 0.0)) if cp.get("a_prev") is not None else 0.0,
         )
-        self.a_prev = None if cp.get("a_prev") is None else np.asarray(cp["a_prev"], dtype=np.float64)
         nw.n_evaluations, nw.n_tangents = int(cp["n_evaluations"]), int(cp["n_tangents"])
         nw.D_keep = None if cp["D_keep"] is None else np.asarray(cp["D_keep"], dtype=np.float64)
         nw.D_age = int(cp["D_age"])
@@ -523,8 +509,7 @@ class _LoadStepper:
         p.dlam = min(p.dlam, 1.0 - p.lam)
         lam1 = 1.0 if 1.0 - (p.lam + p.dlam) < 1e-9 * self.dlam_nom else p.lam + p.dlam
         D_start, age_start = nw.D_keep, nw.D_age
-        last = (self.a_prev, p.dlam_prev) if self.a_prev is not None and p.dlam_prev > 0.0 else None
-        att = nw.step(self.committed, p.lam, lam1, last)
+        att = nw.step(self.committed, p.lam, lam1)
         p.dem_steps += att.dem_steps
         if not att.ok:
             nw.D_keep, nw.D_age = D_start, age_start
@@ -586,7 +571,6 @@ class _LoadStepper:
         p, opts = self.path, self.opts
         self.tried = []
         self.material.commit()
-        self.a_prev, p.dlam_prev = self.committed.a.copy(), lam1 - p.lam
         self.committed = att.state
         rec = _record(
             self.nw, att.state, p.n_records, lam1, lam1 - p.lam, att, p.cut_run, self.store_fields, self.detq_fn

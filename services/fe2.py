@@ -599,9 +599,8 @@ class _SceneRun:
         if cp is not None:
             _, arrays, cattrs = cp
             resume_dict = dict(cattrs["scalars"])
-            for k in ("a", "P", "D", "D_keep", "a_prev"):
-                # a_prev: absent from checkpoints older than solver.predictor = "secant"
-                resume_dict[k] = arrays[k] if cattrs["present"].get(k, False) else None
+            for k in ("a", "P", "D", "D_keep"):
+                resume_dict[k] = arrays[k] if cattrs["present"][k] else None
             with self.fence.guard(run_id):
                 store.truncate_history(run_id, int(resume_dict["n_records"]))
             log.info("run %s: resuming after record %d", run_id, resume_dict["n_records"] - 1)
@@ -756,7 +755,7 @@ class _SceneRun:
         i = int(cpd["n_records"]) - 1
         if i % self.spec.farm.checkpoint_every != 0 and not cpd["lam"] >= 1.0:
             return
-        names = ("a", "P", "D", "D_keep", "a_prev")
+        names = ("a", "P", "D", "D_keep")
         arrays = {k: cpd[k] for k in names if cpd[k] is not None}
         present = {k: cpd[k] is not None for k in names}
         cattrs = {"scalars": {k: v for k, v in cpd.items() if k not in names}, "present": present}

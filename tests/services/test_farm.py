@@ -340,12 +340,12 @@ def test_history_rows_written_together_read_back_row_by_row(tmp_path):
 
 def biaxial_tiny(**over):
     over["farm"] = {"twin": False, **over.get("farm", {})}
-    over["solver"] = {"tol": 1e-3, "floor_tol": 1e-2, **over.get("solver", {})}
     return scene(
         name="biax-tiny",
         scene="biaxial",
         platen="smooth",
         loading={"strain": 0.002, "steps": 3},
+        solver={"tol": 1e-3, "floor_tol": 1e-2},
         **over,
     )
 
@@ -355,9 +355,8 @@ def biaxial_tiny(**over):
     [
         {},
         {"material": {"cells": 2}, "tangent": {"newton": "condensed", "detq_every": 2}},
-        {"solver": {"predictor": "secant"}},
     ],
-    ids=["default", "ensemble-condensed-newton", "secant-predictor"],
+    ids=["default", "ensemble-condensed-newton"],
 )
 @pytest.mark.slow
 def test_resume_after_interruption_gives_the_same_history(tmp_path, over):
@@ -380,7 +379,7 @@ def test_resume_after_interruption_gives_the_same_history(tmp_path, over):
     assert doc["curves"] == ref["curves"] and doc["newton"] == ref["newton"]
     assert doc["dem_steps"] == ref["dem_steps"]
     assert doc["noise"] == ref["noise"] and doc["accepted_at_noise"] == ref["accepted_at_noise"]
-    if "material" in over:  # two cells per point: a noise per step, det Q at records 0 and 2 only
+    if over:  # two cells per point: a noise per step, det Q at records 0 and 2 only
         assert doc["noise"] is not None and len(doc["noise"]["residual"]) == 4
         assert doc["detq"]["steps"] == [0, 2]
         for k in ("P_se", "eps", "eps_ratio"):
