@@ -4,7 +4,7 @@
                                        [--steps 10] [--think 0] [--out out/service_load/load.json]
     python3 benchmarks/service_load.py --rss [--runs 1000] [--steps 2] [--in-flight 4]
                                        [--every 50] [--warmup 100] [--max-seconds S]
-                                       [--out out/service_load/rss.json]
+                                       [--listing full|page] [--out out/service_load/rss.json]
 
 Both parts start ``python3 -m api.cli serve --host 127.0.0.1 --port <free port> --workers 1
 --store <tmpdir>/store`` in its own process group, with ``RVEFARM_TOKEN`` set (mutating requests
@@ -29,8 +29,9 @@ queue) and the most runs seen ``running`` at once in a ``GET /runs`` answer.
 time, each awaited until it ends. Every ``--every`` ended runs, the resident memory (VmRSS of
 /proc/<pid>/status) of the serve process, and separately the sum over its descendant processes
 (the dask worker and multiprocessing's resource tracker; the nanny and the scheduler run in the
-serve process), the wall time of one ``GET /runs``
-and the run rate of the last block; ``--max-seconds`` stops submitting after that wall time (the
+serve process), the wall time of one ``GET /runs`` (the whole listing with ``--listing full``,
+the default, as a client of the form before pages asks; ``--listing page``: ``?limit=1``, whose
+``total`` gives the runs listed) and the run rate of the last block; ``--max-seconds`` stops submitting after that wall time (the
 runs done so far are reported). Reported: the series, the serve RSS after ``--warmup`` runs
 and at the end and their difference, against the target: flat within 10 MB after warm-up.
 
@@ -476,7 +477,8 @@ async def rss_runs(srv: Server, args) -> dict:
 
         async def sample(n: int) -> None:
             t0 = time.perf_counter()
-            r = await rec.request(client, "GET /runs", "sampler", "GET", "/runs")
+            path = "/runs" if args.listing == "full" else "/runs?limit=1"
+            r = await rec.request(client, "GET /runs", "sampler", "GET", path)
             list_s = time.perf_counter() - t0
             now = time.monotonic()
             mem = memory_sample(srv.proc.pid)
@@ -487,7 +489,7 @@ async def rss_runs(srv: Server, args) -> dict:
                 "children_rss_mb": mem["children_rss_mb"],
                 "children": [{"rss_mb": c["rss_mb"], "cmd": c["cmd"][-60:]} for c in mem["children"]],
                 "GET_runs_s": round(list_s, 3),
-                "runs_listed": len(r.json()["runs"]) if r is not None and r.status_code == 200 else None,
+                "runs_listed": r.json()["total"] if r is not None and r.status_code == 200 else None,
                 "block_runs_per_s": round(args.every / (now - block_t[0]), 2),
             }
             block_t[0] = now
@@ -614,6 +616,9 @@ def main(argv=None) -> int:
     g.add_argument("--every", type=int, default=50, help="sample every this many ended runs (default 50)")
     g.add_argument("--warmup", type=int, default=100, help="runs of warm-up (default 100)")
     g.add_argument("--poll", type=float, default=0.1, help="poll period of a run [s] (default 0.1)")
+    g.add_argument(
+        "--listing", choices=("full", "page"), default="full", help="a sample's GET /runs: all runs, or ?limit=1"
+    )
     g.add_argument(
         "--max-seconds", type=float, default=None, help="submit no new run after this wall time [s] (default: no bound)"
     )
