@@ -143,7 +143,10 @@ def http_layer(store_dir: Path, runs: int, every: int, listing: str, hooks) -> N
                     r.raise_for_status()
                     ids.append(r.json()["id"])
                 for rid in ids:
+                    t_run = time.time()
                     while c.get(f"/runs/{rid}").json()["status"] not in ("finished", "failed", "cancelled"):
+                        if time.time() - t_run > 120:
+                            raise RuntimeError(f"run {rid} has not ended after 120 s")
                         time.sleep(0.1)
                 done += len(ids)
     finally:
