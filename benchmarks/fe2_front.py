@@ -75,7 +75,6 @@ ENSEMBLES = [
 VARIANTS += ENSEMBLES
 # the Newton iterations of the FIRE default: tangent reuse and the solver tolerance (--only newton:);
 # "newton: defaults" is the FIRE row at this script's solver.tol 1e-3 (TODAY), the spec's default
-# before this front
 NEWTON = [
     ("newton: defaults", FIRE),
     ("newton: tangent reuse 1", {**FIRE, "solver.tangent_reuse": 1}),

@@ -239,12 +239,10 @@ class FarmSpec(_Spec):
 class SolverSpec(_Spec):
     """Incremental Newton-Raphson options (all dimensionless)."""
 
-    # tol 3e-3: on the paper-size biaxial's first 1 %, 0.71 of the DEM steps of 1e-3 (one Newton
-    # correction a step where 1e-3 needed two) for the same errors against a quasi-static reference
-    # (docs/fe2_front.md); 1e-4 had cost 1.7 times the wall time of 1e-3 for the same answer and 1e-6
-    # took 7-19 Newton iterations per step where 1e-3 took 3-4 (docs/time_vs_error.md)
+    # tol 1e-3: above the DEM stress noise; 1e-4 cost 1.7 times the wall time for the same answer and
+    # 1e-6 took 7-19 Newton iterations per step where 1e-3 took 3-4 (docs/time_vs_error.md)
     tol: float = Field(
-        3.0e-3, gt=0.0, lt=1.0, description="relative residual |T^T R| / |f| for convergence", json_schema_extra=_u("1")
+        1.0e-3, gt=0.0, lt=1.0, description="relative residual |T^T R| / |f| for convergence", json_schema_extra=_u("1")
     )
     floor_tol: float = Field(
         1.0e-2,
