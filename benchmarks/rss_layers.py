@@ -5,7 +5,8 @@
     python3 benchmarks/rss_layers.py --layer manager-dask [--runs 300]
     python3 benchmarks/rss_layers.py --layer http [--runs 300] [--listing full|page] [--trace 100]
 
-Each run is a 2-step neo-Hookean biaxial (2 x 2 elements), as in ``service_load.py --rss``, on a
+Each run is a 2-step neo-Hookean biaxial (2 x 2 elements; ``service_load.py --rss`` runs
+oedometer-small, 1 x 1 element, neo-Hookean, 2 steps: neither sends DEM work to dask), on a
 fresh store under a temporary directory. The layers:
 
 - ``fe2``: ``services.fe2.run_scene`` in this thread with the serial executor, the store's
