@@ -4,6 +4,7 @@
     python3 benchmarks/rss_layers.py --layer manager [--runs 300]
     python3 benchmarks/rss_layers.py --layer manager-dask [--runs 300]
     python3 benchmarks/rss_layers.py --layer http [--runs 300] [--listing full|page] [--trace 100]
+    python3 benchmarks/rss_layers.py --layer listing --store DIR [--repeat 6]
 
 Each run is a 2-step neo-Hookean biaxial (2 x 2 elements; ``service_load.py --rss`` runs
 oedometer-small, 1 x 1 element, neo-Hookean, 2 steps: neither sends DEM work to dask), on a
@@ -20,6 +21,12 @@ fresh store under a temporary directory. The layers:
   ``service_load.py --rss`` drives serve: ``POST /runs``, then ``GET /runs/{id}`` every 0.1 s
   until the run has ended, two runs in flight; at every sample one ``GET /runs``, the whole
   listing (``--listing full``, as that benchmark asks) or a one-run page (``page``).
+
+- ``listing``: no runs; the whole listing ``GET /runs`` of an existing store ``--store`` (e.g. a
+  copy of the store ``service_load.py --rss`` filled, ``--keep-store``), ``--repeat`` times
+  through the app (Starlette's test client, the manager without dask): per call the response's
+  size, this process's VmRSS after ``gc.collect()``, and tracemalloc's retained and peak memory.
+  It tells a listing's transient high-water mark from memory it keeps.
 
 ``--trace K`` (any layer) starts tracemalloc after K runs and, at the end, prints the 15 sources
 of the largest growth in traced memory since then (tracebacks of ``--trace-frames`` frames, as
@@ -184,9 +191,45 @@ class Trace:
             print(json.dumps({"kb": round(d.size_diff / 1024, 1), "blocks": d.count_diff, "at": frames}), flush=True)
 
 
+def listing_layer(store_dir: Path, repeat: int) -> None:
+    import tracemalloc
+
+    from fastapi.testclient import TestClient
+
+    from api.app import create_app
+    from services.manager import RunManager
+
+    m = RunManager(None, str(store_dir), max_concurrent=1)
+    with TestClient(create_app(m), base_url="http://127.0.0.1") as client:
+        gc.collect()
+        print(json.dumps({"call": 0, "rss_mb": round(rss_mb(), 1)}), flush=True)
+        tracemalloc.start()
+        for i in range(1, repeat + 1):
+            t = time.perf_counter()
+            r = client.get("/runs")
+            r.raise_for_status()
+            size, listed = len(r.content), len(r.json()["runs"])
+            del r
+            gc.collect()
+            cur, peak = tracemalloc.get_traced_memory()
+            tracemalloc.reset_peak()
+            row = {
+                "call": i,
+                "runs_listed": listed,
+                "response_bytes": size,
+                "rss_mb": round(rss_mb(), 1),
+                "traced_retained_mb": round(cur / 1e6, 2),
+                "traced_peak_mb": round(peak / 1e6, 2),
+                "s": round(time.perf_counter() - t, 3),
+            }
+            print(json.dumps(row), flush=True)
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    p.add_argument("--layer", choices=("fe2", "manager", "manager-dask", "http"), required=True)
+    p.add_argument("--layer", choices=("fe2", "manager", "manager-dask", "http", "listing"), required=True)
+    p.add_argument("--store", default=None, help="listing: the store to list (required)")
+    p.add_argument("--repeat", type=int, default=6, help="listing: calls of GET /runs (default 6)")
     p.add_argument("--listing", choices=("full", "page"), default="full", help="http: the GET /runs of a sample")
     p.add_argument("--trace", type=int, default=None, help="tracemalloc from this many runs on")
     p.add_argument("--trace-frames", type=int, default=3, help="frames kept per traced block (default 3)")
@@ -195,6 +238,11 @@ def main(argv=None) -> int:
     args = p.parse_args(argv)
     if args.runs < 1 or args.every < 2 or args.every % 2:
         p.error("--runs must be >= 1 and --every an even number >= 2")
+    if args.layer == "listing":
+        if not args.store or not Path(args.store).is_dir():
+            p.error("--layer listing needs --store DIR, an existing store")
+        listing_layer(Path(args.store), args.repeat)
+        return 0
     trace = Trace(args.trace, args.trace_frames)
     with tempfile.TemporaryDirectory(prefix="rss_layers-") as tmp:
         if args.layer == "fe2":

@@ -48,6 +48,7 @@ import json
 import os
 import random
 import secrets
+import shutil
 import signal
 import socket
 import subprocess
@@ -453,6 +454,9 @@ def with_server(args, part: str, config: dict, measure) -> dict:
             summary["serve_log"] = srv.log_findings()
             if summary["serve_log"]["error_like_lines"]:
                 summary["serve_log_tail"] = srv.log_tail(4000)
+            if getattr(args, "keep_store", None):  # after serve has stopped: a store at rest
+                shutil.copytree(Path(tmp) / "store", args.keep_store, dirs_exist_ok=True)
+                summary["kept_store"] = str(args.keep_store)
     return summary
 
 
@@ -594,6 +598,12 @@ def main(argv=None) -> int:
     part.add_argument("--load", action="store_true", help="concurrent pollers and submitters for --seconds")
     part.add_argument("--rss", action="store_true", help="serve RSS over --runs short runs")
     p.add_argument("--out", default=None, help="JSON summary (default out/service_load/{load,rss}.json)")
+    p.add_argument(
+        "--keep-store",
+        default=None,
+        metavar="DIR",
+        help="copy serve's store there once serve has stopped (e.g. for rss_layers.py --layer listing)",
+    )
     p.add_argument("--max-concurrent", type=int, default=None, help="passed to serve (default: serve's own, 2)")
     p.add_argument("--timeout", type=float, default=30.0, help="per-request timeout [s] (default 30)")
     p.add_argument(

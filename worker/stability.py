@@ -48,6 +48,7 @@ import os
 import time
 from dataclasses import dataclass
 from pathlib import Path
+from typing import NamedTuple
 
 import numpy as np
 
@@ -74,6 +75,9 @@ __all__ = [
     "PROTOCOLS",
     "seed_statistics",
     "fit_inv_sqrt_n",
+    "fe2_detq",
+    "seed_sigma",
+    "fe2_unstable_count",
 ]
 
 log = logging.getLogger(__name__)
@@ -105,6 +109,10 @@ from it at the tangent one, and eps is relative to the variation (module docstri
 
 DRIVEN_EPS_RELATIVE = 0.01
 """The driven protocol's eps / (df max|dF|) unless set: eps well inside the variation."""
+
+DRIVEN_EPS_RELATIVE_LIST = (1.0e-3, 1.0e-2, 1.0e-1, 1.0)
+"""The driven protocol's eps sweep (figure 8) and the eps variants of its stress test: eps /
+(df max|dF|), from well inside the variation to as large as it."""
 
 DRIVEN_DF = 1.0
 """The driven protocol's variation factor unless set (``rvefarm stability``): df dE = dE, an
@@ -146,6 +154,11 @@ class StudySettings:
     eps_relative, eps_floor, eps_cap : eps = eps_relative * df * max|F_{n+1} - F_n| within
         [eps_floor, eps_cap] (the driven protocol's default: :data:`DRIVEN_EPS_RELATIVE`); None:
         the absolute eps of each setting.
+    eps_relative_list : the driven protocol's eps sweep (figure 8) and the eps variants of its
+        stress test, as values of eps / (df max|dF|) at ``eps_list_df`` (an absolute eps would be
+        replaced by the relative one; :data:`DRIVEN_EPS_RELATIVE_LIST`). The relaxed protocol
+        sweeps ``eps_list`` and ``stress_eps``; the driven one has no relaxation, so no
+        ``stress_tol`` variants.
     unstable_se : with several seeds, a point counts as unstable beyond the noise where the
         seeds' mean normalised det Q + unstable_se * its standard error < 0.
     """
@@ -180,6 +193,7 @@ class StudySettings:
     eps_relative: float | None = None  # eps = eps_relative df max|dF| in [eps_floor, eps_cap]; driven: 0.01
     eps_floor: float = 2.0e-7
     eps_cap: float = 1.0e-3
+    eps_relative_list: tuple = DRIVEN_EPS_RELATIVE_LIST
     unstable_se: float = 2.0  # a point is unstable beyond the noise where mean + unstable_se * se < 0
 
     def __post_init__(self):
@@ -229,7 +243,7 @@ class StudySettings:
         for name in ("sizes", "seeds"):
             vals = _tuple_of(name, getattr(self, name), int, positive=(name == "sizes"))
             object.__setattr__(self, name, tuple(sorted(set(vals), key=vals.index)))
-        for name in ("df_list", "eps_list", "stress_eps", "stress_inertial", "stress_tol"):
+        for name in ("df_list", "eps_list", "stress_eps", "stress_inertial", "stress_tol", "eps_relative_list"):
             object.__setattr__(self, name, _tuple_of(name, getattr(self, name), float))
         if isinstance(self.sweep_n, bool) or not isinstance(self.sweep_n, (int, np.integer)) or self.sweep_n < 2:
             raise ValueError(f"sweep_n: must be an integer >= 2, got {self.sweep_n!r}")
@@ -243,15 +257,25 @@ class StudySettings:
         """K = strain / dE, the number of sample increments of the path."""
         return int(round(self.strain / self.dE))
 
-    def default_setting(self) -> tuple[float, float]:
-        return (self.df, self.eps)
+    def default_setting(self) -> "Setting":
+        return Setting(self.df, self.eps)
 
-    def sweep_settings(self) -> list[tuple[float, float]]:
-        """(df, eps) of the df sweep then the eps sweep (duplicates removed, order kept); none
-        without ``sweeps``."""
+    def eps_sweep(self) -> list["Setting"]:
+        """The eps sweep (figure 8) at ``eps_list_df``: ``eps_list`` (relaxed protocol), or
+        ``eps_relative_list`` as each setting's own eps / (df max|dF|) (driven protocol)."""
+        if self.protocol == "driven":
+            return [driven_setting(self.eps_list_df, self.eps, r, self.eps_relative) for r in self.eps_relative_list]
+        return [Setting(self.eps_list_df, e) for e in self.eps_list]
+
+    def sweep_settings(self) -> list["Setting"]:
+        """The df sweep then the eps sweep (duplicates removed, order kept); none without
+        ``sweeps``."""
         if not self.sweeps:
             return []
-        out = [(d, self.df_list_eps) for d in self.df_list] + [(self.eps_list_df, e) for e in self.eps_list]
+        # driven: every eps is relative (the study's eps_relative), so the df sweep's nominal eps
+        # is the study's and its df = df setting is the default setting itself
+        eps_df = self.eps if self.protocol == "driven" else self.df_list_eps
+        out = [Setting(d, eps_df) for d in self.df_list] + self.eps_sweep()
         seen = []
         for s in out:
             if s not in seen:
@@ -263,9 +287,37 @@ class StudySettings:
         return {k: (list(v) if isinstance(v, tuple) else v) for k, v in d.items()}
 
 
-def setting_label(df: float, eps: float) -> str:
-    """Key of a (df, eps) setting in the results, e.g. ``"df=0.01,eps=2e-05"``."""
+def setting_label(df: float, eps: float, eps_rel: float | None = None) -> str:
+    """Key of a (df, eps) setting in the results, e.g. ``"df=0.01,eps=2e-05"``; a setting with its
+    own relative eps (the driven eps sweep) ``"df=1,eps_rel=0.01"``."""
+    if eps_rel is not None:
+        return f"df={df:g},eps_rel={eps_rel:g}"
     return f"df={df:g},eps={eps:g}"
+
+
+class Setting(NamedTuple):
+    """One tangent setting of the study: df, eps, and for the driven eps sweep its own eps /
+    (df max|dF|) (``eps_rel``; None: ``eps``, or the study's ``eps_relative`` when set)."""
+
+    df: float
+    eps: float
+    eps_rel: float | None = None
+
+    @property
+    def label(self) -> str:
+        return setting_label(self.df, self.eps, self.eps_rel)
+
+
+def driven_setting(df: float, eps: float, eps_rel: float, study_eps_relative: float | None) -> Setting:
+    """A driven eps-sweep setting: its own eps / (df max|dF|), or, at the study's own relative
+    eps, the plain setting (df, eps), which the study computes anyway (one piece, one label)."""
+    if study_eps_relative is not None and float(eps_rel) == float(study_eps_relative):
+        return Setting(df, eps)
+    return Setting(df, eps, eps_rel)
+
+
+def _setting(s) -> Setting:
+    return s if isinstance(s, Setting) else Setting(*s)
 
 
 # --------------------------------------------------------------------------- micro-structure
@@ -352,7 +404,9 @@ def element_path(
 
 
 # --------------------------------------------------------------------------- tangents at points
-def _opts(study: StudySettings, tol: float, df: float, eps: float, **kw) -> gauss.GaussOptions:
+def _opts(
+    study: StudySettings, tol: float, df: float, eps: float, eps_rel: float | None = None, **kw
+) -> gauss.GaussOptions:
     base = dict(
         method="rate",
         df=df,
@@ -365,8 +419,9 @@ def _opts(study: StudySettings, tol: float, df: float, eps: float, **kw) -> gaus
         fallback_direction=LOAD_DIRECTION[study.test],
         fallback_floor=0.01 * study.dE,
     )
-    if study.eps_relative is not None:
-        base.update(eps_relative=study.eps_relative, eps_floor=study.eps_floor, eps_cap=study.eps_cap)
+    rel = study.eps_relative if eps_rel is None else eps_rel
+    if rel is not None:
+        base.update(eps_relative=rel, eps_floor=study.eps_floor, eps_cap=study.eps_cap)
     if study.protocol == "driven":
         base["max_relax_steps"] = 0  # no relaxation: the drive's own flowing states
     base.update(kw)
@@ -436,6 +491,7 @@ def evaluate_points(
     are kept in ``path["bases"]`` for a later call on more settings (which then needs no base run).
     """
     cache = cache if cache is not None else PartCache(None)
+    settings = [_setting(s) for s in settings]
     bases = path.setdefault("bases", {})
     out = []
     total = len(indices) * (1 + len(settings))
@@ -444,7 +500,7 @@ def evaluate_points(
         S = path["states"][k]
         F_n = path["F"][k]
         F_n1 = path["F"][k + 1]
-        labels = [setting_label(df, eps) for df, eps in settings]
+        labels = [s.label for s in settings]
         entries = {lab: cache.get(case, k, lab) for lab in labels}
         base_entry = cache.get(case, k, "base")
         cond_entry = cache.get(case, k, "condensed") if study.condensed else None
@@ -487,14 +543,15 @@ def evaluate_points(
             "base": base_entry,
             "settings": {},
         }
-        for (df, eps), lab in zip(settings, labels):
+        for (df, eps, eps_rel), lab in zip(settings, labels):
             if entries[lab] is None:
-                opts = _opts(study, tol, df, eps)
+                opts = _opts(study, tol, df, eps, eps_rel)
                 r = _rate_tangent(base, F_n, F_n1, opts)
                 D = r.pop("D")
                 entries[lab] = {
                     "df": df,
                     "eps": eps,
+                    **({"eps_rel": eps_rel} if eps_rel is not None else {}),
                     "D": D.tolist(),
                     "detq": _detq_entry(D, base.F, base.sigma, study.rel_noise),
                     **r,
@@ -751,6 +808,18 @@ def fit_inv_sqrt_n(rows: list[dict]) -> dict | None:
     }
 
 
+def _eps_rows(st: dict, ref: dict, row) -> list[dict]:
+    """Rows of the eps sweep: absolute eps (relaxed), or each setting's own eps / (df max|dF|)
+    (``eps_rel``, driven protocol; results from before that sweep existed have none)."""
+    if st.get("protocol") == "driven" and "eps_relative_list" in st:
+        df = st["eps_list_df"]
+        labs = [driven_setting(df, st["eps"], r, st.get("eps_relative")).label for r in st["eps_relative_list"]]
+        return [
+            row(ref, lab, df=df, eps=st["eps"], eps_rel=r, label=lab) for r, lab in zip(st["eps_relative_list"], labs)
+        ]
+    return [row(ref, setting_label(st["eps_list_df"], e), df=st["eps_list_df"], eps=e) for e in st["eps_list"]]
+
+
 def summarise(result: dict) -> dict:
     """(Re)compute the classification, the per-case counts and ``result["summary"]`` in place.
 
@@ -778,6 +847,8 @@ def summarise(result: dict) -> dict:
         }
 
     indices = [pt["k"] for pt in ref["points"]]
+    # the driven df sweep's eps is relative: its nominal eps is the study's (StudySettings.sweep_settings)
+    df_eps = st["eps"] if st.get("protocol") == "driven" and "eps_relative_list" in st else st["df_list_eps"]
     result["summary"] = {
         "points": len(indices),
         "indices": indices,
@@ -787,12 +858,10 @@ def summarise(result: dict) -> dict:
             for c in cases
             if c["n"] in st["sizes"]
         ],
-        "by_df": [row(ref, setting_label(d, st["df_list_eps"]), df=d, eps=st["df_list_eps"]) for d in st["df_list"]]
+        "by_df": [row(ref, setting_label(d, df_eps), df=d, eps=df_eps) for d in st["df_list"]]
         if st.get("sweeps", True)
         else [],
-        "by_eps": [row(ref, setting_label(st["eps_list_df"], e), df=st["eps_list_df"], eps=e) for e in st["eps_list"]]
-        if st.get("sweeps", True)
-        else [],
+        "by_eps": _eps_rows(st, ref, row) if st.get("sweeps", True) else [],
         "condensed": [
             {
                 "n": c["n"],
@@ -829,18 +898,16 @@ def stress_test(
 
     Each variant changes one knob from the default setting (df, eps, inertial numbers, tol);
     returns one dict per variant: ``knob``, ``value``, ``D``, ``detq``, ``eps_ratio``,
-    ``converged``, ``dem_steps``, ``wall_time_s``.
+    ``converged``, ``dem_steps``, ``wall_time_s``. The driven protocol varies eps as eps / (df
+    max|dF|) (knob ``eps_rel``, values ``eps_relative_list``) and has no tolerance variants (its
+    runs do not relax).
 
     With ``reverse`` the variants are computed from the last one back (a second process on the
     same ``cache``); the list returned is in the same order either way.
     """
     S = path["states"][k]
     F_n, F_n1 = path["F"][k], path["F"][k + 1]
-    variants = (
-        [("eps", e) for e in study.stress_eps]
-        + [("inertial_tangent", i) for i in study.stress_inertial]
-        + [("tol", t) for t in study.stress_tol]
-    )
+    variants = stress_variants(study)
     cache = cache if cache is not None else PartCache(None)
     found = {}
     base_default = None
@@ -856,12 +923,12 @@ def stress_test(
                 progress(f"stress test k={k}", done, len(variants))
             continue
         t0 = time.perf_counter()
-        if knob == "eps":
+        if knob in ("eps", "eps_rel"):
             if base_default is None:  # the eps variants share one base run, counted with the first
                 base_default = gauss.base_step("dem", S, F_n1, _opts(study, tol, study.df, study.eps))
             base = base_default
             steps0 = base.dem_steps if idx == 0 else 0
-            opts = _opts(study, tol, study.df, val)
+            opts = _opts(study, tol, study.df, val) if knob == "eps" else _opts(study, tol, study.df, study.eps, val)
         elif knob == "inertial_tangent":
             opts = _opts(study, tol, study.df, study.eps, inertial_tangent=val, inertial_iter=10.0 * val)
             base = gauss.base_step("dem", S, F_n1, opts)
@@ -889,6 +956,20 @@ def stress_test(
         if progress:
             progress(f"stress test k={k}", done, len(variants))
     return [found[i] for i in range(len(variants))]
+
+
+def stress_variants(study: StudySettings) -> list[tuple[str, float]]:
+    """(knob, value) of the stress test's variants, in order: eps (relaxed) or eps_rel
+    (driven), the tangent inertial numbers, and the tolerances (relaxed only)."""
+    if study.protocol == "driven":
+        return [("eps_rel", e) for e in study.eps_relative_list] + [
+            ("inertial_tangent", i) for i in study.stress_inertial
+        ]
+    return (
+        [("eps", e) for e in study.stress_eps]
+        + [("inertial_tangent", i) for i in study.stress_inertial]
+        + [("tol", t) for t in study.stress_tol]
+    )
 
 
 # --------------------------------------------------------------------------- the study
@@ -1132,7 +1213,7 @@ def estimate_wall_time(result: dict, study: StudySettings) -> dict:
     ]
     if study.sweep_n not in study.sizes:
         specs.append((study.sweep_n, study.seeds[0], 1 + len(study.sweep_settings())))
-    nst = len(study.stress_eps) + len(study.stress_inertial) + len(study.stress_tol)
+    nst = len(stress_variants(study))
     for n, s, nset in specs:
         t = f_path[0] * n ** f_path[1] * K + M * (f_base[0] * n ** f_base[1] + nset * f_tan[0] * n ** f_tan[1])
         if study.stress and n == study.sweep_n and s == study.seeds[0]:
@@ -1152,4 +1233,89 @@ def estimate_wall_time(result: dict, study: StudySettings) -> dict:
         },
         "excludes": "sample preparation (cached samples assumed) and the condensed tangent (sparse path: "
         "about 0.02 s at N = 400, 0.08 s at N = 1024 per point)",
+    }
+
+
+# --------------------------------------------------------------------------- det Q along FE2 paths
+def fe2_detq(fe2: dict) -> tuple[np.ndarray, np.ndarray]:
+    """The recorded steps' loads (n_steps,) and normalised det Q (n_steps, n_points) of an FE2
+    result: a ``result.json`` of ``rvefarm run`` (``detq.load`` and ``detq.normalised``: each
+    point's min det Q over its own value at step 0) or a figure file of
+    ``benchmarks/paper_figures.py`` (``fe2.x`` and ``detq_min``, normalised here the same way).
+    Points whose step-0 value is 0 are NaN."""
+    if isinstance(fe2.get("detq"), dict) and "normalised" in fe2["detq"]:
+        d = fe2["detq"]
+        loads = np.asarray(d["load"], dtype=float)
+        x = np.array([[np.nan if v is None else v for v in row] for row in d["normalised"]], dtype=float)
+    elif "detq_min" in fe2 and isinstance(fe2.get("fe2"), dict):
+        dm = np.asarray(fe2["detq_min"], dtype=float)
+        loads = np.asarray(fe2["fe2"]["x"], dtype=float)[: len(dm)]
+        ref = np.where(dm[0] != 0, dm[0], np.nan)
+        x = dm / ref
+    else:
+        raise ValueError("fe2: neither a result.json with detq.normalised nor a figure file with fe2.x and detq_min")
+    if x.ndim != 2 or x.shape[0] != loads.shape[0]:
+        raise ValueError(f"fe2: {x.shape[0]} det Q rows against {loads.shape[0]} loads")
+    return np.abs(loads), x
+
+
+def seed_sigma(study_result: dict, n: int, label: str | None = None) -> tuple[np.ndarray, np.ndarray, int]:
+    """A single cell's noise of the normalised det Q along a study's path: per sample point the
+    loading parameter k dE and the seeds' standard deviation (``detq_se`` sqrt(K)) at size ``n``,
+    of setting ``label`` (default: the study's default setting). Needs K >= 2 seeds."""
+    st = study_result["params"]["study"]
+    lab = label or setting_label(st["df"], st["eps"])
+    rows = seed_statistics([c for c in study_result["cases"] if c["n"] == n], lab)
+    if not rows:
+        raise ValueError(f"noise: the study has no case of N = {n} with setting {lab}")
+    pts = [q for q in rows[0]["points"] if q["detq_se"] is not None]
+    if not pts:
+        raise ValueError(f"noise: N = {n} has fewer than 2 seeds in the study: no seed scatter")
+    K = pts[0]["seeds"]
+    load = np.array([q["k"] * st["dE"] for q in pts])
+    sigma = np.array([q["detq_se"] * math.sqrt(q["seeds"]) for q in pts])
+    return load, sigma, int(K)
+
+
+def fe2_unstable_count(fe2: dict, study_result: dict, n: int = 400, unstable_se: float = 2.0) -> dict:
+    """The study's honest count on an FE2 path: every Gauss point's normalised det Q at every
+    recorded step, against the seed noise sigma of one cell of N = ``n`` discs measured by a
+    stability study at the same Gauss-point settings (:func:`seed_sigma`, interpolated in the
+    loading parameter). A point is unstable where det Q < 0 (``raw``) and unstable beyond the
+    noise where det Q + ``unstable_se`` sigma < 0. Steps past the study's path are not counted.
+
+    Returns ``{"steps": [{load, points, raw, beyond_noise, sigma}], "raw", "beyond_noise",
+    "point_steps", "first_raw_load", "first_beyond_noise_load", "seeds", "n", "unstable_se"}``."""
+    loads, x = fe2_detq(fe2)
+    lo, sig, K = seed_sigma(study_result, n)
+    steps = []
+    for load, row in zip(loads, x):
+        if load > lo[-1] + 1e-12 or load < lo[0] - 1e-12:
+            continue
+        s = float(np.interp(load, lo, sig))
+        ok = np.isfinite(row)
+        steps.append(
+            {
+                "load": float(load),
+                "points": int(ok.sum()),
+                "raw": int(np.sum(row[ok] < 0.0)),
+                "beyond_noise": int(np.sum(row[ok] + unstable_se * s < 0.0)),
+                "sigma": s,
+            }
+        )
+
+    def first(key):
+        return next((r["load"] for r in steps if r[key] > 0), None)
+
+    return {
+        "steps": steps,
+        "point_steps": int(sum(r["points"] for r in steps)),
+        "raw": int(sum(r["raw"] for r in steps)),
+        "beyond_noise": int(sum(r["beyond_noise"] for r in steps)),
+        "first_raw_load": first("raw"),
+        "first_beyond_noise_load": first("beyond_noise"),
+        "seeds": K,
+        "n": int(n),
+        "unstable_se": float(unstable_se),
+        "noise_load_range": [float(lo[0]), float(lo[-1])],
     }

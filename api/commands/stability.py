@@ -88,9 +88,22 @@ def register(sub) -> None:
         type=float,
         nargs="+",
         default=[2e-6, 2e-5, 2e-4, 2e-3],
-        help="perturbation sweep (paper fig. 8; default 2e-6 2e-5 2e-4 2e-3)",
+        help="perturbation sweep (paper fig. 8; default 2e-6 2e-5 2e-4 2e-3; relaxed protocol)",
     )
-    g.add_argument("--eps-list-df", type=float, default=0.01, help="df of the perturbation sweep (default 0.01)")
+    g.add_argument(
+        "--eps-relative-list",
+        type=float,
+        nargs="+",
+        default=[1e-3, 1e-2, 1e-1, 1.0],
+        help="the driven protocol's perturbation sweep and stress-test eps, as eps / (df max|dF|) "
+        "(default 0.001 0.01 0.1 1)",
+    )
+    g.add_argument(
+        "--eps-list-df",
+        type=float,
+        default=None,
+        help="df of the perturbation sweep (default 0.01; driven: 1, the variation of the size sweep)",
+    )
     g.add_argument(
         "--sweep-n",
         type=int,
@@ -168,6 +181,23 @@ def register(sub) -> None:
         default=None,
         help="print the expected wall time of this study from the costs in an earlier result.json and exit",
     )
+    p.add_argument(
+        "--fe2-count",
+        nargs="+",
+        default=None,
+        metavar="FE2",
+        help="count the unstable Gauss points along FE2 paths (a run's result.json, or a figure file of "
+        "benchmarks/paper_figures.py) against the seed noise of --noise-from; writes OUT/fe2_count.json and exits",
+    )
+    p.add_argument(
+        "--noise-from",
+        default=None,
+        metavar="RESULT",
+        help="with --fe2-count: a study result.json at the FE2 Gauss-point settings with 2 or more seeds",
+    )
+    p.add_argument(
+        "--noise-n", type=int, default=400, help="with --fe2-count: the cell size N of the noise (default 400)"
+    )
     p.add_argument("--out", default="out/stability", help="output directory (result.json, PNG plots)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(func=run)
@@ -197,7 +227,8 @@ def study_from_args(args):
         df_list=tuple(args.df_list),
         df_list_eps=args.df_list_eps,
         eps_list=tuple(args.eps_list),
-        eps_list_df=args.eps_list_df,
+        eps_list_df=0.01 if args.eps_list_df is None else args.eps_list_df,
+        eps_relative_list=tuple(args.eps_relative_list),
         sweep_n=sweep_n,
         inertial_iter=args.inertial_iter,
         inertial_tangent=args.inertial_tangent,
@@ -220,8 +251,38 @@ def study_from_args(args):
             study,
             points=study.increments if args.points is None else study.points,
             df=DRIVEN_DF if args.df is None else study.df,
+            eps_list_df=DRIVEN_DF if args.eps_list_df is None else study.eps_list_df,
         )
     return study
+
+
+def fe2_count(args) -> int:
+    """``--fe2-count``: the unstable-beyond-noise count along stored FE2 paths."""
+    from worker.stability import fe2_unstable_count
+
+    if not args.noise_from:
+        raise ValueError("--fe2-count: needs --noise-from RESULT (a study with 2 or more seeds)")
+    noise = json.loads(Path(args.noise_from).read_text())
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    rows = {}
+    for f in args.fe2_count:
+        r = fe2_unstable_count(json.loads(Path(f).read_text()), noise, n=args.noise_n)
+        rows[f] = r
+        print(
+            json.dumps(
+                {
+                    "fe2": f,
+                    **{
+                        k: r[k]
+                        for k in ("point_steps", "raw", "beyond_noise", "first_raw_load", "first_beyond_noise_load")
+                    },
+                }
+            )
+        )
+    doc = {"kind": "fe2_count", "noise_from": args.noise_from, "noise_n": args.noise_n, "counts": rows}
+    (out / "fe2_count.json").write_text(json.dumps(doc, indent=1))
+    return 0
 
 
 def run(args) -> int:
@@ -239,6 +300,8 @@ def run(args) -> int:
         plot_all(res, path.parent)
         print(json.dumps({"out": str(path.parent), "summary": res["summary"]}))
         return 0
+    if args.fe2_count:
+        return fe2_count(args)
     params = params_from_args(args)  # n and seed are set per case
     study = study_from_args(args)
     if args.estimate_from:
@@ -397,6 +460,8 @@ def _sweep_plot(result, path, key, rows_key, title):
     rows = result["summary"][rows_key]
     if not rows:  # study run without the sweeps
         return
+    if "eps_rel" in rows[0]:  # the driven eps sweep: eps / (df max|dF|)
+        key, title = "eps_rel", title.replace("perturbation eps", "perturbation eps / (df max|dF|)")
     ref = result["reference_case"]
     case = next(c for c in result["cases"] if c["n"] == ref["n"] and c["seed"] == ref["seed"])
     M = result["summary"]["points"]
@@ -408,7 +473,7 @@ def _sweep_plot(result, path, key, rows_key, title):
     ax[0].set_ylabel(f"unstable points (of M = {M})")
     ax[0].set_ylim(bottom=-0.5)
     for r in rows:
-        lab = setting_label(r["df"], r["eps"])
+        lab = r.get("label") or setting_label(r["df"], r["eps"])
         xs = [strain(pt["strain"]) for pt in case["points"]]
         ys = [pt["settings"][lab]["detq"]["relative"] for pt in case["points"]]
         ax[1].plot(xs, ys, "o-", ms=3, label=f"{key} = {r[key]:g}")
@@ -474,8 +539,15 @@ def plot_stress_test(result, path):
         return
     lab = _default_label(result)
     st = result["params"]["study"]
-    default = {"eps": st["eps"], "inertial_tangent": st["inertial_tangent"], "tol": result["params"]["tol_used"]}
-    knobs = ("eps", "inertial_tangent", "tol", "seed")
+    default = {
+        "eps": st["eps"],
+        "eps_rel": st.get("eps_relative"),
+        "inertial_tangent": st["inertial_tangent"],
+        "tol": result["params"]["tol_used"],
+    }
+    # the driven protocol varies eps / (df max|dF|) and has no tolerance (its runs do not relax)
+    driven = any(v["knob"] == "eps_rel" for vs in stt.values() for v in vs)
+    knobs = ("eps_rel", "inertial_tangent", "seed") if driven else ("eps", "inertial_tangent", "tol", "seed")
     fig, axes = plt.subplots(len(stt), len(knobs), figsize=(4 * len(knobs), 3.4 * len(stt)), squeeze=False)
     for row, (k, variants) in enumerate(stt.items()):
         pt = next(p for p in case["points"] if p["k"] == int(k))

@@ -372,3 +372,43 @@ def test_a_page_of_runs_read_from_the_store_is_the_page_of_all_runs(tmp_path):
                 m.runs_page(**bad)
     finally:
         m.close()
+
+
+@pytest.mark.slow
+def test_an_ended_run_leaves_no_state_of_its_own_in_the_manager_or_the_store(tmp_path):
+    """Per-run state is freed when a run ends (finished, cancelled, failed): the manager's
+    progress, cancel, epoch, driving and queue maps and the store's open history arrays, row
+    counts and groups hold nothing of it; the store keeps only the size of an ended run."""
+    m = RunManager(None, str(tmp_path / "store"), max_concurrent=2)
+    try:
+        done = [m.submit(nh_scene(steps=2)) for _ in range(3)]
+        long = m.submit(nh_scene(steps=2000))
+        for rid in done:
+            assert m.wait(rid, 60).status == "finished"
+        time.sleep(0.3)
+        m.cancel(long)
+        assert m.wait(long, 60).status == "cancelled"
+        from .test_farm import scene
+
+        # a preparation that cannot finish within its step cap fails the run
+        failed = m.submit(scene(material={"dem": {"n": 40, "seed": 1, "max_prep_steps": 10}}, farm={"twin": False}))
+        assert m.wait(failed, 60).status == "failed"
+        runs = set(done) | {long, failed}
+        deadline = time.monotonic() + 10
+        while time.monotonic() < deadline and (m._driving or m._queued):
+            time.sleep(0.05)  # the run threads let go of their runs after the status is written
+        with m._lock:
+            held = {
+                "progress": set(m._progress) & runs,
+                "cancel": m._cancel & runs,
+                "epochs": set(m._epochs) & runs,
+                "driving": m._driving & runs,
+                "queued": m._queued & runs,
+            }
+        assert held == {k: set() for k in held}
+        st = m.store
+        assert not [k for k in st._rows if k[0] in runs]
+        assert not [k for k in st._hist if k[0] in runs]
+        assert not set(st._hist_group) & runs
+    finally:
+        m.close()

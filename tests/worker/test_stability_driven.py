@@ -147,3 +147,118 @@ def test_the_command_line_options():
     st = study_from_args(build_parser().parse_args(["stability", "--seeds", "4", "7"]))
     assert st.seeds == (4, 7) and st.protocol == "relaxed" and st.points == 20 and st.eps_relative is None
     assert st.df == 0.01
+
+
+def _study(cases, dE=1e-3):
+    return {"params": {"study": {"df": 0.01, "eps": 2e-5, "dE": dE}}, "cases": cases}
+
+
+def test_the_fe2_count_uses_one_cells_seed_scatter_by_hand():
+    from worker.stability import fe2_unstable_count, seed_sigma
+
+    # three seeds of N = 400 at k = 0, 1, 2 (loads 0, 1e-3, 2e-3): sigma = std over the seeds
+    study = _study([_case(400, 1, [1.0, 0.2, -0.5]), _case(400, 2, [1.0, -0.2, -0.7]), _case(400, 3, [1.0, 0.3, -0.6])])
+    load, sigma, K = seed_sigma(study, 400)
+    s1, s2 = np.std([0.2, -0.2, 0.3], ddof=1), np.std([-0.5, -0.7, -0.6], ddof=1)  # 0.2646, 0.1
+    assert K == 3 and load.tolist() == [0.0, 1e-3, 2e-3]
+    assert sigma == pytest.approx([0.0, s1, s2])
+    # an FE2 history of 3 points at loads 0, 1e-3, 1.5e-3 (interpolated sigma), 2e-3 and 3e-3 (past the study)
+    fe2 = {
+        "detq": {
+            "load": [0.0, -1e-3, -1.5e-3, -2e-3, -3e-3],
+            "normalised": [
+                [1.0, 1.0, 1.0],
+                [-0.1, -0.6, 0.5],  # sigma 0.2646: -0.6 + 0.529 < 0 only
+                [-0.1, -0.4, None],  # sigma (s1 + s2) / 2 = 0.1823: -0.4 + 0.3646 < 0; None not counted
+                [-0.15, -0.25, 0.1],  # sigma 0.1: -0.25 + 0.2 < 0 only
+                [-9.0, -9.0, -9.0],  # beyond the study's path: not counted
+            ],
+        }
+    }
+    r = fe2_unstable_count(fe2, study, n=400, unstable_se=2.0)
+    assert [s["load"] for s in r["steps"]] == [0.0, 1e-3, 1.5e-3, 2e-3]
+    assert [s["points"] for s in r["steps"]] == [3, 3, 2, 3]
+    assert [s["raw"] for s in r["steps"]] == [0, 2, 2, 2]
+    assert [s["beyond_noise"] for s in r["steps"]] == [0, 1, 1, 1]
+    assert r["steps"][2]["sigma"] == pytest.approx(0.5 * (s1 + s2))
+    assert (r["raw"], r["beyond_noise"], r["point_steps"]) == (6, 3, 11)
+    assert r["first_raw_load"] == 1e-3 and r["first_beyond_noise_load"] == 1e-3
+    # the figure files of paper_figures: min det Q per step and point, normalised at step 0 here
+    fig = {"fe2": {"x": [0.0, 1e-3]}, "detq_min": [[2.0, 4.0], [-1.0, 1.0]]}
+    r2 = fe2_unstable_count(fig, study)
+    assert r2["steps"][1]["raw"] == 1 and r2["steps"][1]["beyond_noise"] == 0  # -0.5 + 0.529 > 0
+    # one seed has no scatter: refused by name
+    with pytest.raises(ValueError, match="fewer than 2 seeds"):
+        fe2_unstable_count(fe2, _study([_case(400, 1, [1.0, 0.2])]))
+    with pytest.raises(ValueError, match="no case of N = 1024"):
+        fe2_unstable_count(fe2, study, n=1024)
+
+
+def test_the_fe2_count_command_writes_its_counts(tmp_path, capsys):
+    import json
+
+    from api.cli import main
+
+    study = _study([_case(400, 1, [1.0, 0.2, -0.5]), _case(400, 2, [1.0, -0.2, -0.7]), _case(400, 3, [1.0, 0.3, -0.6])])
+    (tmp_path / "study.json").write_text(json.dumps(study))
+    fe2 = {"detq": {"load": [0.0, 1e-3], "normalised": [[1.0, 1.0], [-0.6, -0.1]]}}
+    (tmp_path / "run.json").write_text(json.dumps(fe2))
+    out = tmp_path / "count"
+    argv = ["stability", "--fe2-count", str(tmp_path / "run.json"), "--noise-from", str(tmp_path / "study.json")]
+    assert main(argv + ["--out", str(out)]) == 0
+    doc = json.loads((out / "fe2_count.json").read_text())
+    r = doc["counts"][str(tmp_path / "run.json")]
+    assert doc["kind"] == "fe2_count" and (r["raw"], r["beyond_noise"]) == (2, 1)
+    assert '"beyond_noise": 1' in capsys.readouterr().out
+    assert main(["stability", "--fe2-count", str(tmp_path / "run.json"), "--out", str(out)]) != 0
+    assert "needs --noise-from" in capsys.readouterr().err
+
+
+@pytest.mark.slow
+def test_the_driven_sweeps_and_stress_test_vary_eps_relative_to_the_variation(prepared, tmp_path):
+    from api.commands.stability import plot_all
+
+    st = StudySettings(
+        protocol="driven",
+        strain=0.004,
+        dE=2e-3,
+        points=2,
+        sizes=(100,),
+        sweep_n=100,
+        df=1.0,
+        df_list=(0.5, 1.0),
+        eps_list_df=1.0,
+        eps_relative_list=(0.01, 0.1),
+        stress_inertial=(5e-4,),
+        condensed=False,
+    )
+    res = run_study(st, DemParams(), get_sample=lambda p: (prepared(p.n, p.seed), None), cache_dir=tmp_path / "parts")
+    (case,) = res["cases"]
+    default = setting_label(1.0, 2e-5)
+    # eps_rel = the study's eps_relative at the study's df is the default setting itself (one
+    # piece), the other value a setting of its own; the df sweep's df = 1 is the default too
+    assert [(r["eps_rel"], r["label"]) for r in res["summary"]["by_eps"]] == [
+        (0.01, default),
+        (0.1, setting_label(1.0, 2e-5, 0.1)),
+    ]
+    assert [r["df"] for r in res["summary"]["by_df"]] == [0.5, 1.0]
+    for pt in case["points"]:
+        assert sorted(pt["settings"]) == sorted([default, setting_label(1.0, 2e-5, 0.1), setting_label(0.5, 2e-5)])
+        e = pt["settings"][setting_label(1.0, 2e-5, 0.1)]
+        assert e["eps_ratio"] == pytest.approx(0.1, rel=1e-9) and e["eps_rel"] == 0.1
+        assert pt["settings"][default]["eps_ratio"] == pytest.approx(0.01, rel=1e-9)
+        # the df sweep keeps the study's relative eps
+        assert pt["settings"][setting_label(0.5, 2e-5)]["eps_ratio"] == pytest.approx(0.01, rel=1e-9)
+        assert pt["settings"][setting_label(1.0, 2e-5, 0.1)]["D"] != pt["settings"][default]["D"]
+    # the stress test: eps / (df max|dF|) and the inertial numbers, no tolerance (nothing relaxes)
+    for variants in case["stress_test"].values():
+        assert [(v["knob"], v["value"]) for v in variants] == [
+            ("eps_rel", 0.01),
+            ("eps_rel", 0.1),
+            ("inertial_tangent", 5e-4),
+        ]
+    k = next(iter(case["stress_test"]))
+    pt = next(p for p in case["points"] if p["k"] == int(k))
+    assert case["stress_test"][k][0]["D"] == pt["settings"][default]["D"]
+    plot_all(res, tmp_path)
+    assert (tmp_path / "eps.png").stat().st_size > 0 and (tmp_path / "stress_test.png").stat().st_size > 0
