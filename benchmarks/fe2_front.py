@@ -85,6 +85,13 @@ NEWTON = [
     ("newton: solver tol 3e-3, tangent reuse 2", {**FIRE, "solver.tol": 3e-3, "solver.tangent_reuse": 2}),
 ]
 VARIANTS += NEWTON
+# the tangent runs' relaxations (--only "tangent:"): "tangent: defaults" is the FIRE row again, for a
+# side-by-side pair in one sitting
+TANGENT = [
+    ("tangent: defaults", FIRE),
+    ("tangent: runs unrelaxed", {**FIRE, "tangent.relax_tangent_runs": False}),
+]
+VARIANTS += TANGENT
 FINE = (
     "fine reference (verlet, damped 0.7, Ii 5e-5 It 5e-6, ttol 1e-6, stol 1e-4)",
     {

@@ -164,6 +164,12 @@ class TangentSpec(_Spec):
         "step up to material.dem fire_dt_max sqrt(m_min/k_n)), alone or with relax_damping",
         json_schema_extra=_u("-"),
     )
+    relax_tangent_runs: StrictBool = Field(
+        True,
+        description="relax the variation and perturbation runs at their end (false: D compares their P "
+        "at the end of their drives; base runs always relax)",
+        json_schema_extra=_u("-"),
+    )
     fallback_floor: float = Field(
         1.0e-4,
         gt=0.0,

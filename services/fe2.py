@@ -107,6 +107,7 @@ def gauss_options(spec: SceneSpec) -> gauss.GaussOptions:
         eps_relative=t.eps_relative,
         eps_floor=t.eps_floor,
         eps_cap=t.eps_cap,
+        relax_tangent_runs=t.relax_tangent_runs,
     )
 
 

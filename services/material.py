@@ -61,6 +61,7 @@ _TANGENT_ONLY = (
     "eps_relative",
     "eps_floor",
     "eps_cap",
+    "relax_tangent_runs",
 )
 
 

@@ -126,7 +126,13 @@ PAPER_SETTINGS = {
 }
 
 # options added after runs were first stored, at the value that older runs meant
-ABSENT_AS = {"relax_fire": False, "eps_relative": None, "eps_floor": 2.0e-7, "eps_cap": 2.0e-5}
+ABSENT_AS = {
+    "relax_fire": False,
+    "eps_relative": None,
+    "eps_floor": 2.0e-7,
+    "eps_cap": 2.0e-5,
+    "relax_tangent_runs": True,
+}
 
 
 @dataclass(frozen=True)
@@ -167,6 +173,9 @@ class GaussOptions:
         zero increment), clipped to [eps_floor, eps_cap], instead of the absolute ``eps``.
     eps_floor, eps_cap : float
         Bounds of the relative eps [-], 0 < eps_floor <= eps_cap.
+    relax_tangent_runs : bool
+        False: the runs from the base state (variation and perturbations) end with their drive,
+        unrelaxed, and D compares their P there; the base (and algorithmic) runs still relax.
     """
 
     method: str = "rate"
@@ -183,6 +192,7 @@ class GaussOptions:
     eps_relative: float | None = None
     eps_floor: float = 2.0e-7
     eps_cap: float = 2.0e-5
+    relax_tangent_runs: bool = True
 
     def __post_init__(self):
         if self.method not in METHODS:
@@ -195,6 +205,7 @@ class GaussOptions:
             raise ValueError(f"eps_floor: must be <= eps_cap ({self.eps_cap}), got {self.eps_floor}")
         object.__setattr__(self, "relax_damping", check_relax_damping(self.relax_damping))
         object.__setattr__(self, "relax_fire", check_relax_fire(self.relax_fire))
+        object.__setattr__(self, "relax_tangent_runs", check_relax_fire(self.relax_tangent_runs, "relax_tangent_runs"))
         m = self.max_relax_steps
         if m is not None:
             if isinstance(m, bool) or not isinstance(m, (int, np.integer)) or m < 0:
@@ -550,13 +561,15 @@ def run(model: str, spec: RunSpec, start_state, opts: GaussOptions, nsteps: int 
     if nsteps is None:
         nsteps = run_nsteps(model, spec, start_state)
     drive = models.get_drive(model)
+    # the runs from the base state end unrelaxed when relax_tangent_runs is off
+    relax_cap = 0 if (spec.start == "base" and not opts.relax_tangent_runs) else opts.max_relax_steps
     r = drive(
         start_state,
         np.array(spec.target),
         nsteps=nsteps,
         inertial_number=spec.inertial,
         tol=opts.tol,
-        max_relax_steps=opts.max_relax_steps,
+        max_relax_steps=relax_cap,
         relax_damping=opts.relax_damping,
         relax_fire=opts.relax_fire,
     )

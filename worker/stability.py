@@ -78,6 +78,7 @@ __all__ = [
     "fe2_detq",
     "seed_sigma",
     "fe2_unstable_count",
+    "merge_results",
 ]
 
 log = logging.getLogger(__name__)
@@ -1319,3 +1320,57 @@ def fe2_unstable_count(fe2: dict, study_result: dict, n: int = 400, unstable_se:
         "unstable_se": float(unstable_se),
         "noise_load_range": [float(lo[0]), float(lo[-1])],
     }
+
+
+# --------------------------------------------------------------------------- merging studies
+# study settings that may differ between merged parts: which cases each ran, and its bookkeeping
+_MERGE_FREE = {"sizes", "seeds", "sweep_n", "sweeps", "stress", "condensed", "points"}
+
+
+def merge_results(results: list[dict]) -> dict:
+    """One study from parts run separately (e.g. one size or one seed at a time): their cases
+    together, the sizes and seeds the union, summarised anew (:func:`summarise`). The parts must
+    be the same study: the same test and DEM parameters (but n and seed) and the same path and
+    tangent settings; only the sizes, seeds and which pieces each ran (sweeps, stress test,
+    condensed, points) may differ. A case (n, seed) in two parts is taken from the first. The
+    first part's reference case, sweeps and stress test are kept."""
+    if not results:
+        raise ValueError("merge: no results")
+    first = results[0]
+    for i, r in enumerate(results):
+        if r.get("kind") != "stability":
+            raise ValueError(f"merge: part {i} is not a stability result (kind {r.get('kind')!r})")
+    p0 = first["params"]
+    for i, r in enumerate(results[1:], start=1):
+        p = r["params"]
+        if r["test"] != first["test"]:
+            raise ValueError(f"merge: part {i} is a {r['test']} test, part 0 a {first['test']} test")
+        for k in sorted((set(p) & set(p0)) - {"n", "seed", "study", "units"}):
+            if p[k] != p0[k]:
+                raise ValueError(f"merge: part {i} has DEM parameter {k} = {p[k]!r}, part 0 {p0[k]!r}")
+        s, s0 = p["study"], p0["study"]
+        for k in sorted((set(s) & set(s0)) - _MERGE_FREE):
+            if s[k] != s0[k]:
+                raise ValueError(f"merge: part {i} has study setting {k} = {s[k]!r}, part 0 {s0[k]!r}")
+    cases, seen = [], set()
+    for r in results:
+        for c in r["cases"]:
+            if (c["n"], c["seed"]) not in seen:
+                seen.add((c["n"], c["seed"]))
+                cases.append(c)
+    cases.sort(key=lambda c: (c["n"], c["seed"]))
+    study = dict(p0["study"])
+    sizes = sorted({c["n"] for c in cases if any(c["n"] in r["params"]["study"]["sizes"] for r in results)})
+    study["sizes"] = sizes
+    study["seeds"] = sorted({c["seed"] for c in cases})
+    merged = {
+        **first,
+        "params": {**p0, "study": study},
+        "cases": cases,
+        "dem_steps": int(sum(r["dem_steps"] for r in results)),
+        "wall_time_s": float(sum(r["wall_time_s"] for r in results)),
+        "merged_from": [
+            {"sizes": r["params"]["study"]["sizes"], "seeds": r["params"]["study"]["seeds"]} for r in results
+        ],
+    }
+    return summarise(merged)

@@ -196,6 +196,14 @@ def register(sub) -> None:
         help="with --fe2-count: a study result.json at the FE2 Gauss-point settings with 2 or more seeds",
     )
     p.add_argument(
+        "--merge",
+        nargs="+",
+        default=None,
+        metavar="RESULT",
+        help="one study from parts run separately (the same settings, other sizes or seeds): writes "
+        "OUT/result.json and its plots, summarised anew, and exits",
+    )
+    p.add_argument(
         "--noise-n", type=int, default=400, help="with --fe2-count: the cell size N of the noise (default 400)"
     )
     p.add_argument("--out", default="out/stability", help="output directory (result.json, PNG plots)")
@@ -285,6 +293,20 @@ def fe2_count(args) -> int:
     return 0
 
 
+def merge(args) -> int:
+    """``--merge``: one study from parts run separately."""
+    from worker.stability import merge_results
+
+    res = merge_results([json.loads(Path(f).read_text()) for f in args.merge])
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "result.json").write_text(json.dumps(res, indent=1))
+    plot_all(res, out)
+    rows = [{k: r[k] for k in ("n", "seeds", "unstable_beyond_noise")} for r in res["summary"]["by_size_seeds"]]
+    print(json.dumps({"out": str(out), "by_size_seeds": rows, "fit": res["fit"]}))
+    return 0
+
+
 def run(args) -> int:
     from worker import rve
     from worker.io import cached_prepare
@@ -302,6 +324,8 @@ def run(args) -> int:
         return 0
     if args.fe2_count:
         return fe2_count(args)
+    if args.merge:
+        return merge(args)
     params = params_from_args(args)  # n and seed are set per case
     study = study_from_args(args)
     if args.estimate_from:

@@ -136,3 +136,30 @@ def test_scene_key_is_strict_and_old_task_keys_are_kept():
     assert on.opts_kw["relax_fire"] is True
     assert "relax_fire" not in off.opts_kw  # a run without FIRE keeps the task keys it had
     assert gauss.GaussOptions(**off.opts_kw) == gauss.GaussOptions()
+
+
+def test_unrelaxed_tangent_runs_end_with_their_drive_and_the_base_run_is_unchanged(compressed):
+    """relax_tangent_runs = false: the variation and the four perturbations end with their drive
+    (DEM steps = drive steps, no relaxation), D is the finite difference of those P's, and the
+    base run, which relaxes either way, keeps its bits."""
+    st, F = compressed(mu=0.5)
+    F0 = np.eye(2)
+    on = gauss.GaussOptions(inertial_iter=1e-3, inertial_tangent=1e-4, relax_fire=True)
+    off = gauss.GaussOptions(inertial_iter=1e-3, inertial_tangent=1e-4, relax_fire=True, relax_tangent_runs=False)
+    g_on = gauss.evaluate_point("dem", st, F0, F, on)
+    g_off = gauss.evaluate_point("dem", st, F0, F, off)
+    np.testing.assert_array_equal(g_off.P, g_on.P)
+    base_on, base_off = g_on.runs[0], g_off.runs[0]
+    assert base_off.dem_steps == base_on.dem_steps > base_off.nsteps  # the base run relaxed
+    for r_on, r_off in zip(g_on.runs[1:], g_off.runs[1:]):
+        assert r_off.dem_steps == r_off.nsteps == g_off.nsteps  # the drive alone
+        assert r_on.dem_steps > r_on.nsteps  # relaxed
+    # D is (P(F_V + eps) - P(F_V)) / eps of the unrelaxed runs, as the plan's runs give it
+    p = gauss.plan(F0, F, off)
+    base = gauss.run("dem", p.runs[0], st, off)
+    P = {r.label: gauss.run("dem", r, base.state, off).P for r in p.tangent_runs}
+    for i, kl in enumerate(gauss.KL_ORDER):
+        np.testing.assert_array_equal(g_off.D[:, :, i // 2, i % 2], (P[f"perturbation:{kl}"] - P["variation"]) / p.eps)
+    assert not np.array_equal(g_off.D, g_on.D)
+    with pytest.raises(ValueError, match="relax_tangent_runs"):
+        gauss.GaussOptions(relax_tangent_runs="no")

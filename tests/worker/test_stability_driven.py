@@ -262,3 +262,33 @@ def test_the_driven_sweeps_and_stress_test_vary_eps_relative_to_the_variation(pr
     assert case["stress_test"][k][0]["D"] == pt["settings"][default]["D"]
     plot_all(res, tmp_path)
     assert (tmp_path / "eps.png").stat().st_size > 0 and (tmp_path / "stress_test.png").stat().st_size > 0
+
+
+@pytest.mark.slow
+def test_a_study_merged_from_parts_per_seed_is_the_study_run_at_once(both):
+    import copy
+
+    from worker.stability import merge_results
+
+    whole = both["driven"]
+
+    def part(seed):
+        r = copy.deepcopy(whole)
+        r["cases"] = [c for c in r["cases"] if c["seed"] == seed]
+        r["params"]["study"]["seeds"] = [seed]
+        return r
+
+    merged = merge_results([part(2), part(1)])
+    assert [(c["n"], c["seed"]) for c in merged["cases"]] == [(100, 1), (100, 2)]
+    assert merged["params"]["study"]["seeds"] == [1, 2]
+    assert merged["summary"]["by_size_seeds"] == whole["summary"]["by_size_seeds"]
+    assert merged["summary"]["by_size"] == whole["summary"]["by_size"]
+    # the parts must be one study: another setting is refused by name
+    other = part(2)
+    other["params"]["study"]["df"] = 0.5
+    with pytest.raises(ValueError, match="study setting df"):
+        merge_results([part(1), other])
+    other = part(2)
+    other["params"]["mu"] = 0.9
+    with pytest.raises(ValueError, match="DEM parameter mu"):
+        merge_results([part(1), other])
