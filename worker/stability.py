@@ -784,12 +784,13 @@ def seed_statistics(cases: list[dict], label: str, unstable_se: float = 2.0) -> 
     return out
 
 
-def fit_inv_sqrt_n(rows: list[dict]) -> dict | None:
-    """Least squares ``unstable_beyond_noise = intercept + slope / sqrt(N)`` over the sizes with a
-    count: ``slope`` and ``slope_se`` (from the residuals; None with only two sizes), None with
-    fewer than two sizes."""
-    pts = [(r["inv_sqrt_n"], r["unstable_beyond_noise"]) for r in rows if r.get("unstable_beyond_noise") is not None]
-    if len(pts) < 2:
+def fit_inv_sqrt_n(rows: list[dict], key: str = "unstable_beyond_noise") -> dict | None:
+    """Least squares ``key = intercept + slope / sqrt(N)`` over the rows with a count (one row per
+    size for ``unstable_beyond_noise``; one per case, every seed a point, for the raw count
+    ``unstable``): ``slope`` and ``slope_se`` (from the residuals; None with only two points),
+    None with fewer than two distinct sizes."""
+    pts = [(r["inv_sqrt_n"], r[key]) for r in rows if r.get(key) is not None]
+    if len({x for x, _ in pts}) < 2:
         return None
     x, y = (np.array(v, dtype=float) for v in zip(*pts))
     A = np.stack([np.ones_like(x), x], axis=1)
@@ -800,12 +801,13 @@ def fit_inv_sqrt_n(rows: list[dict]) -> dict | None:
         cov = float(np.sum((y - A @ coef) ** 2) / dof) * np.linalg.inv(A.T @ A)
         slope_se, intercept_se = float(math.sqrt(cov[1, 1])), float(math.sqrt(cov[0, 0]))
     return {
-        "model": "unstable_beyond_noise = intercept + slope / sqrt(N)",
+        "model": f"{key} = intercept + slope / sqrt(N)",
         "slope": float(coef[1]),
         "slope_se": slope_se,
         "intercept": float(coef[0]),
         "intercept_se": intercept_se,
-        "sizes": len(x),
+        "sizes": len(set(x.tolist())),
+        "points": len(x),
     }
 
 
@@ -880,6 +882,8 @@ def summarise(result: dict) -> dict:
     by_seeds = seed_statistics([c for c in cases if c["n"] in st["sizes"]], default, st.get("unstable_se", 2.0))
     result["summary"]["by_size_seeds"] = by_seeds
     result["fit"] = result["summary"]["fit"] = fit_inv_sqrt_n(by_seeds)
+    # the paper's own count (figure 6): det Q <= noise at every point of every seed, no error bar
+    result["summary"]["fit_raw"] = fit_inv_sqrt_n(result["summary"]["by_size"], key="unstable")
     return result
 
 
@@ -1323,8 +1327,25 @@ def fe2_unstable_count(fe2: dict, study_result: dict, n: int = 400, unstable_se:
 
 
 # --------------------------------------------------------------------------- merging studies
-# study settings that may differ between merged parts: which cases each ran, and its bookkeeping
-_MERGE_FREE = {"sizes", "seeds", "sweep_n", "sweeps", "stress", "condensed", "points"}
+# study settings that may differ between merged parts: which cases and pieces each ran, and the
+# settings of the sweeps and the stress test, which the merged study takes from its first part
+_MERGE_FREE = {
+    "sizes",
+    "seeds",
+    "sweep_n",
+    "sweeps",
+    "stress",
+    "condensed",
+    "points",
+    "df_list",
+    "df_list_eps",
+    "eps_list",
+    "eps_list_df",
+    "eps_relative_list",
+    "stress_eps",
+    "stress_inertial",
+    "stress_tol",
+}
 
 
 def merge_results(results: list[dict]) -> dict:

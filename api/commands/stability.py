@@ -56,10 +56,11 @@ def register(sub) -> None:
     g.add_argument(
         "--protocol",
         choices=("relaxed", "driven"),
-        default="relaxed",
-        help="relaxed (default, the protocol of the results in docs/stability.md): runs end in a "
-        "relaxation at fixed F; driven: no relaxation, the base state is the flowing state of the "
-        "test, the variation and perturbations drive on from it, eps relative to the variation",
+        default="driven",
+        help="driven (default): no relaxation, the base state is the flowing state of the test at the "
+        "paper's inertial numbers, the variation (df = 1: dE) and perturbations drive on from it, eps "
+        "relative to the variation; relaxed: every run ends in a relaxation at fixed F (the earlier "
+        "default, and what FE2's Gauss points do)",
     )
     g.add_argument(
         "--eps-relative",

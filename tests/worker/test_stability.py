@@ -280,6 +280,8 @@ def test_command_line(tmp_path, sample_cache, prepared):
     rc = main(
         [
             "stability",
+            "--protocol",
+            "relaxed",
             "--sizes",
             "100",
             "--strain",
@@ -334,7 +336,9 @@ def test_pieces_are_named_by_their_sample_and_settings():
     archive = Path(__file__).resolve().parents[2] / "docs/stability/full/biaxial-3025-parts.tar.gz"
     with tarfile.open(archive) as tf:
         names = [Path(m).name for m in tf.getnames() if m.endswith(".json")]
-    args = build_parser().parse_args(["stability", "biaxial", "--sizes", "3025", "--points", "11"])
+    args = build_parser().parse_args(
+        ["stability", "biaxial", "--protocol", "relaxed", "--sizes", "3025", "--points", "11"]
+    )
     params, study = params_from_args(args), study_from_args(args)
     tol = params.tol if study.tol is None else study.tol
     fp = PartCache.fingerprint(params.replace(n=3025, seed=1), study, tol)
@@ -344,11 +348,15 @@ def test_pieces_are_named_by_their_sample_and_settings():
     # a run-only parameter that the preparation leaves out still names the pieces (their numbers change)
     assert PartCache.fingerprint(params.replace(n=3025, seed=1, mu=0.3), study, tol) != fp
     damped = study_from_args(
-        build_parser().parse_args(["stability", "biaxial", "--sizes", "3025", "--relax-damping", "0.7"])
+        build_parser().parse_args(
+            ["stability", "biaxial", "--protocol", "relaxed", "--sizes", "3025", "--relax-damping", "0.7"]
+        )
     )
     assert PartCache.fingerprint(params.replace(n=3025, seed=1, relax_damping=0.7), damped, tol) != fp
     fire = study_from_args(
-        build_parser().parse_args(["stability", "biaxial", "--sizes", "3025", "--points", "11", "--relax-fire"])
+        build_parser().parse_args(
+            ["stability", "biaxial", "--protocol", "relaxed", "--sizes", "3025", "--points", "11", "--relax-fire"]
+        )
     )
     assert fire.relax_fire and not study.relax_fire
     assert PartCache.fingerprint(params.replace(n=3025, seed=1), fire, tol) != fp

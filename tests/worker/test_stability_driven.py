@@ -60,6 +60,17 @@ def test_the_fit_against_inverse_sqrt_n():
     assert fit_inv_sqrt_n(rows[:2])["slope_se"] is None  # two sizes: a line, no error
     assert fit_inv_sqrt_n(rows[:1]) is None
     assert fit_inv_sqrt_n([dict(r, unstable_beyond_noise=None) for r in rows]) is None
+    # the raw count, every seed a point: two seeds per size scattered +-1 about the same line
+    cases = [
+        {"inv_sqrt_n": 1 / math.sqrt(n), "unstable": 2.0 + 300.0 / math.sqrt(n) + d}
+        for n in (400, 1024, 3025)
+        for d in (-1.0, 1.0)
+    ]
+    raw = fit_inv_sqrt_n(cases, key="unstable")
+    assert raw["slope"] == pytest.approx(300.0) and raw["intercept"] == pytest.approx(2.0)
+    assert raw["sizes"] == 3 and raw["points"] == 6 and raw["slope_se"] > 0
+    assert raw["model"].startswith("unstable =")
+    assert fit_inv_sqrt_n(cases[:2], key="unstable") is None  # one size, two seeds: no line
 
 
 @pytest.fixture(scope="module")
@@ -145,8 +156,11 @@ def test_the_command_line_options():
     assert st.protocol == "driven" and st.seeds == (1, 2, 3) and st.points == 10 and st.eps_relative == 0.01
     assert st.df == 1.0  # the driven variation is dE long
     st = study_from_args(build_parser().parse_args(["stability", "--seeds", "4", "7"]))
+    assert st.seeds == (4, 7) and st.protocol == "driven"  # the command's default
+    assert st.eps_list_df == 1.0 and st.eps_relative_list == (1e-3, 1e-2, 1e-1, 1.0)
+    st = study_from_args(build_parser().parse_args(["stability", "--protocol", "relaxed", "--seeds", "4", "7"]))
     assert st.seeds == (4, 7) and st.protocol == "relaxed" and st.points == 20 and st.eps_relative is None
-    assert st.df == 0.01
+    assert st.df == 0.01 and st.eps_list_df == 0.01
 
 
 def _study(cases, dE=1e-3):
