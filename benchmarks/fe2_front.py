@@ -10,7 +10,7 @@ The paper-size smooth biaxial (``scenes/biaxial-smooth.toml``: 2 x 2 elements, 1
 1 % at the scene's 100-step schedule) on a local cluster of ``--workers`` processes, once per
 variant. Every variant changes one thing (or a named pair) against "today", the scene defaults
 before this front was measured, spelled out (Gear at 0.05, damped relaxation 0.7, no FIRE,
-Ii 1.5e-4, It 1.5e-5, solver.tol 1e-3, rate tangent in Newton). All variants start from the
+Ii 1.5e-4, It 1.5e-5, solver.tol 1e-3, rate tangent in Newton, tangent runs relaxed). All variants start from the
 same prepared sample (the preparation does not depend on the integrator or the relaxation:
 ``worker.rve.prep_params``), prepared once in the first run's store and copied.
 
@@ -47,6 +47,7 @@ TODAY = {
     "solver.tol": 1e-3,
     "solver.floor_tol": 1e-2,
     "tangent.newton": "rate",
+    "tangent.relax_tangent_runs": True,
 }
 FIRE = {"material.dem.integrator": "verlet", "tangent.relax_damping": 0.0, "tangent.relax_fire": True}
 VARIANTS = [
@@ -85,11 +86,11 @@ NEWTON = [
     ("newton: solver tol 3e-3, tangent reuse 2", {**FIRE, "solver.tol": 3e-3, "solver.tangent_reuse": 2}),
 ]
 VARIANTS += NEWTON
-# the tangent runs' relaxations (--only "tangent:"): "tangent: defaults" is the FIRE row again, for a
-# side-by-side pair in one sitting
+# the tangent runs' relaxations (--only "tangent:"): "tangent: runs relaxed" is the FIRE row again
+# (the earlier default), beside the default since then, for a side-by-side pair in one sitting
 TANGENT = [
-    ("tangent: defaults", FIRE),
-    ("tangent: runs unrelaxed", {**FIRE, "tangent.relax_tangent_runs": False}),
+    ("tangent: runs relaxed", FIRE),
+    ("tangent: runs unrelaxed (the default)", {**FIRE, "tangent.relax_tangent_runs": False}),
 ]
 VARIANTS += TANGENT
 FINE = (

@@ -164,8 +164,10 @@ class TangentSpec(_Spec):
         "step up to material.dem fire_dt_max sqrt(m_min/k_n)), alone or with relax_damping",
         json_schema_extra=_u("-"),
     )
+    # false: measured on the FE2 front (0.80 of the DEM steps, the same mean error) and on the
+    # 3 x 6 per-point biaxial to 2 % (0.75 of the DEM steps, no cut-back; docs/fe2_front.md)
     relax_tangent_runs: StrictBool = Field(
-        True,
+        False,
         description="relax the variation and perturbation runs at their end (false: D compares their P "
         "at the end of their drives; base runs always relax)",
         json_schema_extra=_u("-"),
@@ -397,6 +399,22 @@ class SceneSpec(_Spec):
         if self.scene in ("oedometer", "biaxial"):
             return self.platen or "smooth"
         return None
+
+
+# keys a stored run's scene lacks when it was created before they existed, at the value the run
+# meant then (a stored scene is the whole spec, every key written, so a missing key is an old run's)
+STORED_ABSENT_AS = {("tangent", "relax_tangent_runs"): True}
+
+
+def stored_scene(d: dict) -> dict:
+    """A stored run's scene dict with the keys it predates set to their meaning then
+    (:data:`STORED_ABSENT_AS`): a run resumed after a default changed goes on as it began."""
+    d = dict(d)
+    for (section, key), value in STORED_ABSENT_AS.items():
+        sec = d.get(section)
+        if isinstance(sec, dict) and key not in sec:
+            d[section] = {**sec, key: value}
+    return d
 
 
 def format_errors(exc: ValidationError) -> str:

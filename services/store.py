@@ -373,7 +373,11 @@ class RunStore:
             os.close(fd)  # lets go of the lock
 
     def spec(self, run_id: str) -> dict:
-        return json.loads(self.run_group(run_id).attrs["spec"])
+        """The run's scene as stored, with the keys it predates at their meaning then
+        (``macro.spec.stored_scene``)."""
+        from macro.spec import stored_scene
+
+        return stored_scene(json.loads(self.run_group(run_id).attrs["spec"]))
 
     # ------------------------------------------------------------------ histories
     def set_history_row(self, run_id: str, name: str, step: int, value: np.ndarray) -> None:

@@ -341,6 +341,7 @@ def contact_forces(
         ncont,
         stress,
         np.zeros(0),
+        np.zeros(0),
     )
 
 
@@ -370,12 +371,17 @@ def contact_forces_p(
     ncont,
     stress,
     peta,
+    acc,
 ):
     """Contact forces, torques, force-carrying contact counts and Love stress sum (unnormalised).
 
     ``pft`` (tangential force, history) is advanced by k_t v_t dt when ``update_history``;
     ``pfn`` receives the normal force of each pair (0 when not touching). ``peta`` holds the
     damping coefficient of every pair (:func:`pair_damping`); an empty array computes it here.
+    ``acc``, when it has an entry, accumulates the work of sliding: at a capped contact the
+    trial force's excess over the cap is a slip (|f_t trial| - cap) / k_t, done at the force cap,
+    so acc[0] += cap (|f_t trial| - cap) / k_t [N m / m] (the frictional dissipation; YADE's
+    plastic dissipation has the same form). An empty array skips it.
     Returns the number of sliding contacts.
     """
     n = s.shape[0]
@@ -430,9 +436,13 @@ def contact_forces_p(
         # with the attractive option) carries no friction
         cap = mu * fn if fn > 0.0 else 0.0
         if ft > cap:
+            if acc.shape[0] > 0 and kt > 0.0:
+                acc[0] += cap * (ft - cap) / kt
             ft = cap
             nslide += 1
         elif ft < -cap:
+            if acc.shape[0] > 0 and kt > 0.0:
+                acc[0] += cap * (-ft - cap) / kt
             ft = -cap
             nslide += 1
         pft[c] = ft
@@ -563,7 +573,8 @@ RES_REBUILDS = 5
 RES_FLIPS = 6
 RES_DT = 7  # time step of the last step [s] (FIRE: the adapted one)
 RES_TIME = 8  # time integrated [s]
-RES_LEN = 9
+RES_SLIP_WORK = 9  # work of sliding at the contacts (frictional dissipation) [N m / m], contact_forces_p
+RES_LEN = 10
 
 
 @njit(cache=True, nogil=True)
@@ -776,6 +787,7 @@ def advance(discs, props, cell, pairs, law, control, run, checks):
     Fc = np.zeros(4)
     du = np.zeros((n, 2))
     res = np.zeros(RES_LEN)
+    slip_work = np.zeros(1)  # the sliding work of the steps taken
     rmax = 0.0
     for i in range(n):
         if radius[i] > rmax:
@@ -812,6 +824,7 @@ def advance(discs, props, cell, pairs, law, control, run, checks):
         ncont,
         stress,
         peta,
+        np.zeros(0),
     )
     _sigma(stress, h, sig)
 
@@ -918,6 +931,7 @@ def advance(discs, props, cell, pairs, law, control, run, checks):
             ncont,
             stress,
             peta,
+            slip_work,
         )
         _sigma(stress, h, sig)
         if relax and relax_damping > 0.0:
@@ -986,6 +1000,7 @@ def advance(discs, props, cell, pairs, law, control, run, checks):
     res[RES_FLIPS] = flips
     res[RES_DT] = dt
     res[RES_TIME] = step * dt
+    res[RES_SLIP_WORK] = slip_work[0]
     return pi, pj, pn, pft, pfn, res
 
 
@@ -1037,6 +1052,7 @@ def fire_relax(discs, props, cell, pairs, law, control, run, checks):
     hb_inv = np.zeros((2, 2))
     Fc = np.zeros(4)
     res = np.zeros(RES_LEN)
+    slip_work = np.zeros(1)  # the sliding work of the steps taken
     rmax = 0.0
     for i in range(n):
         if radius[i] > rmax:
@@ -1073,6 +1089,7 @@ def fire_relax(discs, props, cell, pairs, law, control, run, checks):
         ncont,
         stress,
         peta,
+        np.zeros(0),
     )
     _sigma(stress, h, sig)
 
@@ -1144,6 +1161,7 @@ def fire_relax(discs, props, cell, pairs, law, control, run, checks):
                 ncont,
                 stress,
                 peta,
+                np.zeros(0),
             )
 
         # ---- the cell at t + dt (servo components only move it)
@@ -1248,6 +1266,7 @@ def fire_relax(discs, props, cell, pairs, law, control, run, checks):
             ncont,
             stress,
             peta,
+            slip_work,
         )
         _sigma(stress, h, sig)
 
@@ -1293,6 +1312,7 @@ def fire_relax(discs, props, cell, pairs, law, control, run, checks):
             ncont,
             stress,
             peta,
+            np.zeros(0),
         )
         for i in range(n):
             for d in range(2):
@@ -1312,4 +1332,5 @@ def fire_relax(discs, props, cell, pairs, law, control, run, checks):
     res[RES_FLIPS] = flips
     res[RES_DT] = dt
     res[RES_TIME] = time_
+    res[RES_SLIP_WORK] = slip_work[0]
     return pi, pj, pn, pft, pfn, res

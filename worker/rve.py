@@ -168,6 +168,7 @@ class AdvanceInfo:
     flips: int
     dt_last: float = 0.0  # time step of the last step [s] (FIRE: the adapted one)
     time: float = 0.0  # time integrated [s]
+    slip_work: float = 0.0  # work of sliding at the contacts, the frictional dissipation [N m / m]
 
     @property
     def residual(self) -> float:
@@ -275,6 +276,7 @@ def advance(
         flips=int(res[K.RES_FLIPS]),
         dt_last=float(res[K.RES_DT]),
         time=float(res[K.RES_TIME]),
+        slip_work=float(res[K.RES_SLIP_WORK]),
     )
     st.dem_steps += info.steps
     if info.status == 2:
@@ -663,6 +665,9 @@ def drive(
             "rebuilds": info.rebuilds + rinfo.rebuilds,
             "residual_force": rinfo.residual_force,
             "residual_torque": rinfo.residual_torque,
+            # frictional dissipation [N m / m] of the drive, and of the drive and its relaxation
+            "slip_work_drive": info.slip_work,
+            "slip_work": info.slip_work + (rinfo.slip_work if relax_cap > 0 else 0.0),
         },
     )
 

@@ -453,6 +453,10 @@ def _rate_tangent(base: "gauss.DriveResult", F_n, F_n1, opts: gauss.GaussOptions
     g = gauss.combine(p, results, base=base)
     runs = [results[r.label] for r in p.tangent_runs]
     var = results["variation"]
+    # plasticity while the variation runs: the contacts' sliding work during its drive (the
+    # frictional dissipation), against the external work S_ref P : dF of that drive
+    diss = var.extra.get("slip_work_drive")
+    work = float(abs(np.linalg.det(base.state.h_ref)) * np.sum(0.5 * (base.P + var.P) * (g.F_V - base.F)))
     return {
         "D": g.D,
         "eps_ratio": g.eps_ratio,
@@ -462,6 +466,9 @@ def _rate_tangent(base: "gauss.DriveResult", F_n, F_n1, opts: gauss.GaussOptions
         "residual": max(r.residual for r in runs),
         "contacts_changed": int(sum(r.contacts_gained + r.contacts_lost for r in runs)),
         "sliding_fraction_variation": float(var.sliding_fraction),
+        "frictional_dissipation_variation": None if diss is None else float(diss),
+        "external_work_variation": work,
+        "dissipation_to_work_variation": None if (diss is None or work == 0.0) else float(diss) / work,
         "dem_steps": int(sum(r.dem_steps for r in runs)),
         "wall_time_s": time.perf_counter() - t0,
     }

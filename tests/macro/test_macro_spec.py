@@ -189,3 +189,25 @@ def test_the_two_named_sets_of_gauss_point_defaults():
     moved = {k for k in PAPER_SETTINGS if getattr(scene, k) != PAPER_SETTINGS[k]}
     assert moved == {"inertial_iter", "inertial_tangent", "relax_fire"}
     assert (scene.inertial_iter, scene.inertial_tangent, scene.relax_fire) == (1.5e-4, 1.5e-5, True)
+    # and the tangent runs end unrelaxed in scenes (the FE2 front and the 3 x 6 per-point biaxial),
+    # relaxed with the paper's settings
+    assert paper.relax_tangent_runs is True and scene.relax_tangent_runs is False
+
+
+def test_a_stored_run_created_before_a_key_existed_resumes_with_that_keys_old_meaning(tmp_path):
+    """A stored scene is the whole spec, every key written: a key it lacks is newer than the run,
+    and the run resumes with the behaviour it began with (tangent runs relaxed), not the new default."""
+    from macro.spec import STORED_ABSENT_AS, parse_scene, stored_scene
+    from services.store import RunStore
+
+    new = parse_scene({"name": "a", "scene": "biaxial", "sigma0": 1e5, "material": {"kind": "neo-hookean"}})
+    d = new.model_dump(mode="json", by_alias=True)
+    assert d["tangent"]["relax_tangent_runs"] is False  # a new run stores the default it runs with
+    old = {**d, "tangent": {k: v for k, v in d["tangent"].items() if k != "relax_tangent_runs"}}
+    store = RunStore(str(tmp_path / "store"))
+    store.create_run("old", old)
+    store.create_run("new", d)
+    assert parse_scene(store.spec("old")).tangent.relax_tangent_runs is True
+    assert parse_scene(store.spec("new")).tangent.relax_tangent_runs is False
+    assert stored_scene(d) == d  # nothing filled in a scene that has every key
+    assert ("tangent", "relax_tangent_runs") in STORED_ABSENT_AS

@@ -279,3 +279,51 @@ def test_bad_drives_are_refused():
     bad.s[0, 0] = np.nan
     with pytest.raises(ValueError, match="NaN"):
         rve.drive(bad, np.eye(2))
+
+
+def test_frictional_dissipation_of_a_dragged_contact_in_closed_form():
+    """One contact pressed (f_n = k_n d, no normal motion) and dragged sideways at v_t for N
+    steps: the spring takes k_t v_t dt per step until it sits at the cap mu f_n, and every step
+    after that slips. The sliding work is the cap times the slip, mu f_n (v_t dt N - mu f_n / k_t);
+    the plain contact_forces (no accumulator) gives the same forces."""
+    p = DemParams(n=2, mu=0.4, damping=0.5)
+    r = 3e-3
+    d = 1e-5
+    x = np.array([[0.02, 0.025], [0.02 + 2 * r - d, 0.025]])
+    st = rve.make_state(x, np.array([r, r]), np.eye(2) * L, p)
+    vt = 0.01
+    v = np.array([[0.0, 0.0], [0.0, vt]])
+    dt = st.dt
+    fn = p.kn * d
+    cap = p.mu * fn
+    N = int(cap / (p.kt * vt * dt)) + 50
+    out = {}
+    for with_acc in (False, True):
+        f, t, nc, stress = np.zeros((2, 2)), np.zeros(2), np.zeros(2, dtype=np.int64), np.zeros((2, 2))
+        pft, pfn = np.zeros(st.pi.shape[0]), np.zeros(st.pi.shape[0])
+        acc = np.zeros(1 if with_acc else 0)
+        for _ in range(N):
+            K.contact_forces_p(
+                st.s, v, st.w, st.radius, st.mass, st.h, np.zeros((2, 2)), st.pi, st.pj, st.pn, pft, pfn,
+                p.kn, p.kt, 2 * p.damping * math.sqrt(p.kn), p.mu, True, dt, True, f, t, nc, stress,
+                np.zeros(0), acc,
+            )  # fmt: skip
+        out[with_acc] = (f.copy(), pft.copy(), acc.copy())
+    np.testing.assert_array_equal(out[True][0], out[False][0])
+    np.testing.assert_array_equal(out[True][1], out[False][1])
+    assert out[True][2][0] == pytest.approx(cap * (vt * dt * N - cap / p.kt), rel=1e-9)
+    assert out[False][2].size == 0
+
+
+def test_a_drive_reports_its_sliding_work():
+    """The drive's sliding work is >= 0, 0 without friction, and the relaxation adds to it."""
+    p = DemParams(n=40, seed=1)
+    st, _ = rve.prepare(p)
+    F = np.eye(2)
+    F[1, 1] = 1.0 - 2e-3
+    r = rve.drive(st, F, inertial_number=1e-3)
+    assert 0.0 < r.extra["slip_work_drive"] <= r.extra["slip_work"]
+    st0 = st.copy()
+    st0.params = st0.params.replace(mu=0.0)
+    r0 = rve.drive(st0, F, inertial_number=1e-3)
+    assert r0.extra["slip_work_drive"] == 0.0 == r0.extra["slip_work"]

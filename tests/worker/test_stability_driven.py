@@ -112,6 +112,15 @@ def test_the_driven_protocol_keeps_the_flowing_state_and_measures_plasticity_in_
     # relaxation the relaxed protocol reads none
     assert max(pt["settings"][LAB]["sliding_fraction_variation"] for pt in drv["points"]) > 0.01
     assert max(pt["settings"][LAB]["sliding_fraction_variation"] for pt in rel["points"]) == 0.0
+    # the contacts' sliding work during the variation's drive (frictional dissipation), and the
+    # external work of that drive: compression does positive work, part of it dissipated
+    for pt in drv["points"]:
+        e = pt["settings"][LAB]
+        assert e["frictional_dissipation_variation"] >= 0.0 and e["external_work_variation"] > 0.0
+        assert (
+            e["dissipation_to_work_variation"] == e["frictional_dissipation_variation"] / e["external_work_variation"]
+        )
+    assert max(pt["settings"][LAB]["dissipation_to_work_variation"] for pt in drv["points"][1:]) > 0.01
     # the base state is the path's next state, reached by the same kind of drive: its pressure
     # within a few per cent of the path's at the next sample
     for a, b in zip(drv["points"][:-1], drv["points"][1:]):

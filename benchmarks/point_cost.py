@@ -1,0 +1,97 @@
+#!/usr/bin/env python3
+"""What one Gauss-point evaluation costs, serially: DEM steps and wall time of its base run and
+tangent runs, at a scene's Gauss-point options (default: the paper-size smooth biaxial's).
+
+    NUMBA_CACHE_DIR=.numba_cache python3 benchmarks/point_cost.py [--scene scenes/biaxial-smooth.toml]
+        [--steps 4] [--repeats 3] [--set tangent.relax_tangent_runs=true]
+
+One 400-disc cell of the scene's sample, in this process: ``--steps`` compression steps of 0.1 %
+along F = diag(1 + 0.4 e, 1 - e), each evaluated twice (the predictor's trial and a correction
+2e-5 off it, both from the committed state, as the solver does), each evaluation
+``worker.gauss.evaluate_point`` with the tangent. Prints per evaluation the DEM steps of the base
+run (drive + relaxation) and of the five tangent runs, and the wall time; at the end the median
+wall time per evaluation over ``--repeats`` repeats of the whole sequence (the DEM steps are the
+same in every repeat).
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import statistics
+import sys
+import time
+import tomllib
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from macro.spec import parse_scene  # noqa: E402
+from services.fe2 import dem_params, gauss_options  # noqa: E402
+from worker import gauss, rve  # noqa: E402
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--scene", default=str(ROOT / "scenes" / "biaxial-smooth.toml"))
+    ap.add_argument("--steps", type=int, default=4)
+    ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="a scene key, TOML value")
+    args = ap.parse_args(argv)
+    d = tomllib.loads(Path(args.scene).read_text())
+    for kv in args.set:
+        key, _, val = kv.partition("=")
+        node = d
+        *path, last = key.split(".")
+        for k in path:
+            node = node.setdefault(k, {})
+        node[last] = tomllib.loads(f"v = {val}")["v"]
+    spec = parse_scene(d, source=args.scene)
+    opts = gauss_options(spec)
+    S0, _ = rve.prepare(dem_params(spec))
+    walls, rows = [], []
+    for rep in range(args.repeats):
+        S, Fc = S0, np.eye(2)
+        for step in range(1, args.steps + 1):
+            e = 1e-3 * step
+            F1 = np.diag([1 + 0.4 * e, 1 - e])
+            for k, F in enumerate((F1, F1 + np.diag([2e-5, 1e-5]))):
+                t0 = time.perf_counter()
+                g = gauss.evaluate_point("dem", S, Fc, F, opts)
+                w = time.perf_counter() - t0
+                walls.append(w)
+                if rep == 0:
+                    base, tang = g.runs[0], g.runs[1:]
+                    rows.append(
+                        {
+                            "step": step,
+                            "evaluation": k,
+                            "base_steps": base.dem_steps,
+                            "base_drive_steps": base.nsteps,
+                            "tangent_steps": sum(r.dem_steps for r in tang),
+                            "dem_steps": g.dem_steps,
+                            "wall_s": round(w, 4),
+                        }
+                    )
+                    print(json.dumps(rows[-1]), flush=True)
+            S, Fc = g.state, F  # commit the correction
+    out = {
+        "scene": args.scene,
+        "set": args.set,
+        "options": dataclasses.asdict(opts),
+        "evaluations": len(rows),
+        "dem_steps_per_evaluation": statistics.mean(r["dem_steps"] for r in rows),
+        "wall_s_per_evaluation_median": statistics.median(walls),
+        "wall_s_per_evaluation_min_max": [min(walls), max(walls)],
+        "repeats": args.repeats,
+    }
+    print(json.dumps(out, indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
