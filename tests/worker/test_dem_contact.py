@@ -18,6 +18,14 @@ def two_discs(params, gap=1e-4, v0=0.1, r=3e-3):
     return rve.make_state(x, np.array([r, r]), np.eye(2) * L, params, v=v)
 
 
+def dragged_pair(mu=0.4, d=1e-5, vt=0.01, r=3e-3):
+    """Disc j pressed on disc i with overlap d, moving along t = (0, 1) at vt: (params, state, v)."""
+    p = DemParams(n=2, mu=mu, damping=0.5)
+    x = np.array([[0.02, 0.025], [0.02 + 2 * r - d, 0.025]])
+    st = rve.make_state(x, np.array([r, r]), np.eye(2) * L, p)
+    return p, st, np.array([[0.0, 0.0], [0.0, vt]])
+
+
 def hold(state, nsteps, **kw):
     """Advance at fixed cell (no drive)."""
     F = state.F
@@ -89,13 +97,8 @@ def test_energy_conserved_without_damping(integrator):
 def test_coulomb_limit_exact():
     # disc j pressed on disc i with overlap d and dragged sideways: f_t grows by k_t v_t dt per
     # step until it sits exactly at mu f_n
-    p = DemParams(n=2, mu=0.4, damping=0.5)
-    r = 3e-3
-    d = 1e-5
-    x = np.array([[0.02, 0.025], [0.02 + 2 * r - d, 0.025]])
-    st = rve.make_state(x, np.array([r, r]), np.eye(2) * L, p)
-    vt = 0.01
-    v = np.array([[0.0, 0.0], [0.0, vt]])  # j moves along t = (0, 1)
+    r, d, vt = 3e-3, 1e-5, 0.01
+    p, st, v = dragged_pair(d=d, vt=vt, r=r)
     f = np.zeros((2, 2))
     t = np.zeros(2)
     nc = np.zeros(2, dtype=np.int64)
@@ -286,13 +289,8 @@ def test_frictional_dissipation_of_a_dragged_contact_in_closed_form():
     steps: the spring takes k_t v_t dt per step until it sits at the cap mu f_n, and every step
     after that slips. The sliding work is the cap times the slip, mu f_n (v_t dt N - mu f_n / k_t);
     the plain contact_forces (no accumulator) gives the same forces."""
-    p = DemParams(n=2, mu=0.4, damping=0.5)
-    r = 3e-3
-    d = 1e-5
-    x = np.array([[0.02, 0.025], [0.02 + 2 * r - d, 0.025]])
-    st = rve.make_state(x, np.array([r, r]), np.eye(2) * L, p)
-    vt = 0.01
-    v = np.array([[0.0, 0.0], [0.0, vt]])
+    d, vt = 1e-5, 0.01
+    p, st, v = dragged_pair(d=d, vt=vt)
     dt = st.dt
     fn = p.kn * d
     cap = p.mu * fn
