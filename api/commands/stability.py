@@ -265,18 +265,29 @@ def study_from_args(args):
     return study
 
 
+def read_json(path, option: str) -> dict:
+    """A result file named by ``option``: a ValueError naming the option and the file when it is
+    missing or not JSON (never a traceback)."""
+    try:
+        return json.loads(Path(path).read_text())
+    except FileNotFoundError:
+        raise ValueError(f"{option}: no such file {path}") from None
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise ValueError(f"{option}: {path} is not a readable JSON result ({exc})") from None
+
+
 def fe2_count(args) -> int:
     """``--fe2-count``: the unstable-beyond-noise count along stored FE2 paths."""
     from worker.stability import fe2_unstable_count
 
     if not args.noise_from:
         raise ValueError("--fe2-count: needs --noise-from RESULT (a study with 2 or more seeds)")
-    noise = json.loads(Path(args.noise_from).read_text())
+    noise = read_json(args.noise_from, "--noise-from")
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     rows = {}
     for f in args.fe2_count:
-        r = fe2_unstable_count(json.loads(Path(f).read_text()), noise, n=args.noise_n)
+        r = fe2_unstable_count(read_json(f, "--fe2-count"), noise, n=args.noise_n)
         rows[f] = r
         print(
             json.dumps(
@@ -298,7 +309,7 @@ def merge(args) -> int:
     """``--merge``: one study from parts run separately."""
     from worker.stability import merge_results
 
-    res = merge_results([json.loads(Path(f).read_text()) for f in args.merge])
+    res = merge_results([read_json(f, "--merge") for f in args.merge])
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     (out / "result.json").write_text(json.dumps(res, indent=1))
@@ -316,7 +327,7 @@ def run(args) -> int:
     t0 = time.perf_counter()
     if args.replot:
         path = Path(args.replot)
-        res = json.loads(path.read_text())
+        res = read_json(path, "--replot")
         res["params"]["study"].setdefault("collapse_p", args.collapse_p)
         summarise(res)
         path.write_text(json.dumps(res, indent=1))
@@ -330,7 +341,7 @@ def run(args) -> int:
     params = params_from_args(args)  # n and seed are set per case
     study = study_from_args(args)
     if args.estimate_from:
-        prev = json.loads(Path(args.estimate_from).read_text())
+        prev = read_json(args.estimate_from, "--estimate-from")
         est = estimate_wall_time(prev, study)
         print(json.dumps({"estimate": est}))
         return 0

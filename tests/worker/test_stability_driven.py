@@ -235,6 +235,12 @@ def test_the_fe2_count_command_writes_its_counts(tmp_path, capsys):
     assert '"beyond_noise": 1' in capsys.readouterr().out
     assert main(["stability", "--fe2-count", str(tmp_path / "run.json"), "--out", str(out)]) != 0
     assert "needs --noise-from" in capsys.readouterr().err
+    # a missing or broken file is named, with no traceback
+    assert main(argv[:2] + [str(tmp_path / "nope.json")] + argv[3:] + ["--out", str(out)]) == 2
+    assert "--fe2-count: no such file" in capsys.readouterr().err
+    (tmp_path / "bad.json").write_text("{not json")
+    assert main(["stability", "--merge", str(tmp_path / "bad.json"), "--out", str(out)]) == 2
+    assert "--merge:" in capsys.readouterr().err
 
 
 @pytest.mark.slow
