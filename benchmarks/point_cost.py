@@ -30,6 +30,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+from benchmarks.paper_figures import set_option  # noqa: E402
 from macro.spec import parse_scene  # noqa: E402
 from services.fe2 import dem_params, gauss_options  # noqa: E402
 from worker import gauss, rve  # noqa: E402
@@ -44,12 +45,7 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
     d = tomllib.loads(Path(args.scene).read_text())
     for kv in args.set:
-        key, _, val = kv.partition("=")
-        node = d
-        *path, last = key.split(".")
-        for k in path:
-            node = node.setdefault(k, {})
-        node[last] = tomllib.loads(f"v = {val}")["v"]
+        set_option(d, kv)
     spec = parse_scene(d, source=args.scene)
     opts = gauss_options(spec)
     S0, _ = rve.prepare(dem_params(spec))
