@@ -818,10 +818,16 @@ def fit_inv_sqrt_n(rows: list[dict], key: str = "unstable_beyond_noise") -> dict
     }
 
 
+def _driven_sweeps(st: dict) -> bool:
+    """A stored study whose sweeps are the driven protocol's (eps relative to the variation:
+    :meth:`StudySettings.sweep_settings`); results from before those sweeps existed have none."""
+    return st.get("protocol") == "driven" and "eps_relative_list" in st
+
+
 def _eps_rows(st: dict, ref: dict, row) -> list[dict]:
     """Rows of the eps sweep: absolute eps (relaxed), or each setting's own eps / (df max|dF|)
-    (``eps_rel``, driven protocol; results from before that sweep existed have none)."""
-    if st.get("protocol") == "driven" and "eps_relative_list" in st:
+    (``eps_rel``, the driven sweeps)."""
+    if _driven_sweeps(st):
         df = st["eps_list_df"]
         labs = [driven_setting(df, st["eps"], r, st.get("eps_relative")).label for r in st["eps_relative_list"]]
         return [
@@ -858,7 +864,7 @@ def summarise(result: dict) -> dict:
 
     indices = [pt["k"] for pt in ref["points"]]
     # the driven df sweep's eps is relative: its nominal eps is the study's (StudySettings.sweep_settings)
-    df_eps = st["eps"] if st.get("protocol") == "driven" and "eps_relative_list" in st else st["df_list_eps"]
+    df_eps = st["eps"] if _driven_sweeps(st) else st["df_list_eps"]
     result["summary"] = {
         "points": len(indices),
         "indices": indices,
