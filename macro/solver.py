@@ -182,6 +182,19 @@ class _Newton:
         ref = max(float(np.linalg.norm(st.f_int)), 1e-300)
         return float(np.sqrt(np.sum(np.asarray(se) ** 2 * self.noise_weights(st.kin)))) / ref
 
+    def noise_note(self, st: "_State") -> str:
+        """What the noise said of a stagnated step that failed: its residual and the acceptance
+        bound, or that the material measures none (one cell per Gauss point)."""
+        if getattr(st.resp, "P_se", None) is None:
+            return (
+                "; the material measures no noise to accept it at (one cell per Gauss point:"
+                " material.cells >= 2 measures it)"
+            )
+        nr = self.noise_residual(st)
+        if self.opts.noise_factor <= 0.0:
+            return f"; noise residual {nr:.3e}, acceptance at the noise off (noise_factor 0)"
+        return f"; above noise_factor {self.opts.noise_factor:g} x the noise residual {nr:.3e}"
+
     def state_from(self, a: np.ndarray, u: np.ndarray, kin: Kinematics, resp: MaterialResponse) -> _State:
         """Residuals of a point of the path from its material response (no material call)."""
         P = resp.P.reshape(self.ne, 4, 2, 2)
@@ -296,7 +309,7 @@ class _Newton:
                         return done("floor")
                     if at_noise:
                         return done("noise")
-                    return fail(f"stagnated at residual {rho:.3e} > floor_tol {o.floor_tol:g}")
+                    return fail(f"stagnated at residual {rho:.3e} > floor_tol {o.floor_tol:g}" + self.noise_note(st))
                 force_D = True  # a reused tangent may be the culprit: refresh it first
             if it >= o.max_iter:
                 if rho <= o.floor_tol:

@@ -76,6 +76,7 @@ def test_noise_floor_above_floor_tol_cuts_back_then_fails():
     assert res.status == "failed"
     assert res.n_cutbacks == 3
     assert "stagnated" in res.message
+    assert "measures no noise" in res.message and "material.cells >= 2" in res.message
     assert len(res.steps) == 1  # only the initial state was accepted
 
 
@@ -111,6 +112,10 @@ def test_steps_within_the_measured_noise_are_accepted_at_the_noise():
     spec, problem, mat = _setup(steps=3, tol=1e-12, floor_tol=1e-12, max_cutbacks=1, noise_factor=0.0)
     off = solve(problem, Noisy(mat, 1e-7, seed=3, report_se=True), spec.solver)
     assert off.status == "failed" and "stagnated" in off.message
+    assert "acceptance at the noise off (noise_factor 0)" in off.message
+    small = spec.solver.model_copy(update={"noise_factor": 0.01})
+    under = solve(problem, Noisy(analytic_material(spec, problem.mesh.n_points), 1e-7, seed=3, report_se=True), small)
+    assert under.status == "failed" and "above noise_factor 0.01 x the noise residual" in under.message
     opts = spec.solver.model_copy(update={"noise_factor": 2.0})
     on = solve(problem, Noisy(analytic_material(spec, problem.mesh.n_points), 1e-7, seed=3, report_se=True), opts)
     assert on.finished
