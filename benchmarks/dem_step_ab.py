@@ -3,9 +3,9 @@
 One 400-disc sample prepared (Verlet + FIRE, the defaults), driven by 1e-3 and relaxed
 (FIRE), then 20000 Verlet drive steps: inner seconds and the final state's hash. Run it
 alternately from two checkouts, each with its own numba cache, after one untimed run each
-(the compile)::
+(the compile), with OLD the path of the other checkout::
 
-    for i in 1 2 3 4 5; do for d in ../old .; do
+    for i in 1 2 3 4 5; do for d in "$OLD" .; do
         NUMBA_CACHE_DIR=$d/.numba_cache PYTHONPATH=$d python3 benchmarks/dem_step_ab.py
     done; done
 

@@ -336,9 +336,9 @@ class SolverSpec(_Spec):
         ge=0.0,
         le=100.0,
         description="with an ensemble of cells per Gauss point "
-        "(material.cells > 1): a step is accepted once its residual is within this many "
-        "times the residual the standard error of P alone produces (recorded as accepted "
-        "at the noise); 0: never",
+        "(material.cells > 1): where Newton stagnates or reaches max_iter, a step is accepted "
+        "when its residual is within this many times the residual the standard error of P "
+        "alone produces (recorded as accepted at the noise); 0: never",
         json_schema_extra=_u("1"),
     )
     accept_tol: float | None = Field(
@@ -550,7 +550,7 @@ def reference_markdown() -> str:
         "print(reference_markdown(), end='')\" > docs/scene.md`; a test checks it is current). Scene files "
         "(TOML), `rvefarm run`, `rvefarm fem` and `POST /runs` (JSON) validate into the same model; unknown "
         "keys are refused, and every error names the field and its bound. `[material.dem]` takes DEM "
-        "parameters by their command-line names (docs/cli.md).",
+        "parameters by their command-line names (docs/dem.md, Commands).",
         "",
     ]
     return "\n".join(head + section(SceneSpec, "")) + "\n"

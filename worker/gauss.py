@@ -113,7 +113,7 @@ def _positive(name: str, value) -> float:
 
 # The paper's Gauss-point settings: GaussOptions' own defaults (the API, the stability study).
 # The FE2 scenes' defaults differ where the time / error front moved them (macro.spec.TangentSpec:
-# inertial numbers 1.5e-4 / 1.5e-5, FIRE 2.0 relaxations).
+# inertial numbers 1.5e-4 / 1.5e-5, FIRE 2.0 relaxations, tangent runs unrelaxed).
 PAPER_SETTINGS = {
     "method": "rate",
     "df": 0.01,
@@ -159,8 +159,9 @@ class GaussOptions:
         Local (Cundall) damping alpha in [0, 1) of the relaxation that ends every run (base and
         tangent runs alike; drives are never damped); 0: none.
     relax_fire : bool
-        FIRE velocity control (Bitzek et al. 2006, at the state's time step) in the same
-        relaxations; False: none.
+        FIRE 2.0 in the same relaxations (Guenole et al. 2020: velocity mixing with an adaptive
+        time step up to dt_max, back to the drive's step after it; worker.kernels.fire_relax);
+        False: none.
     fallback_direction : (2, 2) tuple of floats
         Loading direction used when the increment is about zero: the scene's loading direction,
         provided by the caller. Default: compression along yy, ((0, 0), (0, -1)). Stored

@@ -695,8 +695,9 @@ class _KeyLog(DaskExecutor):
 @pytest.mark.distributed
 def test_a_run_that_ends_lets_the_cluster_forget_its_tasks(tmp_path, inproc_client):
     """At its end a run releases the futures of its last step (their states are in the store):
-    the scheduler forgets every task of the run, and the executor keeps no callback of it. Until
-    2026-12-17 they stayed until the garbage collector broke the executor's cycle with the run."""
+    the scheduler forgets every task of the run, and the executor keeps no callback of it
+    (regression: they used to stay until the garbage collector broke the executor's cycle with
+    the run)."""
     store = RunStore(tmp_path / "store")
     ex = _KeyLog(inproc_client)
     spec = parse_scene(
