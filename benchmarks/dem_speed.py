@@ -68,6 +68,7 @@ Usage (one heavy process at a time; states and LAMMPS restarts are cached in --w
 from __future__ import annotations
 
 import argparse
+import inspect
 import json
 import math
 import os
@@ -280,8 +281,10 @@ def profile_ours(st: RVEState, nsteps: int = 5000, reps: int = 3):
     # when the kernels offer it (contact_forces_p / pair_damping), else the plain one
     if hasattr(K, "contact_forces_p") and hasattr(K, "pair_damping"):
         peta = K.pair_damping(st.pi, st.pj, st.mass, eta)
-        cf_call = lambda: K.contact_forces_p(*args, st.pi, st.pj, st.pn, pft, pfn, *tail, peta)  # noqa: E731
-        em_call = lambda: K.contact_forces_p(*args, e0, e0, e2, ef, ef, *tail, ef)  # noqa: E731
+        # the drives sum the sliding work (a one-entry accumulator); older kernels lack it
+        acc = (np.zeros(1),) if "acc" in inspect.signature(K.contact_forces_p.py_func).parameters else ()
+        cf_call = lambda: K.contact_forces_p(*args, st.pi, st.pj, st.pn, pft, pfn, *tail, peta, *acc)  # noqa: E731
+        em_call = lambda: K.contact_forces_p(*args, e0, e0, e2, ef, ef, *tail, ef, *acc)  # noqa: E731
         kernel = "contact_forces_p"
     else:
         cf_call = lambda: K.contact_forces(*args, st.pi, st.pj, st.pn, pft, pfn, *tail)  # noqa: E731
