@@ -162,7 +162,13 @@ def wrap(s, pi, pj, pn):
 def build_pairs(s, radius, h, skin):
     """All pairs (i < j, image n) with |h (s_j + n - s_i)| < r_i + r_j + skin, sorted by (i, j, n).
 
-    ``s`` must be wrapped into [0, 1). Uses cell lists in reduced coordinates.
+    ``s`` must be wrapped into [0, 1). Uses cell lists in reduced coordinates: the bins are at
+    least cut = 2 r_max + skin wide in real space (perpendicular widths), so a pair within cut
+    lies in neighbouring bins. With three or more bins along both axes the neighbour bin's
+    wrap gives the one image to test (a cell wider than 2 cut has at most one image of j within
+    cut of i: two differ by a lattice vector, at least the smaller width long). With fewer, the
+    nine images around the nearest reduced one are tested. Both ways compute the distance with
+    the same arithmetic, u = (d + n) + e, so they find the same pairs.
     """
     n = s.shape[0]
     rmax = 0.0
@@ -193,6 +199,7 @@ def build_pairs(s, radius, h, skin):
     # unique neighbour offsets per axis (fewer than 3 bins would visit a bin twice)
     off1 = np.array([-1, 0, 1]) if nb1 >= 3 else (np.array([0, 1]) if nb1 == 2 else np.array([0]))
     off2 = np.array([-1, 0, 1]) if nb2 >= 3 else (np.array([0, 1]) if nb2 == 2 else np.array([0]))
+    one_image = nb1 >= 3 and nb2 >= 3
     cap = 8 * n + 16
     ti = np.empty(cap, dtype=np.int64)
     tj = np.empty(cap, dtype=np.int64)
@@ -204,8 +211,10 @@ def build_pairs(s, radius, h, skin):
         b2 = b % nb2
         for o1 in off1:
             c1 = (b1 + o1) % nb1
+            w0 = (b1 + o1 - c1) // nb1  # the image the bin's wrap gives: -1, 0 or 1
             for o2 in off2:
                 c2 = (b2 + o2) % nb2
+                w1 = (b2 + o2 - c2) // nb2
                 cb = c1 * nb2 + c2
                 for q in range(count[cb], count[cb + 1]):
                     j = order[q]
@@ -216,8 +225,13 @@ def build_pairs(s, radius, h, skin):
                     n0 = -np.floor(d0 + 0.5)
                     n1 = -np.floor(d1 + 0.5)
                     rc = radius[i] + radius[j] + skin
-                    for e0 in range(-1, 2):
-                        for e1 in range(-1, 2):
+                    lo0, hi0, lo1, hi1 = -1, 2, -1, 2
+                    if one_image:
+                        lo0 = w0 - np.int64(n0)
+                        lo1 = w1 - np.int64(n1)
+                        hi0, hi1 = lo0 + 1, lo1 + 1
+                    for e0 in range(lo0, hi0):
+                        for e1 in range(lo1, hi1):
                             u0 = d0 + n0 + e0
                             u1 = d1 + n1 + e1
                             lx = h[0, 0] * u0 + h[0, 1] * u1

@@ -91,6 +91,47 @@ def test_rigid_rotation_rotates_stress(prepared):
     np.testing.assert_allclose(s1, R @ s0 @ R.T, rtol=0, atol=1e-10 * np.abs(s0).max())
 
 
+def _pairs_brute(s, radius, h, skin):
+    """Every (i < j, image n in [-2, 2]^2) within r_i + r_j + skin, by brute force, sorted."""
+    out = []
+    for i in range(len(s)):
+        for j in range(i + 1, len(s)):
+            rc = radius[i] + radius[j] + skin
+            for n0 in range(-2, 3):
+                for n1 in range(-2, 3):
+                    d = h @ (s[j] + (n0, n1) - s[i])
+                    if d @ d < rc * rc:
+                        out.append((i, j, n0, n1))
+    return sorted(out)
+
+
+@pytest.mark.parametrize(
+    "n, tilt, aspect",
+    [(60, 0.0, 1.0), (150, 0.45, 1.3), (150, -0.55, 0.7), (12, 0.3, 1.0), (40, 0.5, 2.5)],
+)
+def test_pair_list_is_every_pair_within_the_cutoff(n, tilt, aspect):
+    """build_pairs against brute force over 25 images, on sheared and stretched cells: three or
+    more bins per axis (one image per neighbour bin) and fewer (nine images per candidate; the
+    12-disc cell and the long thin one have 2 bins along an axis)."""
+    rng = np.random.default_rng(n)
+    L = 2.0 * np.sqrt(n)
+    h = np.array([[L / aspect, tilt * L], [0.05 * L / aspect, aspect * L]])  # area about L^2
+    radius = rng.uniform(0.6, 1.2, n)
+    s = rng.random((n, 2))
+    skin = 0.3
+    w1, w2 = K._perp_widths(h)
+    cut = 2 * radius.max() + skin
+    nbins = (int(w1 // cut), int(w2 // cut))
+    pi, pj, pn = K.build_pairs(s, radius, h, skin)
+    got = [(int(a), int(b), int(c), int(d)) for a, b, (c, d) in zip(pi, pj, pn)]
+    assert got == _pairs_brute(s, radius, h, skin)
+    assert len(got) > n  # a dense enough cloud that the lists are not trivially empty
+    if n == 12 or aspect > 2:
+        assert min(nbins) < 3
+    else:
+        assert min(nbins) >= 3
+
+
 def test_cell_reduction_changes_no_force(prepared):
     # a sheared cell (tilt 0.8) and its Lees-Edwards reduced twin carry the same forces
     st = prepared(100)
