@@ -12,6 +12,13 @@ along F = diag(1 + 0.4 e, 1 - e), each evaluated twice (the predictor's trial an
 run (drive + relaxation) and of the five tangent runs, and the wall time; at the end the median
 wall time per evaluation over ``--repeats`` repeats of the whole sequence (the DEM steps are the
 same in every repeat).
+
+    ... point_cost.py --from-run RUN_ID --store DIR [--slot S] [--steps 4]
+
+starts instead from a stored run's last checkpoint: the committed state of slot S (point g, cell
+c at g cells + c) and its committed F, at the run's own Gauss-point options, and goes on along
+the run's last increment (F_c + k (F_c - F_prev), k = 1..steps), each step evaluated twice as
+above. Past the peak this gives what an evaluation costs where the run spends its time.
 """
 
 from __future__ import annotations
@@ -42,19 +49,29 @@ def main(argv=None) -> int:
     ap.add_argument("--steps", type=int, default=4)
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="a scene key, TOML value")
+    ap.add_argument("--from-run", metavar="RUN_ID", help="start from this stored run's last checkpoint")
+    ap.add_argument("--store", help="the run store of --from-run")
+    ap.add_argument("--slot", type=int, default=0, help="with --from-run: the slot (point g, cell c: g cells + c)")
     args = ap.parse_args(argv)
-    d = tomllib.loads(Path(args.scene).read_text())
-    for kv in args.set:
-        set_option(d, kv)
-    spec = parse_scene(d, source=args.scene)
+    if args.from_run:
+        if not args.store:
+            ap.error("--from-run needs --store")
+        if args.set:
+            ap.error("--from-run takes the run's own options: no --set")
+        spec, S0, F0, dF = _from_run(args.store, args.from_run, args.slot)
+    else:
+        d = tomllib.loads(Path(args.scene).read_text())
+        for kv in args.set:
+            set_option(d, kv)
+        spec = parse_scene(d, source=args.scene)
+        S0, _ = rve.prepare(dem_params(spec))
+        F0, dF = np.eye(2), np.diag([0.4e-3, -1e-3])
     opts = gauss_options(spec)
-    S0, _ = rve.prepare(dem_params(spec))
     walls, rows = [], []
     for rep in range(args.repeats):
-        S, Fc = S0, np.eye(2)
+        S, Fc = S0, F0
         for step in range(1, args.steps + 1):
-            e = 1e-3 * step
-            F1 = np.diag([1 + 0.4 * e, 1 - e])
+            F1 = F0 + step * dF
             for k, F in enumerate((F1, F1 + np.diag([2e-5, 1e-5]))):
                 t0 = time.perf_counter()
                 g = gauss.evaluate_point("dem", S, Fc, F, opts)
@@ -76,7 +93,8 @@ def main(argv=None) -> int:
                     print(json.dumps(rows[-1]), flush=True)
             S, Fc = g.state, F  # commit the correction
     out = {
-        "scene": args.scene,
+        "scene": args.from_run or args.scene,
+        "slot": args.slot if args.from_run else None,
         "set": args.set,
         "options": dataclasses.asdict(opts),
         "evaluations": len(rows),
@@ -87,6 +105,26 @@ def main(argv=None) -> int:
     }
     print(json.dumps(out, indent=1))
     return 0
+
+
+def _from_run(store_url: str, run_id: str, slot: int):
+    """(spec, committed state of ``slot``, its committed F, the run's last increment of F)."""
+    from services.store import RunStore
+    from worker.state import RVEState
+
+    store = RunStore(store_url)
+    spec = parse_scene(store.spec(run_id), source=run_id)  # the stored run's meaning of absent keys
+    got = store.read_checkpoint(run_id)
+    if got is None:
+        raise SystemExit(f"--from-run: {run_id} has no checkpoint in {store_url}")
+    step, arrays, attrs = got
+    keys = attrs["committed_keys"]
+    if not 0 <= slot < len(keys):
+        raise SystemExit(f"--slot: must be in [0, {len(keys) - 1}] for {run_id}, got {slot}")
+    g = slot // spec.material.cells
+    Fc, Fp = np.asarray(arrays["mat_F_committed"][g]), np.asarray(arrays["mat_F_prev"][g])
+    print(json.dumps({"run": run_id, "checkpoint_record": step, "slot": slot, "F_committed": Fc.tolist()}))
+    return spec, RVEState.from_dict(store.get_state(keys[slot])), Fc, Fc - Fp
 
 
 if __name__ == "__main__":
