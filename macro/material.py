@@ -98,6 +98,8 @@ class Material(Protocol):
 
     # Optional: ``recorded_tangent(index) -> (n_points, 2, 2, 2, 2) or None``, the tangent to record
     # (det Q) at committed step ``index`` when it is not the Newton operator's (macro.solver).
+    # Optional: ``grow() -> bool``, a larger ensemble of cells per point, its states at the
+    # committed ones; called when a step fails after its cut-backs (macro.solver).
 
 
 def _check_F(F: np.ndarray, n_points: int) -> np.ndarray:

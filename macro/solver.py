@@ -31,7 +31,8 @@ vectors, so the prestress sets the scale from step 0 on). A step (lambda_n -> la
    ``failed``, outputs so far kept), unless ``accept_tol`` is set and one of the step's attempts
    had an iterate at residual <= accept_tol: the one that got furthest is then committed at that
    iterate (``accepted_by = "forced"``, counted in ``n_forced``) and the next step starts from
-   the nominal increment.
+   the nominal increment. Before forcing or failing, a material that can grow its ensemble of
+   cells (``grow()``, optional) does so, and the step is tried again from the nominal increment.
 
 Tangent reuse (modified Newton, ``tangent_reuse = m > 0``): a D serves up to m + 1 solves,
 across iterations and steps (the predictor counts as a solve) before the material is asked for a
@@ -553,6 +554,21 @@ class _LoadStepper:
         if p.cut_run <= opts.max_cutbacks:
             p.dlam *= opts.cutback_factor
             p.easy = 0
+            return None
+        grow = getattr(self.material, "grow", None)
+        if grow is not None and grow():
+            # a larger ensemble (macro.material: optional ``grow``): the step again, from the
+            # nominal increment; its noise is measured from here on
+            log.warning(
+                "%s: step from load factor %.6g failed after %d cut-backs (%s): the material grew its "
+                "ensemble; trying the step again",
+                self.problem.name,
+                p.lam,
+                opts.max_cutbacks,
+                att.reason,
+            )
+            p.cut_run, p.dlam, p.easy = 0, min(self.dlam_nom, 1.0 - p.lam), 0
+            self.tried = []
             return None
         forced = _forced(self.nw, self.tried, opts.accept_tol)
         if forced is None:

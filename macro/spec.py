@@ -118,6 +118,16 @@ class MaterialSpec(_Spec):
         "standard error of P the noise the solver accepts steps at",
         json_schema_extra=_u("1"),
     )
+    cells_max: int | None = Field(
+        2,
+        ge=1,
+        le=64,
+        description="cells per Gauss point the run may grow to: a step that still fails after its "
+        "cut-backs adds a cell to every point (seeds seed + c; per-point samples seed + n c + g for "
+        "the added cell c of point g, n points), driven along the committed path, and is tried "
+        "again from its nominal increment; at or below cells, or null: never",
+        json_schema_extra=_u("1"),
+    )
 
 
 class TangentSpec(_Spec):
@@ -403,7 +413,7 @@ class SceneSpec(_Spec):
 
 # keys a stored run's scene lacks when it was created before they existed, at the value the run
 # meant then (a stored scene is the whole spec, every key written, so a missing key is an old run's)
-STORED_ABSENT_AS = {("tangent", "relax_tangent_runs"): True}
+STORED_ABSENT_AS = {("tangent", "relax_tangent_runs"): True, ("material", "cells_max"): None}
 
 
 def stored_scene(d: dict) -> dict:

@@ -210,11 +210,14 @@ def cell_checkpoint(store, run_id: str, step: int | None) -> tuple[int, list[str
             f"--step {step}: the cells' states are stored at the checkpointed steps only: {steps} "
             "(farm.checkpoint_every)"
         )
-    _, _, cattrs = store.read_checkpoint(run_id, step)
+    _, arrays, cattrs = store.read_checkpoint(run_id, step)
     keys = cattrs.get("committed_keys")
     if not keys:
         raise ValueError(f"run {run_id}: its material has no DEM cells")
-    cells = int(json.loads(store.run_attrs(run_id)["spec"])["material"].get("cells", 1))
+    if "mat_F_committed" in arrays:  # one committed F per point: an ensemble that grew has more cells
+        cells = len(keys) // int(arrays["mat_F_committed"].shape[0])
+    else:
+        cells = int(json.loads(store.run_attrs(run_id)["spec"])["material"].get("cells", 1))
     return step, list(keys), cells
 
 

@@ -39,6 +39,7 @@ from worker import acoustic, gauss
 from worker.catalog import LOADING_DIRECTION, TESTS
 
 from .executor import SchedulerLost, SerialExecutor, lost_scheduler
+from .keys import grid_F
 from .material import FarmMaterial
 from .store import OrderedWriter, RunStore, hash_arrays
 
@@ -121,8 +122,21 @@ def cell_seeds(spec: SceneSpec, seed: int, n_points: int) -> list[int]:
     return [seed + M * g + c for g in range(n_points) for c in range(M)]
 
 
-def farm_material(spec: SceneSpec, executor, store_url: str, keys: list[str], **kw) -> FarmMaterial:
-    """The scene's farmed DEM material on ``keys`` (one committed state per slot)."""
+def grown_seeds(spec: SceneSpec, seed: int, n_points: int, cell: int) -> list[int]:
+    """The sample seed of cell ``cell`` (>= material.cells) of every point when an ensemble grows
+    (material.cells_max): seed + cell for shared samples, seed + n_points cell + g for per-point
+    ones; neither collides with a seed of :func:`cell_seeds` (those of per-point samples are below
+    seed + n_points cells)."""
+    if spec.material.samples == "shared":
+        return [seed + cell] * n_points
+    return [seed + n_points * cell + g for g in range(n_points)]
+
+
+def farm_material(
+    spec: SceneSpec, executor, store_url: str, keys: list[str], cells: int | None = None, **kw
+) -> FarmMaterial:
+    """The scene's farmed DEM material on ``keys`` (one committed state per slot; ``cells`` per
+    point, default material.cells: a resume after a growth has more)."""
     t = spec.tangent
     return FarmMaterial(
         executor,
@@ -132,9 +146,10 @@ def farm_material(spec: SceneSpec, executor, store_url: str, keys: list[str], **
         gauss_options(spec),
         spec.farm.f_grid,
         spec.farm.merge_tol,
-        cells=spec.material.cells,
+        cells=spec.material.cells if cells is None else cells,
         newton=t.newton,
         detq_every=t.detq_every,
+        cells_max=spec.material.cells_max,
         **kw,
     )
 
@@ -515,12 +530,24 @@ class _SceneRun:
         their parameters) and copied with the run's DEM parameters."""
         if not self.dem:
             return
-        spec, store, attrs = self.spec, self.store, self.attrs
+        spec, attrs = self.spec, self.attrs
         params = self.params = dem_params(spec)
         if "samples" in attrs:
             self.sample_keys = list(attrs["samples"])
             return
         seeds = cell_seeds(spec, params.seed, self.n)
+        run_keys, by_seed = self.prepare_seeds(seeds)
+        self.sample_keys = [run_keys[s] for s in seeds]
+        self.commit_attrs(
+            samples=self.sample_keys,
+            prep_dem_steps=sum(r["dem_steps"] for r in by_seed.values()),
+            preparation={str(s): {k: v for k, v in r.items() if k != "state_key"} for s, r in by_seed.items()},
+        )
+
+    def prepare_seeds(self, seeds: list[int]) -> tuple[dict, dict]:
+        """The run's copies of the samples of ``seeds`` (prepared, or found prepared in the store):
+        ({seed: state key}, {seed: preparation summary})."""
+        store, params = self.store, self.params
         uniq = sorted(set(seeds))
         from .executor import Job
 
@@ -545,12 +572,25 @@ class _SceneRun:
                 log.warning("sample seed %d: preparation ended at R = %.3g", s, r["residual"])
         # the run's copies of the prepared samples, with the run's DEM parameters
         run_keys = {s: run_sample(store, by_seed[s]["state_key"], params.replace(seed=s)) for s in uniq}
-        self.sample_keys = [run_keys[s] for s in seeds]
+        return run_keys, by_seed
+
+    def grow_samples(self, cells: int) -> list[list[str]]:
+        """Per point, the sample keys of the cells an ensemble grown to ``cells`` adds (one);
+        their preparation's DEM steps count with the run's (``prep_dem_steps``)."""
+        attrs = self.store.run_attrs(self.run_id)
+        seeds = grown_seeds(self.spec, self.params.seed, self.n, cells - 1)
+        run_keys, by_seed = self.prepare_seeds(seeds)
+        prep = dict(attrs.get("preparation") or {})
+        fresh = {str(s): {k: v for k, v in r.items() if k != "state_key"} for s, r in by_seed.items()}
         self.commit_attrs(
-            samples=self.sample_keys,
-            prep_dem_steps=sum(r["dem_steps"] for r in by_seed.values()),
-            preparation={str(s): {k: v for k, v in r.items() if k != "state_key"} for s, r in by_seed.items()},
+            prep_dem_steps=int(attrs.get("prep_dem_steps", 0)) + sum(r["dem_steps"] for r in by_seed.values()),
+            preparation={**prep, **fresh},
         )
+        return [[run_keys[s]] for s in seeds]
+
+    def on_grow(self) -> None:
+        """The ensemble grew: recorded with the run (``ensemble_growth``)."""
+        self.commit_attrs(ensemble_growth=json.dumps(self.mat.grown))
 
     def start_twin(self) -> None:
         """The direct-DEM twin on the first sample, in the background (unless stored already)."""
@@ -586,16 +626,23 @@ class _SceneRun:
             material = analytic_material(spec, self.n)
         elif cp is not None:
             _, arrays, cattrs = cp
+            keys = cattrs["committed_keys"]
+            n_rec = int(cattrs["scalars"]["n_records"])
+            F_hist = store.history(run_id, "F")
             material = farm_material(
                 spec,
                 self.executor,
                 store.url,
-                cattrs["committed_keys"],
+                keys,
+                cells=len(keys) // self.n,  # more than material.cells after a growth
                 F_committed=arrays["mat_F_committed"],
                 F_prev=arrays["mat_F_prev"],
+                new_samples=self.grow_samples,
+                F_path=[grid_F(F, spec.farm.f_grid) for F in F_hist[:n_rec]],
             )
+            material.grown = json.loads(store.run_attrs(run_id).get("ensemble_growth", "[]"))
         else:
-            material = farm_material(spec, self.executor, store.url, self.sample_keys)
+            material = farm_material(spec, self.executor, store.url, self.sample_keys, new_samples=self.grow_samples)
         resume_dict = None
         if cp is not None:
             _, arrays, cattrs = cp
@@ -819,6 +866,13 @@ class _Watch:
     def recorded_tangent(self, index):
         return self.inner.recorded_tangent(index)
 
+    def grow(self):
+        grow = getattr(self.inner, "grow", None)
+        ok = grow is not None and grow()
+        if ok:
+            self.run.on_grow()
+        return ok
+
 
 def _fenced(fence: Fence, run_id: str, fn, *args, **kw):
     """``fn(*args, **kw)`` on the run's writer, inside the fence's guard (its check passed, the
@@ -901,7 +955,10 @@ def noise_history(h: dict) -> dict | None:
     if "P_se" not in h or "noise_residual" not in h:
         return None
     se = np.asarray(h["P_se"], dtype=np.float64)
-    mean_se = np.nanmean(np.max(np.abs(se.reshape(se.shape[0], se.shape[1], -1)), axis=2), axis=1)
+    per_point = np.max(np.abs(se.reshape(se.shape[0], se.shape[1], -1)), axis=2)
+    measured = ~np.all(np.isnan(per_point), axis=1)  # the rows of a run's one-cell steps have none
+    mean_se = np.full(se.shape[0], np.nan)
+    mean_se[measured] = np.nanmean(per_point[measured], axis=1)
     res = np.asarray(h["noise_residual"], dtype=np.float64)
     return {
         "mean_se": [None if math.isnan(x) else float(x) for x in mean_se],
@@ -965,6 +1022,7 @@ def build_result(store: RunStore, run_id: str, spec: SceneSpec, twin: dict | Non
             "final_flush_s": float(attrs.get("final_flush_s", 0.0)),
         },
         "samples": attrs.get("preparation"),
+        "ensemble_growth": json.loads(attrs.get("ensemble_growth", "[]")),
         "store_bytes": attrs.get("store_bytes"),
         "solver_changes": attrs.get("solver_changes", []),
         "store_bytes_per_step": h["store_bytes"].tolist() if "store_bytes" in h else None,

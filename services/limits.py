@@ -68,7 +68,14 @@ BOUNDS: tuple[Bound, ...] = (
         16,
         "max",
         "bound on material.cells",
-        (Checked(("material", "cells"), "material.cells (DEM cells per Gauss point)", lambda s, p: s.material.cells),),
+        (
+            Checked(("material", "cells"), "material.cells (DEM cells per Gauss point)", lambda s, p: s.material.cells),
+            Checked(
+                ("material", "cells_max"),
+                "material.cells_max (the cells an ensemble may grow to)",
+                lambda s, p: s.material.cells_max,
+            ),
+        ),
     ),
     Bound(
         "max_prep_steps",

@@ -24,6 +24,13 @@ task chain and stored state. P and D are the means over the cells (computed as
 x_0 + sum(x_c - x_0) / M, so M identical cells give the single cell's bits), and the standard
 error of P (the sample standard deviation over sqrt(M)) comes with every response.
 
+Growth (``cells_max``): :meth:`grow` adds a cell to every point when the solver cannot get a step
+through (a single cell's stress jump past the peak). Each added cell's sample is driven along the
+committed path, one base run per committed step to the F that step committed, from the sample
+(step 0 at F = I) on: the state a cell of the ensemble would hold had it been there from the
+start on the same path. The slots are laid out anew (point g, cell c at g M + c) and the step is
+tried again.
+
 Jobs: two slots share a job when their committed states have the same key and their gridded
 trial F (and, for the tangent, their previous F) are equal, or, with ``merge_tol > 0``, agree
 within it (the later slot then runs at the first one's F: the error this introduces is at most
@@ -127,6 +134,9 @@ class FarmMaterial:
         cells: int = 1,
         newton: str | None = None,
         detq_every: int = 1,
+        cells_max: int | None = None,
+        new_samples=None,
+        F_path=None,
     ):
         if not isinstance(cells, int) or cells < 1 or len(committed_keys) % cells:
             raise ValueError(
@@ -180,6 +190,13 @@ class FarmMaterial:
         self.farm_call_s = 0.0  # time the driver waited for the farm (submit to last result)
         self.last_info: dict = {}
         self.last_tangent_info: dict = {}
+        # growth: the largest ensemble, the callable that gives the sample keys of added cells
+        # (new_samples(cells) -> per point, the keys of cells len(current)..cells - 1), and the
+        # committed F of every point at every committed step so far (gridded, as evaluated)
+        self.cells_max = cells if cells_max is None else max(cells, int(cells_max))
+        self.new_samples = new_samples
+        self.F_path: list[np.ndarray] = [np.array(f, dtype=np.float64) for f in (F_path or [])]
+        self.grown: list[dict] = []
 
     def _count_point_steps(self, res: dict, slot_keys: list[list[str]]) -> None:
         """Add the DEM steps of the tasks the last farm call ran to the points whose slots use them."""
@@ -369,6 +386,7 @@ class FarmMaterial:
             raise RuntimeError("commit() without a preceding evaluate()")
         self.F_prev = self.F_committed
         self.F_committed = self._trial_F.copy()
+        self.F_path.append(self.F_committed.copy())
         self.committed_keys = list(self._trial_keys)
         self.committed_bkeys = list(self._trial_bkeys)
         self._committed_D = self._trial_D
@@ -416,6 +434,71 @@ class FarmMaterial:
         _, D, _, tinfo = self._combine(plans, bkeys, tkeys, res, True)
         self.last_tangent_info = tinfo
         return D
+
+    def grow(self) -> bool:
+        """Adds one cell to every Gauss point (up to ``cells_max``), its state driven along the
+        committed path; False when the ensemble is at its largest or cannot grow here."""
+        if self.cells >= self.cells_max or self.new_samples is None or not self.F_path:
+            return False
+        M, M2 = self.cells, self.cells + 1
+        samples = self.new_samples(M2)  # per point: the sample keys of cells M..M2-1
+        jobs, last, chains = [], [], []
+        for g in range(self.n_points):
+            for key in samples[g]:
+                src, start_key, keys = key, key, []
+                for F in self.F_path:
+                    Fg = np.array(F[g])
+                    bkey = task_key("base", self.model, start_key, F_trial=Fg, opts=self.base_kw)
+                    jobs.append(
+                        Job(
+                            bkey,
+                            tasks.base_run_task,
+                            (self.store_url, self.model, src, Fg, self.opts_kw),
+                            priority=1,
+                            gather=False,
+                        )
+                    )
+                    jobs.append(Job(_summary_key(bkey), tasks.summary_task, (Dep(bkey),), priority=1, counted=False))
+                    keys.append(bkey)
+                    src, start_key = Dep(bkey), bkey
+                last.append(keys[-1])
+                chains.append(keys)
+        t_call = time.perf_counter()
+        res = self.executor.run(jobs)
+        self.farm_call_s += time.perf_counter() - t_call
+        bad = [k for keys in chains for k in keys if not res[_summary_key(k)]["converged"]]
+        ran = set(self.executor.last_new)
+        steps = 0
+        for c, keys in enumerate(chains):  # chains run per point, M2 - M of them each
+            new = [res[_summary_key(k)] for k in keys if k in ran]
+            s = sum(int(r.get("dem_steps", 0)) for r in new)
+            self.dem_steps_points[c // (M2 - M)] += s
+            steps += s
+            self.task_time_s += sum(float(r.get("wall_time_s", 0.0)) for r in new)
+            self.task_total_s += sum(float(r.get("task_total_s", 0.0)) for r in new)
+        self.dem_steps += steps
+        # the slots anew: point g, cell c at g M2 + c
+        keys, bkeys, it = [], [], iter(zip(last, chains))
+        for g in range(self.n_points):
+            keys += self.committed_keys[g * M : (g + 1) * M]
+            bkeys += self.committed_bkeys[g * M : (g + 1) * M]
+            for _ in range(M2 - M):
+                b, _ = next(it)
+                keys.append(res[_summary_key(b)]["state_key"])
+                bkeys.append(b)
+        self.committed_keys, self.committed_bkeys = keys, bkeys
+        self.cells, self.n_slots = M2, self.n_points * M2
+        self._trial_keys = None
+        self.executor.release(keep={b for b in bkeys if b is not None})
+        self.grown.append({"cells": M2, "record": len(self.F_path) - 1, "dem_steps": steps, "not_converged": len(bad)})
+        log.info(
+            "ensemble grown to %d cells per point: %d replay runs along %d committed steps, %d DEM steps",
+            M2,
+            len(last) * len(self.F_path),
+            len(self.F_path),
+            steps,
+        )
+        return True
 
     def flush(self) -> None:
         """Writes the committed states that are not in the store yet (by the workers holding
