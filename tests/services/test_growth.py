@@ -14,7 +14,7 @@ from services.material import FarmMaterial
 from services.store import RunStore
 from worker import gauss, standin
 
-from .test_farm import scene
+from .test_farm import _interrupted_after, scene
 
 PATH = [np.diag([1.0 + 0.4e-3 * k, 1.0 - 1e-3 * k]) for k in range(4)]
 
@@ -162,16 +162,7 @@ def test_a_run_grows_its_ensemble_records_it_and_resumes_after_it_to_the_same_bi
     assert cells == 2 and len(keys) == 8
 
     store = RunStore(tmp_path / "store")
-    seen = []
-    with pytest.raises(fe2.Cancelled):  # stop after record 2, past the growth
-        fe2.run_scene(
-            spec,
-            store,
-            "r",
-            executor=SerialExecutor(),
-            progress=lambda p: seen.append(p.step),
-            should_stop=lambda: bool(seen) and seen[-1] >= 2,
-        )
+    _interrupted_after(spec, store, 2)  # past the growth
     assert json.loads(store.run_attrs("r")["ensemble_growth"])[0]["cells"] == 2
     doc = fe2.run_scene(None, store, "r", executor=SerialExecutor(), resume=True)
     assert doc["curves"] == ref["curves"] and doc["newton"] == ref["newton"]
