@@ -640,7 +640,9 @@ class _SceneRun:
                 new_samples=self.grow_samples,
                 F_path=[grid_F(F, spec.farm.f_grid) for F in F_hist[:n_rec]],
             )
-            material.grown = json.loads(store.run_attrs(run_id).get("ensemble_growth", "[]"))
+            # the growths the checkpoint's states include (one recorded after it is made again)
+            grown = json.loads(store.run_attrs(run_id).get("ensemble_growth", "[]"))
+            material.grown = [g for g in grown if g["cells"] <= material.cells]
         else:
             material = farm_material(spec, self.executor, store.url, self.sample_keys, new_samples=self.grow_samples)
         resume_dict = None
