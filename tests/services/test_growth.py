@@ -169,6 +169,18 @@ def test_a_run_grows_its_ensemble_records_it_and_resumes_after_it_to_the_same_bi
     assert doc["noise"] == ref["noise"] and doc["dem_steps"] == ref["dem_steps"]
     assert doc["ensemble_growth"] == growth
 
+    # stopped right after the growth, before any checkpoint holds the added cells: the resume
+    # starts from one cell, grows again at the same step, and lists the growth once
+    early = RunStore(tmp_path / "early")
+    with pytest.raises(fe2.Cancelled):
+        fe2.run_scene(
+            spec, early, "r", executor=SerialExecutor(), should_stop=lambda: "ensemble_growth" in early.run_attrs("r")
+        )
+    assert len(early.read_checkpoint("r")[2]["committed_keys"]) == 4  # one cell per point
+    again = fe2.run_scene(None, early, "r", executor=SerialExecutor(), resume=True)
+    assert again["curves"] == ref["curves"] and again["noise"] == ref["noise"]
+    assert again["ensemble_growth"] == growth
+
 
 def test_cells_max_at_or_below_cells_means_no_growth(tmp_path):
     assert parse_scene(scene()).material.cells_max == 2
