@@ -567,7 +567,7 @@ class _LoadStepper:
                 opts.max_cutbacks,
                 att.reason,
             )
-            p.cut_run, p.dlam, p.easy = 0, min(self.dlam_nom, 1.0 - p.lam), 0
+            p.cut_run, p.dlam, p.easy = 0, self.dlam_nom, 0  # advance() clips it to the end
             self.tried = []
             return None
         forced = _forced(self.nw, self.tried, opts.accept_tol)

@@ -574,8 +574,8 @@ class _SceneRun:
         run_keys = {s: run_sample(store, by_seed[s]["state_key"], params.replace(seed=s)) for s in uniq}
         return run_keys, by_seed
 
-    def grow_samples(self, cells: int) -> list[list[str]]:
-        """Per point, the sample keys of the cells an ensemble grown to ``cells`` adds (one);
+    def grow_samples(self, cells: int) -> list[str]:
+        """Per point, the sample key of the cell an ensemble grown to ``cells`` adds;
         their preparation's DEM steps count with the run's (``prep_dem_steps``)."""
         attrs = self.store.run_attrs(self.run_id)
         seeds = grown_seeds(self.spec, self.params.seed, self.n, cells - 1)
@@ -586,7 +586,7 @@ class _SceneRun:
             prep_dem_steps=int(attrs.get("prep_dem_steps", 0)) + sum(r["dem_steps"] for r in by_seed.values()),
             preparation={**prep, **fresh},
         )
-        return [[run_keys[s]] for s in seeds]
+        return [run_keys[s] for s in seeds]
 
     def on_grow(self) -> None:
         """The ensemble grew: recorded with the run (``ensemble_growth``)."""

@@ -190,8 +190,8 @@ class FarmMaterial:
         self.farm_call_s = 0.0  # time the driver waited for the farm (submit to last result)
         self.last_info: dict = {}
         self.last_tangent_info: dict = {}
-        # growth: the largest ensemble, the callable that gives the sample keys of added cells
-        # (new_samples(cells) -> per point, the keys of cells len(current)..cells - 1), and the
+        # growth: the largest ensemble, the callable that gives the sample keys of an added cell
+        # (new_samples(cells) -> per point, the key of the sample of its cell cells - 1), and the
         # committed F of every point at every committed step so far (gridded, as evaluated)
         self.cells_max = cells if cells_max is None else max(cells, int(cells_max))
         self.new_samples = new_samples
@@ -256,6 +256,18 @@ class FarmMaterial:
             keys[r.label] = key
         return jobs, keys
 
+    def _base_job(self, start_key: str, source, F_use: np.ndarray) -> Job:
+        """The base run from the state ``source`` (a store key or a Dep) known by ``start_key``,
+        to ``F_use``: its result stays on the worker (the trial state B)."""
+        bkey = task_key("base", self.model, start_key, F_trial=F_use, opts=self.base_kw)
+        return Job(
+            bkey,
+            tasks.base_run_task,
+            (self.store_url, self.model, source, F_use, self.opts_kw),
+            priority=1,
+            gather=False,
+        )
+
     def _point_jobs(self, s: int, F_use: np.ndarray, need_tangent: bool):
         """A slot's jobs: (plan, base key, jobs, {label: key}, key of the job whose result holds
         the base result's small part: the first tangent job, which carries it as ``"base"``, or the
@@ -263,18 +275,10 @@ class FarmMaterial:
         ck = self.committed_keys[s]
         Fp = self.F_committed[self._point(s)]  # F_n: the rate tangent follows F_{n+1} - F_n
         p = gauss.plan(Fp, F_use, self.newton_opts, need_tangent)
-        bkey = task_key("base", self.model, ck, F_trial=F_use, opts=self.base_kw)
         # base runs first: every point's chain is started before any tangent run, so an
         # iteration does not end waiting for a late base run and its five dependants
-        jobs = [
-            Job(
-                bkey,
-                tasks.base_run_task,
-                (self.store_url, self.model, self._source(s), F_use, self.opts_kw),
-                priority=1,
-                gather=False,
-            )
-        ]
+        jobs = [self._base_job(ck, self._source(s), F_use)]
+        bkey = jobs[0].key
         # the caller gets the base result's small part from the first tangent task that depends on
         # the base run, which carries it; without one, from a summary task (one task per point
         # less: each costs a few ms of scheduling, against 50-250 ms of DEM work per task)
@@ -441,51 +445,38 @@ class FarmMaterial:
         if self.cells >= self.cells_max or self.new_samples is None or not self.F_path:
             return False
         M, M2 = self.cells, self.cells + 1
-        samples = self.new_samples(M2)  # per point: the sample keys of cells M..M2-1
-        jobs, last, chains = [], [], []
+        samples = self.new_samples(M2)  # per point: the sample key of its added cell
+        jobs, chains = [], []  # chains[g]: the base-job keys of point g's added cell, in path order
         for g in range(self.n_points):
-            for key in samples[g]:
-                src, start_key, keys = key, key, []
-                for F in self.F_path:
-                    Fg = np.array(F[g])
-                    bkey = task_key("base", self.model, start_key, F_trial=Fg, opts=self.base_kw)
-                    jobs.append(
-                        Job(
-                            bkey,
-                            tasks.base_run_task,
-                            (self.store_url, self.model, src, Fg, self.opts_kw),
-                            priority=1,
-                            gather=False,
-                        )
-                    )
-                    jobs.append(Job(_summary_key(bkey), tasks.summary_task, (Dep(bkey),), priority=1, counted=False))
-                    keys.append(bkey)
-                    src, start_key = Dep(bkey), bkey
-                last.append(keys[-1])
-                chains.append(keys)
+            src, start_key, keys = samples[g], samples[g], []
+            for F in self.F_path:
+                job = self._base_job(start_key, src, np.array(F[g]))
+                jobs += [
+                    job,
+                    Job(_summary_key(job.key), tasks.summary_task, (Dep(job.key),), priority=1, counted=False),
+                ]
+                keys.append(job.key)
+                src, start_key = Dep(job.key), job.key
+            chains.append(keys)
         t_call = time.perf_counter()
         res = self.executor.run(jobs)
         self.farm_call_s += time.perf_counter() - t_call
         bad = [k for keys in chains for k in keys if not res[_summary_key(k)]["converged"]]
         ran = set(self.executor.last_new)
         steps = 0
-        for c, keys in enumerate(chains):  # chains run per point, M2 - M of them each
+        for g, keys in enumerate(chains):
             new = [res[_summary_key(k)] for k in keys if k in ran]
             s = sum(int(r.get("dem_steps", 0)) for r in new)
-            self.dem_steps_points[c // (M2 - M)] += s
+            self.dem_steps_points[g] += s
             steps += s
             self.task_time_s += sum(float(r.get("wall_time_s", 0.0)) for r in new)
             self.task_total_s += sum(float(r.get("task_total_s", 0.0)) for r in new)
         self.dem_steps += steps
-        # the slots anew: point g, cell c at g M2 + c
-        keys, bkeys, it = [], [], iter(zip(last, chains))
-        for g in range(self.n_points):
-            keys += self.committed_keys[g * M : (g + 1) * M]
-            bkeys += self.committed_bkeys[g * M : (g + 1) * M]
-            for _ in range(M2 - M):
-                b, _ = next(it)
-                keys.append(res[_summary_key(b)]["state_key"])
-                bkeys.append(b)
+        # the slots anew: point g, cell c at g M2 + c, the added cell last
+        keys, bkeys = [], []
+        for g, chain in enumerate(chains):
+            keys += self.committed_keys[g * M : (g + 1) * M] + [res[_summary_key(chain[-1])]["state_key"]]
+            bkeys += self.committed_bkeys[g * M : (g + 1) * M] + [chain[-1]]
         self.committed_keys, self.committed_bkeys = keys, bkeys
         self.cells, self.n_slots = M2, self.n_points * M2
         self._trial_keys = None
@@ -494,7 +485,7 @@ class FarmMaterial:
         log.info(
             "ensemble grown to %d cells per point: %d replay runs along %d committed steps, %d DEM steps",
             M2,
-            len(last) * len(self.F_path),
+            len(chains) * len(self.F_path),
             len(self.F_path),
             steps,
         )

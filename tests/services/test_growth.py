@@ -43,7 +43,7 @@ def test_an_added_cell_holds_the_state_it_would_hold_had_it_been_there_from_the_
         [a, a],
         gauss.GaussOptions(),
         cells_max=2,
-        new_samples=lambda m: [[b], [b]],
+        new_samples=lambda m: [b, b],
     )
     alone_b = FarmMaterial(SerialExecutor(), store.url, "standin", [b, b], gauss.GaussOptions())
     alone_a = FarmMaterial(SerialExecutor(), store.url, "standin", [a, a], gauss.GaussOptions())
@@ -66,11 +66,11 @@ def test_a_material_without_new_samples_or_at_its_largest_does_not_grow(tmp_path
     plain = FarmMaterial(SerialExecutor(), store.url, "standin", [a], gauss.GaussOptions(), cells_max=2)
     _along(plain, PATH[:2])
     assert not plain.grow() and plain.cells == 1  # no sample source
-    fixed = FarmMaterial(SerialExecutor(), store.url, "standin", [a], gauss.GaussOptions(), new_samples=lambda m: [[a]])
+    fixed = FarmMaterial(SerialExecutor(), store.url, "standin", [a], gauss.GaussOptions(), new_samples=lambda m: [a])
     _along(fixed, PATH[:2])
     assert not fixed.grow()  # cells_max = cells
     fresh = FarmMaterial(
-        SerialExecutor(), store.url, "standin", [a], gauss.GaussOptions(), cells_max=2, new_samples=lambda m: [[a]]
+        SerialExecutor(), store.url, "standin", [a], gauss.GaussOptions(), cells_max=2, new_samples=lambda m: [a]
     )
     assert not fresh.grow()  # nothing committed yet: no path to drive along
 
@@ -116,7 +116,7 @@ def test_the_solver_grows_the_ensemble_where_a_step_fails_after_its_cut_backs(tm
         [a] * n,
         gauss.GaussOptions(),
         cells_max=2,
-        new_samples=lambda m: [[b]] * n,
+        new_samples=lambda m: [b] * n,
     )
     res = solve(problem, _FailsAlone(inner), opts)
     assert res.finished and res.n_cutbacks == 3
@@ -189,7 +189,7 @@ def test_cells_max_at_or_below_cells_means_no_growth(tmp_path):
     (a,) = _keys(store, (0.5,))
     for cells, cells_max in ((4, 2), (2, None), (1, 1)):
         spec = parse_scene(scene(material={"cells": cells, "cells_max": cells_max}))  # no error: no growth
-        m = fe2.farm_material(spec, SerialExecutor(), store.url, [a] * (4 * cells), new_samples=lambda m: [[a]] * 4)
+        m = fe2.farm_material(spec, SerialExecutor(), store.url, [a] * (4 * cells), new_samples=lambda m: [a] * 4)
         assert m.cells_max == cells
     with pytest.raises(ValueError, match="cells_max"):
         parse_scene(scene(material={"cells_max": 0}))
